@@ -1,0 +1,453 @@
+"""Schedules: forward-backward sweeps over time, on one or two threads, with a convergence test,
+an iteration cap, and incremental updates.
+
+One sweep runs every block chain forward then backward (a flooding schedule would need as many
+iterations as the chain is long).  The blocks run in parallel:
+
+* east:  (x_e, v_e, a_e, tilt_n)  - the accelerometer's east equation a_e - m_u tilt_n = ... ties
+* north: (x_n, v_n, a_n, tilt_e)    an acceleration to an up angle strongly, so they share a block
+                                    and that factor is handled exactly, not by message iteration;
+* up:    (x_u, v_u, a_u);
+* heading (circular, may stay uniform).
+
+The remaining couplings are weak (they scale with the horizontal specific force) and pass as
+messages between sweeps: the up block reads the up angles' beliefs, east and north read the
+heading's.  After each sweep the orientation reference is relinearised (world_from_device =
+Exp(delta) R_ref, the perturbation means folded into R_ref) and the accelerometer's factors are
+re-expanded about it.  Sweeps repeat until no mean moves by more than ``tol`` of its own sigma.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+from numba import njit
+from numpy.typing import NDArray
+
+from fusion_core.blocks import BlockChains, Observations, run_tasks
+from fusion_core.graph import (
+    MAX_ACCEL_M_S2,
+    MAX_SPEED_M_S,
+    AngularRate,
+    Headings,
+    PositionFixes,
+    RigidBodyGraph,
+    SpecificForce,
+    Stream,
+)
+from fusion_core.mixture import BoundedGMM
+from fusion_core.rotation import G, exp_so3, heading_of, log_so3, tilt_from_up, wrap_angle
+
+#: variance given to an angle with no information (uniform on the circle)
+UNIFORM_ANGLE_VAR = np.pi**2 / 3.0
+
+
+@dataclass
+class SolveOptions:
+    """Schedule options."""
+
+    #: sweep cap
+    max_iterations: int = 20
+    #: converged when no mean moves more than this fraction of its own sigma between sweeps
+    tol: float = 1e-2
+    #: worker threads for the block sweeps
+    threads: int = 2
+    #: an incremental update stops propagating where beliefs move less than this (in sigma)
+    incremental_tol: float = 1e-4
+    #: first-sweep assumption on the acceleration when aligning the up vector, m/s^2
+    initial_accel_sigma_m_s2: float = 1.0
+
+
+@dataclass
+class SolveReport:
+    iterations: int
+    converged: bool
+    seconds: float
+    node_updates: int
+    changes: list[float] = field(default_factory=list)
+
+    @property
+    def node_updates_per_s(self) -> float:
+        return self.node_updates / self.seconds if self.seconds > 0 else float("inf")
+
+
+@njit(cache=True)
+def _integrate(R0: NDArray[np.float64], inc: NDArray[np.float64]) -> NDArray[np.float64]:
+    """R[0] = R0, R[n+1] = R[n] inc[n] (sequential composition)."""
+    n = inc.shape[0] + 1
+    out = np.empty((n, 3, 3))
+    out[0] = R0
+    for i in range(1, n):
+        out[i] = out[i - 1] @ inc[i - 1]
+    return out
+
+
+def _ca_model(dt: NDArray[np.float64], q: float) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Constant-acceleration model per axis for state (x, v, a) with white jerk of PSD q:
+
+    F = [[1, dt, dt^2/2], [0, 1, dt], [0, 0, 1]]
+    Q = q [[dt^5/20, dt^4/8, dt^3/6], [dt^4/8, dt^3/3, dt^2/2], [dt^3/6, dt^2/2, dt]]
+    """
+    n = dt.size
+    F = np.zeros((n, 3, 3))
+    F[:, 0, 0] = F[:, 1, 1] = F[:, 2, 2] = 1.0
+    F[:, 0, 1] = F[:, 1, 2] = dt
+    F[:, 0, 2] = dt**2 / 2
+    Q = np.empty((n, 3, 3))
+    Q[:, 0, 0] = dt**5 / 20
+    Q[:, 0, 1] = Q[:, 1, 0] = dt**4 / 8
+    Q[:, 0, 2] = Q[:, 2, 0] = dt**3 / 6
+    Q[:, 1, 1] = dt**3 / 3
+    Q[:, 1, 2] = Q[:, 2, 1] = dt**2 / 2
+    Q[:, 2, 2] = dt
+    return F, q * Q
+
+
+class Engine:
+    """Beliefs of a :class:`RigidBodyGraph` and the schedules that compute them."""
+
+    def __init__(self, graph: RigidBodyGraph, options: SolveOptions | None = None) -> None:
+        self.graph = graph
+        self.options = options or SolveOptions()
+        self.hor: BlockChains | None = None  # east (x, v, a, tilt_n), north (x, v, a, tilt_e)
+        self.ver: BlockChains | None = None  # up (x, v, a)
+        self.hdg: BlockChains | None = None  # heading
+        self.R_ref = np.zeros((0, 3, 3))
+
+    # ------------------------------------------------------------------ building
+    def _boxes(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """Bounds per ENU axis of (x, v, a): the data's extent plus a margin, and the paper's
+        limits of 300 m/s and 1000 g."""
+        fixes = [s.enu_m for s in self.graph.streams if isinstance(s, PositionFixes)]
+        allp = np.concatenate(fixes) if fixes else np.zeros((1, 3))
+        margin = self.graph.options.position_margin_m
+        lo = np.column_stack([allp.min(0) - margin, np.full(3, -MAX_SPEED_M_S),
+                              np.full(3, -MAX_ACCEL_M_S2)])
+        hi = np.column_stack([allp.max(0) + margin, np.full(3, MAX_SPEED_M_S),
+                              np.full(3, MAX_ACCEL_M_S2)])
+        return lo, hi
+
+    def _gyro_at_nodes(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """Zero-order-hold gyro rate at each node and the angle-walk density (rad^2/s) of the
+        interval after it (the gyro's white noise integrated: sigma^2 * sample period)."""
+        t = self.graph.t_s
+        N = t.size
+        w = np.zeros((N, 3))
+        walk = np.full(N, self.graph.options.no_gyro_walk)
+        for s in self.graph.streams:
+            if not isinstance(s, AngularRate) or s.t_s.size == 0:
+                continue
+            order = np.argsort(s.t_s)
+            ts, ws = s.t_s[order], s.w_rad_s[order]
+            k = np.clip(np.searchsorted(ts, t, side="right") - 1, 0, ts.size - 1)
+            inside = (t >= ts[0]) & (t < ts[-1])
+            period = float(np.median(np.diff(ts))) if ts.size > 1 else 0.01
+            w[inside] = ws[k[inside]]
+            walk[inside] = s.sigma_rad_s**2 * period + self.graph.options.gyro_walk_floor
+        return w, walk
+
+    def _init_reference(self) -> None:
+        N = self.graph.n_nodes
+        w, _ = self._gyro_at_nodes()
+        acc = [s for s in self.graph.streams if isinstance(s, SpecificForce) and s.t_s.size]
+        R0 = np.eye(3)
+        if acc:
+            first = min(acc, key=lambda a: a.t_s.min())
+            R0 = tilt_from_up(first.f_m_s2[int(np.argmin(first.t_s))])
+        dt = np.diff(self.graph.t_s)
+        inc = exp_so3(w[:-1] * dt[:, None]) if N > 1 else np.zeros((0, 3, 3))
+        self.R_ref = _integrate(R0, inc)
+
+    def _build(self) -> None:
+        g = self.graph
+        N, K = g.n_nodes, g.options.K
+        lo, hi = self._boxes()
+        tl = np.full((2, 1), -np.pi)
+        self.hor = BlockChains(["e", "n"], N, 4, K, np.hstack([lo[:2], tl]),
+                               np.hstack([hi[:2], -tl]), np.zeros(2, dtype=bool))
+        self.ver = BlockChains(["u"], N, 3, K, lo[2:], hi[2:], np.zeros(1, dtype=bool))
+        self.hdg = BlockChains(["heading"], N, 1, K, np.full((1, 1), -np.pi),
+                               np.full((1, 1), np.pi), np.ones(1, dtype=bool))
+        self._set_transitions()
+
+    def _set_transitions(self) -> None:
+        assert self.hor is not None and self.ver is not None
+        dt = np.diff(self.graph.t_s)
+        if dt.size == 0:
+            return
+        F, Q = _ca_model(dt, self.graph.options.jerk_psd)
+        self.ver.F[0], self.ver.Q[0] = F, Q
+        for bi in range(2):
+            self.hor.F[bi, :, :3, :3] = F
+            self.hor.Q[bi, :, :3, :3] = Q
+        self._set_orientation_transitions()
+
+    def _set_orientation_transitions(self) -> None:
+        """delta[n+1] = delta[n] + Log(R_ref[n] Exp(w dt) R_ref[n+1]^T) + N(0, walk dt), per
+        world axis (isotropic gyro noise keeps the axes independent)."""
+        assert self.hor is not None and self.hdg is not None
+        dt = np.diff(self.graph.t_s)
+        if dt.size == 0:
+            return
+        w, walk = self._gyro_at_nodes()
+        E = self.R_ref[:-1] @ exp_so3(w[:-1] * dt[:, None]) @ np.swapaxes(self.R_ref[1:], -1, -2)
+        b = log_so3(E)
+        q = walk[:-1] * dt
+        # east block holds tilt_n (world axis 1), north block tilt_e (world axis 0)
+        self.hor.b[0, :, 3], self.hor.Q[0, :, 3, 3] = b[:, 1], q
+        self.hor.b[1, :, 3], self.hor.Q[1, :, 3, 3] = b[:, 0], q
+        self.hdg.b[0, :, 0], self.hdg.Q[0, :, 0, 0] = b[:, 2], q
+
+    # ------------------------------------------------------------------ constant nodes
+    def _heading_state(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """Heading perturbation mean and variance per node (uniform -> 0 and pi^2/3)."""
+        assert self.hdg is not None
+        hu = self.hdg.bel_u[0]
+        known = hu < 0.5
+        mu = np.where(known, self.hdg.bel_m[0, :, 0], 0.0)
+        var = np.where(known, self.hdg.bel_P[0, :, 0, 0], UNIFORM_ANGLE_VAR)
+        return mu, var
+
+    def _set_observations(self, first: bool) -> None:
+        """Constant nodes -> observation rows of the blocks, expanded about the reference.
+
+        Accelerometer (errata 2: a = R f + g_w, R = Exp(delta) R_ref, m = R_ref f):
+            a_e - m_u d_n = m_e - m_n d_u        (east block, exact in (a_e, d_n))
+            a_n + m_u d_e = m_n + m_e d_u        (north block, exact in (a_n, d_e))
+            a_u = m_u - g + m_n d_e - m_e d_n    (up block)
+        The heading d_u and, in the up block, the up angles enter through their current beliefs
+        (their mean in z, their variance times the coefficient squared added to r).
+        """
+        assert self.hor is not None and self.ver is not None and self.hdg is not None
+        g = self.graph
+        lo, hi = self._boxes()
+        hor_parts: list[list[Observations]] = [[], []]
+        ver_parts: list[Observations] = []
+        for ni in g.of_type(PositionFixes):
+            s, nodes = ni.stream, ni.node
+            n = nodes.size
+            for ax in range(3):
+                L = float(hi[ax, 0] - lo[ax, 0])
+                h = np.zeros((n, 4 if ax < 2 else 3))
+                h[:, 0] = 1.0
+                o = Observations(nodes, h, s.enu_m[:, ax], s.sigma_m[:, ax] ** 2,
+                                 np.full(n, s.outlier_prob), np.full(n, L))
+                (hor_parts[ax] if ax < 2 else ver_parts).append(o)
+        du_mu, du_var = self._heading_state()
+        if first:
+            dn_mu = de_mu = np.zeros(g.n_nodes)
+            dn_var = de_var = np.full(g.n_nodes, 0.1**2)
+        else:
+            dn_mu, dn_var = self.hor.bel_m[0, :, 3], self.hor.bel_P[0, :, 3, 3]
+            de_mu, de_var = self.hor.bel_m[1, :, 3], self.hor.bel_P[1, :, 3, 3]
+        for ni in g.of_type(SpecificForce):
+            s, nodes = ni.stream, ni.node
+            n = nodes.size
+            sig2 = np.broadcast_to(np.asarray(s.sigma_m_s2, float) ** 2, (3,))
+            m = np.einsum("nij,nj->ni", self.R_ref[nodes], s.f_m_s2)
+            me, mn, mu = m[:, 0], m[:, 1], m[:, 2]
+            h = np.zeros((n, 4))
+            h[:, 2], h[:, 3] = 1.0, -mu
+            hor_parts[0].append(Observations(
+                nodes, h, me - mn * du_mu[nodes], sig2[0] + mn**2 * du_var[nodes],
+                np.zeros(n), np.ones(n)))
+            h = np.zeros((n, 4))
+            h[:, 2], h[:, 3] = 1.0, mu
+            hor_parts[1].append(Observations(
+                nodes, h, mn + me * du_mu[nodes], sig2[1] + me**2 * du_var[nodes],
+                np.zeros(n), np.ones(n)))
+            h = np.zeros((n, 3))
+            h[:, 2] = 1.0
+            ver_parts.append(Observations(
+                nodes, h, mu - G + mn * de_mu[nodes] - me * dn_mu[nodes],
+                sig2[2] + mn**2 * de_var[nodes] + me**2 * dn_var[nodes], np.zeros(n), np.ones(n)))
+        for bi in range(2):
+            self.hor.obs[bi] = Observations.concat(hor_parts[bi], 4)
+        self.ver.obs[0] = Observations.concat(ver_parts, 3)
+        self.hdg.obs[0] = self._heading_obs()
+
+    def _heading_obs(self) -> Observations:
+        parts = []
+        ref_heading = heading_of(self.R_ref)
+        for ni in self.graph.of_type(Headings):
+            s = ni.stream
+            n = ni.node.size
+            z = wrap_angle(s.heading_rad - ref_heading[ni.node])
+            parts.append(Observations(ni.node, np.ones((n, 1)), z, s.sigma_rad**2,
+                                      np.full(n, s.outlier_prob), np.full(n, 2 * np.pi)))
+        return Observations.concat(parts, 1)
+
+    # ------------------------------------------------------------------ relinearisation
+    def _perturbation(self) -> NDArray[np.float64]:
+        """(N, 3) world-frame orientation perturbation means (heading 0 while uniform)."""
+        assert self.hor is not None
+        du, _ = self._heading_state()
+        return np.column_stack([self.hor.bel_m[1, :, 3], self.hor.bel_m[0, :, 3], du])
+
+    def _relinearise(self) -> float:
+        """Fold the orientation perturbation means into the reference; returns the largest
+        |delta| in its own sigma (0 once converged)."""
+        assert self.hor is not None and self.hdg is not None
+        d = self._perturbation()
+        sig = np.sqrt(np.maximum(np.column_stack([
+            self.hor.bel_P[1, :, 3, 3], self.hor.bel_P[0, :, 3, 3],
+            np.where(self.hdg.bel_u[0] < 0.5, self.hdg.bel_P[0, :, 0, 0], np.inf)]), 1e-30))
+        change = float(np.max(np.abs(d) / sig)) if d.size else 0.0
+        self.R_ref = exp_so3(d) @ self.R_ref
+        self.hor.bel_m[1, :, 3] -= d[:, 0]
+        self.hor.bel_m[0, :, 3] -= d[:, 1]
+        self.hdg.bel_m[0, :, 0] = wrap_angle(self.hdg.bel_m[0, :, 0] - d[:, 2])
+        self._set_orientation_transitions()
+        return change
+
+    # ------------------------------------------------------------------ schedules
+    def _chains(self) -> list[BlockChains]:
+        assert self.hor is not None and self.ver is not None and self.hdg is not None
+        return [self.hor, self.ver, self.hdg]
+
+    def _sweep(self, start: int = 0, stop: int | None = None,
+               tol: float = -1.0) -> NDArray[np.bool_]:
+        """One forward-backward pass of every block (heaviest first, so two threads balance);
+        returns which nodes were recomputed."""
+        tasks = []
+        masks = []
+        for c in self._chains():
+            t, m = c.tasks(start, stop, tol)
+            tasks += t
+            masks.append(m)
+        run_tasks(tasks, self.options.threads)
+        return np.any(np.vstack(masks), axis=0)
+
+    def solve(self) -> SolveReport:
+        """Build the chains and sweep until convergence (or the iteration cap)."""
+        t0 = time.perf_counter()
+        self._init_reference()
+        self._build()
+        changes: list[float] = []
+        prev_pos = None
+        converged = False
+        it = 0
+        for it in range(1, self.options.max_iterations + 1):
+            self._set_observations(first=(it == 1))
+            self._sweep()
+            dtheta = self._relinearise()
+            pos_m, pos_s = self.position()
+            dpos = float(np.max(np.abs(pos_m - prev_pos) / np.maximum(pos_s, 1e-15))) \
+                if prev_pos is not None else np.inf
+            prev_pos = pos_m
+            change = max(dtheta, dpos)
+            changes.append(change)
+            if change < self.options.tol:
+                converged = True
+                break
+        secs = time.perf_counter() - t0
+        return SolveReport(it, converged, secs, it * self.graph.n_nodes, changes)
+
+    def add(self, *streams: Stream) -> SolveReport:
+        """Add measurements to a solved graph and recompute only the nodes they affect: the
+        forward pass starts at the first changed node and the backward pass at the last, each
+        stopping once the messages no longer change (``incremental_tol`` of a sigma)."""
+        if self.hor is None:
+            raise RuntimeError("solve() before add()")
+        t0 = time.perf_counter()
+        old_N = self.graph.n_nodes
+        old_to_new, first, last = self.graph.add(*streams)
+        if self.graph.n_nodes != old_N:
+            self._reindex(old_to_new)
+        self._set_transitions()
+        self._set_observations(first=False)
+        touched = self._sweep(first, last, self.options.incremental_tol)
+        secs = time.perf_counter() - t0
+        return SolveReport(1, True, secs, int(touched.sum()), [])
+
+    def _reindex(self, old_to_new: NDArray[np.int64]) -> None:
+        """Move stored messages and the reference to the new node numbering; a new node gets
+        the reference of its predecessor carried forward by the gyro."""
+        N = self.graph.n_nodes
+        R_new = np.zeros((N, 3, 3))
+        have = np.zeros(N, dtype=bool)
+        R_new[old_to_new] = self.R_ref
+        have[old_to_new] = True
+        w, _ = self._gyro_at_nodes()
+        t = self.graph.t_s
+        k0 = int(np.argmax(have))
+        for n in range(k0 - 1, -1, -1):
+            R_new[n] = R_new[n + 1] @ exp_so3(-w[n] * (t[n + 1] - t[n]))
+        for n in range(k0 + 1, N):
+            if not have[n]:
+                R_new[n] = R_new[n - 1] @ exp_so3(w[n - 1] * (t[n] - t[n - 1]))
+        self.R_ref = R_new
+        lo, hi = self._boxes()
+        out = []
+        for old in self._chains():
+            new = BlockChains(old.names, N, old.d, old.K, old.box_lo, old.box_hi, old.circular)
+            for name in ("fw", "fm", "fP", "fU", "fn", "bell", "bLam", "beta", "bn", "bel_m",
+                         "bel_P", "bel_u"):
+                getattr(new, name)[:, old_to_new] = getattr(old, name)
+            new.pw, new.pm, new.pP, new.pU, new.pn = old.pw, old.pm, old.pP, old.pU, old.pn
+            out.append(new)
+        self.hor, self.ver, self.hdg = out
+        self.hor.box_lo[:, :3], self.hor.box_hi[:, :3] = lo[:2], hi[:2]
+        self.ver.box_lo[:], self.ver.box_hi[:] = lo[2:], hi[2:]
+
+    # ------------------------------------------------------------------ results
+    def _xva(self, k: int) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        assert self.hor is not None and self.ver is not None
+        m = np.column_stack([self.hor.bel_m[0, :, k], self.hor.bel_m[1, :, k],
+                             self.ver.bel_m[0, :, k]])
+        v = np.column_stack([self.hor.bel_P[0, :, k, k], self.hor.bel_P[1, :, k, k],
+                             self.ver.bel_P[0, :, k, k]])
+        return m, np.sqrt(np.maximum(v, 0.0))
+
+    def position(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """Posterior mean ENU position (N, 3), m, and its one-sigma (N, 3)."""
+        return self._xva(0)
+
+    def velocity(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """Posterior mean ENU velocity (N, 3), m/s, and its one-sigma."""
+        return self._xva(1)
+
+    def acceleration(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """Posterior mean ENU acceleration (N, 3), m/s^2 (gravity removed), and its one-sigma."""
+        return self._xva(2)
+
+    def world_from_device(self) -> NDArray[np.float64]:
+        """Posterior mean orientation (N, 3, 3)."""
+        return exp_so3(self._perturbation()) @ self.R_ref
+
+    def orientation_sigma(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """(N, 2) one-sigma of the up angles about east and north (rad), and (N,) the heading's
+        share of uniform mass (1 = heading unknown)."""
+        assert self.hor is not None and self.hdg is not None
+        v = np.column_stack([self.hor.bel_P[1, :, 3, 3], self.hor.bel_P[0, :, 3, 3]])
+        return np.sqrt(np.maximum(v, 0.0)), self.hdg.bel_u[0].copy()
+
+    def heading_sigma(self) -> NDArray[np.float64]:
+        """(N,) heading one-sigma (rad); inf where the heading is still uniform."""
+        assert self.hdg is not None
+        return np.where(self.hdg.bel_u[0] < 0.5, np.sqrt(self.hdg.bel_P[0, :, 0, 0]), np.inf)
+
+    def belief(self, node: int, variable: str, axis: int = 0) -> BoundedGMM:
+        """The bounded 1-D mixture of one scalar at one node.
+
+        variable: ``x``, ``v``, ``a`` (axis 0, 1, 2 = E, N, U), ``tilt_e``, ``tilt_n`` (the up
+        angles about east / north, relative to the reference, rad) or ``heading`` (absolute, rad).
+        """
+        assert self.hor is not None and self.ver is not None and self.hdg is not None
+        if variable in ("x", "v", "a"):
+            k = "xva".index(variable)
+            if axis < 2:
+                return self.hor.marginal(axis, node, k)
+            return self.ver.marginal(0, node, k)
+        if variable == "tilt_e":
+            return self.hor.marginal(1, node, 3)
+        if variable == "tilt_n":
+            return self.hor.marginal(0, node, 3)
+        if variable == "heading":
+            gm = self.hdg.marginal(0, node, 0)
+            ref = float(heading_of(self.R_ref[node]))
+            return BoundedGMM(wrap_angle(gm.means + ref), gm.variances, gm.weights, gm.uniform,
+                              -np.pi, np.pi, True)
+        raise ValueError(f"unknown variable {variable!r}: x, v, a, tilt_e, tilt_n, heading")
