@@ -6,6 +6,7 @@ import functools
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -121,7 +122,7 @@ class BlockChains:
         self.pP[block, :k] = covs
         self.pU[block] = uniform_mass / tot
 
-    def _pack_obs(self) -> tuple[NDArray[np.float64], ...]:
+    def _pack_obs(self) -> tuple[NDArray[Any], ...]:
         B, N, d = self.B, self.N, self.d
         M = max([len(o) for o in self.obs] + [1])
         ptr = np.zeros((B, N + 1), np.int64)
@@ -148,8 +149,10 @@ class BlockChains:
             ptr[bi, 1:] = np.cumsum(counts)
         return ptr, oh, oz, orr, oeps, oL
 
-    def tasks(self, start: int = 0, stop: int | None = None, tol: float = -1.0,
-              blocks: list[int] | None = None) -> tuple[list[Callable[[], None]], NDArray[np.bool_]]:
+    def tasks(
+        self, start: int = 0, stop: int | None = None, tol: float = -1.0,
+        blocks: list[int] | None = None,
+    ) -> tuple[list[Callable[[], None]], NDArray[np.bool_]]:
         """One forward-backward pass as one task per block (each releases the GIL), and the
         touched-node mask those tasks fill in."""
         ptr, oh, oz, orr, oeps, oL = self._pack_obs()

@@ -38,8 +38,10 @@ import numpy as np
 from numba import njit
 
 LOG_2PI = math.log(2.0 * math.pi)
-#: kernels whose relative mass falls below this are dropped
-PRUNE_REL = 1e-12
+#: kernels holding less of a message's mass than this are dropped: their pull on any mean is below
+#: 1e-4 of the kernel spacing, and a fresh outlier branch that the data do not support
+#: (typically ~1e-5 for a GNSS fix) goes at once instead of lingering as K small hypotheses
+PRUNE_REL = 1e-4
 LOG_PRUNE_REL = math.log(PRUNE_REL)
 #: a flat (uniform) backward kernel has all |Lam| below this
 FLAT_EPS = 1e-300
@@ -236,7 +238,20 @@ def _merge_into(i, j, w, m, P, d):
 
 @njit(cache=True)
 def _reduce_moment(n, w, m, P, d, K):
-    """Runnalls-reduce the first n kernels to at most K in place; returns the new count."""
+    """Runnalls-reduce the first n kernels to at most K in place; returns the new count.
+    Kernels below PRUNE_REL of the total are dropped first."""
+    tot = 0.0
+    for i in range(n):
+        tot += w[i]
+    o = 0
+    for i in range(n):
+        if w[i] > PRUNE_REL * tot:
+            if o != i:
+                w[o] = w[i]
+                m[o] = m[i]
+                P[o] = P[i]
+            o += 1
+    n = o
     if n <= K:
         return n
     tmp = np.empty((d, d))
@@ -522,7 +537,8 @@ def _moment_match(cnt, w, m, P, U, box_c, box_var, d, mean, cov):
         mean[i] /= tot
     for i in range(d):
         for j in range(d):
-            acc = U * ((box_var[i] if i == j else 0.0) + (box_c[i] - mean[i]) * (box_c[j] - mean[j]))
+            bv = box_var[i] if i == j else 0.0
+            acc = U * (bv + (box_c[i] - mean[i]) * (box_c[j] - mean[j]))
             for k in range(cnt):
                 acc += w[k] * (P[k, i, j] + (m[k, i] - mean[i]) * (m[k, j] - mean[j]))
             cov[i, j] = acc / tot
@@ -799,9 +815,9 @@ def _changed(bi, n, old_m, old_P, new_m, new_P, d, tol):
 
 
 @njit(cache=True, nogil=True)
-def sweep_block(bi, F, bb, Q, pw, pm, pP, pU, pn, obs_ptr, oh, oz, orr, oeps, oL, box_c, box_var, circ,
-          K, fw, fm, fP, fU, fn, bell, bLam, beta, bn, bel_m, bel_P, bel_u,
-          start, stop, tol, touched):
+def sweep_block(bi, F, bb, Q, pw, pm, pP, pU, pn, obs_ptr, oh, oz, orr, oeps, oL, box_c,
+                box_var, circ, K, fw, fm, fP, fU, fn, bell, bLam, beta, bn, bel_m, bel_P, bel_u,
+                start, stop, tol, touched):
     """One forward-backward pass over block ``bi`` (releases the GIL: blocks run in threads).
 
     For a full pass: start = 0, stop = N - 1, tol < 0.  For an incremental update after new

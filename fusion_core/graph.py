@@ -24,6 +24,7 @@ the graph later (new nodes where needed) and reports which nodes changed.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Generic, TypeVar
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -136,11 +137,14 @@ class GraphOptions:
     position_margin_m: float = 1e4
 
 
+T = TypeVar("T", PositionFixes, SpecificForce, AngularRate, Headings)
+
+
 @dataclass
-class NodeIndex:
+class NodeIndex(Generic[T]):
     """Which rigid body each measurement of a stream attaches to."""
 
-    stream: Stream
+    stream: T
     node: NDArray[np.int64]
 
 
@@ -184,7 +188,7 @@ class RigidBodyGraph:
     def n_nodes(self) -> int:
         return int(self.t_s.size)
 
-    def of_type(self, kind: type) -> list[NodeIndex]:
+    def of_type(self, kind: type[T]) -> list[NodeIndex[T]]:
         return [NodeIndex(s, self._attach(s.t_s)) for s in self.streams if isinstance(s, kind)]
 
     def sensors(self) -> dict[str, int]:

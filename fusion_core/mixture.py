@@ -214,9 +214,11 @@ class BoundedGMM:
             if abs(z) < 1e-15:
                 return 0.5 * (self.lower + self.upper)
             ang = math.atan2(z.imag, z.real)
-            return self.lower + (ang * self.width / (2 * math.pi) - self.lower) % self.width
+            return self.lower + (ang * self.width / (2 * math.pi)) % self.width
         tmean, _ = self._truncated_moments()
-        num = self.uniform_mass() * 0.5 * (self.lower + self.upper) + float(np.sum(self.weights * tmean))
+        num = float(np.sum(self.weights * tmean))
+        if self.uniform > 0.0:
+            num += self.uniform_mass() * 0.5 * (self.lower + self.upper)
         return num / tot
 
     def _circular_resultant(self) -> complex:
@@ -264,14 +266,14 @@ def _check_compatible(mixtures: tuple[BoundedGMM, ...]) -> None:
 def _pair_product(a: BoundedGMM, b: BoundedGMM) -> BoundedGMM:
     """Exact product of two bounded mixtures (K_a x K_b kernels + cross terms with the uniforms).
 
-    Truncated kernel i has density A_i N(x | mu_i, v_i) on the bounds with amplitude A_i = w_i / Z_i;
+    Truncated kernel i has density A_i N(x | mu_i, v_i) on the bounds, amplitude A_i = w_i / Z_i;
     the product of two such is A_i A_j N(mu_i | mu_j, v_i + v_j) N(x | mu, v) with the usual
     precision-weighted mu, v, whose mass inside the bounds is that amplitude times Z(mu, v).
     """
     amp_a, amp_b = a.amplitudes(), b.amplitudes()
     mi, mj = a.means[:, None], b.means[None, :]
     vi, vj = a.variances[:, None], b.variances[None, :]
-    if a.circular:  # nearest image of b's kernel to a's (exact for kernels narrow w.r.t. the period)
+    if a.circular:  # nearest image of b's kernel to a's (exact for kernels narrow vs the period)
         per = a.width
         mj = mi + (np.mod(mj - mi + 0.5 * per, per) - 0.5 * per)
     s = vi + vj

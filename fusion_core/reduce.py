@@ -154,7 +154,8 @@ def reduce_runnalls(mixture: BoundedGMM, K: int = 5) -> BoundedGMM:
                 cost[i, j] = runnalls_cost(w[i], m[i], v[i], w[j], m[j], v[j], per)
     count = sum(alive)
     while count > K:
-        i, j = np.unravel_index(int(np.argmin(cost)), cost.shape)
+        ii, jj = np.unravel_index(int(np.argmin(cost)), cost.shape)
+        i, j = int(ii), int(jj)
         w[i], m[i], v[i] = _merge(w[i], m[i], v[i], w[j], m[j], v[j], per)
         alive[j] = False
         cost[j, :] = np.inf

@@ -68,7 +68,8 @@ def up_angles_from_accel(A: ArrayLike) -> tuple[NDArray[np.float64], NDArray[np.
     """The paper's accelerometer angle steps (Section 3.2), vectorised over (..., 3):
 
         theta = asin(Az / |A|) + pi/2
-        phi   = pi/2 if Ax^2 + Ay^2 = 0 else acos(-Ax / sqrt(Ax^2 + Ay^2)); phi = 2 pi - phi if Ay > 0
+        phi   = pi/2 if Ax^2 + Ay^2 = 0 else acos(-Ax / sqrt(Ax^2 + Ay^2))
+        phi   = 2 pi - phi if Ay > 0
 
     With the Android convention (a phone at rest reads A = +9.81 along its up axis) these are the
     spherical angles (polar theta, azimuth phi) of the *down* direction -A/|A| in device
@@ -110,7 +111,9 @@ def ry(angle: ArrayLike) -> NDArray[np.float64]:
                      np.stack([-s, z, c], -1)], -2)
 
 
-def world_from_device_angles(theta: ArrayLike, phi: ArrayLike, rho: ArrayLike) -> NDArray[np.float64]:
+def world_from_device_angles(
+    theta: ArrayLike, phi: ArrayLike, rho: ArrayLike
+) -> NDArray[np.float64]:
     """Eq. 3 read so that it agrees with the angle steps (errata 5):
 
         world_from_device = Rz(rho) Ry(pi - theta) Rz(-phi)

@@ -105,6 +105,23 @@ def _ca_model(dt: NDArray[np.float64], q: float) -> tuple[NDArray[np.float64], N
     return F, q * Q
 
 
+def _shift(c: BlockChains, bi: int, k: int, d: NDArray[np.float64],
+           circular: bool = False) -> None:
+    """Re-express block bi's messages and beliefs in s' = s - d e_k (per node).
+
+    Forward kernels: m_k -= d.  Backward kernels exp(l - s'Lam s/2 + eta's) with s = s' + c,
+    c = d e_k:  eta' = eta - Lam c,  l' = l - c'Lam c/2 + eta'c (eta before the change)."""
+    dd = d[:, None]
+    c.fm[bi, :, :, k] -= dd
+    c.bel_m[bi, :, k] -= d
+    if circular:
+        c.fm[bi, :, :, k] = wrap_angle(c.fm[bi, :, :, k])
+        c.bel_m[bi, :, k] = wrap_angle(c.bel_m[bi, :, k])
+    lam_kk = c.bLam[bi, :, :, k, k]
+    c.bell[bi] += -0.5 * dd**2 * lam_kk + c.beta[bi, :, :, k] * dd
+    c.beta[bi] -= c.bLam[bi, :, :, :, k] * dd[:, :, None]
+
+
 class Engine:
     """Beliefs of a :class:`RigidBodyGraph` and the schedules that compute them."""
 
@@ -225,8 +242,8 @@ class Engine:
         lo, hi = self._boxes()
         hor_parts: list[list[Observations]] = [[], []]
         ver_parts: list[Observations] = []
-        for ni in g.of_type(PositionFixes):
-            s, nodes = ni.stream, ni.node
+        for fx in g.of_type(PositionFixes):
+            s, nodes = fx.stream, fx.node
             n = nodes.size
             for ax in range(3):
                 L = float(hi[ax, 0] - lo[ax, 0])
@@ -242,11 +259,11 @@ class Engine:
         else:
             dn_mu, dn_var = self.hor.bel_m[0, :, 3], self.hor.bel_P[0, :, 3, 3]
             de_mu, de_var = self.hor.bel_m[1, :, 3], self.hor.bel_P[1, :, 3, 3]
-        for ni in g.of_type(SpecificForce):
-            s, nodes = ni.stream, ni.node
+        for sf in g.of_type(SpecificForce):
+            nodes = sf.node
             n = nodes.size
-            sig2 = np.broadcast_to(np.asarray(s.sigma_m_s2, float) ** 2, (3,))
-            m = np.einsum("nij,nj->ni", self.R_ref[nodes], s.f_m_s2)
+            sig2 = np.broadcast_to(np.asarray(sf.stream.sigma_m_s2, dtype=np.float64) ** 2, (3,))
+            m = np.einsum("nij,nj->ni", self.R_ref[nodes], sf.stream.f_m_s2)
             me, mn, mu = m[:, 0], m[:, 1], m[:, 2]
             h = np.zeros((n, 4))
             h[:, 2], h[:, 3] = 1.0, -mu
@@ -275,7 +292,7 @@ class Engine:
             s = ni.stream
             n = ni.node.size
             z = wrap_angle(s.heading_rad - ref_heading[ni.node])
-            parts.append(Observations(ni.node, np.ones((n, 1)), z, s.sigma_rad**2,
+            parts.append(Observations(ni.node, np.ones((n, 1)), z, np.asarray(s.sigma_rad) ** 2,
                                       np.full(n, s.outlier_prob), np.full(n, 2 * np.pi)))
         return Observations.concat(parts, 1)
 
@@ -296,9 +313,11 @@ class Engine:
             np.where(self.hdg.bel_u[0] < 0.5, self.hdg.bel_P[0, :, 0, 0], np.inf)]), 1e-30))
         change = float(np.max(np.abs(d) / sig)) if d.size else 0.0
         self.R_ref = exp_so3(d) @ self.R_ref
-        self.hor.bel_m[1, :, 3] -= d[:, 0]
-        self.hor.bel_m[0, :, 3] -= d[:, 1]
-        self.hdg.bel_m[0, :, 0] = wrap_angle(self.hdg.bel_m[0, :, 0] - d[:, 2])
+        # messages and beliefs move with the reference, so an incremental update later starts
+        # from messages consistent with the new expansion point
+        _shift(self.hor, 1, 3, d[:, 0])
+        _shift(self.hor, 0, 3, d[:, 1])
+        _shift(self.hdg, 0, 0, d[:, 2], circular=True)
         self._set_orientation_transitions()
         return change
 

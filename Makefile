@@ -1,0 +1,36 @@
+# fusemap: `make demo` runs the demo, `make test` runs the tests; both set everything up first
+# (Debian system libraries, a virtual environment in .venv, the package and its dev tools).
+PYTHON ?= $(shell command -v python3.11 || command -v python3)
+VENV := .venv
+BIN := $(VENV)/bin
+SUDO := $(shell [ "$$(id -u)" = 0 ] || echo sudo)
+# shared libraries the wheels need: open3d (libusb, libgomp), its offscreen renderer (vulkan)
+SYSTEM_LIBS := libusb-1.0-0 libgomp1
+
+.PHONY: setup demo test bench clean
+
+setup: $(VENV)/.installed
+
+$(VENV)/.installed: pyproject.toml
+	@if command -v apt-get >/dev/null && ! ldconfig -p | grep -q 'libusb-1.0.so.0'; then \
+		echo "installing system libraries: $(SYSTEM_LIBS)"; \
+		$(SUDO) apt-get update -qq && $(SUDO) apt-get install -y -qq $(SYSTEM_LIBS) >/dev/null; \
+	fi
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/pip install -q --upgrade pip
+	$(BIN)/pip install -q -e '.[dev]'
+	@touch $@
+
+demo: setup
+	$(BIN)/fusemap demo --out out/demo
+
+test: setup
+	$(BIN)/python -m pytest -q
+
+bench: setup
+	$(BIN)/pip install -q -e '.[bench]'
+	$(BIN)/python benchmarks/bench_engine.py
+	$(BIN)/python benchmarks/bench_reduce.py
+
+clean:
+	rm -rf $(VENV) out

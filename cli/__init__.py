@@ -1,0 +1,1 @@
+"""fusemap's command line: argument parsing and logging set-up only."""
