@@ -43,6 +43,10 @@ LOG_2PI = math.log(2.0 * math.pi)
 #: (typically ~1e-5 for a GNSS fix) goes at once instead of lingering as K small hypotheses
 PRUNE_REL = 1e-4
 LOG_PRUNE_REL = math.log(PRUNE_REL)
+#: kernel pairs whose merge costs less than this (Runnalls' KL bound, weights normalised) are
+#: merged even when there are no more than K: a hypothesis about one far-away measurement ("fix j
+#: was an outlier") otherwise survives along the whole chain as a near-copy of the main kernel
+MERGE_COST = 1e-4
 #: a flat (uniform) backward kernel has all |Lam| below this
 FLAT_EPS = 1e-300
 
@@ -252,7 +256,7 @@ def _reduce_moment(n, w, m, P, d, K):
                 P[o] = P[i]
             o += 1
     n = o
-    if n <= K:
+    if n <= 1:
         return n
     tmp = np.empty((d, d))
     tmpi = np.empty((d, d))
@@ -262,7 +266,7 @@ def _reduce_moment(n, w, m, P, d, K):
             cost[i, j] = _runnalls_cost(w[i], m[i], P[i], w[j], m[j], P[j], d, tmp, tmpi)
     alive = np.ones(n, dtype=np.bool_)
     count = n
-    while count > K:
+    while count > 1:
         best = np.inf
         bi = 0
         bj = 1
@@ -273,6 +277,8 @@ def _reduce_moment(n, w, m, P, d, K):
                         best = cost[i, j]
                         bi = i
                         bj = j
+        if count <= K and best > MERGE_COST * tot:
+            break
         _merge_into(bi, bj, w, m, P, d)
         alive[bj] = False
         count -= 1
@@ -485,7 +491,7 @@ def _filter_node(n_in, w, m, P, U, obs_lo, obs_hi, oh, oz, orr, oeps, oL,
         U /= tot
         if U < PRUNE_REL:
             U = 0.0
-        if cnt > K:
+        if cnt > K or (eps > 0.0 and cnt > 1):
             cnt = _reduce_moment(cnt, wk, mk, Pk, d, K)
     for k in range(cnt):
         w[k] = wk[k]
@@ -787,7 +793,7 @@ def _backward_one(bi, n, F, bb, Q, obs_ptr, oh, oz, orr, oeps, oL, box_c, box_va
             ell[k] += cst
         if eps > 0.0:
             cnt = 2 * cnt
-        if cnt > K:
+        if cnt > K or (eps > 0.0 and cnt > 1):
             cnt = _reduce_info(cnt, ell, Lam, eta, ref_m, ref_P, d, K)
     mx = ell[0]
     for k in range(cnt):
