@@ -42,7 +42,6 @@ LOG_2PI = math.log(2.0 * math.pi)
 #: 1e-4 of the kernel spacing, and a fresh outlier branch that the data do not support
 #: (typically ~1e-5 for a GNSS fix) goes at once instead of lingering as K small hypotheses
 PRUNE_REL = 1e-4
-LOG_PRUNE_REL = math.log(PRUNE_REL)
 #: kernel pairs whose merge costs less than this (Runnalls' KL bound, weights normalised) are
 #: merged even when there are no more than K: a hypothesis about one far-away measurement ("fix j
 #: was an outlier") otherwise survives along the whole chain as a near-copy of the main kernel
@@ -241,21 +240,28 @@ def _merge_into(i, j, w, m, P, d):
 
 
 @njit(cache=True)
+def _prune(n, w, m, P, threshold):
+    """Drop, in place, the kernels among the first n whose weight is not above threshold;
+    returns the new count (survivors keep their order)."""
+    o = 0
+    for i in range(n):
+        if w[i] > threshold:
+            if o != i:
+                w[o] = w[i]
+                m[o] = m[i]
+                P[o] = P[i]
+            o += 1
+    return o
+
+
+@njit(cache=True)
 def _reduce_moment(n, w, m, P, d, K):
     """Runnalls-reduce the first n kernels to at most K in place; returns the new count.
     Kernels below PRUNE_REL of the total are dropped first."""
     tot = 0.0
     for i in range(n):
         tot += w[i]
-    o = 0
-    for i in range(n):
-        if w[i] > PRUNE_REL * tot:
-            if o != i:
-                w[o] = w[i]
-                m[o] = m[i]
-                P[o] = P[i]
-            o += 1
-    n = o
+    n = _prune(n, w, m, P, PRUNE_REL * tot)
     if n <= 1:
         return n
     tmp = np.empty((d, d))
@@ -478,16 +484,9 @@ def _filter_node(n_in, w, m, P, U, obs_lo, obs_hi, oh, oz, orr, oeps, oL,
             cnt = 1
             tot = 1.0
             U = 0.0
-        o2 = 0
         for k in range(cnt):
             wk[k] /= tot
-            if wk[k] > PRUNE_REL:
-                if o2 != k:
-                    wk[o2] = wk[k]
-                    mk[o2] = mk[k]
-                    Pk[o2] = Pk[k]
-                o2 += 1
-        cnt = o2
+        cnt = _prune(cnt, wk, mk, Pk, PRUNE_REL)
         U /= tot
         if U < PRUNE_REL:
             U = 0.0
