@@ -20,8 +20,11 @@ A project folder:
   PROJECT/calibration.toml  optional sensor calibration
   PROJECT/fusemap.toml      optional options
 
-Example:
+Examples:
   fusemap demo --out out/demo
+  fusemap simulate walk --out projects/walk --seed 1
+  fusemap fuse projects/walk
+  fusemap calibrate projects/calib/sensors --out projects/walk/calibration.toml
 """
 
 
@@ -42,6 +45,55 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--duration", type=float, default=60.0, help="log length, s (default 60)")
     d.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     d.add_argument("--threads", type=int, default=2, help="engine threads (default 2)")
+    sm = sub.add_parser(
+        "simulate", help="write a simulated project (a real Sensor Logger export + its truth)",
+        description="Simulate a phone log and write PROJECT/sensors/ as a Sensor Logger export "
+                    "(Android files and headers) with the ground truth beside the project in "
+                    "PROJECT_truth/.\n\nScenarios: stationary (paper Section 4.3, Table 1 noise),"
+                    " walk (1.4 m/s with gait, GNSS sigma 3 m), drive (10-15 m/s), calibration "
+                    "(8 static poses for fusemap calibrate).\n\nExample:\n"
+                    "  fusemap simulate walk --out projects/walk --seed 3 --outliers 0.1",
+        formatter_class=argparse.RawDescriptionHelpFormatter)
+    sm.add_argument("scenario", choices=["stationary", "walk", "drive", "calibration"])
+    sm.add_argument("--out", type=Path, required=True, help="project folder to create")
+    sm.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    sm.add_argument("--duration", type=float, default=None, help="log length, s")
+    sm.add_argument("--outliers", type=float, default=0.0,
+                    help="fraction of GNSS fixes moved 30-50 m (default 0)")
+    sm.add_argument("--outlier-size", type=float, nargs=2, default=(30.0, 50.0),
+                    metavar=("MIN_M", "MAX_M"), help="outlier displacement range, m")
+    sm.add_argument("--gap", type=float, nargs=2, default=None, metavar=("START_S", "LENGTH_S"),
+                    help="a GNSS dropout")
+    sm.add_argument("--systematic", action="store_true",
+                    help="distort the IMU by the paper's Table 2 scale and offsets")
+    sm.add_argument("--jitter", type=float, default=0.0, help="timestamp jitter sigma, s")
+    sm.add_argument("--gnss-sigma", type=float, nargs=3, default=None, metavar=("E", "N", "U"),
+                    help="GNSS one-sigma per axis, m")
+    fu = sub.add_parser(
+        "fuse", help="fuse a project's sensor log into a georeferenced trajectory",
+        description="Read every log in PROJECT/sensors/ (Sensor Logger, phyphox, GnssLogger, "
+                    "GPX, NMEA), apply PROJECT/calibration.toml, fuse accelerometer + gyroscope + "
+                    "GNSS by NBP and write trajectory.csv, trajectory.geojson and report.json to "
+                    "PROJECT/out/ (or --out).\n\nExample:\n  fusemap fuse projects/walk\n"
+                    "  fusemap fuse projects/walk --mode paper --out /tmp/walk-paper",
+        formatter_class=argparse.RawDescriptionHelpFormatter)
+    fu.add_argument("project", type=Path, help="project folder (with sensors/)")
+    fu.add_argument("--out", type=Path, default=None, help="output folder (default PROJECT/out)")
+    fu.add_argument("--mode", choices=["default", "paper"], default=None,
+                    help="default: rigid bodies at GNSS times + rate_hz; paper: one per sample")
+    fu.add_argument("--rate", type=float, default=None, help="default mode: rigid bodies per s")
+    fu.add_argument("--threads", type=int, default=None, help="engine threads (default 2)")
+    ca = sub.add_parser(
+        "calibrate", help="estimate accelerometer scale/offset and gyro offset (paper eq. 4)",
+        description="From a static recording in several orientations (hold the phone still in "
+                    ">= 6 different orientations for a few seconds each), estimate per-axis "
+                    "accelerometer scale and offset (|A| = 9.81) and the gyro offsets, and write "
+                    "calibration.toml.\n\nExample:\n"
+                    "  fusemap calibrate calib/sensors --out projects/walk/calibration.toml",
+        formatter_class=argparse.RawDescriptionHelpFormatter)
+    ca.add_argument("log", type=Path, help="the static log (folder, zip or file)")
+    ca.add_argument("--out", type=Path, default=Path("calibration.toml"),
+                    help="calibration file to write (default ./calibration.toml)")
     return p
 
 
@@ -53,9 +105,102 @@ def main(argv: list[str] | None = None) -> int:
         return EXIT_OK if e.code == 0 else EXIT_USAGE
     level = logging.ERROR if args.quiet else logging.DEBUG if args.verbose else logging.INFO
     logging.basicConfig(level=level, format="%(message)s")
-    if args.command == "demo":
-        return _demo(args)
-    return EXIT_USAGE  # pragma: no cover - argparse requires a command
+    from pipeline.errors import BadInputError, FusemapError
+
+    commands = {"demo": _demo, "simulate": _simulate, "fuse": _fuse, "calibrate": _calibrate}
+    try:
+        return commands[args.command](args)
+    except BadInputError as e:
+        print(f"fusemap {args.command}: {e}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except FusemapError as e:
+        print(f"fusemap {args.command}: {e}", file=sys.stderr)
+        return EXIT_FAILED
+    except KeyboardInterrupt:
+        print(f"fusemap {args.command}: interrupted; earlier outputs are intact", file=sys.stderr)
+        return 130
+
+
+def _simulate(args: argparse.Namespace) -> int:
+    from pipeline import simulate
+    from pipeline.project import Project
+
+    project = Project(args.out)
+    if project.sensors_dir.exists() and any(project.sensors_dir.iterdir()):
+        print(f"fusemap simulate: {project.sensors_dir} is not empty; choose a new --out",
+              file=sys.stderr)
+        return EXIT_USAGE
+    if args.scenario == "calibration":
+        summary = simulate.write_calibration_project(project, args.seed)
+    else:
+        opts = simulate.SimulationOptions(
+            scenario=args.scenario, duration_s=args.duration, seed=args.seed,
+            outlier_fraction=args.outliers, outlier_size_m=tuple(args.outlier_size),
+            gap=None if args.gap is None else tuple(args.gap), systematic=args.systematic,
+            jitter_s=args.jitter,
+            gnss_sigma_m=None if args.gnss_sigma is None else tuple(args.gnss_sigma))
+        if not 0.0 <= opts.outlier_fraction < 1.0:
+            print("fusemap simulate: --outliers must be in [0, 1)", file=sys.stderr)
+            return EXIT_USAGE
+        summary = simulate.write_project(simulate.simulate(opts), project)
+    if not args.quiet:
+        print(f"wrote {project.sensors_dir} (Sensor Logger export) and the truth in "
+              f"{project.truth_dir()}")
+        print(f"next: fusemap fuse {project.root}")
+    del summary
+    return EXIT_OK
+
+
+def _fuse(args: argparse.Namespace) -> int:
+    import dataclasses
+
+    from pipeline import fuse
+    from pipeline.options import apply_section, read_options_file
+    from pipeline.project import Project
+
+    project = Project(args.project, args.out)
+    if not project.root.is_dir():
+        print(f"fusemap fuse: {project.root}: no such project folder", file=sys.stderr)
+        return EXIT_USAGE
+    sections = read_options_file(project.options_path)
+    opts = apply_section(fuse.FuseOptions(), sections.get("fuse"), project.options_path, "fuse")
+    over = {k: v for k, v in (("mode", args.mode), ("rate_hz", args.rate),
+                              ("threads", args.threads)) if v is not None}
+    opts = dataclasses.replace(opts, **over)
+    report = fuse.run(project, opts)
+    if not args.quiet:
+        _print_fuse_summary(report, project)
+    return EXIT_OK
+
+
+def _print_fuse_summary(report: dict, project) -> None:
+    o = report["enu_origin"]
+    h = report["heading"]
+    rej = sum(report["rows_rejected"].values())
+    lines = [
+        f"fused {report['rigid_bodies']} rigid bodies ({report['mode']} mode) in "
+        f"{report['timings_s']['total']:.2f} s; converged: {report['converged']}",
+        "sensors: " + ", ".join(f"{k} {v}" for k, v in report["sensors"].items()),
+        f"rows rejected: {rej}",
+        f"ENU origin: {o['lat_deg']:.7f}, {o['lon_deg']:.7f}, h {o['h_m']:.2f} m (ellipsoidal)",
+        f"heading: {h['source']}" + (f" (sigma {h['sigma_deg']:.1f} deg)"
+                                      if h.get("sigma_deg") else ""),
+        "wrote " + ", ".join(str(project.output(n)) for n in report["outputs"]),
+    ]
+    print("\n".join(lines))
+
+
+def _calibrate(args: argparse.Namespace) -> int:
+    from pipeline import calibrate
+
+    rep = calibrate.run(args.log, args.out)
+    if not args.quiet:
+        print(f"{len(rep.static_segments)} static segments, {rep.poses_used} poses, accelerometer"
+              f" residual {rep.accel_rms_residual_m_s2:.4f} m/s^2 RMS")
+        for w in rep.warnings:
+            print(f"warning: {w}")
+        print(f"wrote {args.out}")
+    return EXIT_OK
 
 
 def _demo(args: argparse.Namespace) -> int:

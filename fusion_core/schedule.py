@@ -122,6 +122,17 @@ def _shift(c: BlockChains, bi: int, k: int, d: NDArray[np.float64],
     c.beta[bi] -= c.bLam[bi, :, :, :, k] * dd[:, :, None]
 
 
+def _per_sample_var(sigma: float | NDArray[np.float64], n: int) -> NDArray[np.float64]:
+    """(n, 3) variances from a sigma given as a scalar, per axis (3,), per sample (n,) or
+    per sample and axis (n, 3)."""
+    s = np.asarray(sigma, dtype=np.float64)
+    if s.ndim == 1 and s.shape[0] == n and n != 3:
+        s = s[:, None]
+    elif s.ndim == 1 and s.shape[0] == 3 and n == 3:
+        s = s[None, :]
+    return np.broadcast_to(s**2, (n, 3))
+
+
 class Engine:
     """Beliefs of a :class:`RigidBodyGraph` and the schedules that compute them."""
 
@@ -262,7 +273,7 @@ class Engine:
         for sf in g.of_type(SpecificForce):
             nodes = sf.node
             n = nodes.size
-            sig2 = np.broadcast_to(np.asarray(sf.stream.sigma_m_s2, dtype=np.float64) ** 2, (3,))
+            sig2 = _per_sample_var(sf.stream.sigma_m_s2, n).T
             m = np.einsum("nij,nj->ni", self.R_ref[nodes], sf.stream.f_m_s2)
             me, mn, mu = m[:, 0], m[:, 1], m[:, 2]
             h = np.zeros((n, 4))

@@ -1,0 +1,99 @@
+"""Fewer rigid bodies (the paper's future work): summarise the IMU samples between nodes.
+
+The paper puts a rigid body at every sample (100-200 Hz).  The default graph puts them at the
+GNSS (and photo) times and at a configurable rate, and replaces the samples in between by one
+constant node per rigid body and sensor:
+
+* gyroscope: the samples are integrated on SO(3) at their own rate (zero-order hold, as the
+  engine does in paper mode), and node n gets the constant rate that takes R(t_n) to R(t_n+1)
+  exactly: w_n = Log(R(t_n)^T R(t_n+1)) / (t_n+1 - t_n).  The white noise keeps its angle
+  random-walk density (sigma^2 times the sample period, per second), so the summarised sigma is
+  sigma * sqrt(period / dt_n);
+* accelerometer: the samples in the node's window (half way to each neighbour) are rotated into
+  the node's device frame with the integrated gyro, R(t_n)^T R(t_k) f_k, and averaged.  The mean
+  of a window is the node's specific force to second order; its variance is sigma^2 / count plus
+  the spread a constant-acceleration model with white jerk of PSD q gives between a point and its
+  window's mean, q w / 12 for a window of length w.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import NDArray
+
+from fusion_core.graph import AngularRate, SpecificForce
+from fusion_core.rotation import exp_so3, log_so3
+
+
+def node_times(t_start_s: float, t_stop_s: float, rate_hz: float,
+               keep_s: NDArray[np.float64] | None = None,
+               min_gap_s: float = 0.02) -> NDArray[np.float64]:
+    """Rigid-body times: a regular grid at ``rate_hz`` (Hz > 0) over [t_start_s, t_stop_s], plus
+    the times in ``keep_s`` (GNSS fixes, photos) exactly; grid times closer than ``min_gap_s``
+    (s) to a kept time are dropped."""
+    if not rate_hz > 0:
+        raise ValueError("rate_hz must be > 0")
+    grid = np.arange(t_start_s, t_stop_s + 1e-9, 1.0 / rate_hz)
+    keep = np.unique(np.asarray(keep_s if keep_s is not None else [], dtype=float))
+    keep = keep[(keep >= t_start_s) & (keep <= t_stop_s)]
+    if keep.size:
+        j = np.clip(np.searchsorted(keep, grid), 0, keep.size - 1)
+        jl = np.clip(j - 1, 0, keep.size - 1)
+        near = np.minimum(np.abs(keep[j] - grid), np.abs(keep[jl] - grid)) < min_gap_s
+        grid = grid[~near]
+    return np.unique(np.concatenate([grid, keep]))
+
+
+def gyro_orientation(gyro: AngularRate, t_s: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Device rotation R(t) relative to the first gyro sample (R(t_0) = I), integrated with a
+    zero-order hold of each sample, at times t_s (clamped to the gyro's span)."""
+    order = np.argsort(gyro.t_s)
+    ts, ws = gyro.t_s[order], gyro.w_rad_s[order]
+    inc = exp_so3(ws[:-1] * np.diff(ts)[:, None])
+    Rs = np.empty((ts.size, 3, 3))
+    Rs[0] = np.eye(3)
+    for i in range(1, ts.size):
+        Rs[i] = Rs[i - 1] @ inc[i - 1]
+    t = np.clip(t_s, ts[0], ts[-1])
+    k = np.clip(np.searchsorted(ts, t, side="right") - 1, 0, ts.size - 1)
+    return Rs[k] @ exp_so3(ws[k] * (t - ts[k])[:, None])
+
+
+def summarise_gyro(gyro: AngularRate, nodes_s: NDArray[np.float64]) -> AngularRate:
+    """One rate per rigid body (see the module docstring); nodes outside the gyro's span get
+    none."""
+    inside = nodes_s[(nodes_s >= gyro.t_s.min()) & (nodes_s <= gyro.t_s.max())]
+    if inside.size < 2:
+        return AngularRate(np.zeros(0), np.zeros((0, 3)), gyro.sigma_rad_s)
+    R = gyro_orientation(gyro, inside)
+    dt = np.diff(inside)
+    w = log_so3(np.swapaxes(R[:-1], -1, -2) @ R[1:]) / dt[:, None]
+    w = np.vstack([w, w[-1:]])
+    period = float(np.median(np.diff(np.sort(gyro.t_s)))) if gyro.t_s.size > 1 else 0.005
+    sigma = gyro.sigma_rad_s * np.sqrt(period / float(np.median(dt)))
+    return AngularRate(inside, w, float(sigma))
+
+
+def summarise_accel(accel: SpecificForce, nodes_s: NDArray[np.float64],
+                    gyro: AngularRate | None, jerk_psd: float) -> SpecificForce:
+    """One specific force per rigid body that has samples in its window (see the module
+    docstring).  ``jerk_psd``: (m/s^3)^2 per Hz of the constant-acceleration model."""
+    t = accel.t_s
+    edges = np.concatenate([[-np.inf], (nodes_s[1:] + nodes_s[:-1]) / 2, [np.inf]])
+    which = np.searchsorted(edges, t, side="right") - 1
+    f = accel.f_m_s2
+    if gyro is not None and gyro.t_s.size > 1:
+        Rk = gyro_orientation(gyro, t)
+        Rn = gyro_orientation(gyro, nodes_s)
+        # f in the node's device frame: R(t_n)^T R(t_k) f_k
+        f = np.einsum("nji,njk,nk->ni", Rn[which], Rk, f)
+    count = np.bincount(which, minlength=nodes_s.size)
+    sums = np.zeros((nodes_s.size, 3))
+    np.add.at(sums, which, f)
+    have = count > 0
+    mean = sums[have] / count[have][:, None]
+    sig = np.broadcast_to(np.asarray(accel.sigma_m_s2, dtype=float), (3,))
+    width = np.diff(np.clip(edges, nodes_s[0] - 0.5 / max(1, nodes_s.size),
+                            nodes_s[-1] + 0.5 / max(1, nodes_s.size)))[have]
+    var = sig[None, :] ** 2 / count[have][:, None] + (jerk_psd * width / 12.0)[:, None]
+    return SpecificForce(nodes_s[have], mean, np.sqrt(var))

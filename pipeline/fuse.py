@@ -1,0 +1,283 @@
+"""Fuse a phone's sensor log into a georeferenced trajectory (``fusemap fuse PROJECT``).
+
+Reads every log in ``sensors/``, applies ``calibration.toml``, converts GNSS fixes to a local ENU
+frame about the first valid fix (pymap3d), builds the rigid-body graph from whatever sensors the
+log has, runs the NBP engine, resolves the heading from motion when nothing else gives it, and
+writes ``trajectory.csv``, ``trajectory.geojson`` and ``report.json``.
+
+Modes: ``paper`` (a rigid body per sample, as in Hollick et al. 2016) and ``default`` (rigid
+bodies at the GNSS times and at ``rate_hz``, the IMU samples between them summarised by
+:mod:`fusion_core.summarise`).
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import logging
+import time
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import numpy as np
+import pymap3d
+from numpy.typing import NDArray
+
+from fusion_core import (
+    AngularRate,
+    Engine,
+    GraphOptions,
+    PositionFixes,
+    RigidBodyGraph,
+    SolveOptions,
+    SpecificForce,
+)
+from fusion_core.motion import MotionHeadingOptions, motion_headings
+from fusion_core.rotation import heading_of, quat_from_matrix
+from fusion_core.summarise import node_times, summarise_accel, summarise_gyro
+from pipeline.errors import BadInputError, FusemapError
+from pipeline.project import Project, atomic_write
+
+log = logging.getLogger(__name__)
+log.addHandler(logging.NullHandler())
+
+#: 68 % radius of a 2-D Gaussian (what phones report as horizontal accuracy) per axis sigma
+HORIZONTAL_ACCURACY_PER_SIGMA = float(np.sqrt(-2.0 * np.log(0.32)))
+
+
+@dataclass
+class FuseOptions:
+    """``[fuse]`` in fusemap.toml."""
+
+    mode: str = "default"  # "default" (summarised IMU) or "paper" (a rigid body per sample)
+    rate_hz: float = 20.0  # default mode: rigid bodies per second (plus one at every fix)
+    jerk_psd: float = 10.0  # constant-acceleration model: white jerk PSD, (m/s^3)^2/Hz
+    accel_sigma_m_s2: float = 0.03  # accelerometer white noise, one sigma (paper Table 1)
+    gyro_sigma_rad_s: float = float(np.deg2rad(0.055))  # gyroscope white noise (Table 1)
+    gnss_outlier_prob: float = 0.05  # prior share of wrong GNSS fixes (the uniform part)
+    default_gnss_accuracy_m: float = 10.0  # when a fix reports no accuracy
+    heading_from_motion: bool = True  # resolve the heading from accelerometer + GNSS
+    motion_window_s: float = 30.0  # window of the heading-from-motion fit
+    max_iterations: int = 20  # engine sweeps
+    threads: int = 2  # engine threads
+    kernels: int = 5  # Gaussian kernels per message (K)
+
+
+@dataclass
+class FuseResult:
+    """What the fusion produced (times are UTC unix seconds)."""
+
+    t_unix_s: NDArray[np.float64]
+    enu_m: NDArray[np.float64]
+    sigma_enu_m: NDArray[np.float64]
+    velocity_m_s: NDArray[np.float64]
+    world_from_device: NDArray[np.float64]
+    heading_sigma_rad: NDArray[np.float64]
+    origin: dict[str, float]
+    report: dict[str, Any] = field(default_factory=dict)
+    gnss_t_unix_s: NDArray[np.float64] = field(default_factory=lambda: np.zeros(0))
+    gnss_enu_m: NDArray[np.float64] = field(default_factory=lambda: np.zeros((0, 3)))
+
+
+def _pick(logs: list, attr: str):
+    """The stream of that kind with the most samples among the logs."""
+    best = None
+    for lg in logs:
+        s = getattr(lg, attr, None)
+        if s is None:
+            continue
+        if best is None or s.t_s.size > best.t_s.size:
+            best = s
+    return best
+
+
+def load_log(project: Project) -> tuple[dict[str, Any], dict[str, Any]]:
+    """Read and calibrate the project's logs: the streams (UTC seconds) and a report part."""
+    from pipeline.calibrate import Calibration, read_calibration
+    from pipeline.sensorlog import read_logs
+
+    if not project.sensors_dir.is_dir():
+        raise BadInputError("no sensors/ folder", path=str(project.root),
+                            fix="put the phone's sensor log (Sensor Logger, phyphox, GnssLogger, "
+                                "GPX or NMEA) in PROJECT/sensors/")
+    logs = read_logs(project.sensors_dir)
+    if not logs:
+        raise BadInputError("no sensor log found", path=str(project.sensors_dir),
+                            fix="export the log from the phone app into this folder")
+    cal = (read_calibration(project.calibration_path) if project.calibration_path.exists()
+           else Calibration())
+    acc, gyr, gnss = _pick(logs, "accelerometer"), _pick(logs, "gyroscope"), _pick(logs, "gnss")
+    rejected: dict[str, int] = {}
+    for lg in logs:
+        for k, v in lg.rejected.items():
+            rejected[k] = rejected.get(k, 0) + int(v)
+    streams = {
+        "accel": None if acc is None else (acc.t_s, cal.apply_accel(acc.xyz)),
+        "gyro": None if gyr is None else (gyr.t_s, cal.apply_gyro(gyr.xyz)),
+        "gnss": gnss,
+    }
+    part = {
+        "logs": [{"format": lg.format, "source": str(lg.source),
+                  "time_is_utc": bool(lg.time_is_utc)} for lg in logs],
+        "rows_rejected": rejected,
+        "calibration": "calibration.toml" if project.calibration_path.exists() else "none",
+    }
+    return streams, part
+
+
+def _gnss_enu(gnss, options: FuseOptions) -> tuple[dict[str, float], NDArray[np.float64],
+                                                   NDArray[np.float64]]:
+    h = np.where(np.isfinite(gnss.h_m), gnss.h_m, 0.0)
+    origin = {"lat_deg": float(gnss.lat_deg[0]), "lon_deg": float(gnss.lon_deg[0]),
+              "h_m": float(h[0])}
+    e, n, u = pymap3d.geodetic2enu(gnss.lat_deg, gnss.lon_deg, h, origin["lat_deg"],
+                                   origin["lon_deg"], origin["h_m"])
+    enu = np.column_stack([e, n, u])
+    hacc = np.where(np.isfinite(gnss.horizontal_accuracy_m) & (gnss.horizontal_accuracy_m > 0),
+                    gnss.horizontal_accuracy_m, options.default_gnss_accuracy_m)
+    sig_h = hacc / HORIZONTAL_ACCURACY_PER_SIGMA
+    vacc = gnss.vertical_accuracy_m
+    sig_v = np.where(np.isfinite(vacc) & (vacc > 0), vacc, 1.5 * hacc)
+    sig_v = np.where(np.isfinite(gnss.h_m), sig_v, 1e4)
+    return origin, enu, np.column_stack([sig_h, sig_h, sig_v])
+
+
+def fuse_streams(streams: dict[str, Any], options: FuseOptions) -> FuseResult:
+    """The fusion itself, on streams already read (UTC unix seconds)."""
+    t_start = time.perf_counter()
+    acc, gyr, gnss = streams.get("accel"), streams.get("gyro"), streams.get("gnss")
+    if gnss is None or gnss.t_s.size == 0:
+        raise BadInputError("the log has no GNSS fixes", fix="record Location / GPS in the "
+                            "app: fusemap needs at least a few fixes to georeference")
+    if options.mode not in ("default", "paper"):
+        raise BadInputError(f"unknown fuse mode {options.mode!r}",
+                            fix='use mode = "default" or "paper"')
+    starts = [gnss.t_s[0]] + [s[0][0] for s in (acc, gyr) if s is not None]
+    t0 = float(min(starts))
+    origin, enu, sig = _gnss_enu(gnss, options)
+    fixes = PositionFixes(gnss.t_s - t0, enu, sig, outlier_prob=options.gnss_outlier_prob)
+    accel = None if acc is None else SpecificForce(acc[0] - t0, acc[1], options.accel_sigma_m_s2)
+    gyro = None if gyr is None else AngularRate(gyr[0] - t0, gyr[1], options.gyro_sigma_rad_s)
+    stop = max(fixes.t_s[-1], *(s.t_s[-1] for s in (accel, gyro) if s is not None))
+    if options.mode == "paper":
+        imu: list = [s for s in (accel, gyro) if s is not None]
+    else:
+        nodes = node_times(0.0, float(stop), options.rate_hz, fixes.t_s)
+        imu = []
+        if gyro is not None:
+            imu.append(summarise_gyro(gyro, nodes))
+        if accel is not None:
+            s_acc = summarise_accel(accel, nodes, gyro, options.jerk_psd)
+            if s_acc.t_s.size:
+                imu.append(s_acc)
+    t_prep = time.perf_counter() - t_start
+
+    def solve(extra: list) -> tuple[RigidBodyGraph, Engine, Any]:
+        g = RigidBodyGraph(GraphOptions(jerk_psd=options.jerk_psd, K=options.kernels))
+        g.add(fixes, *imu, *extra)
+        e = Engine(g, SolveOptions(max_iterations=options.max_iterations,
+                                   threads=options.threads))
+        return g, e, e.solve()
+
+    graph, engine, rep = solve([])
+    solves = [rep]
+    heading_part: dict[str, Any] = {"source": "none: heading unknown (uniform)"}
+    acc_stream = next((s for s in imu if isinstance(s, SpecificForce)), None)
+    if options.heading_from_motion and acc_stream is not None:
+        mo = MotionHeadingOptions(window_s=options.motion_window_s)
+        for _ in range(2):
+            ai = np.clip(np.searchsorted(graph.t_s, acc_stream.t_s), 0, graph.n_nodes - 1)
+            R = engine.world_from_device()[ai]
+            hd, summ = motion_headings(acc_stream.t_s, acc_stream.f_m_s2, R, fixes.t_s,
+                                       fixes.enu_m[:, :2], fixes.sigma_m[:, :2], mo)
+            heading_part = {"source": "motion (accelerometer + GNSS)", **summ}
+            if hd.t_s.size == 0:
+                heading_part["source"] = "none: too little motion to resolve the heading"
+                break
+            graph, engine, rep = solve([hd])
+            solves.append(rep)
+    x, sx = engine.position()
+    v, _ = engine.velocity()
+    Rwd = engine.world_from_device()
+    total = time.perf_counter() - t_start
+    report = {
+        "enu_origin": origin,
+        "mode": options.mode,
+        "rigid_bodies": graph.n_nodes,
+        "sensors": {k: int(v) for k, v in {
+            "gnss_fixes": fixes.t_s.size,
+            "accelerometer_samples": 0 if accel is None else accel.t_s.size,
+            "gyroscope_samples": 0 if gyro is None else gyro.t_s.size}.items()},
+        "constant_nodes": graph.sensors(),
+        "iterations": [r.iterations for r in solves],
+        "converged": bool(all(r.converged for r in solves)),
+        "heading": heading_part,
+        "timings_s": {"prepare": round(t_prep, 4),
+                      "solves": [round(r.seconds, 4) for r in solves],
+                      "total": round(total, 4)},
+        "options": asdict(options),
+    }
+    return FuseResult(graph.t_s + t0, x, sx, v, Rwd, engine.heading_sigma(), origin, report,
+                      fixes.t_s + t0, fixes.enu_m)
+
+
+TRAJECTORY_COLUMNS = ("time_unix_s,lat_deg,lon_deg,h_m,e_m,n_m,u_m,sigma_e_m,sigma_n_m,"
+                      "sigma_u_m,qw,qx,qy,qz,ve_m_s,vn_m_s,vu_m_s,heading_deg,sigma_heading_deg")
+
+
+def trajectory_csv(res: FuseResult) -> bytes:
+    """trajectory.csv: one row per rigid body (quaternion = world_from_device, ENU world,
+    heights ellipsoidal)."""
+    o = res.origin
+    lat, lon, h = pymap3d.enu2geodetic(res.enu_m[:, 0], res.enu_m[:, 1], res.enu_m[:, 2],
+                                       o["lat_deg"], o["lon_deg"], o["h_m"])
+    q = quat_from_matrix(res.world_from_device)
+    hd = np.degrees(heading_of(res.world_from_device))
+    sh = np.degrees(res.heading_sigma_rad)
+    cols = np.column_stack([res.t_unix_s, lat, lon, h, res.enu_m, res.sigma_enu_m, q,
+                            res.velocity_m_s, hd, sh])
+    buf = io.StringIO()
+    fmt = ["%.6f", "%.9f", "%.9f", "%.4f"] + ["%.4f"] * 6 + ["%.8f"] * 4 + ["%.4f"] * 3 + \
+        ["%.3f", "%.3f"]
+    np.savetxt(buf, cols, fmt=fmt, delimiter=",", header=TRAJECTORY_COLUMNS, comments="")
+    return buf.getvalue().replace("inf", "inf").encode()
+
+
+def trajectory_geojson(res: FuseResult, max_points: int = 5000) -> bytes:
+    """trajectory.geojson: the fused track as a LineString [lon, lat, h] (decimated to at most
+    ``max_points`` vertices) with the origin and time span as properties."""
+    o = res.origin
+    step = max(1, int(np.ceil(res.t_unix_s.size / max_points)))
+    idx = np.unique(np.r_[np.arange(0, res.t_unix_s.size, step), res.t_unix_s.size - 1])
+    lat, lon, h = pymap3d.enu2geodetic(res.enu_m[idx, 0], res.enu_m[idx, 1], res.enu_m[idx, 2],
+                                       o["lat_deg"], o["lon_deg"], o["h_m"])
+    coords = [[round(float(a), 9), round(float(b), 9), round(float(c), 3)]
+              for a, b, c in zip(lon, lat, h, strict=True)]
+    fc = {"type": "FeatureCollection", "features": [{
+        "type": "Feature",
+        "geometry": {"type": "LineString", "coordinates": coords},
+        "properties": {"name": "fused trajectory", "start_unix_s": float(res.t_unix_s[0]),
+                       "stop_unix_s": float(res.t_unix_s[-1]), "enu_origin": o,
+                       "heights": "ellipsoidal (WGS84)"}}]}
+    return (json.dumps(fc) + "\n").encode()
+
+
+def run(project: Project, options: FuseOptions | None = None) -> dict[str, Any]:
+    """``fusemap fuse``: read, fuse, write; returns report.json's content."""
+    from pipeline.options import apply_section, read_options_file
+
+    if options is None:
+        sections = read_options_file(project.options_path)
+        options = apply_section(FuseOptions(), sections.get("fuse"), project.options_path,
+                                "fuse")
+    streams, part = load_log(project)
+    try:
+        res = fuse_streams(streams, options)
+    except FusemapError:
+        raise
+    report = {**part, **res.report, "outputs": ["trajectory.csv", "trajectory.geojson",
+                                                "report.json"]}
+    atomic_write(project.output("trajectory.csv"), trajectory_csv(res))
+    atomic_write(project.output("trajectory.geojson"), trajectory_geojson(res))
+    atomic_write(project.output("report.json"), (json.dumps(report, indent=2) + "\n").encode())
+    return report
