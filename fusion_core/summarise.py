@@ -74,14 +74,13 @@ def summarise_gyro(gyro: AngularRate, nodes_s: NDArray[np.float64]) -> AngularRa
     return AngularRate(inside, w, float(sigma))
 
 
-def summarise_accel(accel: SpecificForce, nodes_s: NDArray[np.float64],
-                    gyro: AngularRate | None, jerk_psd: float) -> SpecificForce:
-    """One specific force per rigid body that has samples in its window (see the module
-    docstring).  ``jerk_psd``: (m/s^3)^2 per Hz of the constant-acceleration model."""
+def _window_means(accel: SpecificForce, nodes_s: NDArray[np.float64],
+                  gyro: AngularRate | None):
     t = accel.t_s
     edges = np.concatenate([[-np.inf], (nodes_s[1:] + nodes_s[:-1]) / 2, [np.inf]])
     which = np.searchsorted(edges, t, side="right") - 1
     f = accel.f_m_s2
+    Rn = None
     if gyro is not None and gyro.t_s.size > 1:
         Rk = gyro_orientation(gyro, t)
         Rn = gyro_orientation(gyro, nodes_s)
@@ -92,8 +91,53 @@ def summarise_accel(accel: SpecificForce, nodes_s: NDArray[np.float64],
     np.add.at(sums, which, f)
     have = count > 0
     mean = sums[have] / count[have][:, None]
+    pad = 0.5 / max(1, nodes_s.size)
+    width = np.diff(np.clip(edges, nodes_s[0] - pad, nodes_s[-1] + pad))[have]
+    return have, mean, count[have], None if Rn is None else Rn[have], width
+
+
+def jerk_psd_from_data(accel: SpecificForce, nodes_s: NDArray[np.float64],
+                       gyro: AngularRate | None) -> float:
+    """:func:`estimate_jerk_psd` on the window means of the accelerometer at ``nodes_s``."""
+    have, mean, count, Rn, _ = _window_means(accel, nodes_s, gyro)
+    sig = float(np.mean(np.broadcast_to(np.asarray(accel.sigma_m_s2, dtype=float), (3,))))
+    return estimate_jerk_psd(nodes_s[have], mean, count, sig, Rn)
+
+
+def summarise_accel(accel: SpecificForce, nodes_s: NDArray[np.float64],
+                    gyro: AngularRate | None, jerk_psd: float) -> SpecificForce:
+    """One specific force per rigid body that has samples in its window (see the module
+    docstring).  ``jerk_psd``: (m/s^3)^2 per Hz of the constant-acceleration model."""
+    have, mean, count, _, width = _window_means(accel, nodes_s, gyro)
     sig = np.broadcast_to(np.asarray(accel.sigma_m_s2, dtype=float), (3,))
-    width = np.diff(np.clip(edges, nodes_s[0] - 0.5 / max(1, nodes_s.size),
-                            nodes_s[-1] + 0.5 / max(1, nodes_s.size)))[have]
-    var = sig[None, :] ** 2 / count[have][:, None] + (jerk_psd * width / 12.0)[:, None]
+    var = sig[None, :] ** 2 / count[:, None] + (jerk_psd * width / 12.0)[:, None]
     return SpecificForce(nodes_s[have], mean, np.sqrt(var))
+
+
+#: floor and ceiling of the estimated jerk PSD, (m/s^3)^2/Hz
+JERK_PSD_RANGE = (1e-4, 1e3)
+
+
+def estimate_jerk_psd(t_s: NDArray[np.float64], f_mean: NDArray[np.float64],
+                      count: NDArray[np.int64], sigma_m_s2: float,
+                      world_from_device: NDArray[np.float64] | None) -> float:
+    """The jerk PSD q the data show, from successive window means of the specific force.
+
+    Rotated into one frame with the gyro, f'_n+1 - f_n = R_n^T (a_n+1 - a_n) (gravity cancels),
+    whose variance per axis is q dt + sigma^2 (1/c_n + 1/c_n+1) under the constant-acceleration
+    model.  A median (robust to turns and bumps, divided by 0.455, the chi-square(1) median)
+    gives the variance; clipped to JERK_PSD_RANGE."""
+    if t_s.size < 3:
+        return 1.0
+    f = f_mean
+    if world_from_device is not None:
+        rel = np.swapaxes(world_from_device[:-1], -1, -2) @ world_from_device[1:]
+        nxt = np.einsum("nij,nj->ni", rel, f[1:])
+    else:
+        nxt = f[1:]
+    d = nxt - f[:-1]
+    dt = np.diff(t_s)
+    noise = sigma_m_s2**2 * (1.0 / count[:-1] + 1.0 / count[1:])
+    ok = dt > 0
+    q = (d[ok] ** 2 / 0.455 - noise[ok, None]) / dt[ok, None]
+    return float(np.clip(np.median(q), *JERK_PSD_RANGE))

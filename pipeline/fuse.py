@@ -34,7 +34,12 @@ from fusion_core import (
 )
 from fusion_core.motion import MotionHeadingOptions, motion_headings
 from fusion_core.rotation import heading_of, quat_from_matrix
-from fusion_core.summarise import node_times, summarise_accel, summarise_gyro
+from fusion_core.summarise import (
+    jerk_psd_from_data,
+    node_times,
+    summarise_accel,
+    summarise_gyro,
+)
 from pipeline.errors import BadInputError, FusemapError
 from pipeline.project import Project, atomic_write
 
@@ -51,7 +56,7 @@ class FuseOptions:
 
     mode: str = "default"  # "default" (summarised IMU) or "paper" (a rigid body per sample)
     rate_hz: float = 20.0  # default mode: rigid bodies per second (plus one at every fix)
-    jerk_psd: float = 10.0  # constant-acceleration model: white jerk PSD, (m/s^3)^2/Hz
+    jerk_psd: float = 0.0  # white jerk PSD of the motion model, (m/s^3)^2/Hz; 0 = from data
     accel_sigma_m_s2: float = 0.03  # accelerometer white noise, one sigma (paper Table 1)
     gyro_sigma_rad_s: float = float(np.deg2rad(0.055))  # gyroscope white noise (Table 1)
     gnss_outlier_prob: float = 0.05  # prior share of wrong GNSS fixes (the uniform part)
@@ -158,7 +163,24 @@ def fuse_streams(streams: dict[str, Any], options: FuseOptions) -> FuseResult:
     fixes = PositionFixes(gnss.t_s - t0, enu, sig, outlier_prob=options.gnss_outlier_prob)
     accel = None if acc is None else SpecificForce(acc[0] - t0, acc[1], options.accel_sigma_m_s2)
     gyro = None if gyr is None else AngularRate(gyr[0] - t0, gyr[1], options.gyro_sigma_rad_s)
+    res = fuse_local(fixes, accel, gyro, options, t0, origin)
+    res.report["timings_s"]["total"] = round(time.perf_counter() - t_start, 4)
+    return res
+
+
+def fuse_local(fixes: PositionFixes, accel: SpecificForce | None, gyro: AngularRate | None,
+               options: FuseOptions, t0: float = 0.0,
+               origin: dict[str, float] | None = None) -> FuseResult:
+    """Fuse streams already in the local frame (times in s from t0, positions ENU m)."""
+    t_start = time.perf_counter()
+    origin = origin or {"lat_deg": 0.0, "lon_deg": 0.0, "h_m": 0.0}
     stop = max(fixes.t_s[-1], *(s.t_s[-1] for s in (accel, gyro) if s is not None))
+    jerk_psd = options.jerk_psd
+    if not jerk_psd > 0 and accel is not None:
+        grid = node_times(0.0, float(stop), 20.0)
+        jerk_psd = jerk_psd_from_data(accel, grid, gyro)
+    elif not jerk_psd > 0:
+        jerk_psd = 1.0
     if options.mode == "paper":
         imu: list = [s for s in (accel, gyro) if s is not None]
     else:
@@ -167,13 +189,13 @@ def fuse_streams(streams: dict[str, Any], options: FuseOptions) -> FuseResult:
         if gyro is not None:
             imu.append(summarise_gyro(gyro, nodes))
         if accel is not None:
-            s_acc = summarise_accel(accel, nodes, gyro, options.jerk_psd)
+            s_acc = summarise_accel(accel, nodes, gyro, jerk_psd)
             if s_acc.t_s.size:
                 imu.append(s_acc)
     t_prep = time.perf_counter() - t_start
 
     def solve(extra: list) -> tuple[RigidBodyGraph, Engine, Any]:
-        g = RigidBodyGraph(GraphOptions(jerk_psd=options.jerk_psd, K=options.kernels))
+        g = RigidBodyGraph(GraphOptions(jerk_psd=jerk_psd, K=options.kernels))
         g.add(fixes, *imu, *extra)
         e = Engine(g, SolveOptions(max_iterations=options.max_iterations,
                                    threads=options.threads))
@@ -203,6 +225,7 @@ def fuse_streams(streams: dict[str, Any], options: FuseOptions) -> FuseResult:
     report = {
         "enu_origin": origin,
         "mode": options.mode,
+        "jerk_psd": round(float(jerk_psd), 6),
         "rigid_bodies": graph.n_nodes,
         "sensors": {k: int(v) for k, v in {
             "gnss_fixes": fixes.t_s.size,
