@@ -116,7 +116,38 @@ class Headings:
                                          self.heading_rad.shape).copy()
 
 
-Stream = PositionFixes | SpecificForce | AngularRate | Headings
+@dataclass
+class PreintegratedImu:
+    """Accelerometer samples summarised over the intervals [t0, t1] between consecutive rigid
+    bodies (the default graph; see :mod:`fusion_core.summarise`):
+
+        dv = integral of R(t0)^T R(t) f dt,   dp = double integral,
+
+    in the device frame at t0 (gravity reaction included, so a phone at rest has dv = g dt
+    along its up axis).  In the engine they drive the motion model instead of the
+    constant-acceleration prior: v1 = v0 + R0 dv + g_w dt, x1 = x0 + v0 dt + R0 dp + g_w dt^2/2.
+    var_dv, var_dp, cov_dpdv: per-axis (isotropic) noise of dv, dp and their covariance."""
+
+    t0_s: NDArray[np.float64]
+    t1_s: NDArray[np.float64]
+    dv_m_s: NDArray[np.float64]
+    dp_m: NDArray[np.float64]
+    var_dv: NDArray[np.float64]
+    var_dp: NDArray[np.float64]
+    cov_dpdv: NDArray[np.float64]
+    t_s: NDArray[np.float64] = field(default_factory=lambda: np.zeros(0))
+
+    def __post_init__(self) -> None:
+        self.t0_s = _arr(self.t0_s, (), "t0_s")
+        self.t1_s = _arr(self.t1_s, (), "t1_s")
+        self.dv_m_s = _arr(self.dv_m_s, (3,), "dv_m_s")
+        self.dp_m = _arr(self.dp_m, (3,), "dp_m")
+        if np.any(self.t1_s <= self.t0_s):
+            raise ValueError("preintegration intervals must have t1 > t0")
+        self.t_s = np.unique(np.concatenate([self.t0_s, self.t1_s]))
+
+
+Stream = PositionFixes | SpecificForce | AngularRate | Headings | PreintegratedImu
 
 
 @dataclass
@@ -137,7 +168,7 @@ class GraphOptions:
     position_margin_m: float = 1e4
 
 
-T = TypeVar("T", PositionFixes, SpecificForce, AngularRate, Headings)
+T = TypeVar("T", PositionFixes, SpecificForce, AngularRate, Headings, PreintegratedImu)
 
 
 @dataclass

@@ -33,6 +33,7 @@ from fusion_core.graph import (
     AngularRate,
     Headings,
     PositionFixes,
+    PreintegratedImu,
     RigidBodyGraph,
     SpecificForce,
     Stream,
@@ -40,6 +41,10 @@ from fusion_core.graph import (
 from fusion_core.mixture import BoundedGMM
 from fusion_core.rotation import G, exp_so3, heading_of, log_so3, tilt_from_up, wrap_angle
 
+#: share of an angle's belief variance counted as white noise in the IMU-driven motion model:
+#: the angles' errors are nearly constant over many intervals (the gyro carries them), so adding
+#: their full variance to every interval's process noise would count it thousands of times
+WHITE_SHARE = 1e-3
 #: variance given to an angle with no information (uniform on the circle)
 UNIFORM_ANGLE_VAR = np.pi**2 / 3.0
 
@@ -181,9 +186,13 @@ class Engine:
         w, _ = self._gyro_at_nodes()
         acc = [s for s in self.graph.streams if isinstance(s, SpecificForce) and s.t_s.size]
         R0 = np.eye(3)
+        pre = [s for s in self.graph.streams if isinstance(s, PreintegratedImu) and s.t0_s.size]
         if acc:
             first = min(acc, key=lambda a: a.t_s.min())
             R0 = tilt_from_up(first.f_m_s2[int(np.argmin(first.t_s))])
+        elif pre:
+            fp = min(pre, key=lambda a: a.t0_s.min())
+            R0 = tilt_from_up(fp.dv_m_s[int(np.argmin(fp.t0_s))])
         dt = np.diff(self.graph.t_s)
         inc = exp_so3(w[:-1] * dt[:, None]) if N > 1 else np.zeros((0, 3, 3))
         self.R_ref = _integrate(R0, inc)
@@ -296,6 +305,87 @@ class Engine:
         self.ver.obs[0] = Observations.concat(ver_parts, 3)
         self.hdg.obs[0] = self._heading_obs()
 
+    def _set_imu_transitions(self, first: bool) -> None:
+        """Intervals with preintegrated IMU (:class:`PreintegratedImu`) get the IMU-driven
+        motion model instead of the constant-acceleration prior.  With R = Exp(delta) R_ref at
+        the interval start, m_v = R_ref dv, m_p = R_ref dp (world) and delta x m = the tilt and
+        heading terms (as for the accelerometer's constant nodes):
+
+            v_e' = v_e + m_v,e + m_v,u d_n - m_v,n d_u          (east block: (x, v, a, d_n))
+            v_n' = v_n + m_v,n - m_v,u d_e + m_v,e d_u          (north block: (x, v, a, d_e))
+            v_u' = v_u + m_v,u - g dt + m_v,n d_e - m_v,e d_n   (up block)
+
+        and likewise x' = x + v dt + m_p (+ the same terms with m_p); a' = the interval's mean
+        acceleration (v' - v) / dt.  The heading (and, in the up block, the up angles) enter by
+        their current beliefs: mean into b, WHITE_SHARE of the variance times the coefficient
+        squared into Q.
+        """
+        assert self.hor is not None and self.ver is not None
+        g = self.graph
+        pre = [s for s in g.streams if isinstance(s, PreintegratedImu) and s.t0_s.size]
+        if not pre or g.n_nodes < 2:
+            return
+        du_mu, du_var = self._heading_state()
+        if first:
+            dn_mu = de_mu = np.zeros(g.n_nodes)
+            dn_var = de_var = np.full(g.n_nodes, 0.1**2)
+        else:
+            dn_mu, dn_var = self.hor.bel_m[0, :, 3], self.hor.bel_P[0, :, 3, 3]
+            de_mu, de_var = self.hor.bel_m[1, :, 3], self.hor.bel_P[1, :, 3, 3]
+        for s in pre:
+            n0 = g._attach(s.t0_s)
+            ok = (n0 < g.n_nodes - 1) & (np.abs(g.t_s[np.minimum(n0 + 1, g.n_nodes - 1)]
+                                                - s.t1_s) < 1e-6)
+            n0 = n0[ok]
+            if n0.size == 0:
+                continue
+            dt = (s.t1_s - s.t0_s)[ok]
+            mv = np.einsum("nij,nj->ni", self.R_ref[n0], s.dv_m_s[ok])
+            mp = np.einsum("nij,nj->ni", self.R_ref[n0], s.dp_m[ok])
+            vdv, vdp, cpv = s.var_dv[ok], s.var_dp[ok], s.cov_dpdv[ok]
+            base = np.zeros((n0.size, 3, 3))
+            base[:, 0, 0], base[:, 0, 1], base[:, 1, 0] = vdp, cpv, cpv
+            base[:, 1, 1] = vdv
+            base[:, 0, 2] = base[:, 2, 0] = cpv / dt
+            base[:, 1, 2] = base[:, 2, 1] = vdv / dt
+            base[:, 2, 2] = vdv / dt**2
+
+            def coeff(cp: NDArray[np.float64], cv: NDArray[np.float64],
+                      dt: NDArray[np.float64] = dt) -> NDArray[np.float64]:
+                return np.column_stack([cp, cv, cv / dt])
+
+            hu_mu, hu_var = du_mu[n0], du_var[n0]
+            # an unknown (uniform) heading is white to the motion model: full variance
+            h_white = np.where(hu_var >= UNIFORM_ANGLE_VAR, hu_var, hu_var * WHITE_SHARE)
+            for bi, (i_own, i_other, sgn_tilt, sgn_h) in enumerate(((0, 1, 1.0, -1.0),
+                                                                     (1, 0, -1.0, 1.0))):
+                F = np.zeros((n0.size, 4, 4))
+                F[:, 0, 0] = F[:, 1, 1] = F[:, 3, 3] = 1.0
+                F[:, 0, 1] = dt
+                F[:, 0, 3] = sgn_tilt * mp[:, 2]
+                F[:, 1, 3] = sgn_tilt * mv[:, 2]
+                F[:, 2, 3] = sgn_tilt * mv[:, 2] / dt
+                c = coeff(mp[:, i_other], mv[:, i_other]) * sgn_h
+                bb = coeff(mp[:, i_own], mv[:, i_own]) + c * hu_mu[:, None]
+                Q = base + np.einsum("ni,nj->nij", c, c) * h_white[:, None, None]
+                self.hor.F[bi, n0] = F
+                self.hor.b[bi, n0, :3] = bb
+                self.hor.Q[bi, n0, :3, :3] = Q
+                self.hor.Q[bi, n0, :3, 3] = 0.0
+                self.hor.Q[bi, n0, 3, :3] = 0.0
+            F = np.zeros((n0.size, 3, 3))
+            F[:, 0, 0] = F[:, 1, 1] = 1.0
+            F[:, 0, 1] = dt
+            ce = coeff(mp[:, 1], mv[:, 1])  # times d_e
+            cn = -coeff(mp[:, 0], mv[:, 0])  # times d_n
+            grav = coeff(-G * dt**2 / 2, -G * dt)
+            bb = coeff(mp[:, 2], mv[:, 2]) + grav + ce * de_mu[n0, None] + cn * dn_mu[n0, None]
+            Q = base + WHITE_SHARE * (np.einsum("ni,nj->nij", ce, ce) * de_var[n0, None, None]
+                                      + np.einsum("ni,nj->nij", cn, cn) * dn_var[n0, None, None])
+            self.ver.F[0, n0] = F
+            self.ver.b[0, n0] = bb
+            self.ver.Q[0, n0] = Q
+
     def _heading_obs(self) -> Observations:
         parts = []
         ref_heading = heading_of(self.R_ref)
@@ -361,6 +451,7 @@ class Engine:
         it = 0
         for it in range(1, self.options.max_iterations + 1):
             self._set_observations(first=(it == 1))
+            self._set_imu_transitions(first=(it == 1))
             self._sweep()
             dtheta = self._relinearise()
             pos_m, pos_s = self.position()
@@ -388,6 +479,7 @@ class Engine:
             self._reindex(old_to_new)
         self._set_transitions()
         self._set_observations(first=False)
+        self._set_imu_transitions(first=False)
         touched = self._sweep(first, last, self.options.incremental_tol)
         secs = time.perf_counter() - t0
         return SolveReport(1, True, secs, int(touched.sum()), [])

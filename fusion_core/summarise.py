@@ -21,7 +21,7 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
-from fusion_core.graph import AngularRate, SpecificForce
+from fusion_core.graph import AngularRate, PreintegratedImu, SpecificForce
 from fusion_core.rotation import exp_so3, log_so3
 
 
@@ -141,3 +141,53 @@ def estimate_jerk_psd(t_s: NDArray[np.float64], f_mean: NDArray[np.float64],
     ok = dt > 0
     q = (d[ok] ** 2 / 0.455 - noise[ok, None]) / dt[ok, None]
     return float(np.clip(np.median(q), *JERK_PSD_RANGE))
+
+
+def preintegrate(accel: SpecificForce, nodes_s: NDArray[np.float64],
+                 gyro: AngularRate | None) -> PreintegratedImu:
+    """dv, dp of each interval between consecutive ``nodes_s`` that the accelerometer covers
+    (:class:`fusion_core.graph.PreintegratedImu`).  The specific force
+    is linear between samples and rotated into the interval's starting device frame with the
+    gyro, R(t0)^T R(t) f(t); the pieces are cut at the node times.  Noise: white accelerometer noise
+    of sigma per sample, so dv has variance sigma^2 T dt (T the sample period), dp
+    sigma^2 T dt^3 / 3 and their covariance sigma^2 T dt^2 / 2."""
+    order = np.argsort(accel.t_s)
+    ta, fa = accel.t_s[order], accel.f_m_s2[order]
+    lo, hi = ta[0], ta[-1]
+    nodes = nodes_s[(nodes_s >= lo) & (nodes_s <= hi)]
+    if nodes.size < 2:
+        z = np.zeros(0)
+        return PreintegratedImu(z, z, np.zeros((0, 3)), np.zeros((0, 3)), z, z, z)
+    # elementary pieces: every sample time and every node time; the specific force is linear
+    # between samples (trapezoid rule, exact for a linear f: dv = (f_a + f_b) d / 2,
+    # dp = before * d + (2 f_a + f_b) d^2 / 6)
+    tau = np.unique(np.concatenate([ta, nodes]))
+    tau = tau[(tau >= nodes[0]) & (tau <= nodes[-1])]
+    d = np.diff(tau)
+    f_tau = np.column_stack([np.interp(tau, ta, fa[:, k]) for k in range(3)])
+    seg = np.searchsorted(nodes, tau[:-1], side="right") - 1  # interval of each piece
+    seg = np.clip(seg, 0, nodes.size - 2)
+    if gyro is not None and gyro.t_s.size > 1:
+        Rt = gyro_orientation(gyro, tau)
+        Rn = gyro_orientation(gyro, nodes)
+        RnT = np.swapaxes(Rn[seg], -1, -2)
+        fa_ = np.einsum("nij,njk,nk->ni", RnT, Rt[:-1], f_tau[:-1])
+        fb_ = np.einsum("nij,njk,nk->ni", RnT, Rt[1:], f_tau[1:])
+    else:
+        fa_, fb_ = f_tau[:-1], f_tau[1:]
+    dv_piece = (fa_ + fb_) / 2 * d[:, None]
+    m = nodes.size - 1
+    dv = np.zeros((m, 3))
+    np.add.at(dv, seg, dv_piece)
+    cum = np.cumsum(dv_piece, axis=0)
+    start = np.searchsorted(seg, np.arange(m))  # first piece of each interval
+    before_all = cum - dv_piece
+    before = before_all - before_all[start][seg]
+    dp = np.zeros((m, 3))
+    np.add.at(dp, seg, before * d[:, None] + (2 * fa_ + fb_) * d[:, None] ** 2 / 6)
+    sig = float(np.mean(np.broadcast_to(np.asarray(accel.sigma_m_s2, dtype=float), (3,))))
+    period = float(np.median(np.diff(ta))) if ta.size > 1 else 0.01
+    dt = np.diff(nodes)
+    s2 = sig**2 * period
+    return PreintegratedImu(nodes[:-1], nodes[1:], dv, dp, s2 * dt, s2 * dt**3 / 3,
+                            s2 * dt**2 / 2)

@@ -37,6 +37,7 @@ from fusion_core.rotation import heading_of, quat_from_matrix
 from fusion_core.summarise import (
     jerk_psd_from_data,
     node_times,
+    preintegrate,
     summarise_accel,
     summarise_gyro,
 )
@@ -61,6 +62,7 @@ class FuseOptions:
     gyro_sigma_rad_s: float = float(np.deg2rad(0.055))  # gyroscope white noise (Table 1)
     gnss_outlier_prob: float = 0.05  # prior share of wrong GNSS fixes (the uniform part)
     default_gnss_accuracy_m: float = 10.0  # when a fix reports no accuracy
+    preintegrate: bool = True  # default mode: the IMU drives the motion model between nodes
     heading_from_motion: bool = True  # resolve the heading from accelerometer + GNSS
     motion_window_s: float = 30.0  # window of the heading-from-motion fit
     max_iterations: int = 20  # engine sweeps
@@ -181,6 +183,7 @@ def fuse_local(fixes: PositionFixes, accel: SpecificForce | None, gyro: AngularR
         jerk_psd = jerk_psd_from_data(accel, grid, gyro)
     elif not jerk_psd > 0:
         jerk_psd = 1.0
+    heading_accel: SpecificForce | None = None
     if options.mode == "paper":
         imu: list = [s for s in (accel, gyro) if s is not None]
     else:
@@ -188,7 +191,12 @@ def fuse_local(fixes: PositionFixes, accel: SpecificForce | None, gyro: AngularR
         imu = []
         if gyro is not None:
             imu.append(summarise_gyro(gyro, nodes))
-        if accel is not None:
+        if accel is not None and options.preintegrate:
+            pre = preintegrate(accel, nodes, gyro)
+            if pre.t0_s.size:
+                imu.append(pre)
+            heading_accel = summarise_accel(accel, nodes, gyro, jerk_psd)
+        elif accel is not None:
             s_acc = summarise_accel(accel, nodes, gyro, jerk_psd)
             if s_acc.t_s.size:
                 imu.append(s_acc)
@@ -204,7 +212,7 @@ def fuse_local(fixes: PositionFixes, accel: SpecificForce | None, gyro: AngularR
     graph, engine, rep = solve([])
     solves = [rep]
     heading_part: dict[str, Any] = {"source": "none: heading unknown (uniform)"}
-    acc_stream = next((s for s in imu if isinstance(s, SpecificForce)), None)
+    acc_stream = heading_accel or next((s for s in imu if isinstance(s, SpecificForce)), None)
     if options.heading_from_motion and acc_stream is not None:
         mo = MotionHeadingOptions(window_s=options.motion_window_s)
         for _ in range(2):
