@@ -31,6 +31,7 @@ bench: setup
 	$(BIN)/pip install -q -e '.[bench]'
 	$(BIN)/python benchmarks/bench_engine.py
 	$(BIN)/python benchmarks/bench_reduce.py
+	$(BIN)/python benchmarks/bench_fusion.py --png out/bench
 
 clean:
 	rm -rf $(VENV) out
