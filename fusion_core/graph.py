@@ -88,11 +88,16 @@ class SpecificForce:
 
 @dataclass
 class AngularRate:
-    """Gyroscope samples (device frame, rad/s); sigma_rad_s: one-sigma noise per axis."""
+    """Gyroscope samples (device frame, rad/s); sigma_rad_s: one-sigma noise per axis.
+
+    interval_rates: False for samples of a continuous rate (the engine integrates each interval
+    with the rate interpolated at its midpoint); True when w[k] is the constant rate over
+    [t_k, t_k+1) (summarised streams, :func:`fusion_core.summarise.summarise_gyro`)."""
 
     t_s: NDArray[np.float64]
     w_rad_s: NDArray[np.float64]
     sigma_rad_s: float = np.deg2rad(0.055)
+    interval_rates: bool = False
 
     def __post_init__(self) -> None:
         self.t_s = _arr(self.t_s, (), "t_s")

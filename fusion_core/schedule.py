@@ -163,7 +163,7 @@ class Engine:
         return lo, hi
 
     def _gyro_at_nodes(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-        """Zero-order-hold gyro rate at each node and the angle-walk density (rad^2/s) of the
+        """Gyro rate of the interval after each node and the angle-walk density (rad^2/s) of the
         interval after it (the gyro's white noise integrated: sigma^2 * sample period)."""
         t = self.graph.t_s
         N = t.size
@@ -177,7 +177,13 @@ class Engine:
             k = np.clip(np.searchsorted(ts, t, side="right") - 1, 0, ts.size - 1)
             inside = (t >= ts[0]) & (t < ts[-1])
             period = float(np.median(np.diff(ts))) if ts.size > 1 else 0.01
-            w[inside] = ws[k[inside]]
+            if s.interval_rates or N < 2:
+                w[inside] = ws[k[inside]]
+            else:
+                # the rate at each interval's midpoint (a zero-order hold lags by half a sample)
+                mid = np.r_[(t[:-1] + t[1:]) / 2, t[-1]]
+                w_mid = np.column_stack([np.interp(mid, ts, ws[:, j]) for j in range(3)])
+                w[inside] = w_mid[inside]
             walk[inside] = s.sigma_rad_s**2 * period + self.graph.options.gyro_walk_floor
         return w, walk
 

@@ -4,13 +4,16 @@ The paper puts a rigid body at every sample (100-200 Hz).  The default graph put
 GNSS (and photo) times and at a configurable rate, and replaces the samples in between by one
 constant node per rigid body and sensor:
 
-* gyroscope: the samples are integrated on SO(3) at their own rate (zero-order hold, as the
-  engine does in paper mode), and node n gets the constant rate that takes R(t_n) to R(t_n+1)
+* gyroscope: the samples are integrated on SO(3) at their own rate (midpoint rule), and
+  node n gets the constant rate that takes R(t_n) to R(t_n+1)
   exactly: w_n = Log(R(t_n)^T R(t_n+1)) / (t_n+1 - t_n).  The white noise keeps its angle
   random-walk density (sigma^2 times the sample period, per second), so the summarised sigma is
   sigma * sqrt(period / dt_n);
-* accelerometer: the samples in the node's window (half way to each neighbour) are rotated into
-  the node's device frame with the integrated gyro, R(t_n)^T R(t_k) f_k, and averaged.  The mean
+* accelerometer, default: :func:`preintegrate` gives each interval's velocity and position
+  increments (dv, dp), which drive the motion model (:class:`fusion_core.graph.PreintegratedImu`);
+* accelerometer, as point summaries (:func:`summarise_accel`): the samples in the node's
+  window (half way to each neighbour) are rotated into the node's device frame with the
+  integrated gyro, R(t_n)^T R(t_k) f_k, and averaged.  The mean
   of a window is the node's specific force to second order; its variance is sigma^2 / count plus
   the spread a constant-acceleration model with white jerk of PSD q gives between a point and its
   window's mean, q w / 12 for a window of length w.
@@ -45,18 +48,22 @@ def node_times(t_start_s: float, t_stop_s: float, rate_hz: float,
 
 
 def gyro_orientation(gyro: AngularRate, t_s: NDArray[np.float64]) -> NDArray[np.float64]:
-    """Device rotation R(t) relative to the first gyro sample (R(t_0) = I), integrated with a
-    zero-order hold of each sample, at times t_s (clamped to the gyro's span)."""
+    """Device rotation R(t) relative to the first gyro sample (R(t_0) = I) at times t_s
+    (clamped to the gyro's span).  The rate is linear between samples and each step is
+    integrated with its midpoint rate, R_k+1 = R_k Exp((w_k + w_k+1) dt / 2): a zero-order
+    hold would lag the orientation by half a sample, which in a swaying phone correlates the
+    tilt error with the acceleration."""
     order = np.argsort(gyro.t_s)
     ts, ws = gyro.t_s[order], gyro.w_rad_s[order]
-    inc = exp_so3(ws[:-1] * np.diff(ts)[:, None])
+    inc = exp_so3((ws[:-1] + ws[1:]) / 2 * np.diff(ts)[:, None])
     Rs = np.empty((ts.size, 3, 3))
     Rs[0] = np.eye(3)
     for i in range(1, ts.size):
         Rs[i] = Rs[i - 1] @ inc[i - 1]
     t = np.clip(t_s, ts[0], ts[-1])
     k = np.clip(np.searchsorted(ts, t, side="right") - 1, 0, ts.size - 1)
-    return Rs[k] @ exp_so3(ws[k] * (t - ts[k])[:, None])
+    w_t = np.column_stack([np.interp(t, ts, ws[:, j]) for j in range(3)])
+    return Rs[k] @ exp_so3((ws[k] + w_t) / 2 * (t - ts[k])[:, None])
 
 
 def summarise_gyro(gyro: AngularRate, nodes_s: NDArray[np.float64]) -> AngularRate:
@@ -71,7 +78,7 @@ def summarise_gyro(gyro: AngularRate, nodes_s: NDArray[np.float64]) -> AngularRa
     w = np.vstack([w, w[-1:]])
     period = float(np.median(np.diff(np.sort(gyro.t_s)))) if gyro.t_s.size > 1 else 0.005
     sigma = gyro.sigma_rad_s * np.sqrt(period / float(np.median(dt)))
-    return AngularRate(inside, w, float(sigma))
+    return AngularRate(inside, w, float(sigma), interval_rates=True)
 
 
 def _window_means(accel: SpecificForce, nodes_s: NDArray[np.float64],
@@ -115,7 +122,7 @@ def summarise_accel(accel: SpecificForce, nodes_s: NDArray[np.float64],
 
 
 #: floor and ceiling of the estimated jerk PSD, (m/s^3)^2/Hz
-JERK_PSD_RANGE = (1e-4, 1e3)
+JERK_PSD_RANGE = (1e-2, 1e3)
 
 
 def estimate_jerk_psd(t_s: NDArray[np.float64], f_mean: NDArray[np.float64],
@@ -125,8 +132,7 @@ def estimate_jerk_psd(t_s: NDArray[np.float64], f_mean: NDArray[np.float64],
 
     Rotated into one frame with the gyro, f'_n+1 - f_n = R_n^T (a_n+1 - a_n) (gravity cancels),
     whose variance per axis is q dt + sigma^2 (1/c_n + 1/c_n+1) under the constant-acceleration
-    model.  A median (robust to turns and bumps, divided by 0.455, the chi-square(1) median)
-    gives the variance; clipped to JERK_PSD_RANGE."""
+    model; clipped to JERK_PSD_RANGE."""
     if t_s.size < 3:
         return 1.0
     f = f_mean
@@ -139,8 +145,11 @@ def estimate_jerk_psd(t_s: NDArray[np.float64], f_mean: NDArray[np.float64],
     dt = np.diff(t_s)
     noise = sigma_m_s2**2 * (1.0 / count[:-1] + 1.0 / count[1:])
     ok = dt > 0
-    q = (d[ok] ** 2 / 0.455 - noise[ok, None]) / dt[ok, None]
-    return float(np.clip(np.median(q), *JERK_PSD_RANGE))
+    q = np.sort(((d[ok] ** 2 - noise[ok, None]) / dt[ok, None]).ravel())
+    # the mean power (turns and braking count: a median would see only the smooth stretches
+    # and make the model too stiff), without the top 1 % (bumps, spikes)
+    q = q[: max(1, int(0.99 * q.size))]
+    return float(np.clip(np.mean(q), *JERK_PSD_RANGE))
 
 
 def preintegrate(accel: SpecificForce, nodes_s: NDArray[np.float64],

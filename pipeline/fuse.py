@@ -62,7 +62,7 @@ class FuseOptions:
     gyro_sigma_rad_s: float = float(np.deg2rad(0.055))  # gyroscope white noise (Table 1)
     gnss_outlier_prob: float = 0.05  # prior share of wrong GNSS fixes (the uniform part)
     default_gnss_accuracy_m: float = 10.0  # when a fix reports no accuracy
-    preintegrate: bool = False  # default mode: IMU-driven motion model (else point summaries)
+    preintegrate: bool = True  # default mode: IMU-driven motion model (else point summaries)
     heading_from_motion: bool = True  # resolve the heading from accelerometer + GNSS
     motion_window_s: float = 30.0  # window of the heading-from-motion fit
     max_iterations: int = 20  # engine sweeps
