@@ -122,6 +122,24 @@ class Headings:
 
 
 @dataclass
+class VelocityFixes:
+    """Velocity measurements in the world frame (ENU m/s), e.g. zero-velocity updates where the
+    IMU shows the phone at rest; sigma_m_s one-sigma per axis, (n, 3) or (3,)."""
+
+    t_s: NDArray[np.float64]
+    enu_m_s: NDArray[np.float64]
+    sigma_m_s: NDArray[np.float64]
+
+    def __post_init__(self) -> None:
+        self.t_s = _arr(self.t_s, (), "t_s")
+        self.enu_m_s = _arr(self.enu_m_s, (3,), "enu_m_s")
+        self.sigma_m_s = np.broadcast_to(np.asarray(self.sigma_m_s, float),
+                                         self.enu_m_s.shape).copy()
+        if np.any(~(self.sigma_m_s > 0)):
+            raise ValueError("velocity sigma must be > 0")
+
+
+@dataclass
 class PreintegratedImu:
     """Accelerometer samples summarised over the intervals [t0, t1] between consecutive rigid
     bodies (the default graph; see :mod:`fusion_core.summarise`):
@@ -152,7 +170,8 @@ class PreintegratedImu:
         self.t_s = np.unique(np.concatenate([self.t0_s, self.t1_s]))
 
 
-Stream = PositionFixes | SpecificForce | AngularRate | Headings | PreintegratedImu
+Stream = (PositionFixes | SpecificForce | AngularRate | Headings | PreintegratedImu
+          | VelocityFixes)
 
 
 @dataclass
@@ -173,7 +192,8 @@ class GraphOptions:
     position_margin_m: float = 1e4
 
 
-T = TypeVar("T", PositionFixes, SpecificForce, AngularRate, Headings, PreintegratedImu)
+T = TypeVar("T", PositionFixes, SpecificForce, AngularRate, Headings, PreintegratedImu,
+              VelocityFixes)
 
 
 @dataclass

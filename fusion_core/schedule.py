@@ -37,6 +37,7 @@ from fusion_core.graph import (
     RigidBodyGraph,
     SpecificForce,
     Stream,
+    VelocityFixes,
 )
 from fusion_core.mixture import BoundedGMM
 from fusion_core.rotation import G, exp_so3, heading_of, log_so3, tilt_from_up, wrap_angle
@@ -277,6 +278,15 @@ class Engine:
                 h[:, 0] = 1.0
                 o = Observations(nodes, h, s.enu_m[:, ax], s.sigma_m[:, ax] ** 2,
                                  np.full(n, s.outlier_prob), np.full(n, L))
+                (hor_parts[ax] if ax < 2 else ver_parts).append(o)
+        for vf in g.of_type(VelocityFixes):
+            nodes = vf.node
+            n = nodes.size
+            for ax in range(3):
+                h = np.zeros((n, 4 if ax < 2 else 3))
+                h[:, 1] = 1.0
+                o = Observations(nodes, h, vf.stream.enu_m_s[:, ax],
+                                 vf.stream.sigma_m_s[:, ax] ** 2, np.zeros(n), np.ones(n))
                 (hor_parts[ax] if ax < 2 else ver_parts).append(o)
         du_mu, du_var = self._heading_state()
         if first:
@@ -519,6 +529,48 @@ class Engine:
         self.hor, self.ver, self.hdg = out
         self.hor.box_lo[:, :3], self.hor.box_hi[:, :3] = lo[:2], hi[:2]
         self.ver.box_lo[:], self.ver.box_hi[:] = lo[2:], hi[2:]
+
+    def objective(self, fix_cap_sigma: float = 3.0) -> float:
+        """The MAP objective of the current solution, as a chi-square: GNSS residuals (each
+        capped at ``fix_cap_sigma`` so an outlier counts as one) plus, on the intervals the
+        IMU drives (:class:`PreintegratedImu`), the (x, v) transition residuals r = s' - F s - b
+        weighted by Q^-1, and the up angles' transitions.  Heading constant nodes are left
+        out, so a heading held fixed by tight constant nodes can be profiled: J(psi) is the
+        data's misfit at that heading."""
+        assert self.hor is not None and self.ver is not None
+        g = self.graph
+        # re-expand the transitions about the current reference (the last relinearisation
+        # moved it after the sweep) so residuals and beliefs refer to the same point
+        self._set_imu_transitions(first=False)
+        J = 0.0
+        x, _ = self.position()
+        for fx in g.of_type(PositionFixes):
+            r2 = ((fx.stream.enu_m - x[fx.node]) / fx.stream.sigma_m) ** 2
+            J += float(np.minimum(r2, fix_cap_sigma**2).sum())
+        pre = [s for s in g.streams if isinstance(s, PreintegratedImu) and s.t0_s.size]
+        for s in pre:
+            n0 = g._attach(s.t0_s)
+            n0 = n0[n0 < g.n_nodes - 1]
+            for c, bi in ((self.hor, 0), (self.hor, 1), (self.ver, 0)):
+                d = c.d
+                m0, m1 = c.bel_m[bi, n0], c.bel_m[bi, n0 + 1]
+                pred = np.einsum("nij,nj->ni", c.F[bi, n0], m0) + c.b[bi, n0]
+                r = (m1 - pred)[:, :2]
+                Q = c.Q[bi, n0][:, :2, :2]
+                det = Q[:, 0, 0] * Q[:, 1, 1] - Q[:, 0, 1] ** 2
+                ok = det > 0
+                qi00, qi11, qi01 = Q[:, 1, 1] / det, Q[:, 0, 0] / det, -Q[:, 0, 1] / det
+                q = qi00 * r[:, 0] ** 2 + qi11 * r[:, 1] ** 2 + 2 * qi01 * r[:, 0] * r[:, 1]
+                J += float(q[ok].sum())
+                del d
+        # the up angles' own chain (gyro-driven): without it a wrong heading could be bought
+        # back by a free tilt (in a steady turn one mimics the other)
+        for bi in range(2):
+            m = self.hor.bel_m[bi, :, 3]
+            r = m[1:] - m[:-1] - self.hor.b[bi, :, 3]
+            q = self.hor.Q[bi, :, 3, 3]
+            J += float(np.sum(r**2 / np.maximum(q, 1e-30)))
+        return J
 
     # ------------------------------------------------------------------ results
     def _xva(self, k: int) -> tuple[NDArray[np.float64], NDArray[np.float64]]:

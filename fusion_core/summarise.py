@@ -22,10 +22,25 @@ constant node per rigid body and sensor:
 from __future__ import annotations
 
 import numpy as np
+from numba import njit
 from numpy.typing import NDArray
 
-from fusion_core.graph import AngularRate, PreintegratedImu, SpecificForce
+from fusion_core.graph import AngularRate, PreintegratedImu, SpecificForce, VelocityFixes
 from fusion_core.rotation import exp_so3, log_so3
+
+
+@njit(cache=True)
+def _compose(R0: NDArray[np.float64], inc: NDArray[np.float64]) -> NDArray[np.float64]:
+    """R[0] = R0, R[k+1] = R[k] inc[k], renormalised every 1000 steps."""
+    n = inc.shape[0] + 1
+    out = np.empty((n, 3, 3))
+    out[0] = R0
+    for i in range(1, n):
+        out[i] = out[i - 1] @ inc[i - 1]
+        if i % 1000 == 0:
+            u, _, vt = np.linalg.svd(out[i])
+            out[i] = u @ vt
+    return out
 
 
 def node_times(t_start_s: float, t_stop_s: float, rate_hz: float,
@@ -56,10 +71,7 @@ def gyro_orientation(gyro: AngularRate, t_s: NDArray[np.float64]) -> NDArray[np.
     order = np.argsort(gyro.t_s)
     ts, ws = gyro.t_s[order], gyro.w_rad_s[order]
     inc = exp_so3((ws[:-1] + ws[1:]) / 2 * np.diff(ts)[:, None])
-    Rs = np.empty((ts.size, 3, 3))
-    Rs[0] = np.eye(3)
-    for i in range(1, ts.size):
-        Rs[i] = Rs[i - 1] @ inc[i - 1]
+    Rs = _compose(np.eye(3), inc)
     t = np.clip(t_s, ts[0], ts[-1])
     k = np.clip(np.searchsorted(ts, t, side="right") - 1, 0, ts.size - 1)
     w_t = np.column_stack([np.interp(t, ts, ws[:, j]) for j in range(3)])
@@ -200,3 +212,38 @@ def preintegrate(accel: SpecificForce, nodes_s: NDArray[np.float64],
     s2 = sig**2 * period
     return PreintegratedImu(nodes[:-1], nodes[1:], dv, dp, s2 * dt, s2 * dt**3 / 3,
                             s2 * dt**2 / 2)
+
+
+def zero_velocity(accel: SpecificForce, gyro: AngularRate | None, nodes_s: NDArray[np.float64],
+                  window_s: float = 0.5, k_sigma: float = 2.5, g: float = 9.81,
+                  sigma_m_s: float = 0.005) -> VelocityFixes:
+    """Zero-velocity updates at the rigid bodies whose window (``window_s`` around the node)
+    shows the phone at rest: every accelerometer axis varies by no more than ``k_sigma`` times
+    its noise sigma, |f| is within that of g, and the gyro varies by no more than k_sigma of
+    its sigma.  The phone at rest is the classic aid of inertial navigation: it pins the
+    velocity the IMU alone lets drift."""
+    t, f = accel.t_s, accel.f_m_s2
+    sa = float(np.mean(np.broadcast_to(np.asarray(accel.sigma_m_s2, dtype=float), (3,))))
+    lo = np.searchsorted(t, nodes_s - window_s / 2)
+    hi = np.searchsorted(t, nodes_s + window_s / 2)
+    cnt = hi - lo
+    cs = np.vstack([np.zeros((1, 3)), np.cumsum(f, axis=0)])
+    cs2 = np.vstack([np.zeros((1, 3)), np.cumsum(f**2, axis=0)])
+    ok = cnt >= 5
+    c = np.maximum(cnt, 1)[:, None]
+    mean = (cs[hi] - cs[lo]) / c
+    var = np.maximum((cs2[hi] - cs2[lo]) / c - mean**2, 0.0)
+    still = ok & np.all(np.sqrt(var) < k_sigma * sa, axis=1) & (
+        np.abs(np.linalg.norm(mean, axis=1) - g) < k_sigma * sa + 0.05)
+    if gyro is not None and gyro.t_s.size > 5:
+        tw, w = gyro.t_s, gyro.w_rad_s
+        lo = np.searchsorted(tw, nodes_s - window_s / 2)
+        hi = np.searchsorted(tw, nodes_s + window_s / 2)
+        cw = np.vstack([np.zeros((1, 3)), np.cumsum(w, axis=0)])
+        cw2 = np.vstack([np.zeros((1, 3)), np.cumsum(w**2, axis=0)])
+        c = np.maximum(hi - lo, 1)[:, None]
+        m = (cw[hi] - cw[lo]) / c
+        v = np.maximum((cw2[hi] - cw2[lo]) / c - m**2, 0.0)
+        still &= (hi - lo >= 5) & np.all(np.sqrt(v) < k_sigma * gyro.sigma_rad_s, axis=1)
+    ts = nodes_s[still]
+    return VelocityFixes(ts, np.zeros((ts.size, 3)), np.full(3, sigma_m_s))

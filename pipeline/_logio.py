@@ -358,12 +358,14 @@ def ns_to_s(values: Sequence[str]) -> NDArray[np.float64]:
     except (ValueError, TypeError, OverflowError):
         ns = np.zeros(n, dtype=np.int64)
         for i, v in enumerate(values):
+            iv: int | None
             try:
                 iv = int(v)
             except ValueError:
                 try:
-                    d = Decimal(v.strip())
-                    iv = int(d.to_integral_value()) if d.is_finite() else None
+                    d = Decimal(v.strip())  # e.g. "1.7e18"; huge exponents are refused
+                    iv = int(d.to_integral_value()) if d.is_finite() and d.adjusted() < 19 \
+                        else None
                 except (InvalidOperation, AttributeError):
                     iv = None
             except TypeError:

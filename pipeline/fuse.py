@@ -27,19 +27,21 @@ from fusion_core import (
     AngularRate,
     Engine,
     GraphOptions,
+    Headings,
     PositionFixes,
     RigidBodyGraph,
     SolveOptions,
     SpecificForce,
 )
 from fusion_core.motion import MotionHeadingOptions, motion_headings
-from fusion_core.rotation import heading_of, quat_from_matrix
+from fusion_core.rotation import heading_of, quat_from_matrix, wrap_angle
 from fusion_core.summarise import (
     jerk_psd_from_data,
     node_times,
     preintegrate,
     summarise_accel,
     summarise_gyro,
+    zero_velocity,
 )
 from pipeline.errors import BadInputError, FusemapError
 from pipeline.project import Project, atomic_write
@@ -63,7 +65,10 @@ class FuseOptions:
     gnss_outlier_prob: float = 0.05  # prior share of wrong GNSS fixes (the uniform part)
     default_gnss_accuracy_m: float = 10.0  # when a fix reports no accuracy
     preintegrate: bool = True  # default mode: IMU-driven motion model (else point summaries)
+    zero_velocity: bool = True  # default mode: v = 0 where the IMU shows the phone at rest
     heading_from_motion: bool = True  # resolve the heading from accelerometer + GNSS
+    refine_heading: bool = True  # default mode: profile the heading over the whole log
+    refine_rate_hz: float = 5.0  # rigid bodies per second of the profiling graph
     motion_window_s: float = 30.0  # window of the heading-from-motion fit
     max_iterations: int = 20  # engine sweeps
     threads: int = 2  # engine threads
@@ -184,27 +189,36 @@ def fuse_local(fixes: PositionFixes, accel: SpecificForce | None, gyro: AngularR
     elif not jerk_psd > 0:
         jerk_psd = 1.0
     heading_accel: SpecificForce | None = None
+
+    def summarised(rate_hz: float) -> tuple[list, SpecificForce | None]:
+        nodes = node_times(0.0, float(stop), rate_hz, fixes.t_s)
+        out: list = []
+        if gyro is not None:
+            out.append(summarise_gyro(gyro, nodes))
+        if accel is None:
+            return out, None
+        s_acc = summarise_accel(accel, nodes, gyro, jerk_psd)
+        if options.preintegrate:
+            pre = preintegrate(accel, nodes, gyro)
+            if pre.t0_s.size:
+                out.append(pre)
+            if options.zero_velocity:
+                zv = zero_velocity(accel, gyro, nodes)
+                if zv.t_s.size:
+                    out.append(zv)
+        elif s_acc.t_s.size:
+            out.append(s_acc)
+        return out, s_acc
+
     if options.mode == "paper":
         imu: list = [s for s in (accel, gyro) if s is not None]
     else:
-        nodes = node_times(0.0, float(stop), options.rate_hz, fixes.t_s)
-        imu = []
-        if gyro is not None:
-            imu.append(summarise_gyro(gyro, nodes))
-        if accel is not None and options.preintegrate:
-            pre = preintegrate(accel, nodes, gyro)
-            if pre.t0_s.size:
-                imu.append(pre)
-            heading_accel = summarise_accel(accel, nodes, gyro, jerk_psd)
-        elif accel is not None:
-            s_acc = summarise_accel(accel, nodes, gyro, jerk_psd)
-            if s_acc.t_s.size:
-                imu.append(s_acc)
+        imu, heading_accel = summarised(options.rate_hz)
     t_prep = time.perf_counter() - t_start
 
-    def solve(extra: list) -> tuple[RigidBodyGraph, Engine, Any]:
+    def solve(extra: list, streams: list | None = None) -> tuple[RigidBodyGraph, Engine, Any]:
         g = RigidBodyGraph(GraphOptions(jerk_psd=jerk_psd, K=options.kernels))
-        g.add(fixes, *imu, *extra)
+        g.add(fixes, *(imu if streams is None else streams), *extra)
         e = Engine(g, SolveOptions(max_iterations=options.max_iterations,
                                    threads=options.threads))
         return g, e, e.solve()
@@ -215,7 +229,8 @@ def fuse_local(fixes: PositionFixes, accel: SpecificForce | None, gyro: AngularR
     acc_stream = heading_accel or next((s for s in imu if isinstance(s, SpecificForce)), None)
     if options.heading_from_motion and acc_stream is not None:
         mo = MotionHeadingOptions(window_s=options.motion_window_s)
-        for _ in range(2):
+        refine = options.mode == "default" and options.preintegrate and options.refine_heading
+        for _ in range(1 if refine else 2):
             ai = np.clip(np.searchsorted(graph.t_s, acc_stream.t_s), 0, graph.n_nodes - 1)
             R = engine.world_from_device()[ai]
             hd, summ = motion_headings(acc_stream.t_s, acc_stream.f_m_s2, R, fixes.t_s,
@@ -223,7 +238,13 @@ def fuse_local(fixes: PositionFixes, accel: SpecificForce | None, gyro: AngularR
             heading_part = {"source": "motion (accelerometer + GNSS)", **summ}
             if hd.t_s.size == 0:
                 heading_part["source"] = "none: too little motion to resolve the heading"
+                refine = False
                 break
+            if refine:
+                hd, prof = _refine_heading(hd, float(np.radians(summ["sigma_deg"])),
+                                           summarised(options.refine_rate_hz)[0], solve,
+                                           solves)
+                heading_part.update(prof)
             graph, engine, rep = solve([hd])
             solves.append(rep)
     x, sx = engine.position()
@@ -250,6 +271,38 @@ def fuse_local(fixes: PositionFixes, accel: SpecificForce | None, gyro: AngularR
     }
     return FuseResult(graph.t_s + t0, x, sx, v, Rwd, engine.heading_sigma(), origin, report,
                       fixes.t_s + t0, fixes.enu_m)
+
+
+def _refine_heading(hd: Headings, sigma_rad: float, coarse: list, solve, solves: list
+                    ) -> tuple[Headings, dict[str, Any]]:
+    """Profile the heading: hold it at psi + d for d in (-s, 0, s) with tight constant nodes,
+    solve a coarser graph, and fit a parabola to the data's misfit J(d) (the MAP objective,
+    :meth:`fusion_core.Engine.objective`).  Its minimum is the heading the whole log prefers
+    (the joint estimate a batch smoother would find), its curvature the sigma: J is a
+    chi-square, so the information is J''/2.  Falls back to the motion fit when the profile is
+    not convex."""
+    s = float(np.clip(sigma_rad, np.radians(1.0), np.radians(10.0)))
+    offsets = np.array([-s, 0.0, s])
+    J = []
+    n = hd.t_s.size
+    for d in offsets:
+        held = Headings(hd.t_s, wrap_angle(hd.heading_rad + d),
+                        np.full(n, np.radians(0.05) * np.sqrt(n)), 0.0)
+        _, e, rep = solve([held], coarse)
+        solves.append(rep)
+        J.append(e.objective())
+    a, b, _ = np.polyfit(offsets, np.asarray(J), 2)
+    prof: dict[str, Any] = {"profile_offsets_deg": np.degrees(offsets).round(3).tolist(),
+                            "profile_chi2": np.round(J, 3).tolist()}
+    if not a > 0:
+        prof["profile"] = "not convex: kept the motion fit"
+        return hd, prof
+    d_best = float(np.clip(-b / (2 * a), -2 * s, 2 * s))
+    sig = float(np.sqrt(1.0 / a))
+    prof.update({"profile": "refined", "refined_offset_deg": round(float(np.degrees(d_best)), 4),
+                 "sigma_deg": float(np.degrees(sig))})
+    return Headings(hd.t_s, wrap_angle(hd.heading_rad + d_best), np.full(n, sig * np.sqrt(n)),
+                    hd.outlier_prob), prof
 
 
 TRAJECTORY_COLUMNS = ("time_unix_s,lat_deg,lon_deg,h_m,e_m,n_m,u_m,sigma_e_m,sigma_n_m,"

@@ -25,6 +25,7 @@ from bisect import bisect_left
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from datetime import UTC, date, datetime, timedelta
+from functools import partial
 from pathlib import Path, PurePosixPath
 from xml.etree import ElementTree
 
@@ -129,8 +130,10 @@ class SensorLog:
     magnetometer: Vector3Stream | None = None
     gravity: Vector3Stream | None = None
     gnss: GnssFixes | None = None
-    orientation_t_s: NDArray[np.float64] | None = None  # Sensor Logger's Orientation.csv
-    orientation_wxyz: NDArray[np.float64] | None = None  # (n, 4) unit quaternions as logged
+    # Sensor Logger's Orientation.csv, quaternions as the app logs them; GnssLogger's
+    # OrientationDeg (Android's integer-degree angles) is not converted and stays None
+    orientation_t_s: NDArray[np.float64] | None = None
+    orientation_wxyz: NDArray[np.float64] | None = None  # (n, 4) unit quaternions w, x, y, z
     metadata: dict[str, str] = field(default_factory=dict)  # device, platform, timezone, ...
     rejected: dict[str, int] = field(default_factory=dict)  # "<file>: <reason>" -> rows skipped
     time_is_utc: bool = True  # False when the format gave only relative time
@@ -740,7 +743,8 @@ def _gl_fixes(tb: Table, rej: _Rejects, meta: dict[str, str]) -> GnssFixes:
             tb.floats(tb.find("SpeedMps", "Speed")),
             tb.floats(tb.find("BearingDegrees", "Bearing"))]
     meta["gnsslogger fix provider used"] = chosen
-    return _fixes(tb.label, t[sel], *(c[sel] for c in cols), rej)
+    lat, lon, h, hacc, vacc, speed, bearing = (c[sel] for c in cols)
+    return _fixes(tb.label, t[sel], lat, lon, h, hacc, vacc, speed, bearing, rej)
 
 
 # ----------------------------------------------------------------------------- GPX
@@ -885,7 +889,7 @@ def _nmea(text: str, label: str) -> SensorLog:
         return datetime(day.year, day.month, day.day, tzinfo=UTC).timestamp() + tod
 
     seqs: list[int] = []
-    vals: list[list[float]] = []  # lat, lon, h, hdop, speed, course
+    fix_rows: list[list[float]] = []  # lat, lon, h, hdop, speed, course
     times: list[float] = []
     first_at: dict[float, int] = {}
     for seq, tod, (lat, lon, h, hdop) in gga:
@@ -893,21 +897,21 @@ def _nmea(text: str, label: str) -> SensorLog:
         first_at.setdefault(t, len(times))
         seqs.append(seq)
         times.append(t)
-        vals.append([lat, lon, h, hdop, math.nan, math.nan])
+        fix_rows.append([lat, lon, h, hdop, math.nan, math.nan])
     for seq, tod, _, (lat, lon, speed, course), valid in rmc:
         t = round(utc(seq, tod), 3)
         if t in first_at:  # the same epoch as a GGA: take speed and course from the RMC
-            vals[first_at[t]][4:6] = [speed, course]
+            fix_rows[first_at[t]][4:6] = [speed, course]
         elif valid:
             first_at[t] = len(times)
             seqs.append(seq)
             times.append(t)
-            vals.append([lat, lon, math.nan, math.nan, speed, course])
+            fix_rows.append([lat, lon, math.nan, math.nan, speed, course])
         else:
             rej.add(label, "RMC void (status V, no fix)", 1)
     order = np.argsort(np.array(seqs, dtype=np.int64), kind="stable")  # file order
     t_s = np.array(times, dtype=np.float64)[order]
-    v = np.array(vals, dtype=np.float64).reshape(-1, 6)[order]
+    v = np.array(fix_rows, dtype=np.float64).reshape(-1, 6)[order]
     gnss = _fixes(label, t_s, v[:, 0], v[:, 1], v[:, 2], v[:, 3] * HDOP_TO_ACCURACY_M,
                   np.full(t_s.size, np.nan), v[:, 4], v[:, 5], rej)
     return _finish(SensorLog("nmea", gnss=gnss, source=label), rej)
@@ -987,15 +991,15 @@ def _read_fileset(fs: FileSet) -> SensorLog:
         names = [n for n in top if kinds[n] == kind]
         if names:
             return _read_csv_set(fs, names, kind)
-    singles = []
+    singles: list[tuple[str, str]] = []
     for n in fs.names():
         text = sniff_text(fs.head(n))
-        kind = _text_kind(text) if text is not None else None
-        if kind is not None:
-            singles.append((n, kind))
+        single = _text_kind(text) if text is not None else None
+        if single is not None:
+            singles.append((n, single))
     if len(singles) == 1:
-        n, kind = singles[0]
-        return _read_text_log(decode_text(fs.read(n), fs.label_of(n)), kind, fs.label_of(n))
+        n, single = singles[0]
+        return _read_text_log(decode_text(fs.read(n), fs.label_of(n)), single, fs.label_of(n))
     if len(singles) > 1:
         raise BadInputError(f"{len(singles)} separate logs in one folder/archive", path=fs.label,
                             fix="put each log directly into sensors/ (read_logs reads them all)")
@@ -1060,14 +1064,16 @@ def read_logs(folder: str | Path, *, errors: list[BadInputError] | None = None,
     loose_kind = next((k for k in ("sensorlogger", "phyphox") if k in kinds.values()), None)
     jobs: list[Callable[[], SensorLog]] = []
     if loose_kind is not None:
-        jobs.append(lambda: _read_fileset(folder_fileset(root, str(folder))))
+        def loose_log() -> SensorLog:
+            return _read_fileset(folder_fileset(root, str(folder)))
+        jobs.append(loose_log)
     for n in fs.names():
         if n not in loose:
-            jobs.append(lambda n=n: read_log(root / n, zip_limits=zip_limits))
+            jobs.append(partial(read_log, root / n, zip_limits=zip_limits))
     for d in sorted(c for c in root.iterdir() if c.is_dir() and not c.name.startswith(".")):
         if d.name.lower() == "meta" and loose_kind == "phyphox":
             continue
-        jobs.append(lambda d=d: read_log(d, zip_limits=zip_limits))
+        jobs.append(partial(read_log, d, zip_limits=zip_limits))
     logs: list[SensorLog] = []
     for job in jobs:
         try:
