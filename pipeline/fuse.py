@@ -112,10 +112,15 @@ def load_log(project: Project) -> tuple[dict[str, Any], dict[str, Any]]:
         raise BadInputError("no sensors/ folder", path=str(project.root),
                             fix="put the phone's sensor log (Sensor Logger, phyphox, GnssLogger, "
                                 "GPX or NMEA) in PROJECT/sensors/")
-    logs = read_logs(project.sensors_dir)
+    errors: list[BadInputError] = []
+    logs = read_logs(project.sensors_dir, errors=errors)
+    if not logs and errors:
+        raise errors[0]
     if not logs:
         raise BadInputError("no sensor log found", path=str(project.sensors_dir),
                             fix="export the log from the phone app into this folder")
+    for e in errors:
+        log.warning("skipped %s", e)
     cal = (read_calibration(project.calibration_path) if project.calibration_path.exists()
            else Calibration())
     acc, gyr, gnss = _pick(logs, "accelerometer"), _pick(logs, "gyroscope"), _pick(logs, "gnss")
@@ -132,6 +137,7 @@ def load_log(project: Project) -> tuple[dict[str, Any], dict[str, Any]]:
         "logs": [{"format": lg.format, "source": str(lg.source),
                   "time_is_utc": bool(lg.time_is_utc)} for lg in logs],
         "rows_rejected": rejected,
+        "files_skipped": [str(e) for e in errors],
         "calibration": "calibration.toml" if project.calibration_path.exists() else "none",
     }
     return streams, part

@@ -633,3 +633,36 @@ def test_streams_are_sorted_and_typed(sl_folder: Path):
         assert s.t_s.dtype == np.float64 and s.xyz.dtype == np.float64
         assert s.xyz.shape == (len(s), 3)
         assert np.all(np.diff(s.t_s) > 0)
+
+
+def test_phyphox_semicolon_decimal_comma_and_deg_s(tmp_path: Path, rng: np.random.Generator):
+    """phyphox's 'CSV (Semicolon, decimal comma)' export; a gyro labelled in deg/s is converted
+    (and the conversion noted), never taken as rad/s."""
+    t = np.arange(300) * 0.01
+    a = np.array([0.0, 0.0, g0]) + rng.normal(0.0, 0.1, (300, 3))
+    w_deg = rng.normal(0.0, 10.0, (300, 3))
+
+    def write(name: str, header: str, v: np.ndarray) -> None:
+        rows = [";".join(f"{x:.9E}".replace(".", ",") for x in (ti, *vi))
+                for ti, vi in zip(t, v, strict=True)]
+        (tmp_path / name).write_text(header + "\n" + "\n".join(rows) + "\n")
+
+    write("Accelerometer.csv", '"Time (s)";"X (m/s^2)";"Y (m/s^2)";"Z (m/s^2)"', a)
+    write("Gyroscope.csv", '"Time (s)";"X (°/s)";"Y (°/s)";"Z (°/s)"', w_deg)
+    log = read_log(tmp_path)
+    assert log.format == "phyphox"
+    np.testing.assert_allclose(log.accelerometer.xyz, a, rtol=1e-8)
+    np.testing.assert_allclose(log.gyroscope.xyz, np.deg2rad(w_deg), rtol=1e-8)
+    assert log.metadata["units converted Gyroscope.csv"] == "°/s -> rad/s"
+
+
+def test_read_logs_phyphox_extracted_into_sensors(tmp_path: Path):
+    sensors = tmp_path / "sensors"
+    shutil.copytree(real_sample("phyphox_indoor_walk"), sensors)
+    (sensors / "LICENSE").unlink()  # read_logs refuses files that are not logs
+    (sensors / "meta").mkdir()
+    (sensors / "meta" / "time.csv").write_text(
+        '"event","experiment time","system time","system time text"\n'
+        '"START",0.000000000E0,1.700000000123E9,"2023-11-14 22:13:20.123 UTC+00:00"\n')
+    logs = read_logs(sensors)
+    assert [log.format for log in logs] == ["phyphox"] and logs[0].time_is_utc
