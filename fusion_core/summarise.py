@@ -164,8 +164,22 @@ def estimate_jerk_psd(t_s: NDArray[np.float64], f_mean: NDArray[np.float64],
     return float(np.clip(np.mean(q), *JERK_PSD_RANGE))
 
 
+def covered(t_s: NDArray[np.float64], samples_s: NDArray[np.float64],
+            max_gap_s: float) -> NDArray[np.bool_]:
+    """Which times lie between two samples less than ``max_gap_s`` apart (or on a sample)."""
+    smp = np.sort(samples_s)
+    if smp.size == 0:
+        return np.zeros(t_s.shape, dtype=bool)
+    j = np.searchsorted(smp, t_s, side="right")
+    left = smp[np.clip(j - 1, 0, smp.size - 1)]
+    right = smp[np.clip(j, 0, smp.size - 1)]
+    on = np.isclose(left, t_s, rtol=0, atol=1e-9)
+    inside = (j > 0) & (j < smp.size) & (right - left <= max_gap_s)
+    return on | inside
+
+
 def preintegrate(accel: SpecificForce, nodes_s: NDArray[np.float64],
-                 gyro: AngularRate | None) -> PreintegratedImu:
+                 gyro: AngularRate | None, max_gap_s: float = 0.5) -> PreintegratedImu:
     """dv, dp of each interval between consecutive ``nodes_s`` that the accelerometer covers
     (:class:`fusion_core.graph.PreintegratedImu`).  The specific force
     is linear between samples and rotated into the interval's starting device frame with the
@@ -210,8 +224,33 @@ def preintegrate(accel: SpecificForce, nodes_s: NDArray[np.float64],
     period = float(np.median(np.diff(ta))) if ta.size > 1 else 0.01
     dt = np.diff(nodes)
     s2 = sig**2 * period
-    return PreintegratedImu(nodes[:-1], nodes[1:], dv, dp, s2 * dt, s2 * dt**3 / 3,
-                            s2 * dt**2 / 2)
+    # an interval the samples do not cover densely is left to the motion prior
+    gap = np.zeros(m)
+    np.maximum.at(gap, seg, d)
+    k_lo = np.searchsorted(ta, nodes[:-1], side="right") - 1
+    k_hi = np.searchsorted(ta, nodes[1:], side="left")
+    span = ta[np.clip(k_hi, 0, ta.size - 1)] - ta[np.clip(k_lo, 0, ta.size - 1)]
+    ok = (k_lo >= 0) & (k_hi < ta.size) & (span <= np.maximum(max_gap_s, dt + max_gap_s)) & (
+        _max_sample_gap(ta, nodes) <= max_gap_s)
+    return PreintegratedImu(nodes[:-1][ok], nodes[1:][ok], dv[ok], dp[ok], (s2 * dt)[ok],
+                            (s2 * dt**3 / 3)[ok], (s2 * dt**2 / 2)[ok])
+
+
+def _max_sample_gap(ta: NDArray[np.float64], nodes: NDArray[np.float64]) -> NDArray[np.float64]:
+    """The longest gap between consecutive samples overlapping each interval of ``nodes``."""
+    gaps = np.diff(ta)
+    out = np.zeros(nodes.size - 1)
+    if gaps.size == 0:
+        return np.full(nodes.size - 1, np.inf)
+    # a sample gap [ta[k], ta[k+1]] overlaps the intervals from the one holding ta[k] to the
+    # one holding ta[k+1]
+    a = np.clip(np.searchsorted(nodes, ta[:-1], side="right") - 1, 0, nodes.size - 2)
+    b = np.clip(np.searchsorted(nodes, ta[1:], side="left") - 1, 0, nodes.size - 2)
+    big = gaps > 0
+    for k in np.nonzero(big & (b > a))[0]:
+        out[a[k]:b[k] + 1] = np.maximum(out[a[k]:b[k] + 1], gaps[k])
+    np.maximum.at(out, a[big], gaps[big])
+    return out
 
 
 def zero_velocity(accel: SpecificForce, gyro: AngularRate | None, nodes_s: NDArray[np.float64],

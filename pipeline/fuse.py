@@ -36,6 +36,7 @@ from fusion_core import (
 from fusion_core.motion import MotionHeadingOptions, motion_headings
 from fusion_core.rotation import heading_of, quat_from_matrix, wrap_angle
 from fusion_core.summarise import (
+    covered,
     jerk_psd_from_data,
     node_times,
     preintegrate,
@@ -65,6 +66,7 @@ class FuseOptions:
     gnss_outlier_prob: float = 0.05  # prior share of wrong GNSS fixes (the uniform part)
     default_gnss_accuracy_m: float = 10.0  # when a fix reports no accuracy
     preintegrate: bool = True  # default mode: IMU-driven motion model (else point summaries)
+    max_imu_gap_s: float = 0.5  # IMU gaps longer than this are not bridged by preintegration
     zero_velocity: bool = True  # default mode: v = 0 where the IMU shows the phone at rest
     heading_from_motion: bool = True  # resolve the heading from accelerometer + GNSS
     refine_heading: bool = True  # default mode: profile the heading over the whole log
@@ -196,8 +198,20 @@ def fuse_local(fixes: PositionFixes, accel: SpecificForce | None, gyro: AngularR
         jerk_psd = 1.0
     heading_accel: SpecificForce | None = None
 
+    imu_span = [(s.t_s[0], s.t_s[-1]) for s in (accel, gyro) if s is not None and s.t_s.size]
+
     def summarised(rate_hz: float) -> tuple[list, SpecificForce | None]:
-        nodes = node_times(0.0, float(stop), rate_hz, fixes.t_s)
+        # the regular grid only where the IMU has data; elsewhere a node per GNSS fix
+        if imu_span:
+            lo = max(0.0, min(a for a, _ in imu_span))
+            hi = min(float(stop), max(b for _, b in imu_span))
+            grid = node_times(lo, hi, rate_hz, fixes.t_s)
+            ref = accel if accel is not None else gyro
+            assert ref is not None
+            grid = grid[covered(grid, ref.t_s, options.max_imu_gap_s)]
+            nodes = np.unique(np.concatenate([grid, fixes.t_s]))
+        else:
+            nodes = np.unique(fixes.t_s)
         out: list = []
         if gyro is not None:
             out.append(summarise_gyro(gyro, nodes))
@@ -205,7 +219,7 @@ def fuse_local(fixes: PositionFixes, accel: SpecificForce | None, gyro: AngularR
             return out, None
         s_acc = summarise_accel(accel, nodes, gyro, jerk_psd)
         if options.preintegrate:
-            pre = preintegrate(accel, nodes, gyro)
+            pre = preintegrate(accel, nodes, gyro, options.max_imu_gap_s)
             if pre.t0_s.size:
                 out.append(pre)
             if options.zero_velocity:

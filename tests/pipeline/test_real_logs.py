@@ -1,0 +1,52 @@
+"""The real phone logs in tests/data/real fuse end to end (no truth: sanity and reports)."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from cli.main import EXIT_OK, main
+
+DATA = Path(__file__).resolve().parents[1] / "data" / "real"
+#: the phyphox walk is a 116 m indoor loop with 22-669 m GNSS accuracy: the fused track must
+#: stay within the fixes' own spread of its start
+max_loop_gap_m = 60.0
+
+
+def _project(tmp_path: Path, src: Path, pattern: str) -> Path:
+    if not src.exists():
+        pytest.skip(f"{src} not available")
+    proj = tmp_path / src.name
+    (proj / "sensors").mkdir(parents=True)
+    for f in src.glob(pattern):
+        shutil.copy(f, proj / "sensors" / f.name)
+    return proj
+
+
+def _track(out: Path) -> np.ndarray:
+    rows = np.loadtxt(out / "trajectory.csv", delimiter=",", skiprows=1)
+    return rows[:, 4:7]
+
+
+def test_phyphox_walk(tmp_path):
+    proj = _project(tmp_path, DATA / "phyphox_indoor_walk", "*.csv")
+    assert main(["--quiet", "fuse", str(proj)]) == EXIT_OK
+    rep = json.loads((proj / "out" / "report.json").read_text())
+    assert rep["logs"][0]["format"] == "phyphox"
+    assert rep["sensors"]["accelerometer_samples"] > 10000
+    enu = _track(proj / "out")
+    assert np.all(np.isfinite(enu))
+    assert np.linalg.norm(enu[-1, :2] - enu[0, :2]) < max_loop_gap_m
+
+
+def test_gnsslogger(tmp_path):
+    proj = _project(tmp_path, DATA / "gnsslogger_pixel_sample", "*.txt")
+    assert main(["--quiet", "fuse", str(proj)]) == EXIT_OK
+    rep = json.loads((proj / "out" / "report.json").read_text())
+    assert rep["converged"]
+    assert rep["rigid_bodies"] < 200  # sparse IMU rows do not fill a 20 Hz grid
+    assert sum(rep["rows_rejected"].values()) > 0  # the FLP/NLP fixes, counted
