@@ -62,20 +62,32 @@ def node_times(t_start_s: float, t_stop_s: float, rate_hz: float,
     return np.unique(np.concatenate([grid, keep]))
 
 
+class GyroTrack:
+    """The gyro integrated once: device rotation R(t) relative to the first sample (R(t_0) =
+    I).  The rate is linear between samples and each step is integrated with its midpoint
+    rate, R_k+1 = R_k Exp((w_k + w_k+1) dt / 2): a zero-order hold would lag the orientation
+    by half a sample, which in a swaying phone correlates the tilt error with the
+    acceleration."""
+
+    def __init__(self, gyro: AngularRate) -> None:
+        order = np.argsort(gyro.t_s)
+        self.ts, self.ws = gyro.t_s[order], gyro.w_rad_s[order]
+        inc = exp_so3((self.ws[:-1] + self.ws[1:]) / 2 * np.diff(self.ts)[:, None])
+        self.Rs = _compose(np.eye(3), inc)
+
+    def at(self, t_s: NDArray[np.float64]) -> NDArray[np.float64]:
+        """R(t) at times t_s (clamped to the gyro's span)."""
+        ts, ws = self.ts, self.ws
+        t = np.clip(t_s, ts[0], ts[-1])
+        k = np.clip(np.searchsorted(ts, t, side="right") - 1, 0, ts.size - 1)
+        w_t = np.column_stack([np.interp(t, ts, ws[:, j]) for j in range(3)])
+        return self.Rs[k] @ exp_so3((ws[k] + w_t) / 2 * (t - ts[k])[:, None])
+
+
 def gyro_orientation(gyro: AngularRate, t_s: NDArray[np.float64]) -> NDArray[np.float64]:
-    """Device rotation R(t) relative to the first gyro sample (R(t_0) = I) at times t_s
-    (clamped to the gyro's span).  The rate is linear between samples and each step is
-    integrated with its midpoint rate, R_k+1 = R_k Exp((w_k + w_k+1) dt / 2): a zero-order
-    hold would lag the orientation by half a sample, which in a swaying phone correlates the
-    tilt error with the acceleration."""
-    order = np.argsort(gyro.t_s)
-    ts, ws = gyro.t_s[order], gyro.w_rad_s[order]
-    inc = exp_so3((ws[:-1] + ws[1:]) / 2 * np.diff(ts)[:, None])
-    Rs = _compose(np.eye(3), inc)
-    t = np.clip(t_s, ts[0], ts[-1])
-    k = np.clip(np.searchsorted(ts, t, side="right") - 1, 0, ts.size - 1)
-    w_t = np.column_stack([np.interp(t, ts, ws[:, j]) for j in range(3)])
-    return Rs[k] @ exp_so3((ws[k] + w_t) / 2 * (t - ts[k])[:, None])
+    """Device rotation R(t) relative to the first gyro sample at times t_s
+    (:class:`GyroTrack`)."""
+    return GyroTrack(gyro).at(t_s)
 
 
 def summarise_gyro(gyro: AngularRate, nodes_s: NDArray[np.float64]) -> AngularRate:
@@ -101,8 +113,9 @@ def _window_means(accel: SpecificForce, nodes_s: NDArray[np.float64],
     f = accel.f_m_s2
     Rn = None
     if gyro is not None and gyro.t_s.size > 1:
-        Rk = gyro_orientation(gyro, t)
-        Rn = gyro_orientation(gyro, nodes_s)
+        track = GyroTrack(gyro)
+        Rk = track.at(t)
+        Rn = track.at(nodes_s)
         # f in the node's device frame: R(t_n)^T R(t_k) f_k
         f = np.einsum("nji,njk,nk->ni", Rn[which], Rk, f)
     count = np.bincount(which, minlength=nodes_s.size)
@@ -203,8 +216,9 @@ def preintegrate(accel: SpecificForce, nodes_s: NDArray[np.float64],
     seg = np.searchsorted(nodes, tau[:-1], side="right") - 1  # interval of each piece
     seg = np.clip(seg, 0, nodes.size - 2)
     if gyro is not None and gyro.t_s.size > 1:
-        Rt = gyro_orientation(gyro, tau)
-        Rn = gyro_orientation(gyro, nodes)
+        track = GyroTrack(gyro)
+        Rt = track.at(tau)
+        Rn = track.at(nodes)
         RnT = np.swapaxes(Rn[seg], -1, -2)
         fa_ = np.einsum("nij,njk,nk->ni", RnT, Rt[:-1], f_tau[:-1])
         fb_ = np.einsum("nij,njk,nk->ni", RnT, Rt[1:], f_tau[1:])

@@ -1,0 +1,107 @@
+"""Camera clock offset and camera_from_device from SfM and the gyro (rotation-only hand-eye).
+
+SfM gives each photo's orientation in its own frame, W_i = world_from_camera.  The gyro,
+integrated, gives the device's orientation G(t) up to a constant.  The relative rotations agree
+through the fixed camera_from_device rotation C:
+
+    camera_i_from_camera_j = W_i^T W_j = C (G(t_i)^T G(t_j)) C^T,    t_i = tau_i - offset,
+
+with tau_i the photo's time on the camera clock and ``offset`` = camera clock minus log clock.
+So their rotation vectors satisfy a_ij = C b_ij: for a trial offset, C is the orthogonal
+Procrustes (Kabsch) fit of the b's onto the a's, and the misfit sum |a - C b|^2 is the cost.
+The offset is searched on a grid over +-``search_s`` and refined by golden-section search.
+Pairs of nearby photos carry the information (the phone's sway and turns between them).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from fusion_core.graph import AngularRate
+from fusion_core.rotation import log_so3
+from fusion_core.summarise import GyroTrack
+
+
+@dataclass
+class TimeSyncResult:
+    time_offset_s: float  # camera clock minus log clock
+    camera_from_device: NDArray[np.float64]  # rows = camera axes in device coordinates
+    residual_deg: float  # RMS misfit of the relative rotations at the optimum
+    pairs: int
+    method: str
+
+
+def _kabsch(b: NDArray[np.float64], a: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Rotation C minimising sum |a_k - C b_k|^2."""
+    H = b.T @ a
+    U, _, Vt = np.linalg.svd(H)
+    D = np.eye(3)
+    if np.linalg.det(Vt.T @ U.T) < 0:
+        D[2, 2] = -1
+    return Vt.T @ D @ U.T
+
+
+def _pairs(n: int, max_gap: int = 3) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+    i, j = [], []
+    for k in range(1, max_gap + 1):
+        i += list(range(n - k))
+        j += list(range(k, n))
+    return np.asarray(i), np.asarray(j)
+
+
+def estimate(photo_t_s: NDArray[np.float64], world_from_camera: NDArray[np.float64],
+             gyro: AngularRate, search_s: float = 10.0, step_s: float = 0.02,
+             tol_s: float = 1e-4) -> TimeSyncResult | None:
+    """Offset and camera_from_device (see the module docstring); None when there are too few
+    photos inside the gyro's span or too little rotation between them."""
+    order = np.argsort(photo_t_s)
+    tau, W = photo_t_s[order], world_from_camera[order]
+    i, j = _pairs(tau.size)
+    if i.size < 4:
+        return None
+    A = np.swapaxes(W[i], -1, -2) @ W[j]
+    a = log_so3(A)
+    if np.degrees(np.linalg.norm(a, axis=1)).max() < 2.0:
+        return None
+
+    track = GyroTrack(gyro)
+
+    def cost(off: float) -> tuple[float, NDArray[np.float64], int]:
+        t = tau - off
+        inside = (t >= gyro.t_s.min()) & (t <= gyro.t_s.max())
+        ok = inside[i] & inside[j]
+        if ok.sum() < 4:
+            return np.inf, np.eye(3), 0
+        G = track.at(t)
+        B = np.swapaxes(G[i[ok]], -1, -2) @ G[j[ok]]
+        b = log_so3(B)
+        C = _kabsch(b, a[ok])
+        r = a[ok] - b @ C.T
+        return float(np.mean(np.sum(r**2, axis=1))), C, int(ok.sum())
+
+    grid = np.arange(-search_s, search_s + step_s / 2, step_s)
+    costs = np.array([cost(float(o))[0] for o in grid])
+    k = int(np.argmin(costs))
+    if not np.isfinite(costs[k]):
+        return None
+    lo, hi = grid[max(k - 1, 0)], grid[min(k + 1, grid.size - 1)]
+    g = (np.sqrt(5) - 1) / 2
+    x1, x2 = hi - g * (hi - lo), lo + g * (hi - lo)
+    f1, f2 = cost(x1)[0], cost(x2)[0]
+    while hi - lo > tol_s:
+        if f1 < f2:
+            hi, x2, f2 = x2, x1, f1
+            x1 = hi - g * (hi - lo)
+            f1 = cost(x1)[0]
+        else:
+            lo, x1, f1 = x1, x2, f2
+            x2 = lo + g * (hi - lo)
+            f2 = cost(x2)[0]
+    best = (lo + hi) / 2
+    c, C, npairs = cost(best)
+    return TimeSyncResult(float(best), C, float(np.degrees(np.sqrt(c))), npairs,
+                          "SfM relative rotations matched to the gyro (hand-eye, grid "
+                          f"+-{search_s:g} s then golden section)")
