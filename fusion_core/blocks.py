@@ -95,7 +95,8 @@ class BlockChains:
         self.bn = np.zeros((B, N), np.int64)
         self.bel_m = np.zeros((B, N, d))
         self.bel_P = np.zeros((B, N, d, d))
-        self.bel_u = np.zeros((B, N))
+        # before the first sweep every belief is uniform (no information yet)
+        self.bel_u = np.ones((B, N))
 
     @property
     def B(self) -> int:

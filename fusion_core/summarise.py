@@ -25,7 +25,13 @@ import numpy as np
 from numba import njit
 from numpy.typing import NDArray
 
-from fusion_core.graph import AngularRate, PreintegratedImu, SpecificForce, VelocityFixes
+from fusion_core.graph import (
+    AngularRate,
+    PositionFixes,
+    PreintegratedImu,
+    SpecificForce,
+    VelocityFixes,
+)
 from fusion_core.rotation import exp_so3, log_so3
 
 
@@ -269,12 +275,14 @@ def _max_sample_gap(ta: NDArray[np.float64], nodes: NDArray[np.float64]) -> NDAr
 
 def zero_velocity(accel: SpecificForce, gyro: AngularRate | None, nodes_s: NDArray[np.float64],
                   window_s: float = 0.5, k_sigma: float = 2.5, g: float = 9.81,
-                  sigma_m_s: float = 0.005) -> VelocityFixes:
+                  sigma_m_s: float = 0.005,
+                  fixes: PositionFixes | None = None) -> VelocityFixes:
     """Zero-velocity updates at the rigid bodies whose window (``window_s`` around the node)
     shows the phone at rest: every accelerometer axis varies by no more than ``k_sigma`` times
     its noise sigma, |f| is within that of g, and the gyro varies by no more than k_sigma of
-    its sigma.  The phone at rest is the classic aid of inertial navigation: it pins the
-    velocity the IMU alone lets drift."""
+    its sigma; and, given ``fixes``, the GNSS track does not show motion there.  The phone at
+    rest is the classic aid of inertial navigation: it pins the velocity the IMU alone lets
+    drift."""
     t, f = accel.t_s, accel.f_m_s2
     sa = float(np.mean(np.broadcast_to(np.asarray(accel.sigma_m_s2, dtype=float), (3,))))
     lo = np.searchsorted(t, nodes_s - window_s / 2)
@@ -298,5 +306,29 @@ def zero_velocity(accel: SpecificForce, gyro: AngularRate | None, nodes_s: NDArr
         m = (cw[hi] - cw[lo]) / c
         v = np.maximum((cw2[hi] - cw2[lo]) / c - m**2, 0.0)
         still &= (hi - lo >= 5) & np.all(np.sqrt(v) < k_sigma * gyro.sigma_rad_s, axis=1)
+    if fixes is not None and fixes.t_s.size >= 3:
+        still &= ~_gnss_moving(nodes_s, fixes)
     ts = nodes_s[still]
     return VelocityFixes(ts, np.zeros((ts.size, 3)), np.full(3, sigma_m_s))
+
+
+def _gnss_moving(t_s: NDArray[np.float64], fixes: PositionFixes, half_window_s: float = 3.0,
+                 min_speed_m_s: float = 0.3) -> NDArray[np.bool_]:
+    """Where the GNSS track shows motion: the horizontal slope of a line fitted to the fixes
+    within +-half_window_s exceeds both min_speed_m_s and three times its own sigma.  (An IMU
+    cannot tell rest from smooth constant-velocity motion; the GNSS can.)"""
+    ft, fp = fixes.t_s, fixes.enu_m[:, :2]
+    sig = float(np.median(fixes.sigma_m[:, :2]))
+    lo = np.searchsorted(ft, t_s - half_window_s)
+    hi = np.searchsorted(ft, t_s + half_window_s)
+    out = np.zeros(t_s.size, dtype=bool)
+    for k in np.nonzero(hi - lo >= 3)[0]:
+        tt = ft[lo[k]:hi[k]]
+        dt = tt - tt.mean()
+        sxx = float(dt @ dt)
+        if sxx <= 0:
+            continue
+        slope = dt @ (fp[lo[k]:hi[k]] - fp[lo[k]:hi[k]].mean(0)) / sxx
+        speed = float(np.hypot(*slope))
+        out[k] = speed > max(min_speed_m_s, 3.0 * sig / np.sqrt(sxx))
+    return out

@@ -223,7 +223,7 @@ def fuse_local(fixes: PositionFixes, accel: SpecificForce | None, gyro: AngularR
             if pre.t0_s.size:
                 out.append(pre)
             if options.zero_velocity:
-                zv = zero_velocity(accel, gyro, nodes)
+                zv = zero_velocity(accel, gyro, nodes, fixes=fixes)
                 if zv.t_s.size:
                     out.append(zv)
         elif s_acc.t_s.size:

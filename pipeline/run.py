@@ -1,0 +1,310 @@
+"""``fusemap run PROJECT``: photos (+ a phone log) to a georeferenced, levelled point cloud.
+
+Stages: list and read the photos (EXIF), SfM (pycolmap), fuse the log when there is one
+(:mod:`pipeline.fuse`), find the camera clock offset and camera_from_device (SfM rotations vs
+the gyro, :mod:`pipeline.timesync`), build each camera's priors (fused pose at the photo's
+time, or the EXIF geotag and orientation flag), fit the SfM-to-ENU similarity
+(:mod:`pipeline.georef`), and write cloud.ply, cloud.las, cameras.geojson, sparse/,
+report.json and a rendered view.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import shutil
+import tempfile
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pymap3d
+from numpy.typing import NDArray
+
+from fusion_core import AngularRate
+from pipeline.errors import BadInputError, FusemapError
+from pipeline.fuse import HORIZONTAL_ACCURACY_PER_SIGMA, FuseOptions
+from pipeline.project import Project, atomic_write
+from pipeline.sfm import SfmOptions
+
+log = logging.getLogger(__name__)
+log.addHandler(logging.NullHandler())
+
+#: the paper's sigma of an orientation flag's up vector
+ORIENTATION_FLAG_SIGMA_RAD = float(np.radians(45.0))
+#: a Mapillary accelerometer vector (gravity at the shot, hand-held): one sigma
+PHOTO_ACCEL_SIGMA_RAD = float(np.radians(3.0))
+#: the phone's rear camera: camera x = device x, y = -device y, z = -device z
+PHONE_CAMERA_FROM_DEVICE = np.diag([1.0, -1.0, -1.0])
+#: up in COLMAP camera axes for EXIF orientation flags (COLMAP's gravity prior, negated)
+FLAG_UP_CAMERA = {1: (0.0, -1.0, 0.0), 3: (0.0, 1.0, 0.0), 6: (-1.0, 0.0, 0.0),
+                  8: (1.0, 0.0, 0.0)}
+
+
+@dataclass
+class RunOptions:
+    """``[run]`` in fusemap.toml."""
+
+    default_geotag_accuracy_m: float = 10.0  # when a photo reports none (the paper's phone)
+    time_offset_search_s: float = 10.0  # camera clock offset search range, +- s
+    render_view: bool = True  # write view.png (headless open3d)
+    sfm: SfmOptions = field(default_factory=SfmOptions)
+    fuse: FuseOptions = field(default_factory=FuseOptions)
+
+
+def _photos(project: Project) -> tuple[list[Path], list[Any], list[str]]:
+    from pipeline.exif import list_photos, read_photo_meta
+
+    if not project.images_dir.is_dir():
+        raise BadInputError("no images/ folder", path=str(project.root),
+                            fix="put the photos in PROJECT/images/")
+    paths, non_images = list_photos(project.images_dir)
+    warnings = [f"{p}: not an image, skipped" for p in non_images]
+    metas = []
+    keep = []
+    for p in paths:
+        try:
+            m = read_photo_meta(p)
+        except BadInputError as e:
+            warnings.append(str(e))
+            continue
+        keep.append(p)
+        metas.append(m)
+        for w in m.warnings:
+            warnings.append(f"{p.name}: {w}")
+    if not keep:
+        raise BadInputError("no usable photos", path=str(project.images_dir),
+                            fix="add JPEG/PNG/TIFF photos of the scene")
+    return keep, metas, warnings
+
+
+def _interp_rotations(t_nodes: NDArray[np.float64], R: NDArray[np.float64],
+                      t: NDArray[np.float64]) -> NDArray[np.float64]:
+    """world_from_device at times t: the node's rotation carried to t by the relative rotation
+    to the next node (geodesic interpolation)."""
+    from fusion_core.rotation import exp_so3, log_so3
+
+    k = np.clip(np.searchsorted(t_nodes, t, side="right") - 1, 0, t_nodes.size - 2)
+    frac = np.clip((t - t_nodes[k]) / (t_nodes[k + 1] - t_nodes[k]), 0.0, 1.0)
+    rel = log_so3(np.swapaxes(R[k], -1, -2) @ R[k + 1])
+    return R[k] @ exp_so3(rel * frac[:, None])
+
+
+def run(project: Project, options: RunOptions | None = None) -> dict[str, Any]:
+    """The whole job; returns report.json's content."""
+    from pipeline import export, georef, sfm
+    from pipeline.fuse import fuse_streams, load_log, trajectory_csv, trajectory_geojson
+
+    options = options or RunOptions()
+    t_all = time.perf_counter()
+    paths, metas, warnings = _photos(project)
+    by_name = {p.name: m for p, m in zip(paths, metas, strict=True)}
+    names = [p.name for p in paths]
+    timings: dict[str, Any] = {}
+    with tempfile.TemporaryDirectory(prefix="fusemap-sfm-") as work:
+        t0 = time.perf_counter()
+        res = sfm.run(project.images_dir, names, Path(work), options.sfm)
+        timings["sfm"] = round(time.perf_counter() - t0, 3)
+        timings["sfm_stages"] = res.timings_s
+        t0 = time.perf_counter()
+        # the log, when there is one
+        fused = None
+        streams = None
+        log_part: dict[str, Any] = {}
+        if project.sensors_dir.is_dir() and any(project.sensors_dir.iterdir()):
+            streams, log_part = load_log(project)
+            fused = fuse_streams(streams, options.fuse)
+        origin = _origin(fused, [by_name[n] for n in res.names])
+        photo_t = np.array([by_name[n].time_unix_s if by_name[n].time_unix_s is not None
+                            else np.nan for n in res.names])
+        sync = _sync(res, photo_t, streams, project, options)
+        priors, how = _priors(res, by_name, fused, sync, origin, photo_t, options)
+        sim3 = georef.estimate_similarity(res.centres, res.world_from_camera, priors)
+        xyz = sim3.apply(res.points_xyz)
+        centres = sim3.apply(res.centres)
+        W_enu = sim3.R @ res.world_from_camera
+        timings["georeference"] = round(time.perf_counter() - t0, 3)
+        # outputs
+        out = project.out_dir
+        out.mkdir(parents=True, exist_ok=True)
+        export.write_ply(out / "cloud.ply", xyz, res.points_rgb, origin)
+        las_info = export.write_las(out / "cloud.las", xyz, res.points_rgb, origin)
+        sig = np.broadcast_to(np.where(np.isfinite(priors.pos_sigma_m), priors.pos_sigma_m,
+                                       np.nan), centres.shape)
+        t_cam = np.nan_to_num(photo_t - (sync["time_offset_s"] or 0.0), nan=0.0)
+        atomic_write(out / "cameras.geojson",
+                     export.cameras_geojson(res.names, t_cam, centres, W_enu, sig, origin))
+        _write_sparse(res, out / "sparse")
+        outputs = ["cloud.ply", "cloud.las", "cameras.geojson", "sparse/"]
+        if fused is not None:
+            atomic_write(out / "trajectory.csv", trajectory_csv(fused))
+            atomic_write(out / "trajectory.geojson", trajectory_geojson(fused))
+            outputs += ["trajectory.csv", "trajectory.geojson"]
+    report: dict[str, Any] = {
+        "enu_origin": origin,
+        "photos": {"found": len(paths), "registered": len(res.names),
+                   "unregistered": res.unregistered, "other_models": res.other_models,
+                   "matching": res.matching},
+        "points": int(len(xyz)),
+        "georeference": {**sim3.report, "priors": how},
+        "time_offset_s": sync["time_offset_s"],
+        "time_offset_method": sync["method"],
+        "camera_from_device": np.asarray(sync["camera_from_device"]).round(6).tolist(),
+        "camera_from_device_method": sync["cfd_method"],
+        "las": las_info,
+        "warnings": warnings,
+        "timings_s": timings,
+    }
+    if fused is not None:
+        report["log"] = {**log_part, **{k: fused.report[k] for k in (
+            "rigid_bodies", "sensors", "heading", "converged")}}
+    if options.render_view:
+        try:
+            from pipeline import view
+
+            view.render_png(out, out / "view.png")
+            outputs.append("view.png")
+        except Exception as e:  # noqa: BLE001 - a view is a convenience, never fatal
+            report["warnings"].append(f"view.png not rendered: {e}")
+    report["outputs"] = outputs + ["report.json"]
+    report["timings_s"]["total"] = round(time.perf_counter() - t_all, 3)
+    atomic_write(project.output("report.json"),
+                 (json.dumps(report, indent=2, default=_json) + "\n").encode())
+    return report
+
+
+def _json(x: Any) -> Any:
+    if isinstance(x, np.generic):
+        return x.item()
+    if isinstance(x, np.ndarray):
+        return x.tolist()
+    raise TypeError(type(x))
+
+
+def _write_sparse(res, folder: Path) -> None:
+    """The COLMAP model (local SfM frame), replaced atomically as a folder."""
+    tmp = folder.parent / f".{folder.name}.tmp"
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    tmp.mkdir(parents=True)
+    res.reconstruction.write(tmp)
+    old = folder.parent / f".{folder.name}.old"
+    if folder.exists():
+        if old.exists():
+            shutil.rmtree(old)
+        folder.rename(old)
+    tmp.rename(folder)
+    if old.exists():
+        shutil.rmtree(old)
+
+
+def _origin(fused, metas: list) -> dict[str, float]:
+    if fused is not None:
+        return dict(fused.origin)
+    for m in metas:
+        if m.lat_deg is not None and m.lon_deg is not None:
+            return {"lat_deg": float(m.lat_deg), "lon_deg": float(m.lon_deg),
+                    "h_m": float(m.alt_m or 0.0)}
+    raise BadInputError("no geotagged photo and no sensor log: nothing to georeference with",
+                        fix="turn on location for the camera app, or record a log in sensors/")
+
+
+def _sync(res, photo_t, streams, project: Project, options: RunOptions) -> dict[str, Any]:
+    """time_offset_s and camera_from_device: estimated from SfM + gyro, else calibration.toml,
+    else the phone default."""
+    from pipeline.calibrate import read_calibration
+    from pipeline.timesync import estimate
+
+    cal = read_calibration(project.calibration_path) if project.calibration_path.exists() \
+        else None
+    out = {"time_offset_s": None, "method": "no log: not needed",
+           "camera_from_device": PHONE_CAMERA_FROM_DEVICE, "cfd_method": "phone default"}
+    if cal is not None and cal.camera_from_device is not None:
+        out["camera_from_device"] = cal.camera_from_device
+        out["cfd_method"] = "calibration.toml"
+    if streams is None:
+        return out
+    out["time_offset_s"] = cal.time_offset_s if cal and cal.time_offset_s is not None else 0.0
+    out["method"] = "calibration.toml" if cal and cal.time_offset_s is not None else \
+        "assumed 0 (no estimate)"
+    gyr = streams.get("gyro")
+    ok = np.isfinite(photo_t)
+    if gyr is not None and ok.sum() >= 4:
+        est = estimate(photo_t[ok], res.world_from_camera[ok],
+                       AngularRate(gyr[0], gyr[1]), search_s=options.time_offset_search_s)
+        if est is not None and est.residual_deg < 2.0:
+            out.update(time_offset_s=est.time_offset_s, method=est.method,
+                       camera_from_device=est.camera_from_device,
+                       cfd_method=f"hand-eye with the gyro ({est.pairs} photo pairs, "
+                                  f"residual {est.residual_deg:.3f} deg)")
+    return out
+
+
+def _priors(res, by_name, fused, sync, origin, photo_t, options: RunOptions):
+    from pipeline.georef import CameraPriors
+
+    n = len(res.names)
+    pos = np.full((n, 3), np.nan)
+    sig = np.full((n, 3), np.nan)
+    up = np.full((n, 3), np.nan)
+    up_sig = np.full(n, np.nan)
+    how = {"positions": "", "up": ""}
+    C = np.asarray(sync["camera_from_device"], dtype=float)
+    if fused is not None and sync["time_offset_s"] is not None:
+        t_log = photo_t - sync["time_offset_s"]
+        inside = np.isfinite(t_log) & (t_log >= fused.t_unix_s[0]) & (
+            t_log <= fused.t_unix_s[-1])
+        if inside.sum() >= 2:
+            tl = t_log[inside]
+            for ax in range(3):
+                pos[inside, ax] = np.interp(tl, fused.t_unix_s, fused.enu_m[:, ax])
+                sig[inside, ax] = np.interp(tl, fused.t_unix_s, fused.sigma_enu_m[:, ax])
+            sig = np.maximum(sig, 0.05)  # lever arm phone centre -> camera, unmodelled
+            Rwd = _interp_rotations(fused.t_unix_s, fused.world_from_device, tl)
+            up_dev = Rwd[:, 2, :]  # R^T e_z
+            up[inside] = up_dev @ C.T
+            up_sig[inside] = np.radians(0.1)
+            how = {"positions": "fused trajectory at the photo times",
+                   "up": "fused device orientation x camera_from_device"}
+    missing = ~np.all(np.isfinite(pos), axis=1)
+    if missing.any():
+        for i in np.nonzero(missing)[0]:
+            m = by_name[res.names[i]]
+            if m.lat_deg is None or m.lon_deg is None:
+                continue
+            e, nn, u = pymap3d.geodetic2enu(m.lat_deg, m.lon_deg, m.alt_m or origin["h_m"],
+                                            origin["lat_deg"], origin["lon_deg"], origin["h_m"])
+            acc = m.gps_accuracy_m or options.default_geotag_accuracy_m
+            pos[i] = (e, nn, u)
+            sh = acc / HORIZONTAL_ACCURACY_PER_SIGMA
+            sig[i] = (sh, sh, 1.5 * acc if m.alt_m is not None else 1e3)
+        how["positions"] = (how["positions"] + "; " if how["positions"] else "") + \
+            "EXIF geotags"
+    missing = ~np.all(np.isfinite(up), axis=1)
+    if missing.any():
+        used = set()
+        for i in np.nonzero(missing)[0]:
+            m = by_name[res.names[i]]
+            if m.accel_device_g is not None:
+                a = np.asarray(m.accel_device_g, dtype=float)
+                if np.linalg.norm(a) > 0.5:
+                    # an accelerometer at rest reads +g along the device's up axis
+                    up[i] = C @ (a / np.linalg.norm(a))
+                    up_sig[i] = PHOTO_ACCEL_SIGMA_RAD
+                    used.add("photo accelerometer vector (Mapillary)")
+                    continue
+            flag = m.orientation if m.orientation in FLAG_UP_CAMERA else 1
+            up[i] = FLAG_UP_CAMERA[flag]
+            up_sig[i] = ORIENTATION_FLAG_SIGMA_RAD
+            used.add("EXIF orientation flag (45 degrees)")
+        how["up"] = (how["up"] + "; " if how["up"] else "") + ", ".join(sorted(used))
+    if np.all(~np.isfinite(pos[:, 0])):
+        raise FusemapError("no camera has a position prior (no geotags, no log at the photo "
+                           "times): cannot georeference")
+    return CameraPriors(pos, np.where(np.isfinite(sig), sig, 1e3), up,
+                        np.where(np.isfinite(up_sig), up_sig, np.pi)), how
+
+
+__all__ = ["RunOptions", "run", "asdict"]

@@ -1,0 +1,370 @@
+"""Look at the outputs: ``cloud.ply`` (coloured points) with the cameras of ``cameras.geojson``
+(frusta, joined in time order), rendered headless to a PNG or shown in an open3d window.
+
+Headless rendering uses open3d's ``OffscreenRenderer`` (Filament). Without a GPU it runs on
+Mesa's llvmpipe Vulkan driver, i.e. Debian's ``libvulkan1`` and ``mesa-vulkan-drivers``; where
+those are missing ``render_png(..., backend="auto")`` falls back to a matplotlib scatter plot,
+logs a warning saying how to get the open3d renderer, and returns ``"matplotlib"``.
+
+Everything is drawn in the cloud's ENU frame (metres, east, north, up) shifted to the scene's
+centre, so float32 GPU coordinates lose nothing.
+"""
+
+from __future__ import annotations
+
+import io
+import logging
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pymap3d
+from numpy.typing import NDArray
+
+from pipeline.errors import BadInputError, FusemapError
+from pipeline.export import read_cameras_geojson, read_ply
+from pipeline.project import atomic_write
+
+logger = logging.getLogger(__name__)
+logger.addHandler(logging.NullHandler())
+
+VIEWS = ("perspective", "top", "side")
+BACKENDS = ("auto", "open3d", "matplotlib")
+#: vertical field of view of the perspective view, degrees
+PERSPECTIVE_FOV_DEG = 50.0
+#: the perspective view looks from the south-west, from above (east, north, up)
+PERSPECTIVE_FROM = (-0.55, -1.0, 0.75)
+#: vertical field of view of the near-orthographic top and side views, degrees
+MAP_FOV_DEG = 3.0
+#: margin around the scene's bounds, as a fraction of them
+VIEW_MARGIN = 0.08
+#: camera frustum depth, as a fraction of the scene's diagonal
+FRUSTUM_FRACTION = 0.04
+#: frustum aspect (width / height) and half-angle tangent of its height
+FRUSTUM_ASPECT = 4.0 / 3.0
+FRUSTUM_TAN_HALF_HEIGHT = 0.4
+#: the matplotlib fallback draws at most this many points (a seeded subsample)
+MAX_FALLBACK_POINTS = 200_000
+CAMERA_RGB = (0.85, 0.1, 0.1)
+TRACK_RGB = (1.0, 0.55, 0.0)
+BACKGROUND_RGB = (1.0, 1.0, 1.0)
+VULKAN_FIX = ("install Debian's libvulkan1 and mesa-vulkan-drivers "
+              "(apt-get install libvulkan1 mesa-vulkan-drivers) for open3d's CPU renderer")
+
+
+@dataclass
+class Scene:
+    """What to draw, in ENU metres about ``origin``."""
+
+    xyz_enu_m: NDArray[np.float64]  # (n, 3) cloud points
+    rgb: NDArray[np.uint8] | None  # (n, 3) or None
+    camera_enu_m: NDArray[np.float64]  # (m, 3) camera centres, in time order
+    world_from_camera: NDArray[np.float64]  # (m, 3, 3), COLMAP camera axes
+    origin: dict[str, float] | None
+
+    def bounds(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """(min, max) corners of the points and camera centres."""
+        pts = np.vstack([self.xyz_enu_m, self.camera_enu_m])
+        if pts.shape[0] == 0:
+            return np.zeros(3), np.zeros(3)
+        return pts.min(axis=0), pts.max(axis=0)
+
+
+def _sources(source: Path | str | Sequence[Path | str]) -> tuple[Path | None, Path | None]:
+    """(cloud.ply, cameras.geojson) from an output folder or a list of files."""
+    items = [source] if isinstance(source, str | Path) else list(source)
+    cloud = cameras = None
+    for item in map(Path, items):
+        if item.is_dir():
+            c, g = item / "cloud.ply", item / "cameras.geojson"
+            cloud = c if c.exists() else cloud
+            cameras = g if g.exists() else cameras
+        elif item.suffix.lower() == ".ply":
+            cloud = item
+        elif item.suffix.lower() in (".geojson", ".json"):
+            cameras = item
+        else:
+            raise BadInputError("not a cloud (.ply) or cameras (.geojson) file or a folder",
+                                path=str(item), fix="pass the out/ folder or its cloud.ply")
+    if cloud is None and cameras is None:
+        raise BadInputError("nothing to show: no cloud.ply or cameras.geojson", path=str(items[0]),
+                            fix="run the pipeline first, or pass the files themselves")
+    return cloud, cameras
+
+
+def load_scene(source: Path | str | Sequence[Path | str]) -> Scene:
+    """Read the cloud and the cameras of an output folder (or of the files given)."""
+    cloud, cameras = _sources(source)
+    xyz, rgb, origin = (np.zeros((0, 3)), None, None) if cloud is None else read_ply(cloud)
+    cam = np.zeros((0, 3))
+    R = np.zeros((0, 3, 3))
+    if cameras is not None:
+        g = read_cameras_geojson(cameras)
+        if origin is None:
+            if cloud is not None:
+                raise BadInputError("the cloud has no enu_origin comment, so the cameras cannot "
+                                    "be placed in its frame", path=str(cloud),
+                                    fix="write the cloud with pipeline.export.write_ply")
+            origin = g["enu_origin"]
+        if origin is None and len(g["names"]):
+            origin = {"lat_deg": float(g["lat_deg"][0]), "lon_deg": float(g["lon_deg"][0]),
+                      "h_m": float(g["h_m"][0])}
+        if len(g["names"]):
+            e, n, u = pymap3d.geodetic2enu(g["lat_deg"], g["lon_deg"], g["h_m"],
+                                           origin["lat_deg"], origin["lon_deg"], origin["h_m"])
+            order = np.argsort(g["t_unix_s"], kind="stable")
+            cam = np.column_stack([e, n, u])[order]
+            R = g["world_from_camera"][order]
+    return Scene(xyz, rgb, cam, R, origin)
+
+
+# --- geometry ------------------------------------------------------------------------------------
+
+def _frustum_lines(centres: NDArray[np.float64], world_from_camera: NDArray[np.float64],
+                   depth_m: float) -> tuple[NDArray[np.float64], NDArray[np.int32]]:
+    """Vertices and index pairs of one pyramid per camera: apex at the centre, base ``depth_m``
+    along the camera's +z (COLMAP: x right, y down, z forward), with a tick on the base's top
+    edge (camera -y) so that up is visible."""
+    h = depth_m * FRUSTUM_TAN_HALF_HEIGHT
+    w = h * FRUSTUM_ASPECT
+    corners_cam = np.array([[0.0, 0.0, 0.0], [-w, -h, depth_m], [w, -h, depth_m],
+                            [w, h, depth_m], [-w, h, depth_m], [0.0, -1.5 * h, depth_m]])
+    edges = np.array([[0, 1], [0, 2], [0, 3], [0, 4], [1, 2], [2, 3], [3, 4], [4, 1],
+                      [1, 5], [5, 2]], dtype=np.int32)
+    # p_world = C + R_world_from_camera p_camera
+    verts = centres[:, None, :] + np.einsum("mij,kj->mki", world_from_camera, corners_cam)
+    idx = edges[None, :, :] + (np.arange(len(centres)) * len(corners_cam))[:, None, None]
+    return verts.reshape(-1, 3), idx.reshape(-1, 2).astype(np.int32)
+
+
+def _colours(scene: Scene) -> NDArray[np.float64]:
+    """Point colours 0..1: the cloud's own, or height-coloured (viridis) when it has none."""
+    if scene.rgb is not None:
+        return scene.rgb.astype(np.float64) / 255.0
+    from matplotlib import colormaps
+
+    z = scene.xyz_enu_m[:, 2]
+    span = float(np.ptp(z)) if z.size else 0.0
+    t = (z - z.min()) / span if span > 0 else np.full(z.shape, 0.5)
+    return colormaps["viridis"](t)[:, :3]
+
+
+@dataclass
+class _ViewSetup:
+    """A perspective camera for the scene: ``eye`` looks at ``centre`` with ``up``."""
+
+    centre: NDArray[np.float64]
+    eye: NDArray[np.float64]
+    up: NDArray[np.float64]
+    fov_v_deg: float
+    near: float
+    far: float
+
+
+def _view_setup(lo: NDArray[np.float64], hi: NDArray[np.float64], view: str,
+                aspect: float) -> _ViewSetup:
+    """Camera placement from the bounds ``lo``..``hi`` (already centred on the origin).
+
+    "perspective" fits the bounding sphere in the narrower field of view. "top" and "side" are
+    near-orthographic: a ``MAP_FOV_DEG`` telephoto from far away, which open3d's line shader
+    draws correctly (its orthographic projection loses thick lines) and which scales the near
+    and far sides of the scene within ``depth / distance`` of each other."""
+    centre = (lo + hi) / 2
+    half = np.maximum((hi - lo) / 2, 1e-3) * (1 + VIEW_MARGIN)
+    radius = float(np.linalg.norm(half))
+    if view == "perspective":
+        fov_v = math.radians(PERSPECTIVE_FOV_DEG)
+        fov_min = min(fov_v, 2 * math.atan(math.tan(fov_v / 2) * aspect))
+        dist = radius / math.sin(fov_min / 2)  # the bounding sphere fits the narrower fov
+        d = np.asarray(PERSPECTIVE_FROM) / np.linalg.norm(PERSPECTIVE_FROM)
+        return _ViewSetup(centre, centre + dist * d, np.array([0.0, 0.0, 1.0]),
+                          PERSPECTIVE_FOV_DEG, max(dist - radius, 0.0) * 0.5 + 1e-3,
+                          dist + 2 * radius)
+    if view == "top":  # looking down, north up the image
+        across, along, depth = half[0], half[1], half[2]
+        toward_eye, up = np.array([0.0, 0.0, 1.0]), np.array([0.0, 1.0, 0.0])
+    else:  # "side": looking north from the south, up up the image
+        across, along, depth = half[0], half[2], half[1]
+        toward_eye, up = np.array([0.0, -1.0, 0.0]), np.array([0.0, 0.0, 1.0])
+    half_h = max(along, across / aspect)  # the nearest face fills the frame
+    dist = depth + half_h / math.tan(math.radians(MAP_FOV_DEG) / 2)
+    return _ViewSetup(centre, centre + dist * toward_eye, up, MAP_FOV_DEG,
+                      max(dist - 2 * depth, 1e-3), dist + 2 * depth)
+
+
+# --- open3d --------------------------------------------------------------------------------------
+
+def _open3d_geometries(scene: Scene, shift: NDArray[np.float64], depth_m: float):
+    import open3d as o3d
+
+    out = []
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(scene.xyz_enu_m - shift))
+    if len(scene.xyz_enu_m):
+        pcd.colors = o3d.utility.Vector3dVector(_colours(scene))
+        out.append(("cloud", pcd))
+    if len(scene.camera_enu_m):
+        verts, idx = _frustum_lines(scene.camera_enu_m - shift, scene.world_from_camera, depth_m)
+        frusta = o3d.geometry.LineSet(o3d.utility.Vector3dVector(verts),
+                                      o3d.utility.Vector2iVector(idx))
+        frusta.paint_uniform_color(CAMERA_RGB)
+        out.append(("cameras", frusta))
+    if len(scene.camera_enu_m) > 1:
+        n = len(scene.camera_enu_m)
+        track = o3d.geometry.LineSet(
+            o3d.utility.Vector3dVector(scene.camera_enu_m - shift),
+            o3d.utility.Vector2iVector(np.column_stack([np.arange(n - 1), np.arange(1, n)])))
+        track.paint_uniform_color(TRACK_RGB)
+        out.append(("track", track))
+    return out
+
+
+def _render_open3d(scene: Scene, width: int, height: int, view: str,
+                   point_size_px: float) -> NDArray[np.uint8]:
+    import open3d as o3d
+    from open3d.visualization import rendering
+
+    lo, hi = scene.bounds()
+    shift = (lo + hi) / 2
+    depth_m = max(float(np.linalg.norm(hi - lo)) * FRUSTUM_FRACTION, 1e-2)
+    setup = _view_setup(lo - shift, hi - shift, view, width / height)
+
+    previous = o3d.utility.get_verbosity_level()
+    o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
+    try:
+        renderer = rendering.OffscreenRenderer(width, height)
+    except RuntimeError as e:  # "Failed to load vulkan library!", no EGL, ...
+        raise FusemapError(f"open3d's OffscreenRenderer is unavailable ({e}); {VULKAN_FIX}"
+                           ) from e
+    finally:
+        o3d.utility.set_verbosity_level(previous)
+    try:
+        renderer.scene.set_background([*BACKGROUND_RGB, 1.0])
+        renderer.scene.view.set_post_processing(False)  # unlit colours exactly as given
+        points = rendering.MaterialRecord()
+        points.shader = "defaultUnlit"
+        points.point_size = float(point_size_px)
+        lines = rendering.MaterialRecord()
+        lines.shader = "unlitLine"
+        lines.line_width = 2.0
+        for name, geom in _open3d_geometries(scene, shift, depth_m):
+            mat = points if name == "cloud" else lines
+            renderer.scene.add_geometry(name, geom, mat)
+        cam = renderer.scene.camera
+        cam.set_projection(setup.fov_v_deg, width / height, setup.near, setup.far,
+                           rendering.Camera.FovType.Vertical)
+        cam.look_at(setup.centre, setup.eye, setup.up)
+        image = np.asarray(renderer.render_to_image())
+    finally:
+        del renderer
+    return np.ascontiguousarray(image[:, :, :3], dtype=np.uint8)
+
+
+# --- matplotlib fallback -------------------------------------------------------------------------
+
+def _render_matplotlib(scene: Scene, width: int, height: int, view: str,
+                       point_size_px: float) -> NDArray[np.uint8]:
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    dpi = 100.0
+    fig = Figure(figsize=(width / dpi, height / dpi), dpi=dpi, facecolor=BACKGROUND_RGB)
+    FigureCanvasAgg(fig)
+    xyz = scene.xyz_enu_m
+    colours = _colours(scene) if len(xyz) else np.zeros((0, 3))
+    if len(xyz) > MAX_FALLBACK_POINTS:
+        keep = np.random.default_rng(0).choice(len(xyz), MAX_FALLBACK_POINTS, replace=False)
+        xyz, colours = xyz[keep], colours[keep]
+    cam = scene.camera_enu_m
+    s = point_size_px**2
+    if view == "perspective":
+        ax = fig.add_subplot(projection="3d")
+        ax.scatter(xyz[:, 0], xyz[:, 1], xyz[:, 2], c=colours, s=s, depthshade=False,
+                   linewidths=0)
+        ax.plot(cam[:, 0], cam[:, 1], cam[:, 2], "^-", color=CAMERA_RGB, ms=5)
+        lo, hi = scene.bounds()
+        ax.set_box_aspect(np.maximum(hi - lo, 1e-3))
+        ax.set_xlabel("east (m)")
+        ax.set_ylabel("north (m)")
+        ax.set_zlabel("up (m)")
+    else:
+        a, b = (0, 1) if view == "top" else (0, 2)
+        ax = fig.add_subplot()
+        ax.scatter(xyz[:, a], xyz[:, b], c=colours, s=s, linewidths=0)
+        ax.plot(cam[:, a], cam[:, b], "^-", color=CAMERA_RGB, ms=5)
+        if len(cam):  # optical axes
+            z = scene.world_from_camera[:, :, 2]
+            lo, hi = scene.bounds()
+            k = max(float(np.linalg.norm(hi - lo)) * FRUSTUM_FRACTION, 1e-2)
+            ax.quiver(cam[:, a], cam[:, b], z[:, a] * k, z[:, b] * k, color=CAMERA_RGB,
+                      angles="xy", scale_units="xy", scale=1.0)
+        ax.set_aspect("equal", adjustable="datalim")
+        ax.set_xlabel("east (m)")
+        ax.set_ylabel("north (m)" if view == "top" else "up (m)")
+    ax.set_title(f"fusemap {view} view (matplotlib fallback)")
+    fig.canvas.draw()
+    image = np.asarray(fig.canvas.buffer_rgba())[:, :, :3]
+    return np.ascontiguousarray(image)
+
+
+# --- entry points --------------------------------------------------------------------------------
+
+def render_png(source: Path | str | Sequence[Path | str], png_path: Path | str, *,
+               width: int = 1280, height: int = 960, view: str = "perspective",
+               point_size_px: float = 3.0, backend: str = "auto") -> str:
+    """Render the cloud and cameras to a PNG (written atomically), headless.
+
+    Args:
+        source: an output folder (its ``cloud.ply`` and ``cameras.geojson``), or the files.
+        png_path: the image to write.
+        width, height: image size in pixels, 16..8192.
+        view: ``"perspective"`` (from the south-west, above), ``"top"`` (near-orthographic,
+            north up) or ``"side"`` (near-orthographic, looking north, east to the right).
+        point_size_px: point diameter in pixels.
+        backend: ``"open3d"`` (OffscreenRenderer; FusemapError if it cannot start),
+            ``"matplotlib"``, or ``"auto"`` (open3d, else matplotlib with a warning).
+
+    Returns:
+        The backend that drew the image: ``"open3d"`` or ``"matplotlib"``.
+    """
+    if view not in VIEWS:
+        raise ValueError(f"view {view!r} is not one of {', '.join(VIEWS)}")
+    if backend not in BACKENDS:
+        raise ValueError(f"backend {backend!r} is not one of {', '.join(BACKENDS)}")
+    for name, v in (("width", width), ("height", height)):
+        if not 16 <= int(v) <= 8192:
+            raise ValueError(f"{name} {v} out of range: 16 <= {name} <= 8192 pixels")
+    scene = load_scene(source)
+    used = backend
+    if backend in ("auto", "open3d"):
+        try:
+            image = _render_open3d(scene, int(width), int(height), view, point_size_px)
+            used = "open3d"
+        except FusemapError as e:
+            if backend == "open3d":
+                raise
+            logger.warning("%s; falling back to a matplotlib render", e)
+            used = "matplotlib"
+    if used == "matplotlib":
+        image = _render_matplotlib(scene, int(width), int(height), view, point_size_px)
+    if image.shape[:2] != (height, width):
+        raise FusemapError(f"{used} drew {image.shape[1]}x{image.shape[0]} pixels, not "
+                           f"{width}x{height}")
+    from matplotlib.image import imsave
+
+    buf = io.BytesIO()
+    imsave(buf, image, format="png")
+    atomic_write(Path(png_path), buf.getvalue())
+    return used
+
+
+def show(out_dir: Path | str | Sequence[Path | str]) -> None:
+    """Open an interactive open3d window on the cloud and cameras (needs a display)."""
+    import open3d as o3d
+
+    scene = load_scene(out_dir)
+    lo, hi = scene.bounds()
+    depth_m = max(float(np.linalg.norm(hi - lo)) * FRUSTUM_FRACTION, 1e-2)
+    geoms = [g for _, g in _open3d_geometries(scene, (lo + hi) / 2, depth_m)]
+    o3d.visualization.draw_geometries(geoms, window_name="fusemap")
