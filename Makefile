@@ -5,14 +5,16 @@ VENV := .venv
 BIN := $(VENV)/bin
 SUDO := $(shell [ "$$(id -u)" = 0 ] || echo sudo)
 # shared libraries the wheels need: open3d (libusb, libgomp), its offscreen renderer (vulkan)
-SYSTEM_LIBS := libusb-1.0-0 libgomp1
+SYSTEM_LIBS := libusb-1.0-0 libgomp1 libvulkan1 mesa-vulkan-drivers
 
 .PHONY: setup demo test bench clean
 
 setup: $(VENV)/.installed
 
 $(VENV)/.installed: pyproject.toml
-	@if command -v apt-get >/dev/null && ! ldconfig -p | grep -q 'libusb-1.0.so.0'; then \
+	@if command -v apt-get >/dev/null && { ! ldconfig -p | grep -q 'libusb-1.0.so.0' || \
+		! ldconfig -p | grep -q 'libvulkan.so.1' || ! ls /usr/share/vulkan/icd.d/lvp_icd*.json \
+		>/dev/null 2>&1; }; then \
 		echo "installing system libraries: $(SYSTEM_LIBS)"; \
 		$(SUDO) apt-get update -qq && $(SUDO) apt-get install -y -qq $(SYSTEM_LIBS) >/dev/null; \
 	fi

@@ -83,6 +83,30 @@ def build_parser() -> argparse.ArgumentParser:
                     help="default: rigid bodies at GNSS times + rate_hz; paper: one per sample")
     fu.add_argument("--rate", type=float, default=None, help="default mode: rigid bodies per s")
     fu.add_argument("--threads", type=int, default=None, help="engine threads (default 2)")
+    ru = sub.add_parser(
+        "run", help="photos (+ a phone log) -> georeferenced, levelled point cloud",
+        description="Structure-from-Motion on PROJECT/images/ (pycolmap, CPU), fused with the "
+                    "phone log in PROJECT/sensors/ when there is one (else the photos' geotags "
+                    "and orientation flags), georeferenced and levelled.  Writes cloud.ply (ENU "
+                    "about report.json's enu_origin), cloud.las (UTM), cameras.geojson, sparse/ "
+                    "(COLMAP model), report.json and view.png to PROJECT/out/ (or --out)."
+                    "\n\nExample:\n  fusemap run sample_projects/lund",
+        formatter_class=argparse.RawDescriptionHelpFormatter)
+    ru.add_argument("project", type=Path, help="project folder (with images/)")
+    ru.add_argument("--out", type=Path, default=None, help="output folder (default PROJECT/out)")
+    ru.add_argument("--threads", type=int, default=None, help="threads (default 2)")
+    ru.add_argument("--max-image-size", type=int, default=None,
+                    help="longest image side for SfM features, px (default 1024)")
+    ru.add_argument("--no-view", action="store_true", help="do not render view.png")
+    vi = sub.add_parser(
+        "view", help="show a run's cloud and cameras in open3d (or render them to a PNG)",
+        description="Open OUT/cloud.ply with the cameras of OUT/cameras.geojson in an open3d "
+                    "window, or with --png render them headless.\n\nExample:\n"
+                    "  fusemap view sample_projects/lund/out --png lund.png --side",
+        formatter_class=argparse.RawDescriptionHelpFormatter)
+    vi.add_argument("out", type=Path, help="a run's output folder")
+    vi.add_argument("--png", type=Path, default=None, help="render to this PNG instead")
+    vi.add_argument("--view", choices=["perspective", "top", "side"], default="perspective")
     ca = sub.add_parser(
         "calibrate", help="estimate accelerometer scale/offset and gyro offset (paper eq. 4)",
         description="From a static recording in several orientations (hold the phone still in "
@@ -105,9 +129,13 @@ def main(argv: list[str] | None = None) -> int:
         return EXIT_OK if e.code == 0 else EXIT_USAGE
     level = logging.ERROR if args.quiet else logging.DEBUG if args.verbose else logging.INFO
     logging.basicConfig(level=level, format="%(message)s")
+    if not args.verbose:
+        # per-photo EXIF fallbacks land in report.json's warnings; the summary counts them
+        logging.getLogger("pipeline.exif").setLevel(logging.ERROR)
     from pipeline.errors import BadInputError, FusemapError
 
-    commands = {"demo": _demo, "simulate": _simulate, "fuse": _fuse, "calibrate": _calibrate}
+    commands = {"demo": _demo, "simulate": _simulate, "fuse": _fuse, "calibrate": _calibrate,
+                "run": _run, "view": _view}
     try:
         return commands[args.command](args)
     except BadInputError as e:
@@ -188,6 +216,64 @@ def _print_fuse_summary(report: dict, project) -> None:
         "wrote " + ", ".join(str(project.output(n)) for n in report["outputs"]),
     ]
     print("\n".join(lines))
+
+
+def _run(args: argparse.Namespace) -> int:
+    import dataclasses
+
+    from pipeline import run as run_stage
+    from pipeline.fuse import FuseOptions
+    from pipeline.options import apply_section, read_options_file
+    from pipeline.project import Project
+    from pipeline.sfm import SfmOptions
+
+    project = Project(args.project, args.out)
+    if not project.root.is_dir():
+        print(f"fusemap run: {project.root}: no such project folder", file=sys.stderr)
+        return EXIT_USAGE
+    sections = read_options_file(project.options_path)
+    sfm_o = apply_section(SfmOptions(), sections.get("sfm"), project.options_path, "sfm")
+    fuse_o = apply_section(FuseOptions(), sections.get("fuse"), project.options_path, "fuse")
+    if args.threads is not None:
+        sfm_o = dataclasses.replace(sfm_o, threads=args.threads)
+        fuse_o = dataclasses.replace(fuse_o, threads=args.threads)
+    if args.max_image_size is not None:
+        sfm_o = dataclasses.replace(sfm_o, max_image_size=args.max_image_size)
+    opts = run_stage.RunOptions(render_view=not args.no_view, sfm=sfm_o, fuse=fuse_o)
+    rep = run_stage.run(project, opts)
+    if not args.quiet:
+        g = rep["georeference"]
+        ph = rep["photos"]
+        print(f"registered {ph['registered']} of {ph['found']} photos ({ph['matching']} "
+              f"matching), {rep['points']} points; SfM {rep['timings_s']['sfm']:.1f} s, "
+              f"total {rep['timings_s']['total']:.1f} s")
+        print(f"georeferenced with {g['priors']['positions']}; levelled with "
+              f"{g['priors']['up']}; camera residual {g['position_residual_rms_m']:.2f} m RMS")
+        if rep["time_offset_s"] is not None:
+            print(f"camera clock - log clock: {rep['time_offset_s']:+.3f} s "
+                  f"({rep['time_offset_method']})")
+        for w in rep["warnings"][:10]:
+            print(f"warning: {w}")
+        if len(rep["warnings"]) > 10:
+            print(f"... {len(rep['warnings']) - 10} more warnings in report.json")
+        print("wrote " + ", ".join(str(project.output(n)) for n in rep["outputs"]))
+    return EXIT_OK
+
+
+def _view(args: argparse.Namespace) -> int:
+    from pipeline import view
+
+    if not (args.out / "cloud.ply").exists():
+        print(f"fusemap view: {args.out}/cloud.ply not found; run `fusemap run PROJECT` first",
+              file=sys.stderr)
+        return EXIT_USAGE
+    if args.png is not None:
+        view.render_png(args.out, args.png, view=args.view)
+        if not args.quiet:
+            print(f"wrote {args.png}")
+    else:
+        view.show(args.out)
+    return EXIT_OK
 
 
 def _calibrate(args: argparse.Namespace) -> int:

@@ -146,17 +146,36 @@ def heading_of(world_from_device: ArrayLike) -> NDArray[np.float64]:
 
 
 def quat_from_matrix(R: ArrayLike) -> NDArray[np.float64]:
-    """(w, x, y, z) unit quaternions with w >= 0 from rotation matrices (..., 3, 3)."""
+    """Unit quaternions (..., 4) = (w, x, y, z), w >= 0, of rotation matrices (..., 3, 3).
+
+    Shepperd's method: the component of largest magnitude comes from the diagonal and the others
+    from sums and differences of off-diagonal pairs divided by it, so it stays exact at 180
+    degrees (e.g. a level camera looking due south), where signs taken from ``R - R'`` alone
+    are lost.
+    """
     R = np.asarray(R, dtype=float)
-    w = np.sqrt(np.clip(1 + R[..., 0, 0] + R[..., 1, 1] + R[..., 2, 2], 0, None)) / 2
-    x = np.sqrt(np.clip(1 + R[..., 0, 0] - R[..., 1, 1] - R[..., 2, 2], 0, None)) / 2
-    y = np.sqrt(np.clip(1 - R[..., 0, 0] + R[..., 1, 1] - R[..., 2, 2], 0, None)) / 2
-    z = np.sqrt(np.clip(1 - R[..., 0, 0] - R[..., 1, 1] + R[..., 2, 2], 0, None)) / 2
-    x = np.copysign(x, R[..., 2, 1] - R[..., 1, 2])
-    y = np.copysign(y, R[..., 0, 2] - R[..., 2, 0])
-    z = np.copysign(z, R[..., 1, 0] - R[..., 0, 1])
-    q = np.stack([w, x, y, z], -1)
+    tr = R[..., 0, 0] + R[..., 1, 1] + R[..., 2, 2]
+    # 4 q_i^2 for i = w, x, y, z: 1 + tr, 1 + R00 - R11 - R22, 1 - R00 + R11 - R22, ...
+    four_q2 = np.stack([1.0 + tr, 1.0 + 2 * R[..., 0, 0] - tr, 1.0 + 2 * R[..., 1, 1] - tr,
+                        1.0 + 2 * R[..., 2, 2] - tr], -1)
+    k = np.argmax(four_q2, axis=-1)[..., None]  # the largest component
+    big = np.sqrt(np.maximum(np.take_along_axis(four_q2, k, -1)[..., 0], 0.0)) / 2  # |q_k|
+    f = 1.0 / (4.0 * big)
+    r = {(i, j): R[..., i, j] for i in range(3) for j in range(3)}
+    cand = np.stack([  # rows: chosen component w, x, y, z; columns: (w, x, y, z)
+        np.stack([big, (r[2, 1] - r[1, 2]) * f, (r[0, 2] - r[2, 0]) * f,
+                  (r[1, 0] - r[0, 1]) * f], -1),
+        np.stack([(r[2, 1] - r[1, 2]) * f, big, (r[0, 1] + r[1, 0]) * f,
+                  (r[0, 2] + r[2, 0]) * f], -1),
+        np.stack([(r[0, 2] - r[2, 0]) * f, (r[0, 1] + r[1, 0]) * f, big,
+                  (r[1, 2] + r[2, 1]) * f], -1),
+        np.stack([(r[1, 0] - r[0, 1]) * f, (r[0, 2] + r[2, 0]) * f,
+                  (r[1, 2] + r[2, 1]) * f, big], -1),
+    ], -2)
+    q = np.take_along_axis(cand, k[..., None], -2)[..., 0, :]
+    q = np.where(q[..., :1] < 0, -q, q)
     return q / np.linalg.norm(q, axis=-1, keepdims=True)
+
 
 
 def wrap_angle(a: ArrayLike) -> NDArray[np.float64]:

@@ -35,6 +35,7 @@ import pymap3d
 import pyproj
 from numpy.typing import ArrayLike, NDArray
 
+from fusion_core.rotation import quat_from_matrix
 from pipeline.errors import BadInputError
 
 logger = logging.getLogger(__name__)
@@ -138,12 +139,13 @@ def _ply_header(n: int, with_rgb: bool, origin: tuple[float, float, float]) -> b
     return ("\n".join(lines) + "\n").encode("ascii")
 
 
-def _vertex_bytes(xyz: NDArray[np.float64], rgb: NDArray[np.uint8] | None) -> bytes:
+def _vertex_records(xyz: NDArray[np.float64], rgb: NDArray[np.uint8] | None) -> np.ndarray:
+    """The PLY body as one structured array (written through its buffer, without a copy)."""
     v = np.empty(xyz.shape[0], dtype=_ply_dtype(rgb is not None))
     v["x"], v["y"], v["z"] = xyz.T
     if rgb is not None:
         v["red"], v["green"], v["blue"] = rgb.T
-    return v.tobytes()
+    return v
 
 
 def write_ply(path: Path | str, xyz_enu_m: ArrayLike, rgb: ArrayLike | None,
@@ -161,7 +163,7 @@ def write_ply(path: Path | str, xyz_enu_m: ArrayLike, rgb: ArrayLike | None,
     xyz, c = _check_cloud(xyz_enu_m, rgb)
     with _atomic_open(Path(path)) as f:
         f.write(_ply_header(xyz.shape[0], c is not None, o))
-        f.write(_vertex_bytes(xyz, c))
+        f.write(_vertex_records(xyz, c).data)
 
 
 def _parse_origin_comment(text: str, path: Path) -> dict[str, float]:
@@ -186,7 +188,9 @@ def read_ply(path: Path | str) -> tuple[NDArray[np.float64], NDArray[np.uint8] |
         if f.readline().strip() != b"ply":
             raise BadInputError("not a PLY file (first line is not 'ply')", path=str(path),
                                 fix="pass a .ply point cloud")
-        fmt, origin, elements = None, None, []  # elements: [name, count, [(prop, type)]]
+        fmt: str | None = None
+        origin: dict[str, float] | None = None
+        elements: list[tuple[str, int, list[tuple[str, str]]]] = []  # name, count, properties
         while True:
             raw = f.readline()
             if not raw:
@@ -202,7 +206,7 @@ def read_ply(path: Path | str) -> tuple[NDArray[np.float64], NDArray[np.uint8] |
             elif words[0] == "comment" and len(words) > 1 and words[1] == _PLY_ORIGIN_TAG:
                 origin = _parse_origin_comment(" ".join(words[2:]), path)
             elif words[0] == "element" and len(words) == 3:
-                elements.append([words[1], int(words[2]), []])
+                elements.append((words[1], int(words[2]), []))
             elif words[0] == "property" and elements:
                 if words[1] == "list":
                     elements[-1][2].append((words[-1], "list"))
@@ -382,43 +386,11 @@ def cameras_geojson(names: Sequence[str], t_unix_s: ArrayLike, enu_m: ArrayLike,
     return (json.dumps(fc, indent=1, allow_nan=False) + "\n").encode()
 
 
-def quat_from_matrix(R: ArrayLike) -> NDArray[np.float64]:
-    """Unit quaternions (..., 4) = (w, x, y, z), w >= 0, of rotation matrices (..., 3, 3).
-
-    Shepperd's method: the component of largest magnitude comes from the diagonal and the others
-    from sums and differences of off-diagonal pairs divided by it, so it stays exact at 180
-    degrees (e.g. a level camera looking due south), where signs taken from ``R - R'`` alone
-    (``fusion_core.rotation.quat_from_matrix``) are lost.
-    """
-    R = np.asarray(R, dtype=float)
-    tr = R[..., 0, 0] + R[..., 1, 1] + R[..., 2, 2]
-    # 4 q_i^2 for i = w, x, y, z: 1 + tr, 1 + R00 - R11 - R22, 1 - R00 + R11 - R22, ...
-    four_q2 = np.stack([1.0 + tr, 1.0 + 2 * R[..., 0, 0] - tr, 1.0 + 2 * R[..., 1, 1] - tr,
-                        1.0 + 2 * R[..., 2, 2] - tr], -1)
-    k = np.argmax(four_q2, axis=-1)[..., None]  # the largest component
-    big = np.sqrt(np.maximum(np.take_along_axis(four_q2, k, -1)[..., 0], 0.0)) / 2  # |q_k|
-    f = 1.0 / (4.0 * big)
-    r = {(i, j): R[..., i, j] for i in range(3) for j in range(3)}
-    cand = np.stack([  # rows: chosen component w, x, y, z; columns: (w, x, y, z)
-        np.stack([big, (r[2, 1] - r[1, 2]) * f, (r[0, 2] - r[2, 0]) * f,
-                  (r[1, 0] - r[0, 1]) * f], -1),
-        np.stack([(r[2, 1] - r[1, 2]) * f, big, (r[0, 1] + r[1, 0]) * f,
-                  (r[0, 2] + r[2, 0]) * f], -1),
-        np.stack([(r[0, 2] - r[2, 0]) * f, (r[0, 1] + r[1, 0]) * f, big,
-                  (r[1, 2] + r[2, 1]) * f], -1),
-        np.stack([(r[1, 0] - r[0, 1]) * f, (r[0, 2] + r[2, 0]) * f,
-                  (r[1, 2] + r[2, 1]) * f, big], -1),
-    ], -2)
-    q = np.take_along_axis(cand, k[..., None], -2)[..., 0, :]
-    q = np.where(q[..., :1] < 0, -q, q)
-    return q / np.linalg.norm(q, axis=-1, keepdims=True)
-
-
 def matrix_from_quat(q: ArrayLike) -> NDArray[np.float64]:
     """Rotation matrices (..., 3, 3) from (..., 4) quaternions (w, x, y, z), normalised first."""
-    q = np.asarray(q, dtype=float)
-    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
-    w, x, y, z = np.moveaxis(q, -1, 0)
+    qa = np.asarray(q, dtype=float)
+    qa = qa / np.linalg.norm(qa, axis=-1, keepdims=True)
+    w, x, y, z = np.moveaxis(qa, -1, 0)
     return np.stack([
         np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
         np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),

@@ -39,6 +39,8 @@ _OCTAVE_AMPLITUDE = 0.8 ** np.arange(8)
 #: stamp layers: cell size (m) and the share of cells that carry a mark
 _STAMP_CELL_M = (2.4, 0.75, 0.24, 0.075)
 _STAMP_PRESENCE = 0.65
+#: share of each noise octave pushed to sharp-edged patches (a soft threshold at 0.5)
+_OCTAVE_SHARPEN = 0.6
 #: the 256 directions a bar can take (one hash byte)
 _COS_TABLE = np.cos(np.pi * np.arange(256) / 256).astype(np.float32)
 _SIN_TABLE = np.sin(np.pi * np.arange(256) / 256).astype(np.float32)
@@ -336,6 +338,9 @@ def _texture_sorted(x: NDArray[np.float32], y: NDArray[np.float32], seed: NDArra
         w = _fade(np.float32(lam) / footprint_m[sl], 2.0, 4.0) * np.float32(amp)
         v = _value_noise(x[sl] * np.float32(1.0 / lam), y[sl] * np.float32(1.0 / lam),
                          seed[sl] ^ np.uint32((0x1F123BB5 * (k + 1)) & 0xFFFFFFFF))
+        # sharpen each octave on its own (a nonlinearity of the sum would make the pattern
+        # depend on which octaves the distance lets through, and features would drift)
+        v += np.float32(_OCTAVE_SHARPEN) * (_fade(v, 0.4, 0.6) - v)
         total[sl] += w * (v - np.float32(0.5))
     grey = np.float32(0.5) + np.float32(1.5 / np.sqrt(np.sum(_OCTAVE_AMPLITUDE**2))) * total
     for k, cell in enumerate(_STAMP_CELL_M):

@@ -38,6 +38,9 @@ ORIENTATION_FLAG_SIGMA_RAD = float(np.radians(45.0))
 PHOTO_ACCEL_SIGMA_RAD = float(np.radians(3.0))
 #: the phone's rear camera: camera x = device x, y = -device y, z = -device z
 PHONE_CAMERA_FROM_DEVICE = np.diag([1.0, -1.0, -1.0])
+#: a phone whose stored pixels are landscape with the device's +x up (the sensor's native
+#: orientation on iPhones, EXIF Orientation 1): camera x = -device y, y = -device x, z = -device z
+LANDSCAPE_CAMERA_FROM_DEVICE = np.array([[0.0, -1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
 #: up in COLMAP camera axes for EXIF orientation flags (COLMAP's gravity prior, negated)
 FLAG_UP_CAMERA = {1: (0.0, -1.0, 0.0), 3: (0.0, 1.0, 0.0), 6: (-1.0, 0.0, 0.0),
                   8: (1.0, 0.0, 0.0)}
@@ -290,8 +293,13 @@ def _priors(res, by_name, fused, sync, origin, photo_t, options: RunOptions):
             if m.accel_device_g is not None:
                 a = np.asarray(m.accel_device_g, dtype=float)
                 if np.linalg.norm(a) > 0.5:
-                    # an accelerometer at rest reads +g along the device's up axis
-                    up[i] = C @ (a / np.linalg.norm(a))
+                    # the vector points up in the device frame (a level landscape iPhone shot,
+                    # Orientation 1, reads (+1, 0, 0)); which way the pixels lie follows from
+                    # their aspect unless the log gave camera_from_device
+                    Cp = C if sync["cfd_method"] != "phone default" else (
+                        LANDSCAPE_CAMERA_FROM_DEVICE if (m.width or 0) > (m.height or 0)
+                        else PHONE_CAMERA_FROM_DEVICE)
+                    up[i] = Cp @ (a / np.linalg.norm(a))
                     up_sig[i] = PHOTO_ACCEL_SIGMA_RAD
                     used.add("photo accelerometer vector (Mapillary)")
                     continue

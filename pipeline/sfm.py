@@ -41,6 +41,12 @@ class SfmOptions:
     threads: int = 2  # pycolmap threads
     seed: int = 0  # mapper random seed
     min_model_size: int = 3  # smaller models are dropped
+    single_camera: bool = True  # one camera for all photos (one phone); False: one per photo
+    # a walk is forward motion: COLMAP's defaults (0.95, 16 deg, 100) find no initial pair in
+    # street sequences such as the Lund set; these register all 29 of its photos
+    init_max_forward_motion: float = 0.9999  # initial pair may move along the view direction
+    init_min_tri_angle_deg: float = 2.0  # initial pair's minimum triangulation angle
+    init_min_num_inliers: int = 30  # initial pair's minimum verified matches
 
 
 @dataclass
@@ -98,7 +104,8 @@ def run(images_dir: Path, names: list[str], work_dir: Path, options: SfmOptions,
     ext.sift.max_num_features = options.max_num_features
     say(f"SfM: extracting features from {len(names)} photos")
     pycolmap.extract_features(db, images_dir, image_names=names,
-                              camera_mode=pycolmap.CameraMode.PER_IMAGE,
+                              camera_mode=pycolmap.CameraMode.SINGLE if options.single_camera
+                              else pycolmap.CameraMode.PER_IMAGE,
                               extraction_options=ext, device=pycolmap.Device.cpu)
     timings["extract"] = time.perf_counter() - t0
     t0 = time.perf_counter()
@@ -122,6 +129,9 @@ def run(images_dir: Path, names: list[str], work_dir: Path, options: SfmOptions,
     iopt.random_seed = options.seed
     iopt.num_threads = options.threads
     iopt.min_model_size = options.min_model_size
+    iopt.mapper.init_max_forward_motion = options.init_max_forward_motion
+    iopt.mapper.init_min_tri_angle = options.init_min_tri_angle_deg
+    iopt.mapper.init_min_num_inliers = options.init_min_num_inliers
     say("SfM: incremental mapping")
     models = pycolmap.incremental_mapping(db, images_dir, maps, options=iopt)
     timings["map"] = time.perf_counter() - t0

@@ -18,6 +18,7 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pymap3d
@@ -36,10 +37,14 @@ BACKENDS = ("auto", "open3d", "matplotlib")
 PERSPECTIVE_FOV_DEG = 50.0
 #: the perspective view looks from the south-west, from above (east, north, up)
 PERSPECTIVE_FROM = (-0.55, -1.0, 0.75)
-#: vertical field of view of the near-orthographic top and side views, degrees
-MAP_FOV_DEG = 3.0
+#: width of the frustum and track lines, pixels
+LINE_WIDTH_PX = 2.0
 #: margin around the scene's bounds, as a fraction of them
 VIEW_MARGIN = 0.08
+#: per-axis percentile of the cloud left out of the view's bounds at each end (outliers)
+BOUNDS_PERCENTILE = 0.5
+#: the view is fitted to at most this many cloud points
+MAX_FIT_POINTS = 100_000
 #: camera frustum depth, as a fraction of the scene's diagonal
 FRUSTUM_FRACTION = 0.04
 #: frustum aspect (width / height) and half-angle tangent of its height
@@ -65,11 +70,33 @@ class Scene:
     origin: dict[str, float] | None
 
     def bounds(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-        """(min, max) corners of the points and camera centres."""
-        pts = np.vstack([self.xyz_enu_m, self.camera_enu_m])
+        """(min, max) corners of the camera centres and of the cloud without its outliers (the
+        ``BOUNDS_PERCENTILE`` tails on each axis are left out of clouds of 1000+ points)."""
+        parts = [self.camera_enu_m]
+        if len(self.xyz_enu_m) >= 1000:
+            parts.append(np.percentile(self.xyz_enu_m, [BOUNDS_PERCENTILE,
+                                                        100 - BOUNDS_PERCENTILE], axis=0))
+        else:
+            parts.append(self.xyz_enu_m)
+        pts = np.vstack(parts)
         if pts.shape[0] == 0:
             return np.zeros(3), np.zeros(3)
         return pts.min(axis=0), pts.max(axis=0)
+
+    def frustum_depth_m(self) -> float:
+        lo, hi = self.bounds()
+        return max(float(np.linalg.norm(hi - lo)) * FRUSTUM_FRACTION, 1e-2)
+
+    def fit_points(self) -> NDArray[np.float64]:
+        """What the view must show: cloud points within ``bounds()`` (at most ``MAX_FIT_POINTS``,
+        evenly strided) and every frustum vertex."""
+        lo, hi = self.bounds()
+        xyz = self.xyz_enu_m[::max(1, len(self.xyz_enu_m) // MAX_FIT_POINTS)]
+        xyz = xyz[np.all((xyz >= lo) & (xyz <= hi), axis=1)]
+        verts, _ = _frustum_lines(self.camera_enu_m, self.world_from_camera,
+                                  self.frustum_depth_m())
+        pts = np.vstack([xyz, verts])
+        return pts if len(pts) else np.zeros((1, 3))
 
 
 def _sources(source: Path | str | Sequence[Path | str]) -> tuple[Path | None, Path | None]:
@@ -153,59 +180,80 @@ def _colours(scene: Scene) -> NDArray[np.float64]:
 
 @dataclass
 class _ViewSetup:
-    """A perspective camera for the scene: ``eye`` looks at ``centre`` with ``up``."""
+    """A camera for the scene: ``eye`` looks at ``centre`` with ``up``; perspective with
+    ``fov_v_deg``, or orthographic (``fov_v_deg`` 0) showing ``half_h`` metres either side."""
 
     centre: NDArray[np.float64]
     eye: NDArray[np.float64]
     up: NDArray[np.float64]
     fov_v_deg: float
+    half_h: float
     near: float
     far: float
 
+    def line_width(self, px: float) -> float:
+        """open3d 0.20's ``unlitLine`` draws ``line_width * P[1][1] / 2`` pixels wide (P the
+        projection; measured), not ``line_width``: the value that gives ``px`` pixels."""
+        if self.fov_v_deg > 0:
+            return px * 2.0 * math.tan(math.radians(self.fov_v_deg) / 2)  # P11 = 1/tan(fov/2)
+        return px * 2.0 * self.half_h  # P11 = 1 / half_h
 
-def _view_setup(lo: NDArray[np.float64], hi: NDArray[np.float64], view: str,
-                aspect: float) -> _ViewSetup:
-    """Camera placement from the bounds ``lo``..``hi`` (already centred on the origin).
 
-    "perspective" fits the bounding sphere in the narrower field of view. "top" and "side" are
-    near-orthographic: a ``MAP_FOV_DEG`` telephoto from far away, which open3d's line shader
-    draws correctly (its orthographic projection loses thick lines) and which scales the near
-    and far sides of the scene within ``depth / distance`` of each other."""
+def _view_setup(points: NDArray[np.float64], view: str, aspect: float) -> _ViewSetup:
+    """Camera placement for ``points`` (k, 3) (the scene, already shifted near the origin).
+
+    "perspective" looks at the centre of their box from ``PERSPECTIVE_FROM`` and comes as close
+    as it can with every point in the frame; "top" and "side" are orthographic and fit the box's
+    footprint. ``VIEW_MARGIN`` is left free around it."""
+    lo, hi = points.min(axis=0), points.max(axis=0)
     centre = (lo + hi) / 2
     half = np.maximum((hi - lo) / 2, 1e-3) * (1 + VIEW_MARGIN)
-    radius = float(np.linalg.norm(half))
     if view == "perspective":
-        fov_v = math.radians(PERSPECTIVE_FOV_DEG)
-        fov_min = min(fov_v, 2 * math.atan(math.tan(fov_v / 2) * aspect))
-        dist = radius / math.sin(fov_min / 2)  # the bounding sphere fits the narrower fov
-        d = np.asarray(PERSPECTIVE_FROM) / np.linalg.norm(PERSPECTIVE_FROM)
+        tan_v = math.tan(math.radians(PERSPECTIVE_FOV_DEG) / 2)
+        tan_h = tan_v * aspect
+        d = np.asarray(PERSPECTIVE_FROM) / np.linalg.norm(PERSPECTIVE_FROM)  # toward the eye
+        right = np.cross(-d, [0.0, 0.0, 1.0])
+        right /= np.linalg.norm(right)
+        up = np.cross(right, -d)
+        m = 1 + VIEW_MARGIN
+        for step in range(3):  # fit; slide the view across to centre the points; fit again
+            p = points - centre
+            x, y, z = p @ right, p @ up, p @ d
+            # a point (x, y) across and z toward the eye fits once dist - z >= |x| / tan_h, ...
+            dist = float(np.max(z + np.maximum(np.abs(x) * m / tan_h, np.abs(y) * m / tan_v)))
+            depth = dist - z
+            if step == 2:
+                break
+            u, v = x / depth, y / depth  # image-plane coordinates (tangents of view angles)
+            centre = centre + dist * ((u.max() + u.min()) / 2 * right
+                                      + (v.max() + v.min()) / 2 * up)
         return _ViewSetup(centre, centre + dist * d, np.array([0.0, 0.0, 1.0]),
-                          PERSPECTIVE_FOV_DEG, max(dist - radius, 0.0) * 0.5 + 1e-3,
-                          dist + 2 * radius)
+                          PERSPECTIVE_FOV_DEG, 0.0, max(float(depth.min()) * 0.5, 1e-3),
+                          float(depth.max()) * 1.5 + 1.0)
     if view == "top":  # looking down, north up the image
         across, along, depth = half[0], half[1], half[2]
         toward_eye, up = np.array([0.0, 0.0, 1.0]), np.array([0.0, 1.0, 0.0])
     else:  # "side": looking north from the south, up up the image
         across, along, depth = half[0], half[2], half[1]
         toward_eye, up = np.array([0.0, -1.0, 0.0]), np.array([0.0, 0.0, 1.0])
-    half_h = max(along, across / aspect)  # the nearest face fills the frame
-    dist = depth + half_h / math.tan(math.radians(MAP_FOV_DEG) / 2)
-    return _ViewSetup(centre, centre + dist * toward_eye, up, MAP_FOV_DEG,
-                      max(dist - 2 * depth, 1e-3), dist + 2 * depth)
+    dist = 2 * depth + 1.0
+    return _ViewSetup(centre, centre + dist * toward_eye, up, 0.0, max(along, across / aspect),
+                      dist - depth - 0.5, dist + depth + 0.5)
 
 
 # --- open3d --------------------------------------------------------------------------------------
 
-def _open3d_geometries(scene: Scene, shift: NDArray[np.float64], depth_m: float):
+def _open3d_geometries(scene: Scene, shift: NDArray[np.float64]) -> list[tuple[str, Any]]:
     import open3d as o3d
 
-    out = []
+    out: list[tuple[str, Any]] = []
     pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(scene.xyz_enu_m - shift))
     if len(scene.xyz_enu_m):
         pcd.colors = o3d.utility.Vector3dVector(_colours(scene))
         out.append(("cloud", pcd))
     if len(scene.camera_enu_m):
-        verts, idx = _frustum_lines(scene.camera_enu_m - shift, scene.world_from_camera, depth_m)
+        verts, idx = _frustum_lines(scene.camera_enu_m - shift, scene.world_from_camera,
+                                    scene.frustum_depth_m())
         frusta = o3d.geometry.LineSet(o3d.utility.Vector3dVector(verts),
                                       o3d.utility.Vector2iVector(idx))
         frusta.paint_uniform_color(CAMERA_RGB)
@@ -227,8 +275,7 @@ def _render_open3d(scene: Scene, width: int, height: int, view: str,
 
     lo, hi = scene.bounds()
     shift = (lo + hi) / 2
-    depth_m = max(float(np.linalg.norm(hi - lo)) * FRUSTUM_FRACTION, 1e-2)
-    setup = _view_setup(lo - shift, hi - shift, view, width / height)
+    setup = _view_setup(scene.fit_points() - shift, view, width / height)
 
     previous = o3d.utility.get_verbosity_level()
     o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
@@ -247,13 +294,18 @@ def _render_open3d(scene: Scene, width: int, height: int, view: str,
         points.point_size = float(point_size_px)
         lines = rendering.MaterialRecord()
         lines.shader = "unlitLine"
-        lines.line_width = 2.0
-        for name, geom in _open3d_geometries(scene, shift, depth_m):
+        lines.line_width = setup.line_width(LINE_WIDTH_PX)
+        for name, geom in _open3d_geometries(scene, shift):
             mat = points if name == "cloud" else lines
             renderer.scene.add_geometry(name, geom, mat)
         cam = renderer.scene.camera
-        cam.set_projection(setup.fov_v_deg, width / height, setup.near, setup.far,
-                           rendering.Camera.FovType.Vertical)
+        if setup.fov_v_deg > 0:
+            cam.set_projection(setup.fov_v_deg, width / height, setup.near, setup.far,
+                               rendering.Camera.FovType.Vertical)
+        else:
+            w = setup.half_h * width / height
+            cam.set_projection(rendering.Camera.Projection.Ortho, -w, w, -setup.half_h,
+                               setup.half_h, setup.near, setup.far)
         cam.look_at(setup.centre, setup.eye, setup.up)
         image = np.asarray(renderer.render_to_image())
     finally:
@@ -270,7 +322,7 @@ def _render_matplotlib(scene: Scene, width: int, height: int, view: str,
 
     dpi = 100.0
     fig = Figure(figsize=(width / dpi, height / dpi), dpi=dpi, facecolor=BACKGROUND_RGB)
-    FigureCanvasAgg(fig)
+    canvas = FigureCanvasAgg(fig)
     xyz = scene.xyz_enu_m
     colours = _colours(scene) if len(xyz) else np.zeros((0, 3))
     if len(xyz) > MAX_FALLBACK_POINTS:
@@ -278,13 +330,19 @@ def _render_matplotlib(scene: Scene, width: int, height: int, view: str,
         xyz, colours = xyz[keep], colours[keep]
     cam = scene.camera_enu_m
     s = point_size_px**2
+    pts = scene.fit_points()
+    lo, hi = pts.min(axis=0), pts.max(axis=0)
+    pad = np.maximum(hi - lo, 1e-3) * VIEW_MARGIN / 2
+    lo, hi = lo - pad, hi + pad
     if view == "perspective":
         ax = fig.add_subplot(projection="3d")
         ax.scatter(xyz[:, 0], xyz[:, 1], xyz[:, 2], c=colours, s=s, depthshade=False,
                    linewidths=0)
         ax.plot(cam[:, 0], cam[:, 1], cam[:, 2], "^-", color=CAMERA_RGB, ms=5)
-        lo, hi = scene.bounds()
-        ax.set_box_aspect(np.maximum(hi - lo, 1e-3))
+        ax.set_xlim(lo[0], hi[0])
+        ax.set_ylim(lo[1], hi[1])
+        ax.set_zlim(lo[2], hi[2])
+        ax.set_box_aspect(hi - lo)
         ax.set_xlabel("east (m)")
         ax.set_ylabel("north (m)")
         ax.set_zlabel("up (m)")
@@ -294,17 +352,18 @@ def _render_matplotlib(scene: Scene, width: int, height: int, view: str,
         ax.scatter(xyz[:, a], xyz[:, b], c=colours, s=s, linewidths=0)
         ax.plot(cam[:, a], cam[:, b], "^-", color=CAMERA_RGB, ms=5)
         if len(cam):  # optical axes
+            k = scene.frustum_depth_m()
             z = scene.world_from_camera[:, :, 2]
-            lo, hi = scene.bounds()
-            k = max(float(np.linalg.norm(hi - lo)) * FRUSTUM_FRACTION, 1e-2)
             ax.quiver(cam[:, a], cam[:, b], z[:, a] * k, z[:, b] * k, color=CAMERA_RGB,
                       angles="xy", scale_units="xy", scale=1.0)
-        ax.set_aspect("equal", adjustable="datalim")
+        ax.set_xlim(lo[a], hi[a])
+        ax.set_ylim(lo[b], hi[b])
+        ax.set_aspect("equal", adjustable="box")
         ax.set_xlabel("east (m)")
         ax.set_ylabel("north (m)" if view == "top" else "up (m)")
     ax.set_title(f"fusemap {view} view (matplotlib fallback)")
-    fig.canvas.draw()
-    image = np.asarray(fig.canvas.buffer_rgba())[:, :, :3]
+    canvas.draw()
+    image = np.asarray(canvas.buffer_rgba())[:, :, :3]
     return np.ascontiguousarray(image)
 
 
@@ -319,8 +378,8 @@ def render_png(source: Path | str | Sequence[Path | str], png_path: Path | str, 
         source: an output folder (its ``cloud.ply`` and ``cameras.geojson``), or the files.
         png_path: the image to write.
         width, height: image size in pixels, 16..8192.
-        view: ``"perspective"`` (from the south-west, above), ``"top"`` (near-orthographic,
-            north up) or ``"side"`` (near-orthographic, looking north, east to the right).
+        view: ``"perspective"`` (from the south-west, above), ``"top"`` (orthographic,
+            north up) or ``"side"`` (orthographic, looking north, east to the right).
         point_size_px: point diameter in pixels.
         backend: ``"open3d"`` (OffscreenRenderer; FusemapError if it cannot start),
             ``"matplotlib"``, or ``"auto"`` (open3d, else matplotlib with a warning).
@@ -365,6 +424,5 @@ def show(out_dir: Path | str | Sequence[Path | str]) -> None:
 
     scene = load_scene(out_dir)
     lo, hi = scene.bounds()
-    depth_m = max(float(np.linalg.norm(hi - lo)) * FRUSTUM_FRACTION, 1e-2)
-    geoms = [g for _, g in _open3d_geometries(scene, (lo + hi) / 2, depth_m)]
+    geoms = [g for _, g in _open3d_geometries(scene, (lo + hi) / 2)]
     o3d.visualization.draw_geometries(geoms, window_name="fusemap")

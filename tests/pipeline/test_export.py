@@ -174,7 +174,9 @@ def _cameras(rng: np.random.Generator, n: int = 12):
     t = 1.7e9 + np.arange(n) * 2.5
     enu = rng.normal(size=(n, 3)) * [30.0, 30.0, 2.0]
     R = exp_so3(rng.normal(size=(n, 3)) * 2.0)
-    R[0] = np.diag([1.0, -1.0, -1.0])  # 180 degrees about x: w = 0, the singular case
+    R[0] = np.diag([1.0, -1.0, -1.0])  # 180 degrees about x: w = 0
+    # a level camera looking due south (x west, y down, z south): 180 degrees about (0, 1, -1)
+    R[1] = np.array([[-1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, -1.0, 0.0]])
     sig = rng.uniform(0.5, 3.0, size=(n, 3))
     return names, t, enu, R, sig
 
@@ -207,6 +209,22 @@ def test_cameras_geojson(tmp_path, rng):
     np.testing.assert_array_equal(back["sigma_enu_m"], sig)
 
 
+def test_quat_from_matrix_round_trip(rng):
+    axes = rng.normal(size=(2000, 3))
+    axes /= np.linalg.norm(axes, axis=1, keepdims=True)
+    angles = rng.uniform(0.0, np.pi, size=(2000, 1))
+    angles[:200] = np.pi  # half turns, where the quaternion's sign pattern is easiest to lose
+    R = exp_so3(axes * angles)
+    q = export.quat_from_matrix(R)
+    assert np.all(q[:, 0] >= 0.0)
+    assert np.abs(np.linalg.norm(q, axis=1) - 1.0).max() <= quaternion_max_norm_error
+    assert np.abs(export.matrix_from_quat(q) - R).max() <= 1e-12
+    for i in (0, 1, 250):
+        for axis in np.eye(3):
+            assert np.abs(_rotate_by_quaternion(q[i], axis) - R[i] @ axis).max() \
+                <= rotation_max_error
+
+
 def test_cameras_geojson_bad_input(rng):
     names, t, enu, R, sig = _cameras(rng, 3)
     with pytest.raises(ValueError, match="rotations"):
@@ -227,7 +245,7 @@ def test_ply_failed_write_keeps_previous_file(tmp_path, rng, monkeypatch):
     export.write_ply(path, xyz, rgb, PERTH)
     before = path.read_bytes()
     # the header is already in the temporary file when the vertices fail
-    monkeypatch.setattr(export, "_vertex_bytes", _boom)
+    monkeypatch.setattr(export, "_vertex_records", _boom)
     with pytest.raises(OSError, match="simulated"):
         export.write_ply(path, xyz + 1.0, rgb, PERTH)
     assert path.read_bytes() == before
@@ -253,7 +271,7 @@ def test_las_failed_write_keeps_previous_file(tmp_path, rng, monkeypatch):
 
 def test_failed_first_write_leaves_nothing(tmp_path, rng, monkeypatch):
     xyz, rgb = _cloud(rng, 5)
-    monkeypatch.setattr(export, "_vertex_bytes", _boom)
+    monkeypatch.setattr(export, "_vertex_records", _boom)
     with pytest.raises(OSError):
         export.write_ply(tmp_path / "cloud.ply", xyz, rgb, PERTH)
     assert list(tmp_path.iterdir()) == []
