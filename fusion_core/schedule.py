@@ -62,6 +62,9 @@ class SolveOptions:
     threads: int = 2
     #: an incremental update stops propagating where beliefs move less than this (in sigma)
     incremental_tol: float = 1e-4
+    #: white acceleration noise of the vertical IMU-driven model while the heading is unknown,
+    #: (m/s^2)^2 per Hz
+    unknown_heading_accel_psd: float = 0.01
     #: first-sweep assumption on the acceleration when aligning the up vector, m/s^2
     initial_accel_sigma_m_s2: float = 1.0
 
@@ -301,16 +304,21 @@ class Engine:
             sig2 = _per_sample_var(sf.stream.sigma_m_s2, n).T
             m = np.einsum("nij,nj->ni", self.R_ref[nodes], sf.stream.f_m_s2)
             me, mn, mu = m[:, 0], m[:, 1], m[:, 2]
+            # an unknown (uniform) heading: the horizontal specific force is rotated by a
+            # uniform angle, whose mean is zero and per-axis variance |m_h|^2 / 2 (a linear
+            # expansion about heading 0 would keep the arbitrary reference's direction)
+            unk = du_var[nodes] >= UNIFORM_ANGLE_VAR
+            half = (me**2 + mn**2) / 2
             h = np.zeros((n, 4))
             h[:, 2], h[:, 3] = 1.0, -mu
             hor_parts[0].append(Observations(
-                nodes, h, me - mn * du_mu[nodes], sig2[0] + mn**2 * du_var[nodes],
-                np.zeros(n), np.ones(n)))
+                nodes, h, np.where(unk, 0.0, me - mn * du_mu[nodes]),
+                sig2[0] + np.where(unk, half, mn**2 * du_var[nodes]), np.zeros(n), np.ones(n)))
             h = np.zeros((n, 4))
             h[:, 2], h[:, 3] = 1.0, mu
             hor_parts[1].append(Observations(
-                nodes, h, mn + me * du_mu[nodes], sig2[1] + me**2 * du_var[nodes],
-                np.zeros(n), np.ones(n)))
+                nodes, h, np.where(unk, 0.0, mn + me * du_mu[nodes]),
+                sig2[1] + np.where(unk, half, me**2 * du_var[nodes]), np.zeros(n), np.ones(n)))
             h = np.zeros((n, 3))
             h[:, 2] = 1.0
             ver_parts.append(Observations(
@@ -371,8 +379,13 @@ class Engine:
                 return np.column_stack([cp, cv, cv / dt])
 
             hu_mu, hu_var = du_mu[n0], du_var[n0]
-            # an unknown (uniform) heading is white to the motion model: full variance
-            h_white = np.where(hu_var >= UNIFORM_ANGLE_VAR, hu_var, hu_var * WHITE_SHARE)
+            # an unknown (uniform) heading: the horizontal increments are rotated by a uniform
+            # angle, mean zero and covariance (u_i . u_j) / 2 between the x, v, a rows (u the
+            # horizontal increment vectors); a known heading enters linearised
+            unk = hu_var >= UNIFORM_ANGLE_VAR
+            uh = np.stack([mp[:, :2], mv[:, :2], mv[:, :2] / dt[:, None]], axis=1)
+            Q_unk = np.einsum("nik,njk->nij", uh, uh) / 2
+            h_white = np.where(unk, 0.0, hu_var * WHITE_SHARE)
             for bi, (i_own, i_other, sgn_tilt, sgn_h) in enumerate(((0, 1, 1.0, -1.0),
                                                                      (1, 0, -1.0, 1.0))):
                 F = np.zeros((n0.size, 4, 4))
@@ -381,9 +394,15 @@ class Engine:
                 F[:, 0, 3] = sgn_tilt * mp[:, 2]
                 F[:, 1, 3] = sgn_tilt * mv[:, 2]
                 F[:, 2, 3] = sgn_tilt * mv[:, 2] / dt
+                # with the heading unknown a moving phone's tilt cannot be told from its
+                # horizontal acceleration: the up angles are not updated from these intervals
+                # (they keep the gyro's propagation of the start) until the heading is known
+                F[unk, :3, 3] = 0.0
                 c = coeff(mp[:, i_other], mv[:, i_other]) * sgn_h
                 bb = coeff(mp[:, i_own], mv[:, i_own]) + c * hu_mu[:, None]
+                bb[unk] = 0.0
                 Q = base + np.einsum("ni,nj->nij", c, c) * h_white[:, None, None]
+                Q[unk] += Q_unk[unk]
                 self.hor.F[bi, n0] = F
                 self.hor.b[bi, n0, :3] = bb
                 self.hor.Q[bi, n0, :3, :3] = Q
@@ -398,6 +417,18 @@ class Engine:
             bb = coeff(mp[:, 2], mv[:, 2]) + grav + ce * de_mu[n0, None] + cn * dn_mu[n0, None]
             Q = base + WHITE_SHARE * (np.einsum("ni,nj->nij", ce, ce) * de_var[n0, None, None]
                                       + np.einsum("ni,nj->nij", cn, cn) * dn_var[n0, None, None])
+            # while the heading is unknown the up angles are too (a moving phone's tilt and its
+            # horizontal acceleration separate only once the heading is known): their leak
+            # into the vertical is a slowly varying bias, covered by a white acceleration noise
+            # so the GNSS can hold the height
+            qa = self.options.unknown_heading_accel_psd
+            wa = np.zeros((n0.size, 3, 3))
+            wa[:, 0, 0], wa[:, 0, 1], wa[:, 1, 0] = dt**3 / 3, dt**2 / 2, dt**2 / 2
+            wa[:, 1, 1] = dt
+            wa[:, 2, 2] = 1.0 / dt
+            wa[:, 0, 2] = wa[:, 2, 0] = dt / 2
+            wa[:, 1, 2] = wa[:, 2, 1] = 1.0
+            Q[unk] += qa * wa[unk]
             self.ver.F[0, n0] = F
             self.ver.b[0, n0] = bb
             self.ver.Q[0, n0] = Q
