@@ -304,21 +304,20 @@ class Engine:
             sig2 = _per_sample_var(sf.stream.sigma_m_s2, n).T
             m = np.einsum("nij,nj->ni", self.R_ref[nodes], sf.stream.f_m_s2)
             me, mn, mu = m[:, 0], m[:, 1], m[:, 2]
-            # an unknown (uniform) heading: the horizontal specific force is rotated by a
-            # uniform angle, whose mean is zero and per-axis variance |m_h|^2 / 2 (a linear
-            # expansion about heading 0 would keep the arbitrary reference's direction)
-            unk = du_var[nodes] >= UNIFORM_ANGLE_VAR
-            half = (me**2 + mn**2) / 2
+            # (the point summaries keep the expansion about the reference heading with the
+            # heading's variance: at rest, the usual case for them, the horizontal specific
+            # force is the tilt's own signal; the preintegrated model treats motion with an
+            # unknown heading exactly, see _set_imu_transitions)
             h = np.zeros((n, 4))
             h[:, 2], h[:, 3] = 1.0, -mu
             hor_parts[0].append(Observations(
-                nodes, h, np.where(unk, 0.0, me - mn * du_mu[nodes]),
-                sig2[0] + np.where(unk, half, mn**2 * du_var[nodes]), np.zeros(n), np.ones(n)))
+                nodes, h, me - mn * du_mu[nodes], sig2[0] + mn**2 * du_var[nodes],
+                np.zeros(n), np.ones(n)))
             h = np.zeros((n, 4))
             h[:, 2], h[:, 3] = 1.0, mu
             hor_parts[1].append(Observations(
-                nodes, h, np.where(unk, 0.0, mn + me * du_mu[nodes]),
-                sig2[1] + np.where(unk, half, me**2 * du_var[nodes]), np.zeros(n), np.ones(n)))
+                nodes, h, mn + me * du_mu[nodes], sig2[1] + me**2 * du_var[nodes],
+                np.zeros(n), np.ones(n)))
             h = np.zeros((n, 3))
             h[:, 2] = 1.0
             ver_parts.append(Observations(

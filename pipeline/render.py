@@ -35,12 +35,12 @@ _FOG_RGB = np.array([190.0, 196.0, 204.0], dtype=np.float32)
 _SUN_ENU = np.array([0.45, -0.35, 0.82]) / np.linalg.norm([0.45, -0.35, 0.82])
 #: value-noise octaves: wavelength (m) and amplitude
 _OCTAVE_WAVELENGTH_M = 6.0 / 2.5 ** np.arange(8)
-_OCTAVE_AMPLITUDE = 0.8 ** np.arange(8)
+_OCTAVE_AMPLITUDE = 0.88 ** np.arange(8)
 #: stamp layers: cell size (m) and the share of cells that carry a mark
-_STAMP_CELL_M = (2.4, 0.75, 0.24, 0.075)
-_STAMP_PRESENCE = 0.65
+_STAMP_CELL_M = (2.4, 1.1, 0.5, 0.23, 0.105, 0.048)
+_STAMP_PRESENCE = 0.85
 #: share of each noise octave pushed to sharp-edged patches (a soft threshold at 0.5)
-_OCTAVE_SHARPEN = 0.6
+_OCTAVE_SHARPEN = 0.35
 #: the 256 directions a bar can take (one hash byte)
 _COS_TABLE = np.cos(np.pi * np.arange(256) / 256).astype(np.float32)
 _SIN_TABLE = np.sin(np.pi * np.arange(256) / 256).astype(np.float32)
@@ -567,7 +567,8 @@ def _interpolate_pose(t_s: NDArray[np.float64], enu_m: NDArray[np.float64],
 
 
 def render_photos(sim: Any, scene: Scene, options: SceneOptions, every_s: float = 2.0,
-                  time_offset_s: float = 0.0, t1_s: float | None = None) -> list[dict]:
+                  time_offset_s: float = 0.0, t1_s: float | None = None,
+                  lift_deg: float = 0.0) -> list[dict]:
     """Photos from the phone's rear camera along a simulated log's true trajectory.
 
     Parameters
@@ -577,19 +578,27 @@ def render_photos(sim: Any, scene: Scene, options: SceneOptions, every_s: float 
     every_s : time between photos, s.
     time_offset_s : time of the first photo after the start of the truth, s.
     t1_s : no photo at or after this time (log clock, s); None: the end of the truth.
+    lift_deg : extra rotation of the phone about its own x axis for each photo, degrees (a
+        user lifting the phone for the shot; positive raises the rear camera's view).  0 keeps
+        the truth pose.  Anything else makes the photo poses differ from the log's truth: the
+        walk's reading hold looks 35 degrees down and sees only the ground within ~9 m, which
+        incremental SfM cannot chain; ``lift_deg=25`` looks 10 degrees down.
 
     Returns one dict per photo: ``image`` (H, W, 3) uint8, ``t_s`` (log clock, s),
     ``centre_enu_m`` (3,), ``world_from_camera`` (3, 3) = world_from_device @ CAMERA_FROM_DEVICE.T,
-    ``world_from_device`` (3, 3).  The sensor noise of photo k is seeded by (seed, k).
+    ``world_from_device`` (3, 3, lift included).  The sensor noise of photo k is seeded by
+    (seed, k).
     """
     t_s = np.asarray(sim.truth_t_s, dtype=float)
     if t_s.size < 2:
         raise ValueError("the simulated log needs at least two truth samples")
     end = t_s[-1] if t1_s is None else min(float(t1_s), t_s[-1])
     times = photo_times(t_s[0] + time_offset_s, end, every_s)
+    lift = exp_so3(np.array([np.deg2rad(lift_deg), 0.0, 0.0]))
     photos = []
     for k, t in enumerate(times):
         c, R_wd = _interpolate_pose(t_s, sim.truth_enu_m, sim.truth_world_from_device, float(t))
+        R_wd = R_wd @ lift
         R_wc = R_wd @ CAMERA_FROM_DEVICE.T
         image = render(scene, R_wc, c, options, rng=np.random.default_rng((options.seed, k)))
         photos.append({"image": image, "t_s": float(t), "centre_enu_m": c,
