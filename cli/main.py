@@ -69,6 +69,12 @@ def build_parser() -> argparse.ArgumentParser:
     sm.add_argument("--jitter", type=float, default=0.0, help="timestamp jitter sigma, s")
     sm.add_argument("--gnss-sigma", type=float, nargs=3, default=None, metavar=("E", "N", "U"),
                     help="GNSS one-sigma per axis, m")
+    sm.add_argument("--photos", action="store_true",
+                    help="also render rear-camera photos (640x480, one every 2 s) into images/")
+    sm.add_argument("--no-log", action="store_true",
+                    help="with --photos: leave sensors/ out (a photos-only project)")
+    sm.add_argument("--turn", type=float, default=None,
+                    help="walk: turn angle, degrees (default 90; 20 with --photos)")
     fu = sub.add_parser(
         "fuse", help="fuse a project's sensor log into a georeferenced trajectory",
         description="Read every log in PROJECT/sensors/ (Sensor Logger, phyphox, GnssLogger, "
@@ -166,11 +172,16 @@ def _simulate(args: argparse.Namespace) -> int:
             outlier_fraction=args.outliers, outlier_size_m=tuple(args.outlier_size),
             gap=None if args.gap is None else tuple(args.gap), systematic=args.systematic,
             jitter_s=args.jitter,
-            gnss_sigma_m=None if args.gnss_sigma is None else tuple(args.gnss_sigma))
+            gnss_sigma_m=None if args.gnss_sigma is None else tuple(args.gnss_sigma),
+            photos=args.photos,
+            turn_deg=args.turn if args.turn is not None else (20.0 if args.photos else 90.0))
         if not 0.0 <= opts.outlier_fraction < 1.0:
             print("fusemap simulate: --outliers must be in [0, 1)", file=sys.stderr)
             return EXIT_USAGE
-        summary = simulate.write_project(simulate.simulate(opts), project)
+        sim = simulate.simulate(opts)
+        summary = simulate.write_project(sim, project, sensors=not args.no_log)
+        if args.photos:
+            simulate.write_photos(sim, project)
     if not args.quiet:
         print(f"wrote {project.sensors_dir} (Sensor Logger export) and the truth in "
               f"{project.truth_dir()}")

@@ -10,9 +10,12 @@ report.json and a rendered view.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
+import os
 import shutil
+import sys
 import tempfile
 import time
 from dataclasses import asdict, dataclass, field
@@ -95,8 +98,11 @@ def _interp_rotations(t_nodes: NDArray[np.float64], R: NDArray[np.float64],
     return R[k] @ exp_so3(rel * frac[:, None])
 
 
-def run(project: Project, options: RunOptions | None = None) -> dict[str, Any]:
-    """The whole job; returns report.json's content."""
+def run(project: Project, options: RunOptions | None = None, *, sfm_result: Any = None,
+        use_log: bool = True) -> dict[str, Any]:
+    """The whole job; returns report.json's content.  ``sfm_result`` reuses an SfM model of
+    the same photos (benchmarks compare alignments on one model); ``use_log=False`` ignores
+    ``sensors/`` (the photos-only route)."""
     from pipeline import export, georef, sfm
     from pipeline.fuse import fuse_streams, load_log, trajectory_csv, trajectory_geojson
 
@@ -108,7 +114,8 @@ def run(project: Project, options: RunOptions | None = None) -> dict[str, Any]:
     timings: dict[str, Any] = {}
     with tempfile.TemporaryDirectory(prefix="fusemap-sfm-") as work:
         t0 = time.perf_counter()
-        res = sfm.run(project.images_dir, names, Path(work), options.sfm)
+        res = sfm_result if sfm_result is not None else sfm.run(
+            project.images_dir, names, Path(work), options.sfm)
         timings["sfm"] = round(time.perf_counter() - t0, 3)
         timings["sfm_stages"] = res.timings_s
         t0 = time.perf_counter()
@@ -116,7 +123,7 @@ def run(project: Project, options: RunOptions | None = None) -> dict[str, Any]:
         fused = None
         streams = None
         log_part: dict[str, Any] = {}
-        if project.sensors_dir.is_dir() and any(project.sensors_dir.iterdir()):
+        if use_log and project.sensors_dir.is_dir() and any(project.sensors_dir.iterdir()):
             streams, log_part = load_log(project)
             fused = fuse_streams(streams, options.fuse)
         origin = _origin(fused, [by_name[n] for n in res.names])
@@ -167,7 +174,8 @@ def run(project: Project, options: RunOptions | None = None) -> dict[str, Any]:
         try:
             from pipeline import view
 
-            view.render_png(out, out / "view.png")
+            with _quiet_stdout():  # the renderer's C++ start-up lines
+                view.render_png(out, out / "view.png")
             outputs.append("view.png")
         except Exception as e:  # noqa: BLE001 - a view is a convenience, never fatal
             report["warnings"].append(f"view.png not rendered: {e}")
@@ -176,6 +184,21 @@ def run(project: Project, options: RunOptions | None = None) -> dict[str, Any]:
     atomic_write(project.output("report.json"),
                  (json.dumps(report, indent=2, default=_json) + "\n").encode())
     return report
+
+
+@contextlib.contextmanager
+def _quiet_stdout():
+    """Send file descriptor 1 to /dev/null for the duration (C++ libraries print there)."""
+    sys.stdout.flush()
+    saved = os.dup(1)
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(devnull, 1)
+        yield
+    finally:
+        os.dup2(saved, 1)
+        os.close(saved)
+        os.close(devnull)
 
 
 def _json(x: Any) -> Any:

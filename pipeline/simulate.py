@@ -61,6 +61,9 @@ class SimulationOptions:
     jitter_s: float = 0.0  # one-sigma timestamp jitter of every sensor sample, s
     start_unix_s: float = 1780000000.0  # UTC start of the log (2026-05-28)
     origin: tuple[float, float, float] = (-32.00622, 115.89440, 20.0)  # lat, lon, h of start
+    hold_pitch_deg: float | None = None  # walk: phone top leaning forward; None: 35 (10 photos)
+    turn_deg: float = 90.0  # walk: angle of each turn
+    photos: bool = False  # render photos from the rear camera (fusemap run projects)
 
     def resolved_duration(self) -> float:
         if self.duration_s is not None:
@@ -194,9 +197,12 @@ def _motion(opts: SimulationOptions, rng: np.random.Generator) -> _Motion:
         course0 = rng.uniform(-np.pi, np.pi)
         # through a street grid: a 90 degree turn every 15 s, mostly left
         legs = np.arange(start_still + 12.0, T - 5.0, 15.0)
-        angles = [np.pi / 2 if i % 3 != 2 else -np.pi / 2 for i in range(len(legs))]
+        turn = np.deg2rad(opts.turn_deg)
+        angles = [turn if i % 3 != 2 else -turn for i in range(len(legs))]
         course = _block_course(list(legs), angles, 4.0, course0)
-        hold = _held_orientation(np.deg2rad(35.0))
+        pitch = opts.hold_pitch_deg if opts.hold_pitch_deg is not None else (
+            10.0 if opts.photos else 35.0)
+        hold = _held_orientation(np.deg2rad(pitch))
         sway_phase = rng.uniform(0, 2 * np.pi, 3)
 
         def speed(t):
@@ -343,7 +349,7 @@ def simulate_stationary(duration_s: float = 60.0, rng: np.random.Generator | Non
                         np.broadcast_to(R, (t.size, 3, 3)).copy())
 
 
-def write_project(sim: SimulatedLog, project: Project) -> dict:
+def write_project(sim: SimulatedLog, project: Project, sensors: bool = True) -> dict:
     """Write the simulated log as a real Sensor Logger export (Android: TotalAcceleration with
     gravity, Accelerometer without, Gravity, Gyroscope, Location, Metadata) into
     ``PROJECT/sensors/`` and the truth beside the project (``PROJECT_truth/``).  Returns the
@@ -379,7 +385,8 @@ def write_project(sim: SimulatedLog, project: Project) -> dict:
                     metadata={"device name": f"fusemap simulated phone ({o.scenario})",
                               "platform": "android", "recording timezone": "UTC"},
                     rejected={}, time_is_utc=True, source="simulated")
-    write_sensor_logger(log, project.sensors_dir, platform="android")
+    if sensors:
+        write_sensor_logger(log, project.sensors_dir, platform="android")
     # truth at 100 Hz
     tdir = project.truth_dir()
     tdir.mkdir(parents=True, exist_ok=True)
@@ -440,4 +447,68 @@ def write_calibration_project(project: Project, seed: int = 0) -> dict:
 
     tdir = project.truth_dir()
     atomic_write(tdir / "truth.json", (json.dumps(summary, indent=2) + "\n").encode())
+    return summary
+
+
+#: the simulated photos' camera: 640x480, focal 500 px (35 mm equivalent 27 mm), clock offset
+PHOTO_EVERY_S = 2.0
+PHOTO_CLOCK_OFFSET_S = 0.42  # camera clock minus log clock
+PHOTO_GEOTAG_SIGMA_M = (3.0, 3.0, 5.0)
+PHOTO_TIMEZONE_H = 8.0  # Perth
+
+
+def write_photos(sim: SimulatedLog, project: Project, every_s: float = PHOTO_EVERY_S,
+                 clock_offset_s: float = PHOTO_CLOCK_OFFSET_S) -> dict:
+    """Render the rear camera's photos along the true trajectory into ``PROJECT/images/`` as a
+    phone writes them: JPEG with EXIF (noisy geotag with its accuracy, local time + SubSec +
+    OffsetTime on the camera's clock, Orientation 1, focal length), and their truth (camera
+    centres, world_from_camera, log-clock times) into the truth folder."""
+    import datetime as dt
+    import json
+
+    import cv2
+    import pymap3d
+
+    from pipeline.exif import write_photo_exif
+    from pipeline.render import SceneOptions, build_scene, render_photos
+
+    o = sim.options
+    rng = np.random.default_rng(o.seed + 1000)
+    sopt = SceneOptions(seed=o.seed)
+    scene = build_scene(sim.truth_enu_m, sopt)
+    # photos while walking (after the standing start), every every_s
+    photos = render_photos(sim, scene, sopt, every_s=every_s, time_offset_s=6.0)
+    project.images_dir.mkdir(parents=True, exist_ok=True)
+    lat0, lon0, h0 = o.origin
+    tz = dt.timezone(dt.timedelta(hours=PHOTO_TIMEZONE_H))
+    diag = float(np.hypot(sopt.width, sopt.height))
+    f35 = sopt.focal_px / diag * np.hypot(36.0, 24.0)
+    truth = []
+    for k, ph in enumerate(photos):
+        name = f"IMG_{k + 1:04d}.jpg"
+        ok, buf = cv2.imencode(".jpg", cv2.cvtColor(ph["image"], cv2.COLOR_RGB2BGR),
+                               [cv2.IMWRITE_JPEG_QUALITY, 90])
+        if not ok:  # pragma: no cover - cv2 encodes any uint8 image
+            raise RuntimeError("JPEG encoding failed")
+        noisy = ph["centre_enu_m"] + rng.normal(0, 1, 3) * np.asarray(PHOTO_GEOTAG_SIGMA_M)
+        lat, lon, h = pymap3d.enu2geodetic(*noisy, lat0, lon0, h0)
+        t_log = o.start_unix_s + float(ph["t_s"])
+        t_cam = t_log + clock_offset_s
+        write_photo_exif(
+            buf.tobytes(), project.images_dir / name, lat_deg=float(lat), lon_deg=float(lon),
+            alt_m=float(h), gps_accuracy_m=PHOTO_GEOTAG_SIGMA_M[0] * HORIZONTAL_ACCURACY_PER_SIGMA,
+            capture_time=dt.datetime.fromtimestamp(t_cam, tz), orientation=1,
+            focal_length_mm=4.0, focal_length_35mm=float(round(f35)),
+            make="fusemap", model="simulated phone", width=sopt.width, height=sopt.height)
+        truth.append({"image": name, "time_unix_s": t_log, "camera_time_unix_s": t_cam,
+                      "centre_enu_m": np.asarray(ph["centre_enu_m"]).tolist(),
+                      "world_from_camera": np.asarray(ph["world_from_camera"]).tolist()})
+    from pipeline.render import CAMERA_FROM_DEVICE
+
+    summary = {"photos": len(truth), "every_s": every_s, "time_offset_s": clock_offset_s,
+               "camera_from_device": np.asarray(CAMERA_FROM_DEVICE).tolist(),
+               "focal_px": sopt.focal_px, "geotag_sigma_m": list(PHOTO_GEOTAG_SIGMA_M),
+               "cameras": truth}
+    atomic_write(project.truth_dir() / "cameras.json",
+                 (json.dumps(summary, indent=1) + "\n").encode())
     return summary
