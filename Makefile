@@ -24,7 +24,7 @@ $(VENV)/.installed: pyproject.toml
 	@touch $@
 
 demo: setup
-	$(BIN)/fusemap demo --out out/demo
+	$(BIN)/fusemap run sample_projects/walk --out out/demo
 
 test: setup
 	$(BIN)/python -m pytest -q

@@ -24,22 +24,59 @@ def test_readme_has_two_commands_and_ci_runs_the_test_one():
     assert "make test" in (ROOT / ".ci" / "run").read_text()
 
 
+#: the sample walk's photos, fused with its phone log, against the simulator's truth
+max_demo_up_error_deg = 0.3
+max_demo_camera_rmse_m = 1.0
+
+
 def test_demo_command_runs(tmp_path):
     # the `demo` target runs exactly this command after set-up
     makefile = (ROOT / "Makefile").read_text()
     target = re.search(r"^demo:.*\n\t(.*)$", makefile, re.M)
-    assert target and "fusemap demo" in target.group(1)
+    assert target
+    cmd = target.group(1).split()
+    assert cmd[0] == "$(BIN)/fusemap" and cmd[1] == "run"
+    project = ROOT / cmd[2]
     out = tmp_path / "demo"
-    r = subprocess.run([sys.executable, "-m", "cli", "demo", "--out", str(out), "--duration", "20"],
-                       cwd=ROOT, capture_output=True, text=True, timeout=900)
+    r = subprocess.run([sys.executable, "-m", "cli", "run", str(project), "--out", str(out)],
+                       cwd=ROOT, capture_output=True, text=True, timeout=1800)
     assert r.returncode == 0, r.stderr
+    for name in ("cloud.ply", "cloud.las", "view.png"):
+        assert str(out / name) in r.stdout  # it says where the outputs are
     report = json.loads((out / "report.json").read_text())
-    assert report["converged"]
-    assert report["fused_rmse_m"] < report["raw_gnss_rmse_m"]
-    assert (out / "scatter.png").stat().st_size > 10_000
-    lines = (out / "trajectory.csv").read_text().splitlines()
-    assert lines[0].startswith("time_s,e_m,n_m,u_m")
-    assert len(lines) == report["rigid_bodies"] + 1
+    assert report["photos"]["registered"] >= 0.9 * report["photos"]["found"]
+    truth = json.loads((project.parent / f"{project.name}_truth" / "cameras.json").read_text())
+    assert abs(report["time_offset_s"] - truth["time_offset_s"]) < 0.02
+    cams = json.loads((out / "cameras.geojson").read_text())["features"]
+    true_by_name = {c["image"]: c for c in truth["cameras"]}
+    import numpy as np
+    import pymap3d
+
+    o = report["enu_origin"]
+    to = json.loads((project.parent / f"{project.name}_truth" / "truth.json").read_text())[
+        "enu_origin"]
+    est, ref, ups = [], [], []
+    for f in cams:
+        lon, lat, h = f["geometry"]["coordinates"]
+        est.append(pymap3d.geodetic2enu(lat, lon, h, o["lat_deg"], o["lon_deg"], o["h_m"]))
+        tc = true_by_name[f["properties"]["image"]]
+        lat_t, lon_t, h_t = pymap3d.enu2geodetic(*tc["centre_enu_m"], to["lat_deg"],
+                                                 to["lon_deg"], to["h_m"])
+        ref.append(pymap3d.geodetic2enu(lat_t, lon_t, h_t, o["lat_deg"], o["lon_deg"], o["h_m"]))
+        p = f["properties"]
+        q = np.array([p["qw"], p["qx"], p["qy"], p["qz"]])
+        w, x, y, z = q
+        R = np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                      [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                      [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+        Rt = np.array(tc["world_from_camera"])
+        # the up direction seen from the camera, fused vs true
+        a, b = R.T[:, 2], Rt.T[:, 2]
+        ups.append(np.degrees(np.arccos(np.clip(a @ b, -1, 1))))
+    est, ref = np.array(est), np.array(ref)
+    rmse = np.sqrt(np.mean(np.sum((est - ref) ** 2, axis=1)))
+    assert rmse < max_demo_camera_rmse_m
+    assert np.median(ups) < max_demo_up_error_deg
 
 
 def test_help_names_the_layout_and_an_example():
