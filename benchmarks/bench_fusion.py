@@ -1,6 +1,11 @@
 """Fusion accuracy and speed: fusemap's NBP engine against GTSAM (ImuFactor + GPSFactor, LM,
 plain and Huber) on the same simulated logs.  One JSON line per scenario.
 
+Modes: ``default`` (fusemap's default graph: rigid bodies at 20 Hz + GNSS times, IMU
+preintegrated, zero-velocity updates where the phone is still, heading from motion), ``nozupt``
+(the same without zero-velocity updates: the same information GTSAM gets) and ``paper`` (a
+rigid body per sample).
+
 RMSE is 3-D, evaluated at the GNSS fix times (both solvers have a node there), against the
 simulator's truth.  Neither solver is given the true orientation: fusemap resolves the heading
 from motion, the GTSAM baseline picks its best start among GNSS-track and 45-degree candidates.
@@ -49,7 +54,9 @@ def run_case(name: str, sopts: SimulationOptions, modes=("default",), gtsam=True
                  "raw_gnss_rmse_m": round(_rmse(sim.gnss.enu_m, ref), 3)}
     for mode in modes:
         t0 = time.perf_counter()
-        res = fuse_local(sim.gnss, sim.accel, sim.gyro, FuseOptions(mode=mode))
+        opts = (FuseOptions(zero_velocity=False) if mode == "nozupt"
+                else FuseOptions(mode=mode))
+        res = fuse_local(sim.gnss, sim.accel, sim.gyro, opts)
         secs = time.perf_counter() - t0
         est = _interp(res.t_unix_s, res.enu_m, tg)
         key = f"fusemap_{mode}"
@@ -105,14 +112,16 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, default=1)
     a = ap.parse_args()
     cases = [
-        ("stationary_60s", dict(scenario="stationary"), ("default", "paper")),
-        ("walk_120s", dict(scenario="walk"), ("default", "paper")),
-        ("walk_120s_outliers10", dict(scenario="walk", outlier_fraction=0.1), ("default",)),
-        ("walk_120s_gap30", dict(scenario="walk", gap=(50.0, 30.0)), ("default",)),
+        ("stationary_60s", dict(scenario="stationary"), ("default", "nozupt", "paper")),
+        ("walk_120s", dict(scenario="walk"), ("default", "nozupt", "paper")),
+        ("walk_120s_outliers10", dict(scenario="walk", outlier_fraction=0.1),
+         ("default", "nozupt")),
+        ("walk_120s_gap30", dict(scenario="walk", gap=(50.0, 30.0)), ("default", "nozupt")),
     ]
     if not a.quick:
-        cases.append(("walk_600s", dict(scenario="walk", duration_s=600.0), ("default",)))
-        cases.append(("drive_180s", dict(scenario="drive"), ("default",)))
+        cases.append(("walk_600s", dict(scenario="walk", duration_s=600.0),
+                      ("default", "paper")))
+        cases.append(("drive_180s", dict(scenario="drive"), ("default", "nozupt")))
     for name, kw, modes in cases:
         for seed in range(a.seeds):
             print(json.dumps(run_case(name, SimulationOptions(seed=seed, **kw), modes,

@@ -26,8 +26,22 @@ def lund_run(tmp_path_factory):
         pytest.skip("sample_projects/lund missing")
     proj = tmp_path_factory.mktemp("lund")
     shutil.copytree(LUND / "images", proj / "images")
+    # a messy folder: a non-image, a corrupt "JPEG", a photo with its EXIF stripped
+    (proj / "images" / "notes.txt").write_text("not a photo\n")
+    (proj / "images" / "broken.jpg").write_bytes(b"\xff\xd8\xff\xe0 truncated")
+    import cv2
+
+    img = cv2.imread(str(LUND / "images" / "29.jpg"))
+    cv2.imwrite(str(proj / "images" / "30_noexif.jpg"), img)
     assert main(["--quiet", "run", str(proj), "--max-image-size", "800"]) == EXIT_OK
     return proj / "out"
+
+
+def test_bad_photos_are_reported_not_fatal(lund_run):
+    rep = json.loads((lund_run / "report.json").read_text())
+    text = "\n".join(rep["warnings"])
+    assert "notes.txt" in text and "broken.jpg" in text
+    assert rep["photos"]["found"] == 30  # the 29 + the photo without EXIF
 
 
 def test_outputs(lund_run):

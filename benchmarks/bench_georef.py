@@ -1,0 +1,157 @@
+"""Georeferenced cloud accuracy: fusemap against COLMAP's own GPS alignment, on one SfM model.
+
+For each seed: simulate a photo walk (``fusemap simulate walk --photos``: ~30 photos, 640x480,
+GPS-tagged with 3 m / 5 m noise, plus the phone's log), run pycolmap SfM once, then align that
+model three ways:
+
+* ``colmap``: ``pycolmap.align_reconstruction_to_locations`` to the geotags (RANSAC max error
+  2x the GPS sigma), the route COLMAP / OpenSfM users take;
+* ``fusemap_photos``: fusemap without the log (geotags + orientation flags, soft-L1);
+* ``fusemap_log``: fusemap with the log (fused trajectory and device orientation at the photo
+  times, clock offset and camera_from_device found from the gyro).
+
+Metrics against the simulator's truth: up-vector error (degrees between the true and estimated
+"up" in the SfM frame), camera-centre RMSE (m), scale error (%), and for the log route the clock
+offset error (ms) and camera_from_device error (degrees).  One JSON line per seed and route,
+then a summary line.  Timings: SfM vs everything else.
+
+    python benchmarks/bench_georef.py [--seeds 3]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:  # run as a script from a checkout
+    sys.path.insert(0, str(ROOT))
+
+from fusion_core.rotation import log_so3  # noqa: E402
+from pipeline import run as run_stage  # noqa: E402
+from pipeline import sfm  # noqa: E402
+from pipeline.georef import umeyama  # noqa: E402
+from pipeline.project import Project  # noqa: E402
+from pipeline.simulate import (  # noqa: E402
+    PHOTO_GEOTAG_SIGMA_M,
+    SimulationOptions,
+    simulate,
+    write_photos,
+    write_project,
+)
+
+
+def _true_similarity(res, truth: dict) -> tuple[float, np.ndarray, np.ndarray]:
+    by = {c["image"]: c for c in truth["cameras"]}
+    ref = np.array([by[n]["centre_enu_m"] for n in res.names])
+    return umeyama(res.centres, ref)
+
+
+def _metrics(s, R, t, res, truth, s_true, R_true) -> dict:
+    by = {c["image"]: c for c in truth["cameras"]}
+    ref = np.array([by[n]["centre_enu_m"] for n in res.names])
+    est = s * res.centres @ R.T + t
+    up_est, up_true = R.T[:, 2], R_true.T[:, 2]
+    return {
+        "up_error_deg": float(np.degrees(np.arccos(np.clip(up_est @ up_true, -1, 1)))),
+        "camera_rmse_m": float(np.sqrt(np.mean(np.sum((est - ref) ** 2, axis=1)))),
+        "scale_error_pct": float(100 * abs(s / s_true - 1)),
+    }
+
+
+def bench_seed(seed: int, duration_s: float = 66.0) -> list[dict]:
+    import pycolmap
+    import pymap3d
+
+    out = []
+    with tempfile.TemporaryDirectory(prefix="fusemap-bench-") as tmp:
+        proj = Project(Path(tmp) / "walk")
+        sim = simulate(SimulationOptions(scenario="walk", seed=seed, duration_s=duration_s,
+                                         photos=True, turn_deg=20.0))
+        write_project(sim, proj)
+        write_photos(sim, proj)
+        truth = json.loads((proj.truth_dir() / "cameras.json").read_text())
+        names = sorted(p.name for p in proj.images_dir.iterdir())
+        t0 = time.perf_counter()
+        res = sfm.run(proj.images_dir, names, Path(tmp) / "work", sfm.SfmOptions())
+        t_sfm = time.perf_counter() - t0
+        s_true, R_true, _ = _true_similarity(res, truth)
+        o = sim.options.origin
+        # COLMAP: align to the geotags (the photos' EXIF, in the simulator's ENU)
+        from pipeline.exif import read_photo_meta
+
+        geo = []
+        for n in res.names:
+            m = read_photo_meta(proj.images_dir / n)
+            geo.append(pymap3d.geodetic2enu(m.lat_deg, m.lon_deg, m.alt_m, *o))
+        geo = np.array(geo)
+        ransac = pycolmap.RANSACOptions()
+        ransac.max_error = 2.0 * PHOTO_GEOTAG_SIGMA_M[0]
+        t0 = time.perf_counter()
+        sim3 = pycolmap.align_reconstruction_to_locations(res.reconstruction, res.names, geo, 3,
+                                                          ransac)
+        t_colmap = time.perf_counter() - t0
+        if sim3 is None:
+            out.append({"seed": seed, "route": "colmap", "failed": True})
+        else:
+            M = np.asarray(sim3.matrix())
+            sc = float(np.cbrt(np.linalg.det(M[:, :3])))
+            out.append({"seed": seed, "route": "colmap", "registered": len(res.names),
+                        **_metrics(sc, M[:, :3] / sc, M[:, 3], res, truth, s_true, R_true),
+                        "seconds_after_sfm": round(t_colmap, 3)})
+        for route, use_log in (("fusemap_photos", False), ("fusemap_log", True)):
+            opts = run_stage.RunOptions(render_view=False)
+            p2 = Project(proj.root, Path(tmp) / f"out_{route}")
+            t0 = time.perf_counter()
+            rep = run_stage.run(p2, opts, sfm_result=res, use_log=use_log)
+            t_rest = time.perf_counter() - t0
+            # the run's similarity maps SfM to ENU about its own origin; express it in the
+            # simulator's ENU (the truth's frame) through geodetic coordinates
+            cams = json.loads((p2.out_dir / "cameras.geojson").read_text())["features"]
+            by_name = {f["properties"]["image"]: f for f in cams}
+            est = []
+            for n in res.names:
+                lon, lat, h = by_name[n]["geometry"]["coordinates"]
+                est.append(pymap3d.geodetic2enu(lat, lon, h, *o))
+            est = np.array(est)
+            s, R, t = umeyama(res.centres, est)  # exact: est is a similarity of the centres
+            row = {"seed": seed, "route": route, "registered": len(res.names),
+                   **_metrics(s, R, t, res, truth, s_true, R_true),
+                   "seconds_after_sfm": round(t_rest, 3), "sfm_seconds": round(t_sfm, 3)}
+            if use_log:
+                row["time_offset_error_ms"] = round(
+                    1000 * abs(rep["time_offset_s"] - truth["time_offset_s"]), 3)
+                C = np.asarray(rep["camera_from_device"])
+                Ct = np.asarray(truth["camera_from_device"])
+                row["camera_from_device_error_deg"] = round(
+                    float(np.degrees(np.linalg.norm(log_so3(C @ Ct.T)))), 4)
+            out.append(row)
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--seeds", type=int, default=3)
+    a = ap.parse_args()
+    rows = []
+    for seed in range(a.seeds):
+        for row in bench_seed(seed):
+            rows.append(row)
+            print(json.dumps(row), flush=True)
+    summary: dict = {"summary": True}
+    for route in ("colmap", "fusemap_photos", "fusemap_log"):
+        r = [x for x in rows if x["route"] == route and not x.get("failed")]
+        if r:
+            summary[route] = {k: round(float(np.median([x[k] for x in r])), 4) for k in (
+                "up_error_deg", "camera_rmse_m", "scale_error_pct")}
+    print(json.dumps(summary), flush=True)
+
+
+if __name__ == "__main__":
+    main()
