@@ -243,13 +243,21 @@ def fuse_local(fixes: PositionFixes, accel: SpecificForce | None, gyro: AngularR
                                    threads=options.threads))
         return g, e, e.solve()
 
-    graph, engine, rep = solve([])
+    refine = (options.heading_from_motion and options.mode == "default"
+              and options.preintegrate and options.refine_heading and accel is not None)
+    coarse: list | None = None
+    coarse_acc: SpecificForce | None = None
+    if refine:
+        # the heading is found on a coarser graph (the first solve only serves the tilt and
+        # the motion fit, the profile only compares misfits); the final solve is full rate
+        coarse, coarse_acc = summarised(options.refine_rate_hz)
+    graph, engine, rep = solve([], coarse)
     solves = [rep]
     heading_part: dict[str, Any] = {"source": "none: heading unknown (uniform)"}
-    acc_stream = heading_accel or next((s for s in imu if isinstance(s, SpecificForce)), None)
+    acc_stream = coarse_acc if refine else (
+        heading_accel or next((s for s in imu if isinstance(s, SpecificForce)), None))
     if options.heading_from_motion and acc_stream is not None:
         mo = MotionHeadingOptions(window_s=options.motion_window_s)
-        refine = options.mode == "default" and options.preintegrate and options.refine_heading
         for _ in range(1 if refine else 2):
             ai = np.clip(np.searchsorted(graph.t_s, acc_stream.t_s), 0, graph.n_nodes - 1)
             R = engine.world_from_device()[ai]
@@ -258,15 +266,17 @@ def fuse_local(fixes: PositionFixes, accel: SpecificForce | None, gyro: AngularR
             heading_part = {"source": "motion (accelerometer + GNSS)", **summ}
             if hd.t_s.size == 0:
                 heading_part["source"] = "none: too little motion to resolve the heading"
-                refine = False
                 break
             if refine:
                 hd, prof = _refine_heading(hd, float(np.radians(summ["sigma_deg"])),
-                                           summarised(options.refine_rate_hz)[0], solve,
-                                           solves)
+                                           coarse or [], solve, solves)
                 heading_part.update(prof)
             graph, engine, rep = solve([hd])
             solves.append(rep)
+    if refine and len(solves) == 1:
+        # no heading found: the answer is the full-rate graph without one
+        graph, engine, rep = solve([])
+        solves.append(rep)
     x, sx = engine.position()
     v, _ = engine.velocity()
     Rwd = engine.world_from_device()
