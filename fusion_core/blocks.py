@@ -228,6 +228,18 @@ def run_tasks(tasks: list[Callable[[], None]], threads: int) -> None:
         for t in tasks:
             t()
         return
-    with ThreadPoolExecutor(max_workers=threads) as pool:
-        for f in [pool.submit(t) for t in tasks]:
-            f.result()
+    pool = _pool(threads)
+    for f in [pool.submit(t) for t in tasks]:
+        f.result()
+
+
+_POOLS: dict[int, ThreadPoolExecutor] = {}
+
+
+def _pool(threads: int) -> ThreadPoolExecutor:
+    """One long-lived pool per thread count (starting threads for every sweep cost more than
+    the sweep on short logs)."""
+    if threads not in _POOLS:
+        _POOLS[threads] = ThreadPoolExecutor(max_workers=threads,
+                                             thread_name_prefix="fusemap-sweep")
+    return _POOLS[threads]

@@ -81,6 +81,15 @@ class GyroTrack:
         inc = exp_so3((self.ws[:-1] + self.ws[1:]) / 2 * np.diff(self.ts)[:, None])
         self.Rs = _compose(np.eye(3), inc)
 
+    @classmethod
+    def of(cls, gyro: AngularRate) -> GyroTrack:
+        """The stream's track, integrated once and kept with the stream."""
+        track = getattr(gyro, "_track", None)
+        if track is None or track.ts.size != gyro.t_s.size:
+            track = cls(gyro)
+            object.__setattr__(gyro, "_track", track)
+        return track
+
     def at(self, t_s: NDArray[np.float64]) -> NDArray[np.float64]:
         """R(t) at times t_s (clamped to the gyro's span)."""
         ts, ws = self.ts, self.ws
@@ -93,7 +102,7 @@ class GyroTrack:
 def gyro_orientation(gyro: AngularRate, t_s: NDArray[np.float64]) -> NDArray[np.float64]:
     """Device rotation R(t) relative to the first gyro sample at times t_s
     (:class:`GyroTrack`)."""
-    return GyroTrack(gyro).at(t_s)
+    return GyroTrack.of(gyro).at(t_s)
 
 
 def summarise_gyro(gyro: AngularRate, nodes_s: NDArray[np.float64]) -> AngularRate:
@@ -119,7 +128,7 @@ def _window_means(accel: SpecificForce, nodes_s: NDArray[np.float64],
     f = accel.f_m_s2
     Rn = None
     if gyro is not None and gyro.t_s.size > 1:
-        track = GyroTrack(gyro)
+        track = GyroTrack.of(gyro)
         Rk = track.at(t)
         Rn = track.at(nodes_s)
         # f in the node's device frame: R(t_n)^T R(t_k) f_k
@@ -222,7 +231,7 @@ def preintegrate(accel: SpecificForce, nodes_s: NDArray[np.float64],
     seg = np.searchsorted(nodes, tau[:-1], side="right") - 1  # interval of each piece
     seg = np.clip(seg, 0, nodes.size - 2)
     if gyro is not None and gyro.t_s.size > 1:
-        track = GyroTrack(gyro)
+        track = GyroTrack.of(gyro)
         Rt = track.at(tau)
         Rn = track.at(nodes)
         RnT = np.swapaxes(Rn[seg], -1, -2)
@@ -321,14 +330,21 @@ def _gnss_moving(t_s: NDArray[np.float64], fixes: PositionFixes, half_window_s: 
     sig = float(np.median(fixes.sigma_m[:, :2]))
     lo = np.searchsorted(ft, t_s - half_window_s)
     hi = np.searchsorted(ft, t_s + half_window_s)
-    out = np.zeros(t_s.size, dtype=bool)
-    for k in np.nonzero(hi - lo >= 3)[0]:
-        tt = ft[lo[k]:hi[k]]
-        dt = tt - tt.mean()
-        sxx = float(dt @ dt)
-        if sxx <= 0:
-            continue
-        slope = dt @ (fp[lo[k]:hi[k]] - fp[lo[k]:hi[k]].mean(0)) / sxx
-        speed = float(np.hypot(*slope))
-        out[k] = speed > max(min_speed_m_s, 3.0 * sig / np.sqrt(sxx))
+    # least-squares slopes from running sums: sxx = S(t^2) - S(t)^2/n, sxy = S(t p) - S(t)S(p)/n
+    z = np.zeros(1)
+    c1 = np.concatenate([z, np.cumsum(ft - ft[0])])
+    c2 = np.concatenate([z, np.cumsum((ft - ft[0]) ** 2)])
+    cp = np.vstack([np.zeros((1, 2)), np.cumsum(fp, axis=0)])
+    ctp = np.vstack([np.zeros((1, 2)), np.cumsum(fp * (ft - ft[0])[:, None], axis=0)])
+    n = (hi - lo).astype(float)
+    ok = n >= 3
+    nn = np.maximum(n, 1.0)
+    st, stt = c1[hi] - c1[lo], c2[hi] - c2[lo]
+    sp, stp = cp[hi] - cp[lo], ctp[hi] - ctp[lo]
+    sxx = stt - st**2 / nn
+    sxy = stp - st[:, None] * sp / nn[:, None]
+    good = ok & (sxx > 1e-9)
+    speed = np.where(good, np.hypot(sxy[:, 0], sxy[:, 1]) / np.where(good, sxx, 1.0), 0.0)
+    out = good & (speed > np.maximum(min_speed_m_s,
+                                      3.0 * sig / np.sqrt(np.where(good, sxx, 1.0))))
     return out

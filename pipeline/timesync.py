@@ -67,7 +67,7 @@ def estimate(photo_t_s: NDArray[np.float64], world_from_camera: NDArray[np.float
     if np.degrees(np.linalg.norm(a, axis=1)).max() < 2.0:
         return None
 
-    track = GyroTrack(gyro)
+    track = GyroTrack.of(gyro)
 
     def cost(off: float) -> tuple[float, NDArray[np.float64], int]:
         t = tau - off
