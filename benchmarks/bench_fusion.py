@@ -122,6 +122,10 @@ def main() -> None:
         cases.append(("walk_600s", dict(scenario="walk", duration_s=600.0),
                       ("default", "paper")))
         cases.append(("drive_180s", dict(scenario="drive"), ("default", "nozupt")))
+    # warm up: load the compiled kernels and start the thread pool before anything is timed
+    warm = simulate(SimulationOptions(scenario="walk", duration_s=12.0, seed=99))
+    for mode in ("default", "paper"):
+        fuse_local(warm.gnss, warm.accel, warm.gyro, FuseOptions(mode=mode))
     for name, kw, modes in cases:
         for seed in range(a.seeds):
             print(json.dumps(run_case(name, SimulationOptions(seed=seed, **kw), modes,

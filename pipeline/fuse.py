@@ -64,6 +64,8 @@ class FuseOptions:
     accel_sigma_m_s2: float = 0.03  # accelerometer white noise, one sigma (paper Table 1)
     gyro_sigma_rad_s: float = float(np.deg2rad(0.055))  # gyroscope white noise (Table 1)
     gnss_outlier_prob: float = 0.05  # prior share of wrong GNSS fixes (the uniform part)
+    reject_fix_chi2: float = 16.27  # a fix whose 3-D residual exceeds this (chi2, 3 dof,
+    #                                 p = 0.999) after the first solve is dropped whole; 0: keep
     default_gnss_accuracy_m: float = 10.0  # when a fix reports no accuracy
     preintegrate: bool = True  # default mode: IMU-driven motion model (else point summaries)
     max_imu_gap_s: float = 0.5  # IMU gaps longer than this are not bridged by preintegration
@@ -236,9 +238,11 @@ def fuse_local(fixes: PositionFixes, accel: SpecificForce | None, gyro: AngularR
         imu, heading_accel = summarised(options.rate_hz)
     t_prep = time.perf_counter() - t_start
 
+    used = {"fixes": fixes}
+
     def solve(extra: list, streams: list | None = None) -> tuple[RigidBodyGraph, Engine, Any]:
         g = RigidBodyGraph(GraphOptions(jerk_psd=jerk_psd, K=options.kernels))
-        g.add(fixes, *(imu if streams is None else streams), *extra)
+        g.add(used["fixes"], *(imu if streams is None else streams), *extra)
         e = Engine(g, SolveOptions(max_iterations=options.max_iterations,
                                    threads=options.threads))
         return g, e, e.solve()
@@ -253,6 +257,16 @@ def fuse_local(fixes: PositionFixes, accel: SpecificForce | None, gyro: AngularR
         coarse, coarse_acc = summarised(options.refine_rate_hz)
     graph, engine, rep = solve([], coarse)
     solves = [rep]
+    n_rejected_3d = 0
+    if options.reject_fix_chi2 > 0:
+        used["fixes"], n_rejected_3d = _screen_fixes(fixes, graph, engine,
+                                                     options.reject_fix_chi2)
+        fixes_h = used["fixes"]
+        if n_rejected_3d:
+            graph, engine, rep = solve([], coarse)
+            solves.append(rep)
+    else:
+        fixes_h = fixes
     heading_part: dict[str, Any] = {"source": "none: heading unknown (uniform)"}
     acc_stream = coarse_acc if refine else (
         heading_accel or next((s for s in imu if isinstance(s, SpecificForce)), None))
@@ -261,8 +275,8 @@ def fuse_local(fixes: PositionFixes, accel: SpecificForce | None, gyro: AngularR
         for _ in range(1 if refine else 2):
             ai = np.clip(np.searchsorted(graph.t_s, acc_stream.t_s), 0, graph.n_nodes - 1)
             R = engine.world_from_device()[ai]
-            hd, summ = motion_headings(acc_stream.t_s, acc_stream.f_m_s2, R, fixes.t_s,
-                                       fixes.enu_m[:, :2], fixes.sigma_m[:, :2], mo)
+            hd, summ = motion_headings(acc_stream.t_s, acc_stream.f_m_s2, R, fixes_h.t_s,
+                                       fixes_h.enu_m[:, :2], fixes_h.sigma_m[:, :2], mo)
             heading_part = {"source": "motion (accelerometer + GNSS)", **summ}
             if hd.t_s.size == 0:
                 heading_part["source"] = "none: too little motion to resolve the heading"
@@ -291,6 +305,7 @@ def fuse_local(fixes: PositionFixes, accel: SpecificForce | None, gyro: AngularR
             "accelerometer_samples": 0 if accel is None else accel.t_s.size,
             "gyroscope_samples": 0 if gyro is None else gyro.t_s.size}.items()},
         "constant_nodes": graph.sensors(),
+        "gnss_fixes_rejected_3d": int(n_rejected_3d),
         "iterations": [r.iterations for r in solves],
         "converged": bool(all(r.converged for r in solves)),
         "heading": heading_part,
@@ -301,6 +316,22 @@ def fuse_local(fixes: PositionFixes, accel: SpecificForce | None, gyro: AngularR
     }
     return FuseResult(graph.t_s + t0, x, sx, v, Rwd, engine.heading_sigma(), origin, report,
                       fixes.t_s + t0, fixes.enu_m)
+
+
+def _screen_fixes(fixes: PositionFixes, graph: RigidBodyGraph, engine: Engine,
+                  chi2: float) -> tuple[PositionFixes, int]:
+    """Drop the fixes whose whole 3-D residual against a first solve is beyond ``chi2``
+    (sum over axes of r^2 / (sigma_fix^2 + sigma_fused^2)).  The engine's mixtures judge each
+    axis alone, so a fix that is far off horizontally would still count vertically; a GNSS
+    outlier is one event in all three coordinates."""
+    x, sx = engine.position()
+    node = graph._attach(fixes.t_s)
+    d2 = np.sum((fixes.enu_m - x[node]) ** 2 / (fixes.sigma_m**2 + sx[node] ** 2), axis=1)
+    keep = d2 <= chi2
+    if keep.all() or keep.sum() < 3:
+        return fixes, 0
+    return (PositionFixes(fixes.t_s[keep], fixes.enu_m[keep], fixes.sigma_m[keep],
+                          fixes.outlier_prob), int((~keep).sum()))
 
 
 def _refine_heading(hd: Headings, sigma_rad: float, coarse: list, solve, solves: list
