@@ -10,7 +10,9 @@ with tau_i the photo's time on the camera clock and ``offset`` = camera clock mi
 So their rotation vectors satisfy a_ij = C b_ij: for a trial offset, C is the orthogonal
 Procrustes (Kabsch) fit of the b's onto the a's, and the misfit sum |a - C b|^2 is the cost.
 The offset is searched on a grid over +-``search_s`` and refined by golden-section search.
-Pairs of nearby photos carry the information (the phone's sway and turns between them).
+Pairs of nearby photos carry the information (the phone's sway and turns between them); the fit
+is trimmed (the worst quarter of the pairs left out) so a badly registered photo does not spoil
+it.
 """
 
 from __future__ import annotations
@@ -23,6 +25,9 @@ from numpy.typing import NDArray
 from fusion_core.graph import AngularRate
 from fusion_core.rotation import log_so3
 from fusion_core.summarise import GyroTrack
+
+#: share of the photo pairs kept by the trimmed fit
+TRIM_KEEP = 0.75
 
 
 @dataclass
@@ -78,9 +83,17 @@ def estimate(photo_t_s: NDArray[np.float64], world_from_camera: NDArray[np.float
         G = track.at(t)
         B = np.swapaxes(G[i[ok]], -1, -2) @ G[j[ok]]
         b = log_so3(B)
-        C = _kabsch(b, a[ok])
-        r = a[ok] - b @ C.T
-        return float(np.mean(np.sum(r**2, axis=1))), C, int(ok.sum())
+        aa = a[ok]
+        C = _kabsch(b, aa)
+        # trimmed least squares: a badly registered photo spoils the pairs it is in, so the
+        # worst quarter of the pairs is left out and C refitted (twice)
+        keep = np.ones(len(b), dtype=bool)
+        for _ in range(2):
+            r2 = np.sum((aa - b @ C.T) ** 2, axis=1)
+            keep = r2 <= np.quantile(r2, TRIM_KEEP)
+            C = _kabsch(b[keep], aa[keep])
+        r2 = np.sum((aa[keep] - b[keep] @ C.T) ** 2, axis=1)
+        return float(np.mean(r2)), C, int(keep.sum())
 
     grid = np.arange(-search_s, search_s + step_s / 2, step_s)
     costs = np.array([cost(float(o))[0] for o in grid])
