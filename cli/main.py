@@ -279,7 +279,8 @@ def _view(args: argparse.Namespace) -> int:
               file=sys.stderr)
         return EXIT_USAGE
     if args.png is not None:
-        view.render_png(args.out, args.png, view=args.view)
+        with view.quiet_stdout():  # the renderer's C++ start-up lines
+            view.render_png(args.out, args.png, view=args.view)
         if not args.quiet:
             print(f"wrote {args.png}")
     else:

@@ -10,12 +10,9 @@ report.json and a rendered view.
 
 from __future__ import annotations
 
-import contextlib
 import json
 import logging
-import os
 import shutil
-import sys
 import tempfile
 import time
 from dataclasses import asdict, dataclass, field
@@ -132,6 +129,13 @@ def run(project: Project, options: RunOptions | None = None, *, sfm_result: Any 
         sync = _sync(res, photo_t, streams, project, options)
         priors, how = _priors(res, by_name, fused, sync, origin, photo_t, options)
         sim3 = georef.estimate_similarity(res.centres, res.world_from_camera, priors)
+        pos_sig = float(np.median(priors.pos_sigma_m[np.isfinite(priors.pos_enu_m[:, 0])]))
+        if sim3.report["position_residual_rms_m"] > 3.0 * max(pos_sig, 0.1) * np.sqrt(3.0):
+            warnings.append(
+                f"the SfM cameras fit their position priors to "
+                f"{sim3.report['position_residual_rms_m']:.1f} m RMS against a prior sigma of "
+                f"{pos_sig:.1f} m: the SfM model may be distorted (try --threads 1, more overlap "
+                "between photos, or check the geotags)")
         xyz = sim3.apply(res.points_xyz)
         centres = sim3.apply(res.centres)
         W_enu = sim3.R @ res.world_from_camera
@@ -174,7 +178,7 @@ def run(project: Project, options: RunOptions | None = None, *, sfm_result: Any 
         try:
             from pipeline import view
 
-            with _quiet_stdout():  # the renderer's C++ start-up lines
+            with view.quiet_stdout():  # the renderer's C++ start-up lines
                 view.render_png(out, out / "view.png")
             outputs.append("view.png")
         except Exception as e:  # noqa: BLE001 - a view is a convenience, never fatal
@@ -184,21 +188,6 @@ def run(project: Project, options: RunOptions | None = None, *, sfm_result: Any 
     atomic_write(project.output("report.json"),
                  (json.dumps(report, indent=2, default=_json) + "\n").encode())
     return report
-
-
-@contextlib.contextmanager
-def _quiet_stdout():
-    """Send file descriptor 1 to /dev/null for the duration (C++ libraries print there)."""
-    sys.stdout.flush()
-    saved = os.dup(1)
-    devnull = os.open(os.devnull, os.O_WRONLY)
-    try:
-        os.dup2(devnull, 1)
-        yield
-    finally:
-        os.dup2(saved, 1)
-        os.close(saved)
-        os.close(devnull)
 
 
 def _json(x: Any) -> Any:

@@ -12,10 +12,13 @@ centre, so float32 GPU coordinates lose nothing.
 
 from __future__ import annotations
 
+import contextlib
 import io
 import logging
 import math
-from collections.abc import Sequence
+import os
+import sys
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -426,3 +429,18 @@ def show(out_dir: Path | str | Sequence[Path | str]) -> None:
     lo, hi = scene.bounds()
     geoms = [g for _, g in _open3d_geometries(scene, (lo + hi) / 2)]
     o3d.visualization.draw_geometries(geoms, window_name="fusemap")
+
+
+@contextlib.contextmanager
+def quiet_stdout() -> Iterator[None]:
+    """Send file descriptor 1 to /dev/null for the duration (C++ libraries print there)."""
+    sys.stdout.flush()
+    saved = os.dup(1)
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(devnull, 1)
+        yield
+    finally:
+        os.dup2(saved, 1)
+        os.close(saved)
+        os.close(devnull)
