@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import logging
 import sys
@@ -206,7 +207,8 @@ def _fuse(args: argparse.Namespace) -> int:
     over = {k: v for k, v in (("mode", args.mode), ("rate_hz", args.rate),
                               ("threads", args.threads)) if v is not None}
     opts = dataclasses.replace(opts, **over)
-    report = fuse.run(project, opts)
+    with _status(args, "fusemap fuse: reading the log"):
+        report = fuse.run(project, opts)
     if not args.quiet:
         _print_fuse_summary(report, project)
     return EXIT_OK
@@ -227,6 +229,48 @@ def _print_fuse_summary(report: dict, project) -> None:
         "wrote " + ", ".join(str(project.output(n)) for n in report["outputs"]),
     ]
     print("\n".join(lines))
+
+
+class _StatusHandler(logging.Handler):
+    """Shows the stages' progress messages on one live status line (with elapsed time)."""
+
+    def __init__(self, status, t0: float) -> None:
+        super().__init__(logging.INFO)
+        self.status, self.t0 = status, t0
+
+    def emit(self, record: logging.LogRecord) -> None:
+        import time
+
+        if record.levelno >= logging.WARNING:
+            return
+        self.status.update(f"{record.getMessage()}  [{time.perf_counter() - self.t0:.0f} s]")
+
+
+@contextlib.contextmanager
+def _status(args: argparse.Namespace, first: str):
+    """A live status line on an interactive terminal (stage messages, elapsed seconds); plain
+    log lines otherwise (pipes, CI, --verbose, --quiet)."""
+    if args.quiet or args.verbose or not sys.stderr.isatty():
+        yield
+        return
+    import time
+
+    from rich.console import Console
+
+    console = Console(stderr=True)
+    root = logging.getLogger()
+    old = [h for h in root.handlers]
+    with console.status(first) as status:
+        handler = _StatusHandler(status, time.perf_counter())
+        for h in old:
+            root.removeHandler(h)
+        root.addHandler(handler)
+        try:
+            yield
+        finally:
+            root.removeHandler(handler)
+            for h in old:
+                root.addHandler(h)
 
 
 def _run(args: argparse.Namespace) -> int:
@@ -251,7 +295,8 @@ def _run(args: argparse.Namespace) -> int:
     if args.max_image_size is not None:
         sfm_o = dataclasses.replace(sfm_o, max_image_size=args.max_image_size)
     opts = run_stage.RunOptions(render_view=not args.no_view, sfm=sfm_o, fuse=fuse_o)
-    rep = run_stage.run(project, opts)
+    with _status(args, "fusemap run: starting"):
+        rep = run_stage.run(project, opts)
     if not args.quiet:
         g = rep["georeference"]
         ph = rep["photos"]

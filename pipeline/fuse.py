@@ -255,6 +255,7 @@ def fuse_local(fixes: PositionFixes, accel: SpecificForce | None, gyro: AngularR
         # the heading is found on a coarser graph (the first solve only serves the tilt and
         # the motion fit, the profile only compares misfits); the final solve is full rate
         coarse, coarse_acc = summarised(options.refine_rate_hz)
+    log.info("fusion: first solve (heading unknown)")
     graph, engine, rep = solve([], coarse)
     solves = [rep]
     n_rejected_3d = 0
@@ -282,9 +283,11 @@ def fuse_local(fixes: PositionFixes, accel: SpecificForce | None, gyro: AngularR
                 heading_part["source"] = "none: too little motion to resolve the heading"
                 break
             if refine:
+                log.info("fusion: profiling the heading from motion")
                 hd, prof = _refine_heading(hd, float(np.radians(summ["sigma_deg"])),
                                            coarse or [], solve, solves)
                 heading_part.update(prof)
+            log.info("fusion: final solve with the heading")
             graph, engine, rep = solve([hd])
             solves.append(rep)
     if refine and len(solves) == 1:

@@ -105,6 +105,7 @@ def run(project: Project, options: RunOptions | None = None, *, sfm_result: Any 
 
     options = options or RunOptions()
     t_all = time.perf_counter()
+    log.info("reading the photos' metadata")
     paths, metas, warnings = _photos(project)
     by_name = {p.name: m for p, m in zip(paths, metas, strict=True)}
     names = [p.name for p in paths]
@@ -121,13 +122,16 @@ def run(project: Project, options: RunOptions | None = None, *, sfm_result: Any 
         streams = None
         log_part: dict[str, Any] = {}
         if use_log and project.sensors_dir.is_dir() and any(project.sensors_dir.iterdir()):
+            log.info("fusing the phone log (IMU + GNSS)")
             streams, log_part = load_log(project)
             fused = fuse_streams(streams, options.fuse)
         origin = _origin(fused, [by_name[n] for n in res.names])
         photo_t = np.array([by_name[n].time_unix_s if by_name[n].time_unix_s is not None
                             else np.nan for n in res.names])
+        log.info("matching the photos' rotations to the gyro (clock offset, camera mounting)")
         sync = _sync(res, photo_t, streams, project, options)
         priors, how = _priors(res, by_name, fused, sync, origin, photo_t, options)
+        log.info("georeferencing and levelling")
         sim3 = georef.estimate_similarity(res.centres, res.world_from_camera, priors)
         pos_sig = float(np.median(priors.pos_sigma_m[np.isfinite(priors.pos_enu_m[:, 0])]))
         if sim3.report["position_residual_rms_m"] > 3.0 * max(pos_sig, 0.1) * np.sqrt(3.0):
@@ -143,6 +147,7 @@ def run(project: Project, options: RunOptions | None = None, *, sfm_result: Any 
         # outputs
         out = project.out_dir
         out.mkdir(parents=True, exist_ok=True)
+        log.info("writing cloud.ply, cloud.las, cameras.geojson, sparse/")
         export.write_ply(out / "cloud.ply", xyz, res.points_rgb, origin)
         las_info = export.write_las(out / "cloud.las", xyz, res.points_rgb, origin)
         sig = np.broadcast_to(np.where(np.isfinite(priors.pos_sigma_m), priors.pos_sigma_m,
@@ -178,6 +183,7 @@ def run(project: Project, options: RunOptions | None = None, *, sfm_result: Any 
         try:
             from pipeline import view
 
+            log.info("rendering view.png")
             with view.quiet_stdout():  # the renderer's C++ start-up lines
                 view.render_png(out, out / "view.png")
             outputs.append("view.png")
