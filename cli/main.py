@@ -191,18 +191,29 @@ def _simulate(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
-def _fuse(args: argparse.Namespace) -> int:
-    import dataclasses
-
-    from pipeline import fuse
-    from pipeline.options import apply_section, read_options_file
+def _project_options(args: argparse.Namespace, command: str):
+    """The command's Project and its fusemap.toml sections, or None (after saying why) when
+    the project folder does not exist."""
+    from pipeline.options import read_options_file
     from pipeline.project import Project
 
     project = Project(args.project, args.out)
     if not project.root.is_dir():
-        print(f"fusemap fuse: {project.root}: no such project folder", file=sys.stderr)
+        print(f"fusemap {command}: {project.root}: no such project folder", file=sys.stderr)
+        return None
+    return project, read_options_file(project.options_path)
+
+
+def _fuse(args: argparse.Namespace) -> int:
+    import dataclasses
+
+    from pipeline import fuse
+    from pipeline.options import apply_section
+
+    loaded = _project_options(args, "fuse")
+    if loaded is None:
         return EXIT_USAGE
-    sections = read_options_file(project.options_path)
+    project, sections = loaded
     opts = apply_section(fuse.FuseOptions(), sections.get("fuse"), project.options_path, "fuse")
     over = {k: v for k, v in (("mode", args.mode), ("rate_hz", args.rate),
                               ("threads", args.threads)) if v is not None}
@@ -278,15 +289,13 @@ def _run(args: argparse.Namespace) -> int:
 
     from pipeline import run as run_stage
     from pipeline.fuse import FuseOptions
-    from pipeline.options import apply_section, read_options_file
-    from pipeline.project import Project
+    from pipeline.options import apply_section
     from pipeline.sfm import SfmOptions
 
-    project = Project(args.project, args.out)
-    if not project.root.is_dir():
-        print(f"fusemap run: {project.root}: no such project folder", file=sys.stderr)
+    loaded = _project_options(args, "run")
+    if loaded is None:
         return EXIT_USAGE
-    sections = read_options_file(project.options_path)
+    project, sections = loaded
     sfm_o = apply_section(SfmOptions(), sections.get("sfm"), project.options_path, "sfm")
     fuse_o = apply_section(FuseOptions(), sections.get("fuse"), project.options_path, "fuse")
     if args.threads is not None:

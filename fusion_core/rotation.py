@@ -7,6 +7,7 @@ Frames: world = local ENU; device = Android convention (x right, y up the screen
 from __future__ import annotations
 
 import numpy as np
+from numba import njit
 from numpy.typing import ArrayLike, NDArray
 
 #: standard gravity, m/s^2 (g_w = (0, 0, -G) in ENU)
@@ -182,3 +183,31 @@ def wrap_angle(a: ArrayLike) -> NDArray[np.float64]:
     """Angles to (-pi, pi]."""
     a = np.asarray(a, dtype=float)
     return a - 2 * np.pi * np.floor((a + np.pi) / (2 * np.pi))
+
+
+@njit(cache=True)
+def compose_sequence(R0: NDArray[np.float64], inc: NDArray[np.float64]) -> NDArray[np.float64]:
+    """R[0] = R0, R[k+1] = R[k] inc[k] (sequential composition), re-orthonormalised every 1000
+    steps so long products stay rotations."""
+    n = inc.shape[0] + 1
+    out = np.empty((n, 3, 3))
+    out[0] = R0
+    for i in range(1, n):
+        out[i] = out[i - 1] @ inc[i - 1]
+        if i % 1000 == 0:
+            u, _, vt = np.linalg.svd(out[i])
+            out[i] = u @ vt
+    return out
+
+
+def interpolate_rotations(t_nodes: NDArray[np.float64], R: NDArray[np.float64],
+                          t: ArrayLike) -> NDArray[np.float64]:
+    """Rotations (n, 3, 3) at times t (s) on the geodesic between the bracketing nodes,
+    R_k Exp(w Log(R_k^T R_k+1)), w = (t - t_k) / (t_k+1 - t_k) clipped to [0, 1]."""
+    t = np.atleast_1d(np.asarray(t, dtype=float))
+    k = np.clip(np.searchsorted(t_nodes, t, side="right") - 1, 0, t_nodes.size - 2)
+    dt = t_nodes[k + 1] - t_nodes[k]
+    frac = np.where(dt > 0, np.clip((t - t_nodes[k]) / np.where(dt > 0, dt, 1.0), 0.0, 1.0),
+                    0.0)
+    rel = log_so3(np.swapaxes(R[k], -1, -2) @ R[k + 1])
+    return R[k] @ exp_so3(rel * frac[:, None])

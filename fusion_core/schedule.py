@@ -23,7 +23,6 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
-from numba import njit
 from numpy.typing import NDArray
 
 from fusion_core.blocks import BlockChains, Observations, run_tasks
@@ -40,7 +39,15 @@ from fusion_core.graph import (
     VelocityFixes,
 )
 from fusion_core.mixture import BoundedGMM
-from fusion_core.rotation import G, exp_so3, heading_of, log_so3, tilt_from_up, wrap_angle
+from fusion_core.rotation import (
+    G,
+    compose_sequence,
+    exp_so3,
+    heading_of,
+    log_so3,
+    tilt_from_up,
+    wrap_angle,
+)
 
 #: share of an angle's belief variance counted as white noise in the IMU-driven motion model:
 #: the angles' errors are nearly constant over many intervals (the gyro carries them), so adding
@@ -80,17 +87,6 @@ class SolveReport:
     @property
     def node_updates_per_s(self) -> float:
         return self.node_updates / self.seconds if self.seconds > 0 else float("inf")
-
-
-@njit(cache=True)
-def _integrate(R0: NDArray[np.float64], inc: NDArray[np.float64]) -> NDArray[np.float64]:
-    """R[0] = R0, R[n+1] = R[n] inc[n] (sequential composition)."""
-    n = inc.shape[0] + 1
-    out = np.empty((n, 3, 3))
-    out[0] = R0
-    for i in range(1, n):
-        out[i] = out[i - 1] @ inc[i - 1]
-    return out
 
 
 def _ca_model(dt: NDArray[np.float64], q: float) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
@@ -205,7 +201,7 @@ class Engine:
             R0 = tilt_from_up(fp.dv_m_s[int(np.argmin(fp.t0_s))])
         dt = np.diff(self.graph.t_s)
         inc = exp_so3(w[:-1] * dt[:, None]) if N > 1 else np.zeros((0, 3, 3))
-        self.R_ref = _integrate(R0, inc)
+        self.R_ref = compose_sequence(R0, inc)
 
     def _build(self) -> None:
         g = self.graph
@@ -257,6 +253,17 @@ class Engine:
         var = np.where(known, self.hdg.bel_P[0, :, 0, 0], UNIFORM_ANGLE_VAR)
         return mu, var
 
+    def _tilt_state(self, first: bool) -> tuple[NDArray[np.float64], NDArray[np.float64],
+                                                NDArray[np.float64], NDArray[np.float64]]:
+        """Up-angle perturbation means and variances per node: (d_n mean, var, d_e mean, var);
+        before the first sweep 0 with a (0.1 rad)^2 assumption."""
+        assert self.hor is not None
+        if first:
+            z, v = np.zeros(self.graph.n_nodes), np.full(self.graph.n_nodes, 0.1**2)
+            return z, v, z, v
+        return (self.hor.bel_m[0, :, 3], self.hor.bel_P[0, :, 3, 3],
+                self.hor.bel_m[1, :, 3], self.hor.bel_P[1, :, 3, 3])
+
     def _set_observations(self, first: bool) -> None:
         """Constant nodes -> observation rows of the blocks, expanded about the reference.
 
@@ -292,12 +299,7 @@ class Engine:
                                  vf.stream.sigma_m_s[:, ax] ** 2, np.zeros(n), np.ones(n))
                 (hor_parts[ax] if ax < 2 else ver_parts).append(o)
         du_mu, du_var = self._heading_state()
-        if first:
-            dn_mu = de_mu = np.zeros(g.n_nodes)
-            dn_var = de_var = np.full(g.n_nodes, 0.1**2)
-        else:
-            dn_mu, dn_var = self.hor.bel_m[0, :, 3], self.hor.bel_P[0, :, 3, 3]
-            de_mu, de_var = self.hor.bel_m[1, :, 3], self.hor.bel_P[1, :, 3, 3]
+        dn_mu, dn_var, de_mu, de_var = self._tilt_state(first)
         for sf in g.of_type(SpecificForce):
             nodes = sf.node
             n = nodes.size
@@ -349,12 +351,7 @@ class Engine:
         if not pre or g.n_nodes < 2:
             return
         du_mu, du_var = self._heading_state()
-        if first:
-            dn_mu = de_mu = np.zeros(g.n_nodes)
-            dn_var = de_var = np.full(g.n_nodes, 0.1**2)
-        else:
-            dn_mu, dn_var = self.hor.bel_m[0, :, 3], self.hor.bel_P[0, :, 3, 3]
-            de_mu, de_var = self.hor.bel_m[1, :, 3], self.hor.bel_P[1, :, 3, 3]
+        dn_mu, dn_var, de_mu, de_var = self._tilt_state(first)
         for s in pre:
             n0 = g._attach(s.t0_s)
             ok = (n0 < g.n_nodes - 1) & (np.abs(g.t_s[np.minimum(n0 + 1, g.n_nodes - 1)]
@@ -582,7 +579,6 @@ class Engine:
             n0 = g._attach(s.t0_s)
             n0 = n0[n0 < g.n_nodes - 1]
             for c, bi in ((self.hor, 0), (self.hor, 1), (self.ver, 0)):
-                d = c.d
                 m0, m1 = c.bel_m[bi, n0], c.bel_m[bi, n0 + 1]
                 pred = np.einsum("nij,nj->ni", c.F[bi, n0], m0) + c.b[bi, n0]
                 r = (m1 - pred)[:, :2]
@@ -592,7 +588,6 @@ class Engine:
                 qi00, qi11, qi01 = Q[:, 1, 1] / det, Q[:, 0, 0] / det, -Q[:, 0, 1] / det
                 q = qi00 * r[:, 0] ** 2 + qi11 * r[:, 1] ** 2 + 2 * qi01 * r[:, 0] * r[:, 1]
                 J += float(q[ok].sum())
-                del d
         # the up angles' own chain (gyro-driven): without it a wrong heading could be bought
         # back by a free tilt (in a steady turn one mimics the other)
         for bi in range(2):

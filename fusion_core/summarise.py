@@ -22,7 +22,6 @@ constant node per rigid body and sensor:
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
 from numpy.typing import NDArray
 
 from fusion_core.graph import (
@@ -32,21 +31,7 @@ from fusion_core.graph import (
     SpecificForce,
     VelocityFixes,
 )
-from fusion_core.rotation import exp_so3, log_so3
-
-
-@njit(cache=True)
-def _compose(R0: NDArray[np.float64], inc: NDArray[np.float64]) -> NDArray[np.float64]:
-    """R[0] = R0, R[k+1] = R[k] inc[k], renormalised every 1000 steps."""
-    n = inc.shape[0] + 1
-    out = np.empty((n, 3, 3))
-    out[0] = R0
-    for i in range(1, n):
-        out[i] = out[i - 1] @ inc[i - 1]
-        if i % 1000 == 0:
-            u, _, vt = np.linalg.svd(out[i])
-            out[i] = u @ vt
-    return out
+from fusion_core.rotation import compose_sequence, exp_so3, log_so3
 
 
 def node_times(t_start_s: float, t_stop_s: float, rate_hz: float,
@@ -79,7 +64,7 @@ class GyroTrack:
         order = np.argsort(gyro.t_s)
         self.ts, self.ws = gyro.t_s[order], gyro.w_rad_s[order]
         inc = exp_so3((self.ws[:-1] + self.ws[1:]) / 2 * np.diff(self.ts)[:, None])
-        self.Rs = _compose(np.eye(3), inc)
+        self.Rs = compose_sequence(np.eye(3), inc)
 
     @classmethod
     def of(cls, gyro: AngularRate) -> GyroTrack:

@@ -380,6 +380,18 @@ def _runs(mask: NDArray[np.bool_]) -> list[tuple[int, int]]:
                     strict=True))
 
 
+def _stream(t_s: ArrayLike, x: ArrayLike, name: str,
+            t_name: str) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """A (n,) time vector and its (n, 3) samples as float arrays; ValueError otherwise."""
+    t = np.asarray(t_s, dtype=float)
+    v = np.asarray(x, dtype=float)
+    if v.ndim != 2 or v.shape[1] != 3 or t.shape != (v.shape[0],):
+        raise ValueError(f"{name} must be (n, 3) with {t_name} (n,), got {v.shape} and {t.shape}")
+    if np.any(np.diff(t) < 0):
+        raise ValueError(f"{t_name} must be non-decreasing")
+    return t, v
+
+
 def detect_static_segments(
     t_s: ArrayLike, accel: ArrayLike, gyro_t: ArrayLike | None = None,
     gyro: ArrayLike | None = None, *, window_s: float = 1.0, min_duration_s: float = 2.0,
@@ -407,12 +419,7 @@ def detect_static_segments(
     m/s^2; gyro_t (m,) s and gyro (m, 3) rad/s, optional; window_s, min_duration_s, trim_s,
     merge_gap_s in s.
     """
-    t = np.asarray(t_s, dtype=float)
-    a = np.asarray(accel, dtype=float)
-    if a.ndim != 2 or a.shape[1] != 3 or t.shape != (a.shape[0],):
-        raise ValueError(f"accel must be (n, 3) with t_s (n,), got {a.shape} and {t.shape}")
-    if np.any(np.diff(t) < 0):
-        raise ValueError("t_s must be non-decreasing")
+    t, a = _stream(t_s, accel, "accel", "t_s")
     if not (window_s > 0 and min_duration_s >= 0 and threshold_factor > 0):
         raise ValueError("window_s > 0, min_duration_s >= 0 and threshold_factor > 0 required")
     if t.size < 3:
@@ -422,12 +429,7 @@ def detect_static_segments(
     a_floor = max(_noise_floor(a_sd[a_n >= 3], floor_quantile), min_accel_floor_m_s2)
     still = (a_n >= 3) & (a_sd <= threshold_factor * a_floor)
     if gyro is not None and gyro_t is not None:
-        tg = np.asarray(gyro_t, dtype=float)
-        w = np.asarray(gyro, dtype=float)
-        if w.ndim != 2 or w.shape[1] != 3 or tg.shape != (w.shape[0],):
-            raise ValueError(f"gyro must be (m, 3) with gyro_t (m,), got {w.shape}, {tg.shape}")
-        if np.any(np.diff(tg) < 0):
-            raise ValueError("gyro_t must be non-decreasing")
+        tg, w = _stream(gyro_t, gyro, "gyro", "gyro_t")
         w_mean, w_sd, w_n = _window_stats(tg, w, t, half)
         ok = w_n >= 3
         w_floor = max(_noise_floor(w_sd[ok], floor_quantile), min_gyro_floor_rad_s)

@@ -7,8 +7,6 @@ of the fused positions against the raw GNSS) and ``report.json`` into the output
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -16,6 +14,7 @@ import numpy as np
 
 from fusion_core import Engine, GraphOptions, RigidBodyGraph, SolveOptions
 from fusion_core.rotation import quat_from_matrix
+from pipeline.project import atomic_write
 from pipeline.simulate import simulate_stationary
 
 
@@ -25,18 +24,6 @@ class DemoOptions:
     seed: int = 0  # random seed of the simulation
     threads: int = 2  # engine threads
     jerk_psd: float = 0.01  # process noise of the constant-acceleration model, (m/s^3)^2/Hz
-
-
-def _atomic_write(path: Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def run(out_dir: Path, options: DemoOptions) -> dict:
@@ -53,7 +40,7 @@ def run(out_dir: Path, options: DemoOptions) -> dict:
     for i in range(graph.n_nodes):
         vals = [graph.t_s[i], *x[i], *s[i], *q[i], *v[i]]
         rows.append(",".join(f"{val:.6f}" for val in vals))
-    _atomic_write(out_dir / "trajectory.csv", ("\n".join(rows) + "\n").encode())
+    atomic_write(out_dir / "trajectory.csv", ("\n".join(rows) + "\n").encode())
     raw_rmse = float(np.sqrt(np.mean(np.sum(sim.gnss.enu_m**2, axis=1))))
     fused_rmse = float(np.sqrt(np.mean(np.sum((x - sim.truth_enu_m) ** 2, axis=1))))
     up_true = sim.truth_world_from_device[:, 2, :]
@@ -73,7 +60,7 @@ def run(out_dir: Path, options: DemoOptions) -> dict:
         "max_up_error_deg": round(float(up_err.max()), 4),
         "heading": "unknown (uniform): no compass or motion in this log",
     }
-    _atomic_write(out_dir / "report.json", (json.dumps(summary, indent=2) + "\n").encode())
+    atomic_write(out_dir / "report.json", (json.dumps(summary, indent=2) + "\n").encode())
     _scatter(out_dir / "scatter.png", sim.gnss.enu_m, x)
     return summary
 
@@ -100,4 +87,4 @@ def _scatter(path: Path, gnss, fused) -> None:
     buf = io.BytesIO()
     fig.savefig(buf, format="png", bbox_inches="tight")
     plt.close(fig)
-    _atomic_write(path, buf.getvalue())
+    atomic_write(path, buf.getvalue())

@@ -44,7 +44,7 @@ from fusion_core.summarise import (
     summarise_gyro,
     zero_velocity,
 )
-from pipeline.errors import BadInputError, FusemapError
+from pipeline.errors import BadInputError
 from pipeline.project import Project, atomic_write
 
 log = logging.getLogger(__name__)
@@ -91,8 +91,6 @@ class FuseResult:
     heading_sigma_rad: NDArray[np.float64]
     origin: dict[str, float]
     report: dict[str, Any] = field(default_factory=dict)
-    gnss_t_unix_s: NDArray[np.float64] = field(default_factory=lambda: np.zeros(0))
-    gnss_enu_m: NDArray[np.float64] = field(default_factory=lambda: np.zeros((0, 3)))
 
 
 def _pick(logs: list, attr: str):
@@ -317,8 +315,7 @@ def fuse_local(fixes: PositionFixes, accel: SpecificForce | None, gyro: AngularR
                       "total": round(total, 4)},
         "options": asdict(options),
     }
-    return FuseResult(graph.t_s + t0, x, sx, v, Rwd, engine.heading_sigma(), origin, report,
-                      fixes.t_s + t0, fixes.enu_m)
+    return FuseResult(graph.t_s + t0, x, sx, v, Rwd, engine.heading_sigma(), origin, report)
 
 
 def _screen_fixes(fixes: PositionFixes, graph: RigidBodyGraph, engine: Engine,
@@ -388,7 +385,7 @@ def trajectory_csv(res: FuseResult) -> bytes:
     fmt = ["%.6f", "%.9f", "%.9f", "%.4f"] + ["%.4f"] * 6 + ["%.8f"] * 4 + ["%.4f"] * 3 + \
         ["%.3f", "%.3f"]
     np.savetxt(buf, cols, fmt=fmt, delimiter=",", header=TRAJECTORY_COLUMNS, comments="")
-    return buf.getvalue().replace("inf", "inf").encode()
+    return buf.getvalue().encode()
 
 
 def trajectory_geojson(res: FuseResult, max_points: int = 5000) -> bytes:
@@ -419,10 +416,7 @@ def run(project: Project, options: FuseOptions | None = None) -> dict[str, Any]:
         options = apply_section(FuseOptions(), sections.get("fuse"), project.options_path,
                                 "fuse")
     streams, part = load_log(project)
-    try:
-        res = fuse_streams(streams, options)
-    except FusemapError:
-        raise
+    res = fuse_streams(streams, options)
     report = {**part, **res.report, "outputs": ["trajectory.csv", "trajectory.geojson",
                                                 "report.json"]}
     atomic_write(project.output("trajectory.csv"), trajectory_csv(res))

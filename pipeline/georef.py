@@ -29,7 +29,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.optimize import least_squares
 
-from fusion_core.rotation import exp_so3, log_so3
+from fusion_core.rotation import exp_so3
 
 
 @dataclass
@@ -147,15 +147,3 @@ def estimate_similarity(centres: NDArray[np.float64], world_from_camera: NDArray
         "loss": loss,
     }
     return Similarity(float(s), R, t, report)
-
-
-def up_angle_error_deg(R_est: NDArray[np.float64], R_true: NDArray[np.float64]) -> float:
-    """Angle between the ENU up axes two enu_from_sfm rotations imply (degrees)."""
-    a = R_est.T @ np.array([0.0, 0.0, 1.0])
-    b = R_true.T @ np.array([0.0, 0.0, 1.0])
-    return float(np.degrees(np.arccos(np.clip(a @ b / np.linalg.norm(a) / np.linalg.norm(b),
-                                              -1, 1))))
-
-
-def rotation_angle_deg(R: NDArray[np.float64]) -> float:
-    return float(np.degrees(np.linalg.norm(log_so3(R))))

@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from fusion_core.rotation import exp_so3, log_so3
+from fusion_core.rotation import exp_so3, interpolate_rotations
 
 #: rows = the rear camera's axes (x right, y down, z forward) in device coordinates
 CAMERA_FROM_DEVICE = np.diag([1.0, -1.0, -1.0])
@@ -561,9 +561,7 @@ def _interpolate_pose(t_s: NDArray[np.float64], enu_m: NDArray[np.float64],
     dt = t_s[k + 1] - t_s[k]
     w = float(np.clip((t - t_s[k]) / dt, 0.0, 1.0)) if dt > 0 else 0.0
     p = enu_m[k] + w * (enu_m[k + 1] - enu_m[k])
-    R0, R1 = world_from_device[k], world_from_device[k + 1]
-    R = R0 @ exp_so3(w * log_so3(R0.T @ R1))
-    return p, R
+    return p, interpolate_rotations(t_s, world_from_device, t)[0]
 
 
 def render_photos(sim: Any, scene: Scene, options: SceneOptions, every_s: float = 2.0,

@@ -15,15 +15,15 @@ import logging
 import shutil
 import tempfile
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pymap3d
-from numpy.typing import NDArray
 
 from fusion_core import AngularRate
+from fusion_core.rotation import interpolate_rotations
 from pipeline.errors import BadInputError, FusemapError
 from pipeline.fuse import HORIZONTAL_ACCURACY_PER_SIGMA, FuseOptions
 from pipeline.project import Project, atomic_write
@@ -81,18 +81,6 @@ def _photos(project: Project) -> tuple[list[Path], list[Any], list[str]]:
         raise BadInputError("no usable photos", path=str(project.images_dir),
                             fix="add JPEG/PNG/TIFF photos of the scene")
     return keep, metas, warnings
-
-
-def _interp_rotations(t_nodes: NDArray[np.float64], R: NDArray[np.float64],
-                      t: NDArray[np.float64]) -> NDArray[np.float64]:
-    """world_from_device at times t: the node's rotation carried to t by the relative rotation
-    to the next node (geodesic interpolation)."""
-    from fusion_core.rotation import exp_so3, log_so3
-
-    k = np.clip(np.searchsorted(t_nodes, t, side="right") - 1, 0, t_nodes.size - 2)
-    frac = np.clip((t - t_nodes[k]) / (t_nodes[k + 1] - t_nodes[k]), 0.0, 1.0)
-    rel = log_so3(np.swapaxes(R[k], -1, -2) @ R[k + 1])
-    return R[k] @ exp_so3(rel * frac[:, None])
 
 
 def run(project: Project, options: RunOptions | None = None, *, sfm_result: Any = None,
@@ -283,7 +271,7 @@ def _priors(res, by_name, fused, sync, origin, photo_t, options: RunOptions):
                 pos[inside, ax] = np.interp(tl, fused.t_unix_s, fused.enu_m[:, ax])
                 sig[inside, ax] = np.interp(tl, fused.t_unix_s, fused.sigma_enu_m[:, ax])
             sig = np.maximum(sig, 0.05)  # lever arm phone centre -> camera, unmodelled
-            Rwd = _interp_rotations(fused.t_unix_s, fused.world_from_device, tl)
+            Rwd = interpolate_rotations(fused.t_unix_s, fused.world_from_device, tl)
             up_dev = Rwd[:, 2, :]  # R^T e_z
             up[inside] = up_dev @ C.T
             up_sig[inside] = np.radians(0.1)
@@ -332,5 +320,3 @@ def _priors(res, by_name, fused, sync, origin, photo_t, options: RunOptions):
     return CameraPriors(pos, np.where(np.isfinite(sig), sig, 1e3), up,
                         np.where(np.isfinite(up_sig), up_sig, np.pi)), how
 
-
-__all__ = ["RunOptions", "run", "asdict"]
