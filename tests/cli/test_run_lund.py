@@ -33,7 +33,9 @@ def lund_run(tmp_path_factory):
 
     img = cv2.imread(str(LUND / "images" / "29.jpg"))
     cv2.imwrite(str(proj / "images" / "30_noexif.jpg"), img)
-    assert main(["--quiet", "run", str(proj), "--max-image-size", "800"]) == EXIT_OK
+    # one thread: pycolmap on two is not bit-exact, and an unlucky model fits its geotags worse
+    assert main(["--quiet", "run", str(proj), "--max-image-size", "800",
+                 "--threads", "1"]) == EXIT_OK
     return proj / "out"
 
 
