@@ -34,6 +34,9 @@ def build_parser() -> argparse.ArgumentParser:
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--quiet", action="store_true", help="print only errors")
     p.add_argument("--verbose", action="store_true", help="print debug messages")
+    p.add_argument("--log-json", action="store_true",
+                   help="log as JSON lines on stderr (progress included) and print the summary "
+                        "as one JSON line")
     sub = p.add_subparsers(dest="command", required=True)
     d = sub.add_parser(
         "demo", help="fuse a simulated stationary phone (the paper's Section 4.3 case)",
@@ -90,6 +93,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="default: rigid bodies at GNSS times + rate_hz; paper: one per sample")
     fu.add_argument("--rate", type=float, default=None, help="default mode: rigid bodies per s")
     fu.add_argument("--threads", type=int, default=None, help="engine threads (default 2)")
+    fu.add_argument("--force", action="store_true",
+                    help="recompute every stage instead of reusing OUT/.cache")
     ru = sub.add_parser(
         "run", help="photos (+ a phone log) -> georeferenced, levelled point cloud",
         description="Structure-from-Motion on PROJECT/images/ (pycolmap, CPU), fused with the "
@@ -105,6 +110,9 @@ def build_parser() -> argparse.ArgumentParser:
     ru.add_argument("--max-image-size", type=int, default=None,
                     help="longest image side for SfM features, px (default 1024)")
     ru.add_argument("--no-view", action="store_true", help="do not render view.png")
+    ru.add_argument("--force", action="store_true",
+                    help="recompute every stage (features, matches, SfM, fusion) instead of "
+                         "reusing OUT/.cache")
     vi = sub.add_parser(
         "view", help="show a run's cloud and cameras in open3d (or render them to a PNG)",
         description="Open OUT/cloud.ply with the cameras of OUT/cameras.geojson in an open3d "
@@ -134,11 +142,7 @@ def main(argv: list[str] | None = None) -> int:
         args = parser.parse_args(argv)
     except SystemExit as e:
         return EXIT_OK if e.code == 0 else EXIT_USAGE
-    level = logging.ERROR if args.quiet else logging.DEBUG if args.verbose else logging.INFO
-    logging.basicConfig(level=level, format="%(message)s")
-    if not args.verbose:
-        # per-photo EXIF fallbacks land in report.json's warnings; the summary counts them
-        logging.getLogger("pipeline.exif").setLevel(logging.ERROR)
+    _configure_logging(args)
     from pipeline.errors import BadInputError, FusemapError
 
     commands = {"demo": _demo, "simulate": _simulate, "fuse": _fuse, "calibrate": _calibrate,
@@ -219,60 +223,157 @@ def _fuse(args: argparse.Namespace) -> int:
                               ("threads", args.threads)) if v is not None}
     opts = dataclasses.replace(opts, **over)
     with _status(args, "fusemap fuse: reading the log"):
-        report = fuse.run(project, opts)
-    if not args.quiet:
-        _print_fuse_summary(report, project)
+        report = fuse.run(project, opts, force=args.force)
+    _print_fuse_summary(args, report, project)
     return EXIT_OK
 
 
-def _print_fuse_summary(report: dict, project) -> None:
+def _print_fuse_summary(args: argparse.Namespace, report: dict, project) -> None:
     o = report["enu_origin"]
     h = report["heading"]
-    rej = sum(report["rows_rejected"].values())
-    lines = [
-        f"fused {report['rigid_bodies']} rigid bodies ({report['mode']} mode) in "
-        f"{report['timings_s']['total']:.2f} s; converged: {report['converged']}",
-        "sensors: " + ", ".join(f"{k} {v}" for k, v in report["sensors"].items()),
-        f"rows rejected: {rej}",
-        f"ENU origin: {o['lat_deg']:.7f}, {o['lon_deg']:.7f}, h {o['h_m']:.2f} m (ellipsoidal)",
-        f"heading: {h['source']}" + (f" (sigma {h['sigma_deg']:.1f} deg)"
-                                      if h.get("sigma_deg") else ""),
-        "wrote " + ", ".join(str(project.output(n)) for n in report["outputs"]),
+    sig = report.get("sigma_median_m")
+    rows = [
+        ("rigid bodies", f"{report['rigid_bodies']} ({report['mode']} mode), converged: "
+                         f"{report['converged']}"),
+        ("sensors used", ", ".join(f"{k} {v}" for k, v in report["sensors"].items())),
+        ("rows rejected", _rejected_rows(report)),
+        ("GNSS fixes dropped", str(report.get("gnss_fixes_rejected_3d", 0))),
+        ("accuracy (median 1 sigma)", "n/a" if sig is None else
+         f"E {sig[0]:.2f} m, N {sig[1]:.2f} m, U {sig[2]:.2f} m"),
+        ("heading", h["source"] + (f" (sigma {h['sigma_deg']:.1f} deg)"
+                                   if h.get("sigma_deg") else "")),
+        ("ENU origin", f"{o['lat_deg']:.7f}, {o['lon_deg']:.7f}, h {o['h_m']:.2f} m "
+                       "(ellipsoidal)"),
+        ("cached stages reused", ", ".join(report.get("cache", {}).get("reused", [])) or "none"),
+        ("time", f"{report['timings_s']['total']:.2f} s"),
     ]
-    print("\n".join(lines))
+    _summary(args, "fusemap fuse", rows, [str(project.output(n)) for n in report["outputs"]])
 
 
-class _StatusHandler(logging.Handler):
-    """Shows the stages' progress messages on one live status line (with elapsed time)."""
+def _is_progress(record: logging.LogRecord) -> bool:
+    return getattr(record, "progress", None) is not None
 
-    def __init__(self, status, t0: float) -> None:
-        super().__init__(logging.INFO)
-        self.status, self.t0 = status, t0
+
+class _PlainHandler(logging.StreamHandler):
+    """Pipes, CI and --verbose: messages as lines; a progress task only when it finishes."""
+
+    def __init__(self, stream) -> None:
+        super().__init__(stream)
+        self.finished: set[tuple[str, int]] = set()
+
+    def emit(self, record: logging.LogRecord) -> None:
+        pr = getattr(record, "progress", None)
+        if pr is not None:
+            if pr["total"] is None or pr["done"] < pr["total"]:
+                return
+            if (pr["task"], pr["total"]) in self.finished:
+                return
+            self.finished.add((pr["task"], pr["total"]))
+        super().emit(record)
+
+
+class _JsonHandler(logging.Handler):
+    """--log-json: one JSON object per line on stderr (progress records included)."""
+
+    def __init__(self, t0: float) -> None:
+        super().__init__(logging.DEBUG)
+        self.t0 = t0
 
     def emit(self, record: logging.LogRecord) -> None:
         import time
 
-        if record.levelno >= logging.WARNING:
+        d = {"t_s": round(time.perf_counter() - self.t0, 3), "level": record.levelname.lower(),
+             "logger": record.name, "message": record.getMessage()}
+        pr = getattr(record, "progress", None)
+        if pr is not None:
+            d["progress"] = pr
+        sys.stderr.write(json.dumps(d) + "\n")
+        sys.stderr.flush()
+
+
+class _LiveHandler(logging.Handler):
+    """An interactive terminal: the current stage on a spinner line, one bar per progress task
+    (counts, elapsed, ETA), warnings printed above them."""
+
+    def __init__(self, live) -> None:
+        super().__init__(logging.INFO)
+        self.live = live
+        self.stage = live.add_task("starting", total=None, unit="")
+        self.tasks: dict[str, int] = {}
+
+    def emit(self, record: logging.LogRecord) -> None:
+        pr = getattr(record, "progress", None)
+        if pr is not None:
+            tid = self.tasks.get(pr["task"])
+            if tid is None:
+                tid = self.tasks[pr["task"]] = self.live.add_task(
+                    pr["task"], total=pr["total"], unit=pr["unit"])
+            self.live.update(tid, completed=pr["done"], total=pr["total"])
             return
-        self.status.update(f"{record.getMessage()}  [{time.perf_counter() - self.t0:.0f} s]")
+        if record.levelno >= logging.WARNING:
+            self.live.console.print(f"[yellow]warning:[/] {record.getMessage()}",
+                                    highlight=False)
+            return
+        self.live.update(self.stage, description=record.getMessage())
+
+
+def _output_mode(args: argparse.Namespace) -> str:
+    if args.log_json:
+        return "json"
+    if args.quiet:
+        return "quiet"
+    if args.verbose or not sys.stderr.isatty():
+        return "plain"
+    return "live"
+
+
+def _configure_logging(args: argparse.Namespace) -> None:
+    import time
+
+    root = logging.getLogger()
+    for h in list(root.handlers):
+        root.removeHandler(h)
+    mode = _output_mode(args)
+    level = logging.DEBUG if args.verbose else logging.ERROR if mode == "quiet" else logging.INFO
+    root.setLevel(level)
+    if mode == "json":
+        root.addHandler(_JsonHandler(time.perf_counter()))
+    else:
+        h = _PlainHandler(sys.stderr)
+        h.setFormatter(logging.Formatter("%(message)s"))
+        root.addHandler(h)
+    if not args.verbose:
+        # per-photo EXIF fallbacks land in report.json's warnings; the summary counts them
+        logging.getLogger("pipeline.exif").setLevel(logging.ERROR)
+    for noisy in ("numba", "matplotlib", "PIL"):
+        logging.getLogger(noisy).setLevel(logging.WARNING)
 
 
 @contextlib.contextmanager
 def _status(args: argparse.Namespace, first: str):
-    """A live status line on an interactive terminal (stage messages, elapsed seconds); plain
-    log lines otherwise (pipes, CI, --verbose, --quiet)."""
-    if args.quiet or args.verbose or not sys.stderr.isatty():
+    """Live progress bars on an interactive terminal; the configured log lines otherwise."""
+    if _output_mode(args) != "live":
         yield
         return
-    import time
-
     from rich.console import Console
+    from rich.progress import (
+        BarColumn,
+        MofNCompleteColumn,
+        Progress,
+        SpinnerColumn,
+        TextColumn,
+        TimeElapsedColumn,
+        TimeRemainingColumn,
+    )
 
     console = Console(stderr=True)
     root = logging.getLogger()
-    old = [h for h in root.handlers]
-    with console.status(first) as status:
-        handler = _StatusHandler(status, time.perf_counter())
+    old = list(root.handlers)
+    with Progress(SpinnerColumn(), TextColumn("{task.description}"), BarColumn(),
+                  MofNCompleteColumn(), TextColumn("{task.fields[unit]}"), TimeElapsedColumn(),
+                  TextColumn("eta"), TimeRemainingColumn(), console=console) as live:
+        handler = _LiveHandler(live)
+        live.update(handler.stage, description=first)
         for h in old:
             root.removeHandler(h)
         root.addHandler(handler)
@@ -282,6 +383,42 @@ def _status(args: argparse.Namespace, first: str):
             root.removeHandler(handler)
             for h in old:
                 root.addHandler(h)
+            live.update(handler.stage, description="done", total=1, completed=1)
+
+
+def _summary(args: argparse.Namespace, title: str, rows: list[tuple[str, str]],
+             outputs: list[str]) -> None:
+    """The closing summary: a table (one JSON line with --log-json), then where the outputs
+    are (full paths, one per line)."""
+    if args.quiet:
+        return
+    if args.log_json:
+        print(json.dumps({"summary": title, **dict(rows), "outputs": outputs}))
+        return
+    from rich.console import Console
+    from rich.table import Table
+
+    table = Table(title=title, show_header=False, title_justify="left", box=None,
+                  padding=(0, 2))
+    table.add_column(style="bold")
+    table.add_column()
+    for k, v in rows:
+        table.add_row(k, v)
+    console = Console(width=max(100, Console().width), highlight=False)
+    with console.capture() as cap:
+        console.print(table)
+    print("\n".join(line.rstrip() for line in cap.get().splitlines()))
+    print("wrote:")
+    for o in outputs:
+        print(f"  {o}")
+
+
+def _rejected_rows(part: dict) -> str:
+    rej = part.get("rows_rejected", {}) or {}
+    n = sum(int(v) for v in rej.values())
+    if not n:
+        return "0"
+    return f"{n} (" + ", ".join(f"{k} {v}" for k, v in sorted(rej.items()) if v) + ")"
 
 
 def _run(args: argparse.Namespace) -> int:
@@ -305,24 +442,43 @@ def _run(args: argparse.Namespace) -> int:
         sfm_o = dataclasses.replace(sfm_o, max_image_size=args.max_image_size)
     opts = run_stage.RunOptions(render_view=not args.no_view, sfm=sfm_o, fuse=fuse_o)
     with _status(args, "fusemap run: starting"):
-        rep = run_stage.run(project, opts)
-    if not args.quiet:
-        g = rep["georeference"]
-        ph = rep["photos"]
-        print(f"registered {ph['registered']} of {ph['found']} photos ({ph['matching']} "
-              f"matching), {rep['points']} points; SfM {rep['timings_s']['sfm']:.1f} s, "
-              f"total {rep['timings_s']['total']:.1f} s")
-        print(f"georeferenced with {g['priors']['positions']}; levelled with "
-              f"{g['priors']['up']}; camera residual {g['position_residual_rms_m']:.2f} m RMS")
-        if rep["time_offset_s"] is not None:
-            print(f"camera clock - log clock: {rep['time_offset_s']:+.3f} s "
-                  f"({rep['time_offset_method']})")
+        rep = run_stage.run(project, opts, force=args.force)
+    _print_run_summary(args, rep, project)
+    return EXIT_OK
+
+
+def _print_run_summary(args: argparse.Namespace, rep: dict, project) -> None:
+    g = rep["georeference"]
+    ph = rep["photos"]
+    lg = rep.get("log")
+    rows = [
+        ("images registered", f"{ph['registered']} of {ph['found']} ({ph['matching']} "
+                              "matching)" + (f"; other models: {ph['other_models']}"
+                                             if ph["other_models"] else "")),
+        ("points", str(rep["points"])),
+        ("sensors used", "photos only (geotags + orientation)" if lg is None else
+         ", ".join(f"{k} {v}" for k, v in lg["sensors"].items())),
+        ("rows rejected", "n/a" if lg is None else _rejected_rows(lg)),
+        ("georeferenced with", g["priors"]["positions"]),
+        ("levelled with", g["priors"]["up"]),
+        ("camera residual", f"{g['position_residual_rms_m']:.2f} m RMS"),
+    ]
+    if rep["time_offset_s"] is not None:
+        rows.append(("camera clock - log clock", f"{rep['time_offset_s']:+.3f} s "
+                                                 f"({rep['time_offset_method']})"))
+    rows += [
+        ("camera_from_device", rep["camera_from_device_method"]),
+        ("warnings", str(len(rep["warnings"]))),
+        ("cached stages reused", ", ".join(rep.get("cache", {}).get("reused", [])) or "none"),
+        ("time", f"SfM {rep['timings_s']['sfm']:.1f} s, total "
+                 f"{rep['timings_s']['total']:.1f} s"),
+    ]
+    if not args.quiet and not args.log_json:
         for w in rep["warnings"][:10]:
             print(f"warning: {w}")
         if len(rep["warnings"]) > 10:
             print(f"... {len(rep['warnings']) - 10} more warnings in report.json")
-        print("wrote " + ", ".join(str(project.output(n)) for n in rep["outputs"]))
-    return EXIT_OK
+    _summary(args, "fusemap run", rows, [str(project.output(n)) for n in rep["outputs"]])
 
 
 def _view(args: argparse.Namespace) -> int:

@@ -20,6 +20,7 @@ re-expanded about it.  Sweeps repeat until no mean moves by more than ``tol`` of
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -483,8 +484,9 @@ class Engine:
         run_tasks(tasks, self.options.threads)
         return np.any(np.vstack(masks), axis=0)
 
-    def solve(self) -> SolveReport:
-        """Build the chains and sweep until convergence (or the iteration cap)."""
+    def solve(self, on_sweep: Callable[[int], None] | None = None) -> SolveReport:
+        """Build the chains and sweep until convergence (or the iteration cap);
+        ``on_sweep(i)`` is called after sweep i (progress)."""
         t0 = time.perf_counter()
         self._init_reference()
         self._build()
@@ -503,6 +505,8 @@ class Engine:
             prev_pos = pos_m
             change = max(dtheta, dpos)
             changes.append(change)
+            if on_sweep is not None:
+                on_sweep(it)
             if change < self.options.tol:
                 converged = True
                 break

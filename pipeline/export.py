@@ -19,15 +19,13 @@ failure leaves the previous file (or none), never half of one.
 
 from __future__ import annotations
 
-import contextlib
+import datetime
 import json
 import logging
 import math
-import os
-import tempfile
-from collections.abc import Iterator, Sequence
+from collections.abc import Sequence
 from pathlib import Path
-from typing import IO, Any
+from typing import Any
 
 import laspy
 import numpy as np
@@ -37,6 +35,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from fusion_core.rotation import quat_from_matrix
 from pipeline.errors import BadInputError
+from pipeline.project import atomic_open
 
 logger = logging.getLogger(__name__)
 logger.addHandler(logging.NullHandler())
@@ -63,22 +62,6 @@ _PLY_ORIGIN_TAG = "enu_origin"
 
 
 # --- atomic output -------------------------------------------------------------------------------
-
-@contextlib.contextmanager
-def _atomic_open(path: Path) -> Iterator[IO[bytes]]:
-    """A binary file that becomes ``path`` only if the ``with`` block finishes: written as a
-    temporary file beside it, renamed into place on success, deleted on any failure."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            yield f
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
 
 # --- argument checks -----------------------------------------------------------------------------
 
@@ -161,7 +144,7 @@ def write_ply(path: Path | str, xyz_enu_m: ArrayLike, rgb: ArrayLike | None,
     """
     o = _check_origin(origin)
     xyz, c = _check_cloud(xyz_enu_m, rgb)
-    with _atomic_open(Path(path)) as f:
+    with atomic_open(Path(path)) as f:
         f.write(_ply_header(xyz.shape[0], c is not None, o))
         f.write(_vertex_records(xyz, c).data)
 
@@ -277,7 +260,8 @@ def enu_to_utm(xyz_enu_m: ArrayLike, origin: dict[str, float], epsg: int | None 
 
 
 def write_las(path: Path | str, xyz_enu_m: ArrayLike, rgb: ArrayLike | None,
-              origin: dict[str, float]) -> dict[str, Any]:
+              origin: dict[str, float], creation_date: datetime.date | None = None
+              ) -> dict[str, Any]:
     """Write a LAS 1.4 point-format-7 file (RGB, 16 bits a channel = 257 x the 8-bit value) in
     the origin's WGS84 UTM zone, with the EPSG CRS in the header (WKT VLR).
 
@@ -289,6 +273,8 @@ def write_las(path: Path | str, xyz_enu_m: ArrayLike, rgb: ArrayLike | None,
         xyz_enu_m: (n, 3) east, north, up metres about ``origin``.
         rgb: (n, 3) colours 0..255, or None (written as black).
         origin: ``{"lat_deg", "lon_deg", "h_m"}`` of the ENU frame (WGS84, ellipsoidal height).
+        creation_date: the header's creation day; ``fusemap run`` passes the day the photos
+            were taken, so that the same photos give the same bytes (default: today).
 
     Returns:
         ``{"epsg": int, "offsets": [x, y, z], "scale": [sx, sy, sz], "count": n}``.
@@ -311,6 +297,8 @@ def write_las(path: Path | str, xyz_enu_m: ArrayLike, rgb: ArrayLike | None,
     header.scales = scales
     header.system_identifier = LAS_SYSTEM_IDENTIFIER
     header.generating_software = LAS_GENERATING_SOFTWARE
+    if creation_date is not None:
+        header.creation_date = creation_date
     header.add_crs(pyproj.CRS.from_epsg(epsg))
     header.vlrs.append(laspy.VLR(user_id=LAS_GENERATING_SOFTWARE, record_id=1,
                                  description=LAS_HEIGHT_NOTE[:32],
@@ -320,7 +308,7 @@ def write_las(path: Path | str, xyz_enu_m: ArrayLike, rgb: ArrayLike | None,
     if c is not None:
         c16 = c.astype(np.uint16) * 257  # 0..255 -> 0..65535
         las.red, las.green, las.blue = c16[:, 0], c16[:, 1], c16[:, 2]
-    with _atomic_open(Path(path)) as f:
+    with atomic_open(Path(path)) as f:
         las.write(f)
     return {"epsg": epsg, "offsets": [float(v) for v in offsets],
             "scale": [float(v) for v in scales], "count": int(xyz.shape[0])}

@@ -15,8 +15,10 @@ from __future__ import annotations
 import io
 import json
 import logging
+import tempfile
 import time
 from dataclasses import asdict, dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -44,8 +46,11 @@ from fusion_core.summarise import (
     summarise_gyro,
     zero_velocity,
 )
+from pipeline.cache import StageCache, file_digest, tree_digest
+from pipeline.cache import key as cache_key
 from pipeline.errors import BadInputError
-from pipeline.project import Project, atomic_write
+from pipeline.progress import progress
+from pipeline.project import Project, atomic_write, remove_stale_temporaries
 
 log = logging.getLogger(__name__)
 log.addHandler(logging.NullHandler())
@@ -237,16 +242,30 @@ def fuse_local(fixes: PositionFixes, accel: SpecificForce | None, gyro: AngularR
     t_prep = time.perf_counter() - t_start
 
     used = {"fixes": fixes}
+    refine = (options.heading_from_motion and options.mode == "default"
+              and options.preintegrate and options.refine_heading and accel is not None)
+    # progress in sweeps: each solve has max_iterations of them (one that converges early
+    # jumps to its share); the plan is the first solve, the heading profile's three and the
+    # final one, plus one when outlier screening drops fixes
+    it_max = options.max_iterations
+    plan = {"solves": 5 if refine else 2 if options.heading_from_motion and accel is not None
+            else 1, "done": 0}
 
     def solve(extra: list, streams: list | None = None) -> tuple[RigidBodyGraph, Engine, Any]:
         g = RigidBodyGraph(GraphOptions(jerk_psd=jerk_psd, K=options.kernels))
         g.add(used["fixes"], *(imu if streams is None else streams), *extra)
-        e = Engine(g, SolveOptions(max_iterations=options.max_iterations,
-                                   threads=options.threads))
-        return g, e, e.solve()
+        e = Engine(g, SolveOptions(max_iterations=it_max, threads=options.threads))
+        base = plan["done"] * it_max
+        plan["solves"] = max(plan["solves"], plan["done"] + 1)
 
-    refine = (options.heading_from_motion and options.mode == "default"
-              and options.preintegrate and options.refine_heading and accel is not None)
+        def on_sweep(i: int) -> None:
+            progress("fusion sweeps", base + i, plan["solves"] * it_max, "sweeps")
+
+        rep = e.solve(on_sweep)
+        plan["done"] += 1
+        progress("fusion sweeps", plan["done"] * it_max, plan["solves"] * it_max, "sweeps")
+        return g, e, rep
+
     coarse: list | None = None
     coarse_acc: SpecificForce | None = None
     if refine:
@@ -262,6 +281,7 @@ def fuse_local(fixes: PositionFixes, accel: SpecificForce | None, gyro: AngularR
                                                      options.reject_fix_chi2)
         fixes_h = used["fixes"]
         if n_rejected_3d:
+            plan["solves"] += 1
             graph, engine, rep = solve([], coarse)
             solves.append(rep)
     else:
@@ -292,6 +312,7 @@ def fuse_local(fixes: PositionFixes, accel: SpecificForce | None, gyro: AngularR
         # no heading found: the answer is the full-rate graph without one
         graph, engine, rep = solve([])
         solves.append(rep)
+    progress("fusion sweeps", plan["solves"] * it_max, plan["solves"] * it_max, "sweeps")
     x, sx = engine.position()
     v, _ = engine.velocity()
     Rwd = engine.world_from_device()
@@ -307,6 +328,7 @@ def fuse_local(fixes: PositionFixes, accel: SpecificForce | None, gyro: AngularR
             "gyroscope_samples": 0 if gyro is None else gyro.t_s.size}.items()},
         "constant_nodes": graph.sensors(),
         "gnss_fixes_rejected_3d": int(n_rejected_3d),
+        "sigma_median_m": np.median(sx, axis=0).round(4).tolist(),
         "iterations": [r.iterations for r in solves],
         "converged": bool(all(r.converged for r in solves)),
         "heading": heading_part,
@@ -407,19 +429,96 @@ def trajectory_geojson(res: FuseResult, max_points: int = 5000) -> bytes:
     return (json.dumps(fc) + "\n").encode()
 
 
-def run(project: Project, options: FuseOptions | None = None) -> dict[str, Any]:
-    """``fusemap fuse``: read, fuse, write; returns report.json's content."""
+_RESULT_ARRAYS = ("t_unix_s", "enu_m", "sigma_enu_m", "velocity_m_s", "world_from_device",
+                  "heading_sigma_rad")
+
+
+def fuse_cached(project: Project, streams: dict[str, Any], options: FuseOptions,
+                cache: StageCache | None) -> FuseResult:
+    """:func:`fuse_streams`, reused from ``cache`` when the project's logs, its
+    calibration.toml and the options are unchanged."""
+    cache = cache or StageCache(None)
+    files = sorted(p for p in project.sensors_dir.rglob("*") if p.is_file())
+    cal = project.calibration_path
+    k = cache_key("fusion", tree_digest(files, project.sensors_dir),
+                  file_digest(cal) if cal.exists() else None, options)
+    hit = cache.get("fusion", k)
+    if hit is not None:
+        with np.load(hit, allow_pickle=False) as z:
+            arrays = {a: z[a] for a in _RESULT_ARRAYS}
+            meta = json.loads(str(z["meta"]))
+        return FuseResult(**arrays, origin=meta["origin"], report=meta["report"])
+    res = fuse_streams(streams, options)
+    if cache.folder is not None:
+        buf = io.BytesIO()
+        np.savez(buf, **{a: getattr(res, a) for a in _RESULT_ARRAYS},
+                 meta=np.array(json.dumps({"origin": res.origin, "report": res.report})))
+        with tempfile.TemporaryDirectory(prefix="fusemap-fuse-") as tmp:
+            f = Path(tmp) / "fusion.npz"
+            f.write_bytes(buf.getvalue())
+            cache.put("fusion", k, f)
+    return res
+
+
+def split_timings(report: dict[str, Any]) -> tuple[dict[str, Any], dict[str, Any]]:
+    """report.json's content without wall-clock times (so that equal inputs give equal bytes)
+    and the times, which go to timings.json."""
+    def strip(d: Any, path: str, out: dict[str, Any]) -> Any:
+        if isinstance(d, dict):
+            keep = {}
+            for k, v in d.items():
+                if k == "timings_s":
+                    out[path + k if not path else f"{path}.{k}"] = v
+                else:
+                    keep[k] = strip(v, f"{path}.{k}" if path else k, out)
+            return keep
+        return d
+
+    times: dict[str, Any] = {}
+    return strip(report, "", times), times
+
+
+def write_report(project: Project, report: dict[str, Any]) -> None:
+    """report.json (no wall-clock times) and timings.json, each atomically."""
+    plain, times = split_timings(report)
+    atomic_write(project.output("timings.json"),
+                 (json.dumps(times, indent=2, default=_json_default) + "\n").encode())
+    atomic_write(project.output("report.json"),
+                 (json.dumps(plain, indent=2, default=_json_default) + "\n").encode())
+
+
+def _json_default(x: Any) -> Any:
+    if isinstance(x, np.generic):
+        return x.item()
+    if isinstance(x, np.ndarray):
+        return x.tolist()
+    raise TypeError(type(x))
+
+
+def run(project: Project, options: FuseOptions | None = None, *,
+        force: bool = False) -> dict[str, Any]:
+    """``fusemap fuse``: read, fuse, write; returns report.json's content (with the
+    timings, which are written to timings.json)."""
     from pipeline.options import apply_section, read_options_file
 
     if options is None:
         sections = read_options_file(project.options_path)
         options = apply_section(FuseOptions(), sections.get("fuse"), project.options_path,
                                 "fuse")
+    cache = StageCache(project.cache_dir, force=force)
+    cache.clean_temporaries()
+    remove_stale_temporaries(project.out_dir)
+    t0 = time.perf_counter()
     streams, part = load_log(project)
-    res = fuse_streams(streams, options)
-    report = {**part, **res.report, "outputs": ["trajectory.csv", "trajectory.geojson",
-                                                "report.json"]}
+    t_read = time.perf_counter() - t0
+    res = fuse_cached(project, streams, options, cache)
+    report = {**part, **res.report, "cache": {"reused": cache.hits},
+              "outputs": ["trajectory.csv", "trajectory.geojson", "report.json",
+                          "timings.json"]}
+    times = {"fusion": "cached"} if "fusion" in cache.hits else report.get("timings_s", {})
+    report["timings_s"] = {**times, "read_log": round(t_read, 4),
+                           "total": round(time.perf_counter() - t0, 4)}
     atomic_write(project.output("trajectory.csv"), trajectory_csv(res))
     atomic_write(project.output("trajectory.geojson"), trajectory_geojson(res))
-    atomic_write(project.output("report.json"), (json.dumps(report, indent=2) + "\n").encode())
+    write_report(project, report)
     return report

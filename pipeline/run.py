@@ -10,7 +10,7 @@ report.json and a rendered view.
 
 from __future__ import annotations
 
-import json
+import datetime
 import logging
 import shutil
 import tempfile
@@ -24,9 +24,10 @@ import pymap3d
 
 from fusion_core import AngularRate
 from fusion_core.rotation import interpolate_rotations
+from pipeline.cache import StageCache
 from pipeline.errors import BadInputError, FusemapError
-from pipeline.fuse import HORIZONTAL_ACCURACY_PER_SIGMA, FuseOptions
-from pipeline.project import Project, atomic_write
+from pipeline.fuse import HORIZONTAL_ACCURACY_PER_SIGMA, FuseOptions, write_report
+from pipeline.project import Project, atomic_open, atomic_write, remove_stale_temporaries
 from pipeline.sfm import SfmOptions
 
 log = logging.getLogger(__name__)
@@ -84,15 +85,19 @@ def _photos(project: Project) -> tuple[list[Path], list[Any], list[str]]:
 
 
 def run(project: Project, options: RunOptions | None = None, *, sfm_result: Any = None,
-        use_log: bool = True) -> dict[str, Any]:
-    """The whole job; returns report.json's content.  ``sfm_result`` reuses an SfM model of
-    the same photos (benchmarks compare alignments on one model); ``use_log=False`` ignores
-    ``sensors/`` (the photos-only route)."""
+        use_log: bool = True, force: bool = False, use_cache: bool = True) -> dict[str, Any]:
+    """The whole job; returns report.json's content (plus the timings, written to
+    timings.json).  ``sfm_result`` reuses an SfM model of the same photos (benchmarks compare
+    alignments on one model); ``use_log=False`` ignores ``sensors/`` (the photos-only route).
+    Stage results are cached in ``OUT/.cache`` (``use_cache``); ``force`` recomputes them."""
     from pipeline import export, georef, sfm
-    from pipeline.fuse import fuse_streams, load_log, trajectory_csv, trajectory_geojson
+    from pipeline.fuse import fuse_cached, load_log, trajectory_csv, trajectory_geojson
 
     options = options or RunOptions()
     t_all = time.perf_counter()
+    cache = StageCache(project.cache_dir if use_cache else None, force=force)
+    cache.clean_temporaries()
+    remove_stale_temporaries(project.out_dir)
     log.info("reading the photos' metadata")
     paths, metas, warnings = _photos(project)
     by_name = {p.name: m for p, m in zip(paths, metas, strict=True)}
@@ -101,7 +106,9 @@ def run(project: Project, options: RunOptions | None = None, *, sfm_result: Any 
     with tempfile.TemporaryDirectory(prefix="fusemap-sfm-") as work:
         t0 = time.perf_counter()
         res = sfm_result if sfm_result is not None else sfm.run(
-            project.images_dir, names, Path(work), options.sfm)
+            project.images_dir, names, Path(work), options.sfm, cache=cache,
+            geotags=[(m.lat_deg, m.lon_deg) if m.lat_deg is not None and m.lon_deg is not None
+                     else None for m in metas])
         timings["sfm"] = round(time.perf_counter() - t0, 3)
         timings["sfm_stages"] = res.timings_s
         t0 = time.perf_counter()
@@ -112,7 +119,7 @@ def run(project: Project, options: RunOptions | None = None, *, sfm_result: Any 
         if use_log and project.sensors_dir.is_dir() and any(project.sensors_dir.iterdir()):
             log.info("fusing the phone log (IMU + GNSS)")
             streams, log_part = load_log(project)
-            fused = fuse_streams(streams, options.fuse)
+            fused = fuse_cached(project, streams, options.fuse, cache)
         origin = _origin(fused, [by_name[n] for n in res.names])
         photo_t = np.array([by_name[n].time_unix_s if by_name[n].time_unix_s is not None
                             else np.nan for n in res.names])
@@ -137,7 +144,8 @@ def run(project: Project, options: RunOptions | None = None, *, sfm_result: Any 
         out.mkdir(parents=True, exist_ok=True)
         log.info("writing cloud.ply, cloud.las, cameras.geojson, sparse/")
         export.write_ply(out / "cloud.ply", xyz, res.points_rgb, origin)
-        las_info = export.write_las(out / "cloud.las", xyz, res.points_rgb, origin)
+        las_info = export.write_las(out / "cloud.las", xyz, res.points_rgb, origin,
+                                    _capture_date(photo_t))
         sig = np.broadcast_to(np.where(np.isfinite(priors.pos_sigma_m), priors.pos_sigma_m,
                                        np.nan), centres.shape)
         t_cam = np.nan_to_num(photo_t - (sync["time_offset_s"] or 0.0), nan=0.0)
@@ -162,6 +170,7 @@ def run(project: Project, options: RunOptions | None = None, *, sfm_result: Any 
         "camera_from_device_method": sync["cfd_method"],
         "las": las_info,
         "warnings": warnings,
+        "cache": {"reused": cache.hits},
         "timings_s": timings,
     }
     if fused is not None:
@@ -177,19 +186,44 @@ def run(project: Project, options: RunOptions | None = None, *, sfm_result: Any 
             outputs.append("view.png")
         except Exception as e:  # noqa: BLE001 - a view is a convenience, never fatal
             report["warnings"].append(f"view.png not rendered: {e}")
-    report["outputs"] = outputs + ["report.json"]
+    report["outputs"] = outputs + ["report.json", "timings.json"]
     report["timings_s"]["total"] = round(time.perf_counter() - t_all, 3)
-    atomic_write(project.output("report.json"),
-                 (json.dumps(report, indent=2, default=_json) + "\n").encode())
+    write_report(project, report)
     return report
 
 
-def _json(x: Any) -> Any:
-    if isinstance(x, np.generic):
-        return x.item()
-    if isinstance(x, np.ndarray):
-        return x.tolist()
-    raise TypeError(type(x))
+def _capture_date(photo_t) -> datetime.date | None:
+    """The UTC day of the first photo (the LAS header's creation day)."""
+    ok = np.isfinite(photo_t)
+    if not ok.any():
+        return None
+    return datetime.datetime.fromtimestamp(float(np.min(photo_t[ok])), datetime.UTC).date()
+
+
+def _write_sparse(res, folder: Path) -> None:
+    """The COLMAP model (local SfM frame): written to a scratch folder, then each file
+    renamed into ``folder`` (a killed run leaves each file old or new, never the folder
+    missing or a file half-written); files the new model does not have are removed."""
+    with tempfile.TemporaryDirectory(dir=folder.parent, prefix=f".{folder.name}.",
+                                     suffix=".tmp") as tmp:
+        res.reconstruction.write(tmp)
+        folder.mkdir(parents=True, exist_ok=True)
+        remove_stale_temporaries(folder)
+        new = sorted(Path(tmp).iterdir())
+        for f in new:
+            with atomic_open(folder / f.name) as dst:
+                dst.write(f.read_bytes())
+        for f in folder.iterdir():
+            if f.is_file() and f.name not in {n.name for n in new}:
+                f.unlink()
+
+
+def _capture_date(photo_t) -> datetime.date | None:
+    """The UTC day of the first photo (the LAS header's creation day)."""
+    ok = np.isfinite(photo_t)
+    if not ok.any():
+        return None
+    return datetime.datetime.fromtimestamp(float(np.min(photo_t[ok])), datetime.UTC).date()
 
 
 def _write_sparse(res, folder: Path) -> None:

@@ -2,13 +2,17 @@
 
 The matching is chosen by the set: exhaustive for small sets (every pair), sequential for a
 longer time-ordered walk (each photo against its next ``overlap`` neighbours, plus quadratic
-overlap).  Intrinsics start from the photos' EXIF focal length (COLMAP reads
+overlap), plus spatial neighbours by geotag when the photos have them.  Extraction and
+matching run a block at a time so that progress (counts, ETA) can be shown; every stage is
+cached by a hash of the photos' bytes and its options (:mod:`pipeline.cache`).
+Intrinsics start from the photos' EXIF focal length (COLMAP reads
 ``FocalLengthIn35mmFilm`` itself; one camera per model/size).  The largest model is used and the
 others are reported.  pycolmap's own logging is silenced; progress goes to fusemap's logger.
 """
 
 from __future__ import annotations
 
+import json
 import logging
 import shutil
 import time
@@ -20,10 +24,17 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from pipeline.cache import StageCache, tree_digest
+from pipeline.cache import key as cache_key
 from pipeline.errors import FusemapError
+from pipeline.progress import progress as report_progress
 
 log = logging.getLogger(__name__)
 log.addHandler(logging.NullHandler())
+
+
+#: image pairs matched per pycolmap call (progress is reported between calls)
+MATCH_BLOCK = 32
 
 
 class SfmFailed(FusemapError):
@@ -38,6 +49,7 @@ class SfmOptions:
     max_num_features: int = 4096  # SIFT features per image
     exhaustive_max_images: int = 40  # up to this many photos: every pair is matched
     sequential_overlap: int = 10  # longer sets: each photo against its next N
+    spatial_neighbours: int = 8  # longer geotagged sets: also each against its N nearest
     threads: int = 2  # pycolmap threads
     seed: int = 0  # mapper random seed
     min_model_size: int = 3  # smaller models are dropped
@@ -77,14 +89,95 @@ def _silence() -> None:
         pass
 
 
+def image_pairs(names: list[str], options: SfmOptions,
+                geotags: list[tuple[float, float] | None] | None = None
+                ) -> tuple[str, list[tuple[str, str]]]:
+    """The pairs of photos to match and how they were chosen: every pair for a small set;
+    for a longer (time-ordered) set each photo with its next ``sequential_overlap`` and at
+    quadratic offsets 2^k, plus, when photos are geotagged, each with its
+    ``spatial_neighbours`` nearest by geotag (a walk that comes back past a place)."""
+    n = len(names)
+    if n <= options.exhaustive_max_images:
+        return "exhaustive", [(names[i], names[j]) for i in range(n) for j in range(i + 1, n)]
+    offs = set(range(1, options.sequential_overlap + 1))
+    offs |= {1 << k for k in range(options.sequential_overlap)}  # quadratic overlap
+    pairs = {(i, i + d) for i in range(n) for d in offs if i + d < n}
+    how = f"sequential (overlap {options.sequential_overlap}, quadratic)"
+    tagged = [i for i, g in enumerate(geotags or []) if g is not None]
+    if options.spatial_neighbours > 0 and len(tagged) > options.spatial_neighbours:
+        from scipy.spatial import cKDTree
+
+        ll = np.array([geotags[i] for i in tagged], dtype=float)  # type: ignore[index]
+        lat0 = np.radians(np.mean(ll[:, 0]))
+        xy = np.column_stack([np.radians(ll[:, 1]) * np.cos(lat0), np.radians(ll[:, 0])])
+        xy *= 6.371e6
+        k = options.spatial_neighbours + 1
+        _, nb = cKDTree(xy).query(xy, k=k)
+        before = len(pairs)
+        for a_i, row in enumerate(nb):
+            for b_i in row[1:]:
+                i, j = sorted((tagged[a_i], tagged[int(b_i)]))
+                if i != j:
+                    pairs.add((i, j))
+        how += f" + spatial ({options.spatial_neighbours} nearest geotags, " \
+               f"{len(pairs) - before} more pairs)"
+    return how, [(names[i], names[j]) for i, j in sorted(pairs)]
+
+
+def _match(db: Path, pairs: list[tuple[str, str]], options: SfmOptions, work: Path) -> None:
+    """Match and verify the pairs, a block at a time (progress between blocks)."""
+    import pycolmap
+
+    mopt = pycolmap.FeatureMatchingOptions()
+    mopt.num_threads = options.threads
+    listing = work / "pairs.txt"
+    report_progress("match photos", 0, len(pairs), "pairs")
+    for k in range(0, len(pairs), MATCH_BLOCK):
+        block = pairs[k:k + MATCH_BLOCK]
+        listing.write_text("".join(f"{a} {b}\n" for a, b in block))
+        po = pycolmap.ImportedPairingOptions()
+        po.match_list_path = str(listing)
+        pycolmap.match_image_pairs(db, matching_options=mopt, pairing_options=po,
+                                   device=pycolmap.Device.cpu)
+        report_progress("match photos", k + len(block), len(pairs), "pairs")
+
+
+def _extract(db: Path, images_dir: Path, names: list[str], options: SfmOptions) -> None:
+    """SIFT features, a few photos at a time (progress between blocks; one shared camera)."""
+    import pycolmap
+
+    ext = pycolmap.FeatureExtractionOptions()
+    ext.max_image_size = options.max_image_size
+    ext.num_threads = options.threads
+    ext.sift.max_num_features = options.max_num_features
+    report_progress("extract features", 0, len(names), "photos")
+    block = max(1, options.threads)
+    for k in range(0, len(names), block):
+        ro = pycolmap.ImageReaderOptions()
+        if k and options.single_camera:
+            ro.existing_camera_id = 1  # the camera the first block made
+        pycolmap.extract_features(
+            db, images_dir, image_names=names[k:k + block],
+            camera_mode=pycolmap.CameraMode.SINGLE if options.single_camera
+            else pycolmap.CameraMode.PER_IMAGE,
+            reader_options=ro, extraction_options=ext, device=pycolmap.Device.cpu)
+        report_progress("extract features", min(k + block, len(names)), len(names), "photos")
+
+
 def run(images_dir: Path, names: list[str], work_dir: Path, options: SfmOptions,
-        progress: Callable[[str], None] | None = None) -> SfmResult:
+        progress: Callable[[str], None] | None = None,
+        cache: StageCache | None = None,
+        geotags: list[tuple[float, float] | None] | None = None) -> SfmResult:
     """Run SfM on the named photos of ``images_dir``; scratch files (database) go to
-    ``work_dir``.  Raises :class:`SfmFailed` when no model of ``min_model_size`` images forms."""
+    ``work_dir``.  With a ``cache``, each stage (features, matches, model) is reused when the
+    photos' bytes and the stage's options are unchanged.  ``geotags`` ((lat, lon) or None per
+    photo) add spatial neighbours to the pairs of a longer set.  Raises :class:`SfmFailed` when no
+    model of ``min_model_size`` images forms."""
     import pycolmap
 
     _silence()
     say = progress or (lambda msg: log.info(msg))
+    cache = cache or StageCache(None)
     work_dir.mkdir(parents=True, exist_ok=True)
     db = work_dir / "database.db"
     if db.exists():
@@ -95,35 +188,37 @@ def run(images_dir: Path, names: list[str], work_dir: Path, options: SfmOptions,
     maps.mkdir()
     if len(names) < options.min_model_size:
         raise SfmFailed(f"{len(names)} photos: SfM needs at least {options.min_model_size}")
+    matching, pairs = image_pairs(names, options, geotags)
+    digests = tree_digest([images_dir / n for n in names], images_dir)
+    k_feat = cache_key("features", pycolmap.__version__, list(names), digests,
+                       options.max_image_size, options.max_num_features, options.single_camera)
+    k_match = cache_key(k_feat, pairs)
+    k_map = cache_key(k_match, options.seed, options.threads, options.min_model_size,
+                      options.init_max_forward_motion, options.init_min_tri_angle_deg,
+                      options.init_min_num_inliers)
+    hit = cache.get("sfm", k_map)
+    if hit is not None:
+        meta = json.loads((hit / "meta.json").read_text())
+        rec = pycolmap.Reconstruction(str(hit / "model"))
+        return _result(rec, names, meta["other_models"], meta["timings_s"], matching)
     timings: dict[str, float] = {}
     pycolmap.set_random_seed(options.seed)
-    t0 = time.perf_counter()
-    ext = pycolmap.FeatureExtractionOptions()
-    ext.max_image_size = options.max_image_size
-    ext.num_threads = options.threads
-    ext.sift.max_num_features = options.max_num_features
-    say(f"SfM: extracting features from {len(names)} photos")
-    pycolmap.extract_features(db, images_dir, image_names=names,
-                              camera_mode=pycolmap.CameraMode.SINGLE if options.single_camera
-                              else pycolmap.CameraMode.PER_IMAGE,
-                              extraction_options=ext, device=pycolmap.Device.cpu)
-    timings["extract"] = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    mopt = pycolmap.FeatureMatchingOptions()
-    mopt.num_threads = options.threads
-    if len(names) <= options.exhaustive_max_images:
-        matching = "exhaustive"
-        say(f"SfM: matching every pair ({len(names) * (len(names) - 1) // 2} pairs)")
-        pycolmap.match_exhaustive(db, matching_options=mopt, device=pycolmap.Device.cpu)
-    else:
-        matching = f"sequential (overlap {options.sequential_overlap})"
-        say(f"SfM: matching each photo with its next {options.sequential_overlap}")
-        pairing = pycolmap.SequentialPairingOptions()
-        pairing.overlap = options.sequential_overlap
-        pairing.quadratic_overlap = True
-        pycolmap.match_sequential(db, matching_options=mopt, pairing_options=pairing,
-                                  device=pycolmap.Device.cpu)
-    timings["match"] = time.perf_counter() - t0
+    have_matches = cache.get("matches", k_match)
+    have_features = None if have_matches is not None else cache.get("features", k_feat)
+    if have_matches is not None or have_features is not None:
+        shutil.copyfile(have_matches or have_features, db)  # type: ignore[arg-type]
+    if have_matches is None and have_features is None:
+        t0 = time.perf_counter()
+        say(f"SfM: extracting features from {len(names)} photos")
+        _extract(db, images_dir, names, options)
+        timings["extract"] = time.perf_counter() - t0
+        cache.put("features", k_feat, db)
+    if have_matches is None:
+        t0 = time.perf_counter()
+        say(f"SfM: matching {len(pairs)} pairs of photos ({matching})")
+        _match(db, pairs, options, work_dir)
+        timings["match"] = time.perf_counter() - t0
+        cache.put("matches", k_match, db)
     t0 = time.perf_counter()
     iopt = pycolmap.IncrementalPipelineOptions()
     iopt.random_seed = options.seed
@@ -133,7 +228,16 @@ def run(images_dir: Path, names: list[str], work_dir: Path, options: SfmOptions,
     iopt.mapper.init_min_tri_angle = options.init_min_tri_angle_deg
     iopt.mapper.init_min_num_inliers = options.init_min_num_inliers
     say("SfM: incremental mapping")
-    models = pycolmap.incremental_mapping(db, images_dir, maps, options=iopt)
+    registered = [0]
+
+    def next_image() -> None:
+        registered[0] += 1
+        report_progress("register photos", min(registered[0], len(names)), len(names),
+                        "photos")
+
+    report_progress("register photos", 0, len(names), "photos")
+    models = pycolmap.incremental_mapping(db, images_dir, maps, options=iopt,
+                                          next_image_callback=next_image)
     timings["map"] = time.perf_counter() - t0
     if not models:
         raise SfmFailed("no model: the photos do not overlap enough (take photos closer "
@@ -141,7 +245,18 @@ def run(images_dir: Path, names: list[str], work_dir: Path, options: SfmOptions,
     sizes = {k: m.num_reg_images() for k, m in models.items()}
     best = max(sizes, key=lambda k: sizes[k])
     rec = models[best]
+    report_progress("register photos", sizes[best], sizes[best], "photos")
     others = sorted((v for k, v in sizes.items() if k != best), reverse=True)
+    timings = {k: round(v, 3) for k, v in timings.items()}
+    # written and read back, so that a fresh model and a cached one are the same object
+    # (COLMAP writes images in registration order, and a model read in in id order)
+    entry = work_dir / "sfm-entry"
+    (entry / "model").mkdir(parents=True)
+    rec.write(str(entry / "model"))
+    rec = pycolmap.Reconstruction(str(entry / "model"))
+    (entry / "meta.json").write_text(json.dumps({"other_models": others,
+                                                 "timings_s": timings}))
+    cache.put("sfm", k_map, entry)
     return _result(rec, names, others, timings, matching)
 
 
@@ -159,7 +274,7 @@ def _result(rec, names: list[str], others: list[int], timings: dict[str, float],
         focal[img.name] = float(np.mean(cam.focal_length_x if hasattr(cam, "focal_length_x")
                                         else cam.params[0]))
     reg = sorted(by_name)
-    pts = list(rec.points3D.values())
+    pts = [rec.points3D[i] for i in sorted(rec.points3D.keys())]  # by id: a stable order
     xyz = np.array([p.xyz for p in pts], dtype=float).reshape(-1, 3)
     rgb = np.array([p.color for p in pts], dtype=np.uint8).reshape(-1, 3)
     err = np.array([p.error for p in pts], dtype=float)

@@ -35,8 +35,9 @@ def test_simulate_then_fuse(tmp_path):
     assert main(["--quiet", "fuse", str(proj)]) == EXIT_OK
     out = proj / "out"
     rep = json.loads((out / "report.json").read_text())
-    assert {"enu_origin", "sensors", "rows_rejected", "iterations", "converged",
-            "timings_s"} <= set(rep)
+    assert {"enu_origin", "sensors", "rows_rejected", "iterations", "converged"} <= set(rep)
+    assert "timings_s" not in rep  # wall-clock times go to timings.json: equal bytes per input
+    assert json.loads((out / "timings.json").read_text())["timings_s"]["total"] > 0
     rows = _rows(out / "trajectory.csv")
     need = ("time_unix_s,lat_deg,lon_deg,h_m,e_m,n_m,u_m,sigma_e_m,sigma_n_m,sigma_u_m,qw,qx,qy,"
             "qz,ve_m_s,vn_m_s,vu_m_s").split(",")
