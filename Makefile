@@ -6,8 +6,10 @@ BIN := $(VENV)/bin
 SUDO := $(shell [ "$$(id -u)" = 0 ] || echo sudo)
 # shared libraries the wheels need: open3d (libusb, libgomp), its offscreen renderer (vulkan)
 SYSTEM_LIBS := libusb-1.0-0 libgomp1 libvulkan1 mesa-vulkan-drivers
+# the tests open report.html in headless Chromium
+TEST_SYSTEM_PACKAGES := chromium
 
-.PHONY: setup demo test bench clean
+.PHONY: setup test-setup demo test bench clean
 
 setup: $(VENV)/.installed
 
@@ -23,10 +25,17 @@ $(VENV)/.installed: pyproject.toml
 	$(BIN)/pip install -q -e '.[dev]'
 	@touch $@
 
+test-setup:
+	@if command -v apt-get >/dev/null && ! command -v chromium >/dev/null; then \
+		echo "installing for the tests: $(TEST_SYSTEM_PACKAGES)"; \
+		$(SUDO) apt-get update -qq && $(SUDO) env DEBIAN_FRONTEND=noninteractive \
+		apt-get install -y -qq $(TEST_SYSTEM_PACKAGES) >/dev/null; \
+	fi
+
 demo: setup
 	$(BIN)/fusemap run sample_projects/walk --out out/demo
 
-test: setup
+test: setup test-setup
 	$(BIN)/python -m pytest -q
 
 bench: setup
