@@ -133,6 +133,10 @@ class Calibration:
 
     def problems(self) -> list[tuple[str, str, str]]:
         """Range violations as (key, message, fix); empty when the calibration is plausible."""
+        with np.errstate(over="ignore", invalid="ignore"):  # huge values are problems, not noise
+            return self._problems()
+
+    def _problems(self) -> list[tuple[str, str, str]]:
         out: list[tuple[str, str, str]] = []
         for key, v in (("accelerometer.scale", self.accel_scale),
                        ("accelerometer.offset_m_s2", self.accel_offset_m_s2),
@@ -187,6 +191,20 @@ def _number(x: Any) -> bool:
     return isinstance(x, int | float) and not isinstance(x, bool)
 
 
+def _float(x: int | float) -> float:
+    """A TOML number as a float; an integer too large for a float becomes +-inf (then refused as
+    non-finite, like ``inf``)."""
+    try:
+        return float(x)
+    except OverflowError:
+        return math.inf if x > 0 else -math.inf
+
+
+def _short(value: Any, limit: int = 60) -> str:
+    text = repr(value)
+    return text if len(text) <= limit else text[:limit - 3] + "..."
+
+
 def read_calibration(path: str | os.PathLike[str]) -> Calibration:
     """Read a ``calibration.toml`` (layout in the module docstring).
 
@@ -214,6 +232,12 @@ def read_calibration(path: str | os.PathLike[str]) -> Calibration:
         raise BadInputError(f"TOML syntax error: {msg}", path=p,
                             fix="fix the line (see https://toml.io), e.g. `scale = [1.0, 1.0, 1.0]`"
                             ) from e
+    except RecursionError as e:
+        raise BadInputError("arrays or tables nested too deeply", path=p,
+                            fix="write plain arrays, e.g. `scale = [1.0, 1.0, 1.0]`") from e
+    except ValueError as e:  # tomllib: an integer of more than 4300 digits
+        raise BadInputError(f"unreadable TOML value ({str(e).split(';')[0]})", path=p,
+                            fix="write numbers of at most 17 significant digits") from e
     if not doc:
         logger.warning("%s is empty: using the identity calibration", p)
         return Calibration()
@@ -239,26 +263,27 @@ def read_calibration(path: str | os.PathLike[str]) -> Calibration:
         if v is None:
             return default
         if not (isinstance(v, list) and len(v) == 3 and all(_number(x) for x in v)):
-            raise bad(f"{section}.{key}", f"expected a list of 3 numbers, got {v!r}",
+            raise bad(f"{section}.{key}", f"expected a list of 3 numbers, got {_short(v)}",
                       f"write e.g. `{key} = [0.0, 0.0, 0.0]` (x, y, z device axes)")
-        return np.array(v, dtype=float)
+        return np.array([_float(x) for x in v])
 
     cam = doc.get("camera", {})
     R = cam.get("camera_from_device")
     if R is not None:
         if not (isinstance(R, list) and len(R) == 3 and all(
                 isinstance(r, list) and len(r) == 3 and all(_number(x) for x in r) for r in R)):
-            raise bad("camera.camera_from_device", f"expected 3 rows of 3 numbers, got {R!r}",
+            raise bad("camera.camera_from_device",
+                      f"expected 3 rows of 3 numbers, got {_short(R)}",
                       "write `camera_from_device = [[1, 0, 0], [0, 1, 0], [0, 0, 1]]`")
-        R = np.array(R, dtype=float)
+        R = np.array([[_float(x) for x in r] for r in R])
     dt = cam.get("time_offset_s")
     if dt is not None and not _number(dt):
-        raise bad("camera.time_offset_s", f"expected a number of seconds, got {dt!r}",
+        raise bad("camera.time_offset_s", f"expected a number of seconds, got {_short(dt)}",
                   "write e.g. `time_offset_s = 0.25`")
     cal = Calibration(accel_scale=vec("accelerometer", "scale", np.ones(3)),
                       accel_offset_m_s2=vec("accelerometer", "offset_m_s2", np.zeros(3)),
                       gyro_offset_rad_s=vec("gyroscope", "offset_rad_s", np.zeros(3)),
-                      camera_from_device=R, time_offset_s=None if dt is None else float(dt))
+                      camera_from_device=R, time_offset_s=None if dt is None else _float(dt))
     problems = cal.problems()
     if problems:
         key, what, fix = problems[0]

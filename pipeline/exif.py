@@ -63,6 +63,9 @@ MAX_UNIX_S = 4_102_444_800.0
 TZ_INFER_TOLERANCE_S = 120.0
 #: TrueHeading and MagneticHeading further apart than this cannot differ by declination alone
 HEADING_DISAGREEMENT_DEG = 30.0
+#: a Mapillary gravity vector longer than this (g) is refused, as accelerometer rows beyond
+#: 1000 g are in pipeline.sensorlog
+MAX_GRAVITY_G = 1000.0
 #: bytes read before looking for the JPEG frame header (APP segments are at most 64 KiB each)
 _HEAD_BYTES = 1 << 20
 
@@ -143,6 +146,7 @@ class _Scan:
     size: tuple[int, int] | None = None  # (width, height) from the file's own header
     tiff: bytes | None = None  # the EXIF TIFF structure (after "Exif\0\0")
     problem: str = ""  # why the structure walk stopped early, "" if it did not
+    image_data_at: int = -1  # JPEG: where the first scan (the entropy-coded data) starts
 
 
 _SOF_MARKERS = frozenset(range(0xC0, 0xD0)) - {0xC4, 0xC8, 0xCC}
@@ -169,6 +173,7 @@ def _scan_jpeg(data: bytes) -> _Scan:
         if marker in (0xD9, 0xDA):  # end of image, start of scan: the header is over
             if scan.size is None:
                 scan.problem = "no frame header (SOF) before the image data"
+            scan.image_data_at = pos
             return scan
         (length,) = struct.unpack_from(">H", data, pos + 2)
         end = pos + 2 + length
@@ -289,8 +294,12 @@ def _load_exif(tiff: bytes | None, notes: _Notes) -> dict[str, dict[int, Any]]:
 
 
 def _ascii(value: Any) -> str | None:
+    """A tag's text (up to its NUL), None when absent, blank or not UTF-8."""
     if isinstance(value, bytes):
-        value = value.split(b"\x00", 1)[0].decode("utf-8", errors="replace")
+        try:
+            value = value.split(b"\x00", 1)[0].decode("utf-8")
+        except UnicodeDecodeError:
+            return None
     if not isinstance(value, str):
         return None
     value = value.strip()
@@ -442,6 +451,8 @@ def _accuracy(gps: Mapping[int, Any], mapillary: Mapping[str, Any], dop_to_m: fl
     value = _tag(gps, _GPS.GPSHPositioningError, _number, "GPSHPositioningError", notes)
     if value is not None and value > 0:
         return value, "GPSHPositioningError"
+    if value is not None:
+        notes.broken(f"EXIF GPSHPositioningError = {value:g} is not a positive number: ignored")
     if "MAPGPSAccuracyMeters" in mapillary:
         value = _map_number(mapillary["MAPGPSAccuracyMeters"])
         if value is not None and value > 0:
@@ -452,6 +463,8 @@ def _accuracy(gps: Mapping[int, Any], mapillary: Mapping[str, Any], dop_to_m: fl
     if dop is not None and dop > 0:
         notes.fallback(f"no GPSHPositioningError: accuracy = GPSDOP {dop:g} x {dop_to_m:g} m")
         return dop * dop_to_m, "GPSDOP"
+    if dop is not None:
+        notes.broken(f"EXIF GPSDOP = {dop:g} is not a positive number: ignored")
     return None, "none"
 
 
@@ -506,6 +519,11 @@ def _gravity(mapillary: Mapping[str, Any], notes: _Notes) -> tuple[float, float,
     xyz = [_map_number(vec.get(k)) for k in "xyz"] if isinstance(vec, dict) else [None]
     if any(v is None for v in xyz):
         notes.broken(f"MAPAccelerometerVector = {_short(vec)} is not {{x, y, z}} numbers: ignored")
+        return None
+    norm = math.hypot(*xyz)  # type: ignore[arg-type]
+    if not norm <= MAX_GRAVITY_G:
+        notes.broken(f"MAPAccelerometerVector |a| = {norm:.3g} g is beyond {MAX_GRAVITY_G:g} g: "
+                     "ignored")
         return None
     return (xyz[0], xyz[1], xyz[2])  # type: ignore[return-value]
 
@@ -567,7 +585,7 @@ def _parse_offset(text: str | None) -> tzinfo | None:
 def _parse_map_zone(text: str) -> tzinfo | None:
     """Mapillary's MAPLocalTimeZone: iOS ``"Europe/Stockholm (GMT+2) offset 7200 (Daylight)"``,
     Android ``"+0200"``, or a bare zone name."""
-    m = re.search(r"offset (-?\d+)", text)
+    m = re.search(r"offset (-?[0-9]{1,6})\b", text)
     if m and abs(int(m[1])) <= 14 * 3600:
         return timezone(timedelta(seconds=int(m[1])))
     fixed = _parse_offset(text.strip())
@@ -587,6 +605,8 @@ def _parse_map_zone(text: str) -> tzinfo | None:
 
 
 def _fraction(digits: str | None) -> float:
+    """``"123"`` -> 0.123; digits past the ninth (below a nanosecond) are dropped."""
+    digits = (digits or "")[:9]
     return int(digits) / 10 ** len(digits) if digits else 0.0
 
 
@@ -642,7 +662,7 @@ def _exif_local_time(exif: Mapping[int, Any], which: str, notes: _Notes
     sub = _ascii(exif.get(tags[1]))
     frac = _fraction(m[7])
     if sub is not None:
-        if sub.isdigit():
+        if re.fullmatch(r"[0-9]+", sub):
             frac = _fraction(sub)
         else:
             notes.broken(f"EXIF SubSecTime{which} = {sub!r} is not digits: ignored")
@@ -798,6 +818,17 @@ def read_photo_meta(path: str | os.PathLike[str], *, tz_offset_h: tzinfo | float
         scan.tiff = data
     if scan.problem:
         notes.broken(f"{kind.upper()} structure: {scan.problem}")
+    elif kind == "jpeg" and scan.image_data_at >= 0:
+        if not complete:
+            data = Path(path).read_bytes()
+            complete = True
+        # the scan data escapes every 0xFF, so FF D9 after it is the end-of-image marker (motion
+        # photos append a video after it)
+        if b"\xff\xd9" not in data[scan.image_data_at:]:
+            notes.broken("JPEG has no end-of-image marker: the file is truncated, the image "
+                         "may be partly grey")
+    elif kind == "png" and b"IEND" not in data:
+        notes.broken("PNG has no IEND chunk: the file is truncated, the image may be incomplete")
 
     ifds = _load_exif(scan.tiff, notes)
     zeroth, exif, gps = ifds["0th"], ifds["Exif"], ifds["GPS"]
@@ -881,21 +912,23 @@ def list_photos(images_dir: str | os.PathLike[str]) -> tuple[list[Path], list[st
     photos: list[Path] = []
     skipped: list[str] = []
     for entry in sorted(root.iterdir(), key=lambda q: q.name):
+        # a name that is not UTF-8 (Latin-1 from an old camera or a zip) is shown escaped
+        name = os.fsencode(entry.name).decode("utf-8", errors="backslashreplace")
         if entry.is_dir():
-            skipped.append(f"{entry.name}: a folder, not searched")
+            skipped.append(f"{name}: a folder, not searched")
             continue
         try:
             with open(entry, "rb") as f:
                 head = f.read(16)
         except OSError as e:
-            skipped.append(f"{entry.name}: cannot read ({e.strerror or e})")
+            skipped.append(f"{name}: cannot read ({e.strerror or e})")
             continue
         if _sniff(head) is not None:
             photos.append(entry)
         elif not head:
-            skipped.append(f"{entry.name}: empty file")
+            skipped.append(f"{name}: empty file")
         else:
-            skipped.append(f"{entry.name}: not a JPEG, PNG or TIFF (starts with {head[:8]!r})")
+            skipped.append(f"{name}: not a JPEG, PNG or TIFF (starts with {head[:8]!r})")
     for line in skipped:
         logger.info("%s: skipped %s", root, line)
     return photos, skipped
@@ -1066,10 +1099,16 @@ def write_photo_exif(jpeg: bytes | str | os.PathLike[str], out_path: str | os.Pa
     if len(exif_bytes) + 2 > 0xFFFF:
         raise ValueError(f"EXIF is {len(exif_bytes)} bytes, more than a JPEG APP1 segment holds "
                          "(65533): shorten image_description")
-    stripped = io.BytesIO()
-    piexif.remove(data, stripped)
+    stripped = data
+    for _ in range(64):  # piexif.remove drops one EXIF segment; phones may write two
+        scan = _scan_jpeg(stripped)
+        if scan.tiff is None:
+            break
+        buf = io.BytesIO()
+        piexif.remove(stripped, buf)
+        stripped = buf.getvalue()
     out = io.BytesIO()
-    piexif.insert(exif_bytes, stripped.getvalue(), out)
+    piexif.insert(exif_bytes, stripped, out)
 
     target = Path(out_path)
     fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)

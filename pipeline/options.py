@@ -1,53 +1,169 @@
-"""``fusemap.toml``: options per stage, an unknown section or key is an error naming it."""
+"""``fusemap.toml``: options per stage, an unknown section or key is an error naming it.
+
+A value must have its option's type (an integer option takes an integer; a float option an integer
+or a float), be finite, and lie in the option's range (`RANGES`, e.g. ``0 < rate_hz``): a NaN,
+a zero thread count or a negative rate is refused here, naming the file and the key, instead of
+failing deep inside a stage.
+"""
 
 from __future__ import annotations
 
 import dataclasses
+import math
 import tomllib
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import Any, NamedTuple, TypeVar
 
 from pipeline.errors import BadInputError
 
 T = TypeVar("T")
 
+#: the sections a fusemap.toml may have
+KNOWN_SECTIONS = ("fuse", "run", "sfm")
+#: integer options beyond this are refused (thread counts, sizes, seeds all fit in 32 bits)
+MAX_INT = 2**31 - 1
+
+
+class Range(NamedTuple):
+    """Allowed values ``lo < v`` (or ``lo <= v`` if `lo_closed`) and ``v <= hi`` (or ``<``)."""
+
+    lo: float | None = None
+    lo_closed: bool = True
+    hi: float | None = None
+    hi_closed: bool = True
+
+    def holds(self, v: float) -> bool:
+        if self.lo is not None and not (v >= self.lo if self.lo_closed else v > self.lo):
+            return False
+        return self.hi is None or (v <= self.hi if self.hi_closed else v < self.hi)
+
+    def text(self, key: str) -> str:
+        lo = "" if self.lo is None else f"{self.lo:g} {'<=' if self.lo_closed else '<'} "
+        hi = "" if self.hi is None else f" {'<=' if self.hi_closed else '<'} {self.hi:g}"
+        return f"{lo}{key}{hi}"
+
+
+_POSITIVE = Range(0.0, False)
+_NON_NEGATIVE = Range(0.0)
+_COUNT = Range(1)
+_THREADS = Range(1, hi=256)
+
+#: allowed values of the numeric options, by section and key (keys not listed here are checked
+#: for type and finiteness only)
+RANGES: dict[str, dict[str, Range]] = {
+    "fuse": {
+        "rate_hz": _POSITIVE, "jerk_psd": _NON_NEGATIVE, "accel_sigma_m_s2": _POSITIVE,
+        "gyro_sigma_rad_s": _POSITIVE, "gnss_outlier_prob": Range(0.0, True, 1.0, False),
+        "reject_fix_chi2": _NON_NEGATIVE, "default_gnss_accuracy_m": _POSITIVE,
+        "max_imu_gap_s": _POSITIVE, "refine_rate_hz": _POSITIVE, "motion_window_s": _POSITIVE,
+        "max_iterations": _COUNT, "threads": _THREADS, "kernels": Range(1, hi=100),
+    },
+    "sfm": {
+        "max_image_size": _COUNT, "max_num_features": _COUNT,
+        "exhaustive_max_images": Range(0), "sequential_overlap": _COUNT, "threads": _THREADS,
+        "seed": Range(0), "min_model_size": Range(2), "init_max_forward_motion":
+            Range(0.0, False, 1.0), "init_min_tri_angle_deg": Range(0.0, False, 90.0),
+        "init_min_num_inliers": _COUNT,
+    },
+    "run": {
+        "default_geotag_accuracy_m": _POSITIVE, "time_offset_search_s": _NON_NEGATIVE,
+    },
+}
+
+_FIX_SYNTAX = "fix the syntax (see https://toml.io) or delete the file"
+
 
 def read_options_file(path: Path) -> dict[str, dict[str, Any]]:
-    """The sections of a fusemap.toml ({} if the file does not exist)."""
+    """The sections of a fusemap.toml ({} if the file does not exist).
+
+    Raises BadInputError for an unreadable file, bytes that are not UTF-8, a TOML error, a
+    top-level key that is not a section, or a section not in `KNOWN_SECTIONS`.
+    """
     if not path.exists():
         return {}
+    where = str(path)
     try:
-        text = path.read_bytes().decode("utf-8")
-        data = tomllib.loads(text)
-    except UnicodeDecodeError:
-        raise BadInputError("not UTF-8 text", path=str(path),
+        data = path.read_bytes()
+    except OSError as e:
+        raise BadInputError(f"cannot read the file ({e.strerror or e})", path=where,
+                            fix="make fusemap.toml a readable file, or delete it") from None
+    try:
+        text = data.decode("utf-8-sig")
+    except UnicodeDecodeError as e:
+        raise BadInputError(f"not UTF-8 text (byte 0x{data[e.start]:02x} at offset {e.start})",
+                            path=where, row=data[:e.start].count(b"\n") + 1,
                             fix="save fusemap.toml as UTF-8") from None
+    try:
+        doc = tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
-        raise BadInputError(f"not valid TOML ({e})", path=str(path),
-                            fix="fix the syntax or delete the file") from None
-    for k, v in data.items():
+        raise BadInputError(f"not valid TOML ({e})", path=where, fix=_FIX_SYNTAX) from None
+    except RecursionError:
+        raise BadInputError("not valid TOML (nested too deeply)", path=where,
+                            fix=_FIX_SYNTAX) from None
+    except ValueError as e:  # tomllib: an integer of more than 4300 digits
+        raise BadInputError(f"not valid TOML ({str(e).split(';')[0]})", path=where,
+                            fix=_FIX_SYNTAX) from None
+    for k, v in doc.items():
         if not isinstance(v, dict):
-            raise BadInputError(f"top-level key {k!r} is not a section", path=str(path),
+            raise BadInputError(f"top-level key {k!r} is not a section", path=where,
                                 fix="put options under [fuse], [sfm], ...")
-    return data
+        if k not in KNOWN_SECTIONS:
+            known = ", ".join(f"[{s}]" for s in KNOWN_SECTIONS)
+            raise BadInputError(f"unknown section [{k}]", path=where,
+                                fix=f"valid sections: {known}")
+    return doc
+
+
+def _short(value: Any, limit: int = 40) -> str:
+    try:
+        text = repr(value)
+    except ValueError:  # an int too long to print
+        text = f"<integer of {value.bit_length()} bits>"
+    return text if len(text) <= limit else text[:limit - 3] + "..."
 
 
 def apply_section(options: T, section: dict[str, Any] | None, path: Path, name: str) -> T:
-    """A copy of the dataclass ``options`` with the section's keys set (types checked)."""
+    """A copy of the dataclass ``options`` with the section's keys set (types, finiteness and
+    `RANGES` checked)."""
     if not section:
         return options
     fields = {f.name: f for f in dataclasses.fields(options)}  # type: ignore[arg-type]
+    ranges = RANGES.get(name, {})
     changes = {}
     for k, v in section.items():
         if k not in fields:
             raise BadInputError(f"unknown key {k!r} in [{name}]", path=str(path),
                                 fix=f"valid keys: {', '.join(sorted(fields))}")
         cur = getattr(options, k)
-        if isinstance(cur, bool) != isinstance(v, bool) or (
-                isinstance(cur, (int, float)) and not isinstance(v, (int, float))) or (
-                isinstance(cur, str) and not isinstance(v, str)):
-            raise BadInputError(f"[{name}] {k} = {v!r} has the wrong type "
-                                f"(expected {type(cur).__name__})", path=str(path),
-                                fix=f"e.g. {k} = {cur!r}")
-        changes[k] = float(v) if isinstance(cur, float) else v
+
+        def bad(what: str, fix: str, k: str = k, v: Any = v) -> BadInputError:
+            return BadInputError(f"[{name}] {k} = {_short(v)} {what}", path=str(path), fix=fix)
+
+        if isinstance(cur, bool):
+            ok = isinstance(v, bool)
+        elif isinstance(cur, int):
+            ok = isinstance(v, int) and not isinstance(v, bool)
+        elif isinstance(cur, float):
+            ok = isinstance(v, int | float) and not isinstance(v, bool)
+        elif isinstance(cur, str):
+            ok = isinstance(v, str)
+        else:
+            raise bad("cannot be set in fusemap.toml", f"remove {k} from [{name}]")
+        if not ok:
+            raise bad(f"has the wrong type (expected {type(cur).__name__})", f"e.g. {k} = {cur!r}")
+        if isinstance(cur, bool) or isinstance(cur, str):
+            changes[k] = v
+            continue
+        if isinstance(cur, int) and abs(v) > MAX_INT:
+            raise bad(f"is too large (more than {MAX_INT})", f"e.g. {k} = {cur!r}")
+        try:
+            x = float(v)
+        except OverflowError:
+            x = math.inf
+        if not math.isfinite(x):
+            raise bad("is not a finite number", f"e.g. {k} = {cur!r}")
+        rng = ranges.get(k)
+        if rng is not None and not rng.holds(x):
+            raise bad(f"is out of range: {rng.text(k)}", f"e.g. {k} = {cur!r}")
+        changes[k] = x if isinstance(cur, float) else v
     return dataclasses.replace(options, **changes)  # type: ignore[type-var]

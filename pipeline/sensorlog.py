@@ -11,8 +11,11 @@ Formats (DESIGN.md, "A project folder"):
 Every reader reads columns by header name, returns time-sorted streams in UTC seconds in the
 Android device frame (x right, y up the screen, z out of the screen) and in SI units (m/s^2, rad/s,
 uT), and skips bad rows -- NaN/inf, time going backwards, duplicates, invalid accuracy, lat/lon
-(0, 0), out of range, timestamps outside 1980..2100 -- counting each in `SensorLog.rejected`.
-A file it cannot use at all raises `BadInputError` naming the file and the fix.
+(0, 0), out of range, absurd magnitudes, timestamps outside 1980..2100 -- counting each in
+`SensorLog.rejected`.  A file it cannot use at all raises `BadInputError` naming the file and the
+fix; so does a file of a folder or zip export that is named like one the reader uses (e.g.
+Location.csv) but is empty, binary, not UTF-8 or without its header: it is never left out
+silently.
 """
 
 from __future__ import annotations
@@ -68,10 +71,14 @@ G0_M_S2 = 9.80665
 #: timestamps outside [1980-01-01, 2100-01-01) UTC are rejected
 MIN_UNIX_S = 315_532_800.0
 MAX_UNIX_S = 4_102_444_800.0
+_TIME_RANGE_REASON = "timestamp before 1980 or after 2100"
 #: rows whose norm exceeds these are rejected (|a| <= 1000 g as in the fusion model; phone gyros
 #: saturate near 35 rad/s; the earth's field is 25-65 uT, a magnet next to the phone ~ 1 mT)
 MAX_NORM = {"accelerometer": 1000.0 * G0_M_S2, "gravity": 1000.0 * G0_M_S2,
             "gyroscope": 100.0, "magnetometer": 10_000.0}
+#: fixes whose height is outside this range (m, ellipsoidal) are rejected: the Dead Sea shore is
+#: ~ -400 m, stratospheric balloons fly below 50 km
+HEIGHT_RANGE_M = (-1000.0, 100_000.0)
 UNITS = {"accelerometer": "m/s^2", "gravity": "m/s^2", "gyroscope": "rad/s",
          "magnetometer": "uT"}
 #: an accelerometer that includes gravity has a mean norm within this factor of g
@@ -186,7 +193,7 @@ def _screen(rej: _Rejects, label: str, t: NDArray[np.float64], values: NDArray[n
     drop(~np.isfinite(t) | ~np.isfinite(vals).all(axis=1), "NaN or inf value")
     if utc:
         with np.errstate(invalid="ignore"):
-            drop((t < MIN_UNIX_S) | (t >= MAX_UNIX_S), "timestamp before 1980 or after 2100")
+            drop((t < MIN_UNIX_S) | (t >= MAX_UNIX_S), _TIME_RANGE_REASON)
     idx = np.flatnonzero(keep)
     if idx.size == 0:
         return idx
@@ -207,15 +214,20 @@ def _no_rows(label: str, what: str, n_read: int, rej: _Rejects) -> BadInputError
     if n_read == 0:
         return BadInputError(f"no {what} rows (the file has only a header)", path=label,
                              fix="record again with this sensor enabled, or delete the file")
+    fix = "check the file; every row was skipped"
+    if rej.counts.get(f"{label}: {_TIME_RANGE_REASON}", 0) == n_read:
+        fix = ("times must be UTC (Sensor Logger: UNIX nanoseconds); check the phone's clock and"
+               " the time column's unit")
     return BadInputError(f"no valid {what} rows: all {n_read} rejected ({rej.about(label)})",
-                         path=label, fix="check the file; every row was skipped")
+                         path=label, fix=fix)
 
 
 def _check_units(name: str, xyz: NDArray[np.float64], label: str) -> None:
     """Refuse streams whose magnitudes betray other units (deg/s gyro, nT or gauss field)."""
     if xyz.shape[0] == 0:
         return
-    norms = np.linalg.norm(xyz, axis=1)
+    with np.errstate(over="ignore", invalid="ignore"):  # absurd rows are screened afterwards
+        norms = np.linalg.norm(xyz, axis=1)
     if name == "gyroscope":
         p90 = float(np.percentile(norms, 90))
         if p90 > GYRO_DEG_S_SUSPECT_RAD_S:
@@ -253,9 +265,9 @@ def _vector(label: str, name: str, t: NDArray[np.float64], xyz: NDArray[np.float
     """A checked stream: units plausible, bad rows skipped and counted, at least one row left."""
     finite = np.isfinite(t) & np.isfinite(xyz).all(axis=1)
     _check_units(name, xyz[finite], label)
-    norms = np.linalg.norm(xyz, axis=1)
-    with np.errstate(invalid="ignore"):
-        too_big = np.isfinite(norms) & (norms > MAX_NORM[name])
+    with np.errstate(over="ignore", invalid="ignore"):
+        norms = np.linalg.norm(xyz, axis=1)  # inf where finite values overflow: too big too
+        too_big = np.isfinite(xyz).all(axis=1) & ~(norms <= MAX_NORM[name])
     limit = {"gyroscope": "100 rad/s", "magnetometer": "10000 uT"}.get(name, "1000 g")
     keep = _screen(rej, label, t, xyz, [(too_big, f"norm > {limit}")], utc)
     if keep.size == 0:
@@ -270,15 +282,19 @@ def _fixes(label: str, t: NDArray[np.float64], lat: NDArray[np.float64],
            checks: Iterable[tuple[NDArray[np.bool_], str]] = ()) -> GnssFixes:
     """Checked fixes: bad rows skipped and counted; unknown optional values set to NaN.
 
-    A horizontal accuracy <= 0 marks an invalid fix (Sensor Logger writes -1); a negative vertical
-    accuracy, speed or bearing (apps write -1) means "unknown" and becomes NaN.
+    A horizontal accuracy <= 0 marks an invalid fix (Sensor Logger writes -1), so does a height
+    outside `HEIGHT_RANGE_M` (NaN, unknown, is kept); a negative vertical accuracy, speed or
+    bearing (apps write -1) means "unknown" and becomes NaN.
     """
     with np.errstate(invalid="ignore"):
         more = [*checks,
-                ((lat < -90) | (lat > 90), "latitude out of range -90..90"),
-                ((lon < -180) | (lon > 180), "longitude out of range -180..180"),
+                (np.isfinite(lat) & ((lat < -90) | (lat > 90)), "latitude out of range -90..90"),
+                (np.isfinite(lon) & ((lon < -180) | (lon > 180)),
+                 "longitude out of range -180..180"),
                 ((lat == 0) & (lon == 0), "lat/lon (0, 0): no fix"),
-                (hacc <= 0, "horizontal accuracy <= 0 (invalid fix)")]
+                (hacc <= 0, "horizontal accuracy <= 0 (invalid fix)"),
+                ((h < HEIGHT_RANGE_M[0]) | (h > HEIGHT_RANGE_M[1]),
+                 f"height out of range {HEIGHT_RANGE_M[0]:.0f}..{HEIGHT_RANGE_M[1]:.0f} m")]
         keep = _screen(rej, label, t, np.column_stack([lat, lon]), more, utc)
         if keep.size == 0:
             raise _no_rows(label, "location", t.size, rej)
@@ -314,6 +330,8 @@ _SL_VECTORS = {"totalacceleration": "accelerometer", "accelerometer": "accelerom
                "accelerometeruncalibrated": "accelerometer", "gravity": "gravity",
                "gyroscope": "gyroscope", "gyroscopeuncalibrated": "gyroscope",
                "magnetometer": "magnetometer", "magnetometeruncalibrated": "magnetometer"}
+#: every file stem (lower case) of a Sensor Logger export that the reader uses
+_SL_STEMS = frozenset(_SL_VECTORS) | {"location", "orientation", "metadata"}
 _SL_NO_GRAVITY_FIX = ("enable TotalAcceleration (or Gravity) in Sensor Logger and record again;"
                       " Accelerometer.csv alone has gravity removed")
 _SL_METADATA_HEADER = ["version", "device name", "recording epoch time", "recording time",
@@ -469,6 +487,9 @@ def _sl_json(text: str, label: str) -> SensorLog:
     except RecursionError as e:
         raise BadInputError("JSON nested too deeply", path=label,
                             fix="export the recording again from Sensor Logger") from e
+    except ValueError as e:  # e.g. an integer of more than 4300 digits
+        raise BadInputError(f"unreadable JSON ({e})", path=label,
+                            fix="export the recording again from Sensor Logger") from e
     if not isinstance(records, list):
         raise BadInputError("the JSON is not a list of records", path=label,
                             fix="use Sensor Logger's JSON export (an array of objects)")
@@ -519,6 +540,11 @@ _PX_UNITS = {"m/s^2": ("accelerometer", 1.0), "m/s²": ("accelerometer", 1.0),
              "°/s": ("gyroscope", math.pi / 180.0), "deg/s": ("gyroscope", math.pi / 180.0),
              "µt": ("magnetometer", 1.0), "μt": ("magnetometer", 1.0),
              "ut": ("magnetometer", 1.0), "mt": ("magnetometer", 1000.0)}
+
+
+#: file stems (lower case) of phyphox exports that the reader uses
+_PX_STEMS = frozenset({"accelerometer", "linear accelerometer", "gyroscope", "magnetometer",
+                       "location"})
 
 
 def _px_time_map(tb: Table) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
@@ -575,6 +601,8 @@ def _phyphox(fs: FileSet, names: list[str]) -> SensorLog:
         tb = parse_csv(decode_text(fs.read(n), label), label, _PX_APP)
         tables.append(tb)
         it = tb.find("time")
+        if it is None and _claimed(n, "phyphox"):
+            tb.require("Time (s)")  # named like a sensor file: a missing header is an error
         if it is None:
             logger.debug("%s: no 'Time (s)' column, ignored", label)
             continue
@@ -597,6 +625,11 @@ def _phyphox(fs: FileSet, names: list[str]) -> SensorLog:
             if m and m.group("unit").strip().lower() in _PX_UNITS:
                 key = (m.group("label").strip().lower(), m.group("unit").strip().lower())
                 groups.setdefault(key, {})[m.group("axis").lower()] = i
+        if _claimed(n, "phyphox") and not any(set(a) == {"x", "y", "z"} for a in groups.values()):
+            raise BadInputError(
+                "no Latitude column and no X, Y, Z columns with a unit phyphox writes (the"
+                f" header has: {', '.join(tb.columns)})", path=label, row=1,
+                fix="export the experiment again from phyphox; columns are read by header name")
         for (lab, unit), axes in groups.items():
             if set(axes) != {"x", "y", "z"}:
                 continue
@@ -793,7 +826,8 @@ def _gpx(text: str, label: str) -> SensorLog:
         # ellipsoidal here, so it is used as is (error up to ~100 m in h; noted in metadata)
         meta["gpx height"] = "<ele> used as ellipsoidal height where <geoidheight> is missing"
         logger.warning("%s: no <geoidheight>: <ele> taken as ellipsoidal height", label)
-    h = np.where(has_geoid, ele + geoid, ele)
+    with np.errstate(over="ignore"):  # absurd heights are screened in _fixes
+        h = np.where(has_geoid, ele + geoid, ele)
     gnss = _fixes(label, t, vals[:, 0], vals[:, 1], h, vals[:, 4] * HDOP_TO_ACCURACY_M,
                   vals[:, 5] * HDOP_TO_ACCURACY_M, vals[:, 6], vals[:, 7], rej,
                   checks=[(bad_time, "missing or unreadable <time>")])
@@ -880,7 +914,8 @@ def _nmea(text: str, label: str) -> SensorLog:
     def utc(seq: int, tod: float) -> float:
         k = bisect_left(rmc_seq, seq)
         near = [j for j in (k - 1, k) if 0 <= j < len(rmc)]
-        j = min(near, key=lambda j: abs(rmc[j][0] - seq))
+        same_epoch = [j for j in near if rmc[j][1] == tod]  # the RMC of this fix, if next to it
+        j = same_epoch[0] if same_epoch else min(near, key=lambda j: abs(rmc[j][0] - seq))
         day = rmc[j][2]
         if tod - rmc[j][1] > 43200:  # across midnight from the RMC
             day -= timedelta(days=1)
@@ -919,11 +954,13 @@ def _nmea(text: str, label: str) -> SensorLog:
 
 # ----------------------------------------------------------------------------- detection
 def _csv_kind(head: bytes) -> str | None:
-    """'sensorlogger' or 'phyphox' if the first line is one of their CSV headers."""
-    text = sniff_text(head)
+    """'sensorlogger' or 'phyphox' if the first line is one of their CSV headers (only that line
+    is decoded: a bad byte further down is reported with its row when the file is read)."""
+    first_bytes = next((ln for ln in head.splitlines() if ln.strip()), b"")
+    text = sniff_text(first_bytes)
     if text is None:
         return None
-    first = next((ln for ln in text.splitlines() if ln.strip()), "")
+    first = text.strip("\r\n")
     delim = max((",", ";", "\t"), key=first.count)
     cols = [norm(c) for c in first.split(delim)]
     if cols and cols[0] == "time" and "seconds_elapsed" in cols:
@@ -969,7 +1006,11 @@ def _read_csv_set(fs: FileSet, names: list[str], kind: str) -> SensorLog:
     for n in sorted(names, key=lambda n: not n.lower().endswith(".csv")):  # .csv first
         label = fs.label_of(n)
         tb = parse_csv(decode_text(fs.read(n), label), label, _SL_APP)
-        k = _sl_kind(tb, PurePosixPath(n).stem.lower())
+        stem = PurePosixPath(n).stem.lower()
+        k = _sl_kind(tb, stem)
+        if k is None and stem in _SL_STEMS:  # named like a file fusemap reads: say what is wrong
+            for col in ("time", "x", "y", "z"):
+                tb.require(col)
         if k is None:
             logger.debug("%s: not a Sensor Logger file fusemap uses, ignored", label)
         elif k in tables:
@@ -983,14 +1024,28 @@ def _read_csv_set(fs: FileSet, names: list[str], kind: str) -> SensorLog:
     return _sensorlogger(tables, "sensorlogger", fs.label)
 
 
+def _claimed(name: str, kind: str) -> bool:
+    """True if a file of a `kind` export is named like one its reader uses (e.g. Location.csv)."""
+    p = PurePosixPath(name)
+    if p.suffix.lower() != ".csv":
+        return False
+    return p.stem.lower() in (_SL_STEMS if kind == "sensorlogger" else _PX_STEMS)
+
+
+def _csv_set_names(names: list[str], kinds: dict[str, str | None], kind: str) -> list[str]:
+    """The files of a `kind` CSV set: those with its header, and those named like its files
+    whatever they hold (an empty, binary or header-less Location.csv is then reported, not left
+    out)."""
+    return [n for n in names if kinds[n] == kind or (kinds[n] is None and _claimed(n, kind))]
+
+
 def _read_fileset(fs: FileSet) -> SensorLog:
     """A folder or zip: a set of Sensor Logger or phyphox CSVs, or one single-file log."""
     top = [n for n in fs.names() if "/" not in n]
     kinds = {n: _csv_kind(fs.head(n)) for n in top}
     for kind in ("sensorlogger", "phyphox"):
-        names = [n for n in top if kinds[n] == kind]
-        if names:
-            return _read_csv_set(fs, names, kind)
+        if kind in kinds.values():
+            return _read_csv_set(fs, _csv_set_names(top, kinds, kind), kind)
     singles: list[tuple[str, str]] = []
     for n in fs.names():
         text = sniff_text(fs.head(n))
@@ -1051,8 +1106,9 @@ def read_logs(folder: str | Path, *, errors: list[BadInputError] | None = None,
     Parameters
     ----------
     folder : the sensors/ folder
-    errors : if given, a log that cannot be read is appended here (and logged) and the others are
-        still read; if None, the first BadInputError is raised
+    errors : if given, a log that cannot be read is appended here (and logged at debug level: the
+        caller reports it) and the others are still read; if None, the first BadInputError is
+        raised
     """
     root = Path(folder)
     if not root.is_dir():
@@ -1060,8 +1116,10 @@ def read_logs(folder: str | Path, *, errors: list[BadInputError] | None = None,
                             fix="pass the project's sensors/ folder")
     fs = folder_fileset(root, str(folder), max_depth=1)
     kinds = {n: _csv_kind(fs.head(n)) for n in fs.names()}
-    loose = [n for n, k in kinds.items() if k is not None]
     loose_kind = next((k for k in ("sensorlogger", "phyphox") if k in kinds.values()), None)
+    loose = [n for n, k in kinds.items() if k is not None]
+    if loose_kind is not None:  # files named like the loose set's belong to it
+        loose += [n for n in _csv_set_names(fs.names(), kinds, loose_kind) if n not in loose]
     jobs: list[Callable[[], SensorLog]] = []
     if loose_kind is not None:
         def loose_log() -> SensorLog:
@@ -1081,7 +1139,7 @@ def read_logs(folder: str | Path, *, errors: list[BadInputError] | None = None,
         except BadInputError as e:
             if errors is None:
                 raise
-            logger.error("%s", e)
+            logger.debug("%s", e)
             errors.append(e)
     return logs
 
