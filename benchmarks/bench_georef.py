@@ -8,7 +8,9 @@ model three ways:
   2x the GPS sigma), the route COLMAP / OpenSfM users take;
 * ``fusemap_photos``: fusemap without the log (geotags + orientation flags, soft-L1);
 * ``fusemap_log``: fusemap with the log (fused trajectory and device orientation at the photo
-  times, clock offset and camera_from_device found from the gyro).
+  times, clock offset and camera_from_device found from the gyro; the geotags join the GNSS
+  fixes as constant nodes on rigid bodies at the photo times);
+* ``fusemap_log_no_geotags``: the same without the geotags in the fusion.
 
 Metrics against the simulator's truth: up-vector error (degrees between the true and estimated
 "up" in the SfM frame), camera-centre RMSE (m), scale error (%), and for the log route the clock
@@ -79,7 +81,8 @@ def bench_seed(seed: int, duration_s: float = 66.0) -> list[dict]:
         truth = json.loads((proj.truth_dir() / "cameras.json").read_text())
         names = sorted(p.name for p in proj.images_dir.iterdir())
         t0 = time.perf_counter()
-        res = sfm.run(proj.images_dir, names, Path(tmp) / "work", sfm.SfmOptions())
+        # one thread: pycolmap is bit-exact only there, so the table can be reproduced
+        res = sfm.run(proj.images_dir, names, Path(tmp) / "work", sfm.SfmOptions(threads=1))
         t_sfm = time.perf_counter() - t0
         s_true, R_true, _ = _true_similarity(res, truth)
         o = sim.options.origin
@@ -105,11 +108,13 @@ def bench_seed(seed: int, duration_s: float = 66.0) -> list[dict]:
             out.append({"seed": seed, "route": "colmap", "registered": len(res.names),
                         **_metrics(sc, M[:, :3] / sc, M[:, 3], res, truth, s_true, R_true),
                         "seconds_after_sfm": round(t_colmap, 3)})
-        for route, use_log in (("fusemap_photos", False), ("fusemap_log", True)):
-            opts = run_stage.RunOptions(render_view=False)
+        for route, use_log, geotags in (("fusemap_photos", False, False),
+                                        ("fusemap_log", True, True),
+                                        ("fusemap_log_no_geotags", True, False)):
+            opts = run_stage.RunOptions(render_view=False, geotags_in_fusion=geotags)
             p2 = Project(proj.root, Path(tmp) / f"out_{route}")
             t0 = time.perf_counter()
-            rep = run_stage.run(p2, opts, sfm_result=res, use_log=use_log)
+            rep = run_stage.run(p2, opts, sfm_result=res, use_log=use_log, use_cache=False)
             t_rest = time.perf_counter() - t0
             # the run's similarity maps SfM to ENU about its own origin; express it in the
             # simulator's ENU (the truth's frame) through geodetic coordinates
@@ -145,7 +150,7 @@ def main() -> None:
             rows.append(row)
             print(json.dumps(row), flush=True)
     summary: dict = {"summary": True}
-    for route in ("colmap", "fusemap_photos", "fusemap_log"):
+    for route in ("colmap", "fusemap_photos", "fusemap_log", "fusemap_log_no_geotags"):
         r = [x for x in rows if x["route"] == route and not x.get("failed")]
         if r:
             summary[route] = {k: round(float(np.median([x[k] for x in r])), 4) for k in (

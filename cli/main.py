@@ -19,10 +19,13 @@ A project folder:
   PROJECT/images/           photos (JPEG/PNG/TIFF)
   PROJECT/sensors/          phone logs (Sensor Logger, phyphox, GnssLogger, GPX, NMEA)
   PROJECT/calibration.toml  optional sensor calibration
-  PROJECT/fusemap.toml      optional options
+  PROJECT/fusemap.toml      optional options ([run], [sfm], [fuse] sections)
+  PROJECT/out/              outputs (or --out), with the stage cache in out/.cache/
 
 Examples:
-  fusemap demo --out out/demo
+  fusemap run sample_projects/walk --out out/demo
+  fusemap --log-json run sample_projects/lund --threads 1 --force
+  fusemap demo --out out/demo-stationary
   fusemap simulate walk --out projects/walk --seed 1
   fusemap fuse projects/walk
   fusemap calibrate projects/calib/sensors --out projects/walk/calibration.toml
@@ -101,8 +104,14 @@ def build_parser() -> argparse.ArgumentParser:
                     "phone log in PROJECT/sensors/ when there is one (else the photos' geotags "
                     "and orientation flags), georeferenced and levelled.  Writes cloud.ply (ENU "
                     "about report.json's enu_origin), cloud.las (UTM), cameras.geojson, sparse/ "
-                    "(COLMAP model), report.json and view.png to PROJECT/out/ (or --out)."
-                    "\n\nExample:\n  fusemap run sample_projects/lund",
+                    "(COLMAP model), report.json, timings.json, report.html and view.png to "
+                    "PROJECT/out/ (or --out).  Stages are cached in OUT/.cache/ (--force "
+                    "redoes them); --threads 1 gives the same bytes for the same inputs."
+                    "\n\nInput layout:\n  PROJECT/images/       the photos (EXIF geotags, "
+                    "times, orientation used when present)\n  PROJECT/sensors/      optional "
+                    "phone log (Sensor Logger, phyphox, GnssLogger, GPX, NMEA)\n"
+                    "  PROJECT/calibration.toml, PROJECT/fusemap.toml   optional"
+                    "\n\nExample:\n  fusemap run sample_projects/lund --out out/lund",
         formatter_class=argparse.RawDescriptionHelpFormatter)
     ru.add_argument("project", type=Path, help="project folder (with images/)")
     ru.add_argument("--out", type=Path, default=None, help="output folder (default PROJECT/out)")
@@ -117,17 +126,18 @@ def build_parser() -> argparse.ArgumentParser:
         "view", help="show a run's cloud and cameras in open3d (or render them to a PNG)",
         description="Open OUT/cloud.ply with the cameras of OUT/cameras.geojson in an open3d "
                     "window, or with --png render them headless.\n\nExample:\n"
-                    "  fusemap view sample_projects/lund/out --png lund.png --side",
+                    "  fusemap view out/demo --png demo-top.png --view top",
         formatter_class=argparse.RawDescriptionHelpFormatter)
     vi.add_argument("out", type=Path, help="a run's output folder")
     vi.add_argument("--png", type=Path, default=None, help="render to this PNG instead")
     vi.add_argument("--view", choices=["perspective", "top", "side"], default="perspective")
     ca = sub.add_parser(
         "calibrate", help="estimate accelerometer scale/offset and gyro offset (paper eq. 4)",
-        description="From a static recording in several orientations (hold the phone still in "
-                    ">= 6 different orientations for a few seconds each), estimate per-axis "
-                    "accelerometer scale and offset (|A| = 9.81) and the gyro offsets, and write "
-                    "calibration.toml.\n\nExample:\n"
+        description="Input: LOG, one static recording (a folder, zip or file in any format "
+                    "fuse reads).  From a static recording in several orientations (hold the "
+                    "phone still in >= 6 different orientations for a few seconds each), "
+                    "estimate per-axis accelerometer scale and offset (|A| = 9.81) and the "
+                    "gyro offsets, and write calibration.toml.\n\nExample:\n"
                     "  fusemap calibrate calib/sensors --out projects/walk/calibration.toml",
         formatter_class=argparse.RawDescriptionHelpFormatter)
     ca.add_argument("log", type=Path, help="the static log (folder, zip or file)")

@@ -17,6 +17,7 @@ import json
 import logging
 import tempfile
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -46,6 +47,7 @@ from fusion_core.summarise import (
     summarise_gyro,
     zero_velocity,
 )
+from pipeline import report_html
 from pipeline.cache import StageCache, file_digest, tree_digest
 from pipeline.cache import key as cache_key
 from pipeline.errors import BadInputError
@@ -167,10 +169,48 @@ def _gnss_enu(gnss, options: FuseOptions) -> tuple[dict[str, float], NDArray[np.
     return origin, enu, np.column_stack([sig_h, sig_h, sig_v])
 
 
-def fuse_streams(streams: dict[str, Any], options: FuseOptions) -> FuseResult:
-    """The fusion itself, on streams already read (UTC unix seconds)."""
+def with_geotags(gnss, geotags: dict[str, Any] | None):
+    """The log's GNSS fixes with the photos' geotags added as more fixes at the photos'
+    capture times (log clock): each photo then has a rigid body of its own, and its geotag is a
+    constant node on it.  ``geotags``: ``t_s, lat_deg, lon_deg, h_m, accuracy_m`` arrays."""
+    from pipeline.sensorlog import GnssFixes
+
+    if not geotags or not len(geotags["t_s"]) or gnss is None:
+        return gnss
+    t = np.asarray(geotags["t_s"], dtype=float)
+    keep = np.isfinite(t) & ~np.isin(t, gnss.t_s)
+    if not keep.any():
+        return gnss
+    n = int(keep.sum())
+    nan = np.full(n, np.nan)
+    cols = {
+        "t_s": (gnss.t_s, t[keep]),
+        "lat_deg": (gnss.lat_deg, np.asarray(geotags["lat_deg"], dtype=float)[keep]),
+        "lon_deg": (gnss.lon_deg, np.asarray(geotags["lon_deg"], dtype=float)[keep]),
+        "h_m": (gnss.h_m, np.asarray(geotags["h_m"], dtype=float)[keep]),
+        "horizontal_accuracy_m": (gnss.horizontal_accuracy_m,
+                                  np.asarray(geotags["accuracy_m"], dtype=float)[keep]),
+        "vertical_accuracy_m": (gnss.vertical_accuracy_m, nan),
+        "speed_m_s": (gnss.speed_m_s, nan),
+        "bearing_deg": (gnss.bearing_deg, nan),
+    }
+    merged = {k: np.concatenate(v) for k, v in cols.items()}
+    order = np.argsort(merged["t_s"], kind="stable")
+    return GnssFixes(**{k: v[order] for k, v in merged.items()},
+                     source=f"{gnss.source} + {n} photo geotags")
+
+
+def fuse_streams(streams: dict[str, Any], options: FuseOptions,
+                 geotags: dict[str, Any] | None = None,
+                 headings: dict[str, Any] | None = None) -> FuseResult:
+    """The fusion itself, on streams already read (UTC unix seconds); ``geotags`` (see
+    :func:`with_geotags`) join the GNSS fixes; ``headings`` (``t_s`` UTC, ``heading_rad``,
+    ``sigma_rad``, ``source``: e.g. the georeferenced SfM cameras) are constant nodes on the
+    device heading, used instead of the heading from motion."""
     t_start = time.perf_counter()
-    acc, gyr, gnss = streams.get("accel"), streams.get("gyro"), streams.get("gnss")
+    acc, gyr = streams.get("accel"), streams.get("gyro")
+    n_log_fixes = 0 if streams.get("gnss") is None else streams["gnss"].t_s.size
+    gnss = with_geotags(streams.get("gnss"), geotags)
     if gnss is None or gnss.t_s.size == 0:
         raise BadInputError("the log has no GNSS fixes", fix="record Location / GPS in the "
                             "app: fusemap needs at least a few fixes to georeference")
@@ -183,14 +223,25 @@ def fuse_streams(streams: dict[str, Any], options: FuseOptions) -> FuseResult:
     fixes = PositionFixes(gnss.t_s - t0, enu, sig, outlier_prob=options.gnss_outlier_prob)
     accel = None if acc is None else SpecificForce(acc[0] - t0, acc[1], options.accel_sigma_m_s2)
     gyro = None if gyr is None else AngularRate(gyr[0] - t0, gyr[1], options.gyro_sigma_rad_s)
-    res = fuse_local(fixes, accel, gyro, options, t0, origin)
+    hd = None
+    if headings is not None and len(headings["t_s"]):
+        hd = Headings(np.asarray(headings["t_s"], dtype=float) - t0,
+                      np.asarray(headings["heading_rad"], dtype=float),
+                      np.asarray(headings["sigma_rad"], dtype=float),
+                      float(headings.get("outlier_prob", 0.05)))
+    res = fuse_local(fixes, accel, gyro, options, t0, origin, hd,
+                     headings.get("source", "external") if headings else "")
     res.report["timings_s"]["total"] = round(time.perf_counter() - t_start, 4)
+    if gnss.t_s.size != n_log_fixes:
+        res.report["sensors"]["gnss_fixes"] = int(n_log_fixes)
+        res.report["sensors"]["photo_geotags"] = int(gnss.t_s.size - n_log_fixes)
     return res
 
 
 def fuse_local(fixes: PositionFixes, accel: SpecificForce | None, gyro: AngularRate | None,
                options: FuseOptions, t0: float = 0.0,
-               origin: dict[str, float] | None = None) -> FuseResult:
+               origin: dict[str, float] | None = None, headings: Headings | None = None,
+               headings_source: str = "external headings") -> FuseResult:
     """Fuse streams already in the local frame (times in s from t0, positions ENU m)."""
     t_start = time.perf_counter()
     origin = origin or {"lat_deg": 0.0, "lon_deg": 0.0, "h_m": 0.0}
@@ -242,7 +293,7 @@ def fuse_local(fixes: PositionFixes, accel: SpecificForce | None, gyro: AngularR
     t_prep = time.perf_counter() - t_start
 
     used = {"fixes": fixes}
-    refine = (options.heading_from_motion and options.mode == "default"
+    refine = (headings is None and options.heading_from_motion and options.mode == "default"
               and options.preintegrate and options.refine_heading and accel is not None)
     # progress in sweeps: each solve has max_iterations of them (one that converges early
     # jumps to its share); the plan is the first solve, the heading profile's three and the
@@ -287,9 +338,19 @@ def fuse_local(fixes: PositionFixes, accel: SpecificForce | None, gyro: AngularR
     else:
         fixes_h = fixes
     heading_part: dict[str, Any] = {"source": "none: heading unknown (uniform)"}
+    full_rate = not refine  # whether the current solve is on the full-rate graph
     acc_stream = coarse_acc if refine else (
         heading_accel or next((s for s in imu if isinstance(s, SpecificForce)), None))
-    if options.heading_from_motion and acc_stream is not None:
+    if headings is not None:
+        log.info("fusion: final solve with the heading from %s", headings_source)
+        plan["solves"] = plan["done"] + 1
+        graph, engine, rep = solve([headings])
+        solves.append(rep)
+        full_rate = True
+        heading_part = {"source": headings_source, "constant_nodes": int(headings.t_s.size),
+                        "sigma_deg": float(np.degrees(np.median(headings.sigma_rad))
+                                           / np.sqrt(headings.t_s.size))}
+    elif options.heading_from_motion and acc_stream is not None:
         mo = MotionHeadingOptions(window_s=options.motion_window_s)
         for _ in range(1 if refine else 2):
             ai = np.clip(np.searchsorted(graph.t_s, acc_stream.t_s), 0, graph.n_nodes - 1)
@@ -308,8 +369,10 @@ def fuse_local(fixes: PositionFixes, accel: SpecificForce | None, gyro: AngularR
             log.info("fusion: final solve with the heading")
             graph, engine, rep = solve([hd])
             solves.append(rep)
-    if refine and len(solves) == 1:
-        # no heading found: the answer is the full-rate graph without one
+            full_rate = True
+    if refine and not full_rate:
+        # no heading found: the answer is the full-rate graph without one (the solves so far
+        # ran on the coarser profiling graph)
         graph, engine, rep = solve([])
         solves.append(rep)
     progress("fusion sweeps", plan["solves"] * it_max, plan["solves"] * it_max, "sweeps")
@@ -434,21 +497,23 @@ _RESULT_ARRAYS = ("t_unix_s", "enu_m", "sigma_enu_m", "velocity_m_s", "world_fro
 
 
 def fuse_cached(project: Project, streams: dict[str, Any], options: FuseOptions,
-                cache: StageCache | None) -> FuseResult:
-    """:func:`fuse_streams`, reused from ``cache`` when the project's logs, its
-    calibration.toml and the options are unchanged."""
+                cache: StageCache | None, geotags: dict[str, Any] | None = None,
+                headings: dict[str, Any] | None = None, stage: str = "fusion"
+                ) -> FuseResult:
+    """:func:`fuse_streams`, reused from ``cache`` (as ``stage``) when the project's logs, its
+    calibration.toml, the geotags, headings and the options are unchanged."""
     cache = cache or StageCache(None)
     files = sorted(p for p in project.sensors_dir.rglob("*") if p.is_file())
     cal = project.calibration_path
     k = cache_key("fusion", tree_digest(files, project.sensors_dir),
-                  file_digest(cal) if cal.exists() else None, options)
-    hit = cache.get("fusion", k)
+                  file_digest(cal) if cal.exists() else None, options, geotags, headings)
+    hit = cache.get(stage, k)
     if hit is not None:
         with np.load(hit, allow_pickle=False) as z:
             arrays = {a: z[a] for a in _RESULT_ARRAYS}
             meta = json.loads(str(z["meta"]))
         return FuseResult(**arrays, origin=meta["origin"], report=meta["report"])
-    res = fuse_streams(streams, options)
+    res = fuse_streams(streams, options, geotags, headings)
     if cache.folder is not None:
         buf = io.BytesIO()
         np.savez(buf, **{a: getattr(res, a) for a in _RESULT_ARRAYS},
@@ -456,7 +521,7 @@ def fuse_cached(project: Project, streams: dict[str, Any], options: FuseOptions,
         with tempfile.TemporaryDirectory(prefix="fusemap-fuse-") as tmp:
             f = Path(tmp) / "fusion.npz"
             f.write_bytes(buf.getvalue())
-            cache.put("fusion", k, f)
+            cache.put(stage, k, f)
     return res
 
 
@@ -514,11 +579,25 @@ def run(project: Project, options: FuseOptions | None = None, *,
     res = fuse_cached(project, streams, options, cache)
     report = {**part, **res.report, "cache": {"reused": cache.hits},
               "outputs": ["trajectory.csv", "trajectory.geojson", "report.json",
-                          "timings.json"]}
+                          "timings.json", "report.html"]}
     times = {"fusion": "cached"} if "fusion" in cache.hits else report.get("timings_s", {})
     report["timings_s"] = {**times, "read_log": round(t_read, 4),
                            "total": round(time.perf_counter() - t0, 4)}
     atomic_write(project.output("trajectory.csv"), trajectory_csv(res))
     atomic_write(project.output("trajectory.geojson"), trajectory_geojson(res))
     write_report(project, report)
+    write_html_report(project, report, views=False,
+                      inputs=lambda: report_html.fusion_inputs(res, streams, options))
     return report
+
+
+def write_html_report(project: Project, report: dict[str, Any], *, views: bool,
+                      inputs: Callable[[], dict[str, Any]], **extra: Any) -> None:
+    """report.html beside report.json; a page that cannot be made is a warning, never a
+    failed run (it is a view of results already written)."""
+    try:
+        report_html.write_report_html(project.out_dir, report, views=views, **inputs(),
+                                      **extra)
+    except Exception as e:  # noqa: BLE001 - a convenience, like view.png
+        log.warning("report.html not written: %s", e)
+        report["outputs"] = [o for o in report["outputs"] if o != "report.html"]

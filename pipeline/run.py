@@ -24,9 +24,15 @@ import pymap3d
 
 from fusion_core import AngularRate
 from fusion_core.rotation import interpolate_rotations
+from pipeline import report_html
 from pipeline.cache import StageCache
 from pipeline.errors import BadInputError, FusemapError
-from pipeline.fuse import HORIZONTAL_ACCURACY_PER_SIGMA, FuseOptions, write_report
+from pipeline.fuse import (
+    HORIZONTAL_ACCURACY_PER_SIGMA,
+    FuseOptions,
+    write_html_report,
+    write_report,
+)
 from pipeline.project import Project, atomic_open, atomic_write, remove_stale_temporaries
 from pipeline.sfm import SfmOptions
 
@@ -54,6 +60,15 @@ class RunOptions:
     default_geotag_accuracy_m: float = 10.0  # when a photo reports none (the paper's phone)
     time_offset_search_s: float = 10.0  # camera clock offset search range, +- s
     render_view: bool = True  # write view.png (headless open3d)
+    # the photos' geotags join the log's GNSS fixes as constant nodes on rigid bodies at the
+    # photo times (when the camera app and the logger read the same receiver their errors are
+    # correlated, which the fusion does not know: turn this off for such phones)
+    geotags_in_fusion: bool = True
+    # a second fusion with the georeferenced SfM cameras' headings as constant nodes, when they
+    # are known better than the heading the log gives by itself
+    sfm_headings: bool = True
+    sfm_heading_min_sigma_deg: float = 0.5  # floor on the similarity's yaw sigma
+    sfm_heading_photo_sigma_deg: float = 1.0  # per photo: SfM rotation noise, hand wobble
     sfm: SfmOptions = field(default_factory=SfmOptions)
     fuse: FuseOptions = field(default_factory=FuseOptions)
 
@@ -115,19 +130,34 @@ def run(project: Project, options: RunOptions | None = None, *, sfm_result: Any 
         # the log, when there is one
         fused = None
         streams = None
+        geotags = None
         log_part: dict[str, Any] = {}
-        if use_log and project.sensors_dir.is_dir() and any(project.sensors_dir.iterdir()):
-            log.info("fusing the phone log (IMU + GNSS)")
-            streams, log_part = load_log(project)
-            fused = fuse_cached(project, streams, options.fuse, cache)
-        origin = _origin(fused, [by_name[n] for n in res.names])
         photo_t = np.array([by_name[n].time_unix_s if by_name[n].time_unix_s is not None
                             else np.nan for n in res.names])
+        if use_log and project.sensors_dir.is_dir() and any(project.sensors_dir.iterdir()):
+            streams, log_part = load_log(project)
         log.info("matching the photos' rotations to the gyro (clock offset, camera mounting)")
         sync = _sync(res, photo_t, streams, project, options)
+        if streams is not None:
+            log.info("fusing the phone log (IMU + GNSS)" + (
+                " with the photos' geotags" if options.geotags_in_fusion else ""))
+            geotags = _geotag_fixes(res.names, by_name, photo_t - (sync["time_offset_s"] or 0.0),
+                                    options) if options.geotags_in_fusion else None
+            fused = fuse_cached(project, streams, options.fuse, cache, geotags)
+        origin = _origin(fused, [by_name[n] for n in res.names])
         priors, how = _priors(res, by_name, fused, sync, origin, photo_t, options)
         log.info("georeferencing and levelling")
         sim3 = georef.estimate_similarity(res.centres, res.world_from_camera, priors)
+        sfm_heading = _sfm_headings(res, sim3, sync, photo_t, fused, options)
+        if sfm_heading is not None:
+            # the georeferenced SfM cameras give the device's heading at every photo: a
+            # second fusion with them as constant nodes (the IMU's horizontal force now
+            # counts in ENU), then the similarity again from its trajectory
+            log.info("fusing again with the SfM cameras' headings")
+            fused = fuse_cached(project, streams, options.fuse, cache, geotags, sfm_heading,
+                                stage="refusion")
+            priors, how = _priors(res, by_name, fused, sync, origin, photo_t, options)
+            sim3 = georef.estimate_similarity(res.centres, res.world_from_camera, priors)
         pos_sig = float(np.median(priors.pos_sigma_m[np.isfinite(priors.pos_enu_m[:, 0])]))
         if sim3.report["position_residual_rms_m"] > 3.0 * max(pos_sig, 0.1) * np.sqrt(3.0):
             warnings.append(
@@ -161,9 +191,10 @@ def run(project: Project, options: RunOptions | None = None, *, sfm_result: Any 
         "enu_origin": origin,
         "photos": {"found": len(paths), "registered": len(res.names),
                    "unregistered": res.unregistered, "other_models": res.other_models,
-                   "matching": res.matching},
+                   "matching": res.matching, "mapping": res.mapping},
         "points": int(len(xyz)),
         "georeference": {**sim3.report, "priors": how},
+        "agreement": _agreement(res, by_name, centres, W_enu, origin, sync),
         "time_offset_s": sync["time_offset_s"],
         "time_offset_method": sync["method"],
         "camera_from_device": np.asarray(sync["camera_from_device"]).round(6).tolist(),
@@ -186,10 +217,56 @@ def run(project: Project, options: RunOptions | None = None, *, sfm_result: Any 
             outputs.append("view.png")
         except Exception as e:  # noqa: BLE001 - a view is a convenience, never fatal
             report["warnings"].append(f"view.png not rendered: {e}")
-    report["outputs"] = outputs + ["report.json", "timings.json"]
+    report["outputs"] = outputs + ["report.json", "timings.json", "report.html"]
     report["timings_s"]["total"] = round(time.perf_counter() - t_all, 3)
     write_report(project, report)
+    log.info("writing report.html")
+    write_html_report(
+        project, report, views=options.render_view,
+        inputs=lambda: report_html.fusion_inputs(fused, streams, options.fuse)
+        if fused is not None else {},
+        geotags=report_html.geotags_from_photos(by_name, origin, sync["time_offset_s"]))
     return report
+
+
+def _stats(x) -> dict[str, Any]:
+    x = np.asarray(x, dtype=float)
+    if not x.size:
+        return {"n": 0}
+    return {"n": int(x.size), "median": round(float(np.median(x)), 4),
+            "rms": round(float(np.sqrt(np.mean(x**2))), 4), "max": round(float(x.max()), 4)}
+
+
+def _camera_from_device_for(m, sync) -> np.ndarray:
+    """The camera_from_device that reads a photo's own accelerometer vector: the estimated or
+    calibrated one, else the phone default for the pixels' aspect."""
+    if sync["cfd_method"] != "phone default":
+        return np.asarray(sync["camera_from_device"], dtype=float)
+    return LANDSCAPE_CAMERA_FROM_DEVICE if (m.width or 0) > (m.height or 0) \
+        else PHONE_CAMERA_FROM_DEVICE
+
+
+def _agreement(res, by_name, centres, W_enu, origin, sync) -> dict[str, Any]:
+    """How the final cameras agree with what each photo said of itself: the angle between a
+    camera's levelled up vector and its own accelerometer vector (Mapillary), and the distance
+    from its final centre to its EXIF geotag (horizontal, vertical)."""
+    up_cam = W_enu[:, 2, :]  # ENU up in each camera's axes
+    acc_deg, d_h, d_v = [], [], []
+    for i, name in enumerate(res.names):
+        m = by_name[name]
+        if m.accel_device_g is not None and np.linalg.norm(m.accel_device_g) > 0.5:
+            a = _camera_from_device_for(m, sync) @ np.asarray(m.accel_device_g, dtype=float)
+            a /= np.linalg.norm(a)
+            acc_deg.append(np.degrees(np.arccos(np.clip(a @ up_cam[i], -1.0, 1.0))))
+        if m.lat_deg is not None and m.lon_deg is not None:
+            e, n, u = pymap3d.geodetic2enu(m.lat_deg, m.lon_deg, m.alt_m or origin["h_m"],
+                                           origin["lat_deg"], origin["lon_deg"], origin["h_m"])
+            d_h.append(float(np.hypot(centres[i, 0] - e, centres[i, 1] - n)))
+            if m.alt_m is not None:
+                d_v.append(abs(float(centres[i, 2] - u)))
+    return {"up_vs_photo_accelerometer_deg": _stats(acc_deg),
+            "centre_vs_geotag_horizontal_m": _stats(d_h),
+            "centre_vs_geotag_vertical_m": _stats(d_v)}
 
 
 def _capture_date(photo_t) -> datetime.date | None:
@@ -218,6 +295,46 @@ def _write_sparse(res, folder: Path) -> None:
                 f.unlink()
 
 
+def _stats(x) -> dict[str, Any]:
+    x = np.asarray(x, dtype=float)
+    if not x.size:
+        return {"n": 0}
+    return {"n": int(x.size), "median": round(float(np.median(x)), 4),
+            "rms": round(float(np.sqrt(np.mean(x**2))), 4), "max": round(float(x.max()), 4)}
+
+
+def _camera_from_device_for(m, sync) -> np.ndarray:
+    """The camera_from_device that reads a photo's own accelerometer vector: the estimated or
+    calibrated one, else the phone default for the pixels' aspect."""
+    if sync["cfd_method"] != "phone default":
+        return np.asarray(sync["camera_from_device"], dtype=float)
+    return LANDSCAPE_CAMERA_FROM_DEVICE if (m.width or 0) > (m.height or 0) \
+        else PHONE_CAMERA_FROM_DEVICE
+
+
+def _agreement(res, by_name, centres, W_enu, origin, sync) -> dict[str, Any]:
+    """How the final cameras agree with what each photo said of itself: the angle between a
+    camera's levelled up vector and its own accelerometer vector (Mapillary), and the distance
+    from its final centre to its EXIF geotag (horizontal, vertical)."""
+    up_cam = W_enu[:, 2, :]  # ENU up in each camera's axes
+    acc_deg, d_h, d_v = [], [], []
+    for i, name in enumerate(res.names):
+        m = by_name[name]
+        if m.accel_device_g is not None and np.linalg.norm(m.accel_device_g) > 0.5:
+            a = _camera_from_device_for(m, sync) @ np.asarray(m.accel_device_g, dtype=float)
+            a /= np.linalg.norm(a)
+            acc_deg.append(np.degrees(np.arccos(np.clip(a @ up_cam[i], -1.0, 1.0))))
+        if m.lat_deg is not None and m.lon_deg is not None:
+            e, n, u = pymap3d.geodetic2enu(m.lat_deg, m.lon_deg, m.alt_m or origin["h_m"],
+                                           origin["lat_deg"], origin["lon_deg"], origin["h_m"])
+            d_h.append(float(np.hypot(centres[i, 0] - e, centres[i, 1] - n)))
+            if m.alt_m is not None:
+                d_v.append(abs(float(centres[i, 2] - u)))
+    return {"up_vs_photo_accelerometer_deg": _stats(acc_deg),
+            "centre_vs_geotag_horizontal_m": _stats(d_h),
+            "centre_vs_geotag_vertical_m": _stats(d_v)}
+
+
 def _capture_date(photo_t) -> datetime.date | None:
     """The UTC day of the first photo (the LAS header's creation day)."""
     ok = np.isfinite(photo_t)
@@ -241,6 +358,54 @@ def _write_sparse(res, folder: Path) -> None:
     tmp.rename(folder)
     if old.exists():
         shutil.rmtree(old)
+
+
+def _sfm_headings(res, sim3, sync, photo_t, fused, options: RunOptions
+                  ) -> dict[str, Any] | None:
+    """The device heading at each photo from the georeferenced SfM camera and
+    camera_from_device, when it is better known than the fusion's own heading (None
+    otherwise).  The similarity's yaw uncertainty is common to all photos, so each heading's
+    sigma is sqrt(n) times it (with the per-photo SfM noise): together they carry the fit's
+    information once."""
+    from fusion_core.rotation import heading_of
+
+    if (fused is None or not options.sfm_headings or sync["time_offset_s"] is None
+            or sync["cfd_method"] == "phone default"):
+        return None
+    ok = np.isfinite(photo_t)
+    n = int(ok.sum())
+    if n < 3:
+        return None
+    yaw_sig = float(np.radians(max(sim3.report["rotation_sigma_deg"][2],
+                                   options.sfm_heading_min_sigma_deg)))
+    own = fused.report.get("heading", {})
+    if own.get("sigma_deg") and np.radians(own["sigma_deg"]) <= yaw_sig:
+        return None  # the fusion's heading (from motion) is already better
+    C = np.asarray(sync["camera_from_device"], dtype=float)
+    Rwd = sim3.R @ res.world_from_camera[ok] @ C
+    per_photo = np.radians(options.sfm_heading_photo_sigma_deg)
+    sig = np.sqrt(n * yaw_sig**2 + per_photo**2)
+    return {"t_s": (photo_t[ok] - sync["time_offset_s"]).round(6).tolist(),
+            "heading_rad": heading_of(Rwd).round(9).tolist(),
+            "sigma_rad": [round(float(sig), 9)] * n, "outlier_prob": 0.05,
+            "source": f"georeferenced SfM cameras ({n} photos)"}
+
+
+def _geotag_fixes(names: list[str], by_name, t_log, options: RunOptions
+                  ) -> dict[str, list[float]]:
+    """The registered photos' geotags as fixes at their capture times on the log's clock."""
+    out: dict[str, list[float]] = {k: [] for k in ("t_s", "lat_deg", "lon_deg", "h_m",
+                                                   "accuracy_m")}
+    for name, t in zip(names, t_log, strict=True):
+        m = by_name[name]
+        if m.lat_deg is None or m.lon_deg is None or not np.isfinite(t):
+            continue
+        out["t_s"].append(float(t))
+        out["lat_deg"].append(float(m.lat_deg))
+        out["lon_deg"].append(float(m.lon_deg))
+        out["h_m"].append(float(m.alt_m) if m.alt_m is not None else float("nan"))
+        out["accuracy_m"].append(float(m.gps_accuracy_m or options.default_geotag_accuracy_m))
+    return out
 
 
 def _origin(fused, metas: list) -> dict[str, float]:
@@ -336,10 +501,7 @@ def _priors(res, by_name, fused, sync, origin, photo_t, options: RunOptions):
                     # the vector points up in the device frame (a level landscape iPhone shot,
                     # Orientation 1, reads (+1, 0, 0)); which way the pixels lie follows from
                     # their aspect unless the log gave camera_from_device
-                    Cp = C if sync["cfd_method"] != "phone default" else (
-                        LANDSCAPE_CAMERA_FROM_DEVICE if (m.width or 0) > (m.height or 0)
-                        else PHONE_CAMERA_FROM_DEVICE)
-                    up[i] = Cp @ (a / np.linalg.norm(a))
+                    up[i] = _camera_from_device_for(m, sync) @ (a / np.linalg.norm(a))
                     up_sig[i] = PHOTO_ACCEL_SIGMA_RAD
                     used.add("photo accelerometer vector (Mapillary)")
                     continue

@@ -52,6 +52,8 @@ class SfmOptions:
     spatial_neighbours: int = 8  # longer geotagged sets: also each against its N nearest
     threads: int = 2  # pycolmap threads
     seed: int = 0  # mapper random seed
+    mapping_attempts: int = 4  # mapper seeds tried when a run leaves photos out or splits
+    mapping_good_fraction: float = 0.9  # ... i.e. registers fewer than this share in one model
     min_model_size: int = 3  # smaller models are dropped
     single_camera: bool = True  # one camera for all photos (one phone); False: one per photo
     # a walk is forward motion: COLMAP's defaults (0.95, 16 deg, 100) find no initial pair in
@@ -77,6 +79,7 @@ class SfmResult:
     other_models: list[int]  # image counts of the models not used
     timings_s: dict[str, float] = field(default_factory=dict)
     matching: str = ""
+    mapping: str = ""  # which mapper seed made the model, of how many tried
     reconstruction: Any = None  # the pycolmap.Reconstruction
 
 
@@ -195,12 +198,14 @@ def run(images_dir: Path, names: list[str], work_dir: Path, options: SfmOptions,
     k_match = cache_key(k_feat, pairs)
     k_map = cache_key(k_match, options.seed, options.threads, options.min_model_size,
                       options.init_max_forward_motion, options.init_min_tri_angle_deg,
-                      options.init_min_num_inliers)
+                      options.init_min_num_inliers, options.mapping_attempts,
+                      options.mapping_good_fraction)
     hit = cache.get("sfm", k_map)
     if hit is not None:
         meta = json.loads((hit / "meta.json").read_text())
         rec = pycolmap.Reconstruction(str(hit / "model"))
-        return _result(rec, names, meta["other_models"], meta["timings_s"], matching)
+        return _result(rec, names, meta["other_models"], meta["timings_s"], matching,
+                       meta["mapping"])
     timings: dict[str, float] = {}
     pycolmap.set_random_seed(options.seed)
     have_matches = cache.get("matches", k_match)
@@ -220,31 +225,28 @@ def run(images_dir: Path, names: list[str], work_dir: Path, options: SfmOptions,
         timings["match"] = time.perf_counter() - t0
         cache.put("matches", k_match, db)
     t0 = time.perf_counter()
-    iopt = pycolmap.IncrementalPipelineOptions()
-    iopt.random_seed = options.seed
-    iopt.num_threads = options.threads
-    iopt.min_model_size = options.min_model_size
-    iopt.mapper.init_max_forward_motion = options.init_max_forward_motion
-    iopt.mapper.init_min_tri_angle = options.init_min_tri_angle_deg
-    iopt.mapper.init_min_num_inliers = options.init_min_num_inliers
     say("SfM: incremental mapping")
-    registered = [0]
-
-    def next_image() -> None:
-        registered[0] += 1
-        report_progress("register photos", min(registered[0], len(names)), len(names),
-                        "photos")
-
-    report_progress("register photos", 0, len(names), "photos")
-    models = pycolmap.incremental_mapping(db, images_dir, maps, options=iopt,
-                                          next_image_callback=next_image)
+    rec, sizes, best, best_seed, attempts = None, {}, None, options.seed, 0
+    for attempt in range(max(1, options.mapping_attempts)):
+        # the mapper's choices are random: an unlucky start on a hard (forward-moving) set
+        # can split it into pieces; then other seeds are tried and the largest model kept
+        seed = options.seed + attempt
+        attempts = attempt + 1
+        models = _map(db, images_dir, maps / str(attempt), options, seed, len(names))
+        if not models:
+            continue
+        sz = {k: m.num_reg_images() for k, m in models.items()}
+        k_best = max(sz, key=lambda k: sz[k])
+        if rec is None or sz[k_best] > sizes[best]:
+            rec, sizes, best, best_seed = models[k_best], sz, k_best, seed
+        if sizes[best] >= options.mapping_good_fraction * len(names) and len(sizes) == 1:
+            break
+        log.info("SfM: mapping seed %d registered %d of %d photos in %d models; trying "
+                 "another", seed, sz[k_best], len(names), len(sz))
     timings["map"] = time.perf_counter() - t0
-    if not models:
+    if rec is None:
         raise SfmFailed("no model: the photos do not overlap enough (take photos closer "
                         "together, with more texture in view)")
-    sizes = {k: m.num_reg_images() for k, m in models.items()}
-    best = max(sizes, key=lambda k: sizes[k])
-    rec = models[best]
     report_progress("register photos", sizes[best], sizes[best], "photos")
     others = sorted((v for k, v in sizes.items() if k != best), reverse=True)
     timings = {k: round(v, 3) for k, v in timings.items()}
@@ -254,14 +256,40 @@ def run(images_dir: Path, names: list[str], work_dir: Path, options: SfmOptions,
     (entry / "model").mkdir(parents=True)
     rec.write(str(entry / "model"))
     rec = pycolmap.Reconstruction(str(entry / "model"))
-    (entry / "meta.json").write_text(json.dumps({"other_models": others,
+    mapping = f"mapper seed {best_seed} ({attempts} tried)"
+    (entry / "meta.json").write_text(json.dumps({"other_models": others, "mapping": mapping,
                                                  "timings_s": timings}))
     cache.put("sfm", k_map, entry)
-    return _result(rec, names, others, timings, matching)
+    return _result(rec, names, others, timings, matching, mapping)
+
+
+def _map(db: Path, images_dir: Path, out: Path, options: SfmOptions, seed: int,
+         n: int) -> dict:
+    """One incremental mapping run with the mapper seeded by ``seed``."""
+    import pycolmap
+
+    out.mkdir(parents=True, exist_ok=True)
+    pycolmap.set_random_seed(seed)
+    iopt = pycolmap.IncrementalPipelineOptions()
+    iopt.random_seed = seed
+    iopt.num_threads = options.threads
+    iopt.min_model_size = options.min_model_size
+    iopt.mapper.init_max_forward_motion = options.init_max_forward_motion
+    iopt.mapper.init_min_tri_angle = options.init_min_tri_angle_deg
+    iopt.mapper.init_min_num_inliers = options.init_min_num_inliers
+    registered = [0]
+
+    def next_image() -> None:
+        registered[0] += 1
+        report_progress("register photos", min(registered[0], n), n, "photos")
+
+    report_progress("register photos", 0, n, "photos")
+    return pycolmap.incremental_mapping(db, images_dir, out, options=iopt,
+                                        next_image_callback=next_image)
 
 
 def _result(rec, names: list[str], others: list[int], timings: dict[str, float],
-            matching: str) -> SfmResult:
+            matching: str, mapping: str) -> SfmResult:
     by_name = {}
     focal: dict[str, float] = {}
     for img in rec.images.values():
@@ -285,4 +313,4 @@ def _result(rec, names: list[str], others: list[int], timings: dict[str, float],
         points_xyz=xyz, points_rgb=rgb, points_error_px=err, focal_px=focal,
         unregistered=sorted(set(names) - set(reg)), other_models=others,
         timings_s={k: round(v, 3) for k, v in timings.items()}, matching=matching,
-        reconstruction=rec)
+        mapping=mapping, reconstruction=rec)

@@ -84,6 +84,15 @@ def test_help_names_the_layout_and_an_example():
                        text=True)
     assert r.returncode == 0
     assert "PROJECT/images/" in r.stdout and "Example" in r.stdout
+    # each command names what it reads and gives an example
+    reads = {"run": "PROJECT/images/", "fuse": "PROJECT/sensors/", "view": "OUT/cloud.ply",
+             "calibrate": "static recording", "simulate": "PROJECT/sensors/",
+             "demo": "Simulate"}
+    for command, layout in reads.items():
+        r = subprocess.run([sys.executable, "-m", "cli", command, "--help"], cwd=ROOT,
+                           capture_output=True, text=True)
+        assert r.returncode == 0, command
+        assert layout in r.stdout and "Example" in r.stdout, command
 
 
 def test_usage_error_exit_code():

@@ -23,9 +23,11 @@ import pytest
 ROOT = Path(__file__).resolve().parents[2]
 FUSEMAP = [sys.executable, "-m", "cli"]
 RUN_OUTPUTS = ("cloud.ply", "cloud.las", "cameras.geojson", "trajectory.csv",
-               "trajectory.geojson", "report.json", "view.png", "sparse/cameras.bin",
-               "sparse/images.bin", "sparse/points3D.bin")
-FUSE_OUTPUTS = ("trajectory.csv", "trajectory.geojson", "report.json")
+               "trajectory.geojson", "report.json", "report.html", "view.png",
+               "sparse/cameras.bin", "sparse/images.bin", "sparse/points3D.bin")
+FUSE_OUTPUTS = ("trajectory.csv", "trajectory.geojson", "report.json", "report.html")
+#: the files that say whether the cache was used (so differ between a fresh and a cached run)
+SAYS_CACHE = ("report.json", "report.html")
 
 
 def fusemap(*args: str, check: bool = True) -> subprocess.CompletedProcess:
@@ -71,8 +73,8 @@ def test_fuse_is_byte_identical_fresh_and_cached(log_project, tmp_path):
     fusemap("fuse", str(log_project), "--out", str(a))  # from the cache
     assert reused(a) == ["fusion"]
     cached = snapshot(a, FUSE_OUTPUTS)
-    assert {n: v for n, v in cached.items() if n != "report.json"} == \
-        {n: v for n, v in first.items() if n != "report.json"}
+    assert {n: v for n, v in cached.items() if n not in SAYS_CACHE} == \
+        {n: v for n, v in first.items() if n not in SAYS_CACHE}
     # the report differs only in saying that the cache was used
     ra, rb = json.loads(cached["report.json"]), json.loads(first["report.json"])
     assert ra.pop("cache") == {"reused": ["fusion"]} and rb.pop("cache") == {"reused": []}
@@ -110,8 +112,8 @@ def test_run_threads_1_is_byte_identical_and_cached(photo_project, tmp_path):
     assert reused(a) == ["sfm", "fusion"]
     assert "cached stages reused" in r.stdout
     cached = snapshot(a, RUN_OUTPUTS)
-    assert {n: v for n, v in cached.items() if n != "report.json"} == \
-        {n: v for n, v in first.items() if n != "report.json"}
+    assert {n: v for n, v in cached.items() if n not in SAYS_CACHE} == \
+        {n: v for n, v in first.items() if n not in SAYS_CACHE}
     # a mapper option changed: features and matches come from the cache, mapping is redone
     (photo_project / "fusemap.toml").write_text("[sfm]\ninit_min_num_inliers = 25\n")
     try:
@@ -166,8 +168,8 @@ def test_killed_run_leaves_earlier_outputs_whole(photo_project, tmp_path):
     fusemap("run", str(photo_project), "--out", str(out), "--threads", "1",
             "--max-image-size", "480")
     got = snapshot(out, RUN_OUTPUTS)
-    assert {n: v for n, v in got.items() if n != "report.json"} == \
-        {n: v for n, v in new.items() if n != "report.json"}
+    assert {n: v for n, v in got.items() if n not in SAYS_CACHE} == \
+        {n: v for n, v in new.items() if n not in SAYS_CACHE}
     leftovers = [p.name for p in out.rglob(".*") if p.name != ".cache"
                  and ".cache" not in p.parent.parts]
     assert leftovers == []

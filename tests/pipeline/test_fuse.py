@@ -46,3 +46,54 @@ def test_walk_resolves_heading_from_motion():
     assert res.report["heading"]["source"].startswith("motion")
     # the default graph has far fewer rigid bodies than samples
     assert res.t_unix_s.size < 0.1 * (sim.accel.t_s.size + sim.gyro.t_s.size)
+
+
+#: headings given at 0.5 Hz with 2 degrees each (as the georeferenced SfM cameras give them)
+given_heading_sigma_deg = 2.0
+given_heading_max_error_deg = 1.5
+
+
+def test_given_headings_replace_the_motion_fit_and_hold_the_track():
+    """Headings as constant nodes (the run's second fusion with the SfM cameras' headings):
+    the fused heading follows them all along, and the track is at least as good as with the
+    heading from motion."""
+    from fusion_core import Headings
+
+    sim = simulate(SimulationOptions(scenario="walk", duration_s=60.0, seed=7))
+    ref = fuse_local(sim.gnss, sim.accel, sim.gyro, FuseOptions())
+    t = np.arange(1.0, 59.0, 2.0)
+    ti = np.searchsorted(sim.truth_t_s, t)
+    rng = np.random.default_rng(7)
+    true_h = heading_of(sim.truth_world_from_device[ti])
+    given = Headings(t, true_h + np.radians(given_heading_sigma_deg) * rng.normal(size=t.size),
+                     np.full(t.size, np.radians(given_heading_sigma_deg)))
+    res = fuse_local(sim.gnss, sim.accel, sim.gyro, FuseOptions(), headings=given,
+                     headings_source="test headings")
+    assert res.report["heading"]["source"] == "test headings"
+    assert res.report["heading"]["constant_nodes"] == t.size
+    ri = np.searchsorted(res.t_unix_s, t)
+    err = np.degrees(np.angle(np.exp(1j * (heading_of(res.world_from_device[ri]) - true_h))))
+    assert np.sqrt(np.mean(err**2)) < given_heading_max_error_deg
+    rmse, _ = _rmse_at_fixes(sim, res)
+    rmse_ref, _ = _rmse_at_fixes(sim, ref)
+    assert rmse <= 1.05 * rmse_ref
+
+
+def test_geotags_join_the_gnss_fixes_in_time_order():
+    from pipeline.fuse import with_geotags
+    from pipeline.sensorlog import GnssFixes
+
+    n = 5
+    g = GnssFixes(np.arange(n, dtype=float), np.full(n, 55.7), np.full(n, 13.19),
+                  np.full(n, 50.0), np.full(n, 4.0), np.full(n, 6.0), np.full(n, np.nan),
+                  np.full(n, np.nan), "log")
+    tags = {"t_s": [2.5, 0.5, 3.0, float("nan")], "lat_deg": [55.70001, 55.70002, 55.7, 55.7],
+            "lon_deg": [13.19, 13.19, 13.19, 13.19], "h_m": [51.0, float("nan"), 50.0, 50.0],
+            "accuracy_m": [5.0, 5.0, 5.0, 5.0]}
+    m = with_geotags(g, tags)
+    # the tag at a fix's own time (3.0) and the one without a time are left out
+    assert m.t_s.tolist() == [0.0, 0.5, 1.0, 2.0, 2.5, 3.0, 4.0]
+    assert np.all(np.diff(m.t_s) > 0)
+    assert m.lat_deg[1] == 55.70002 and np.isnan(m.h_m[1]) and m.horizontal_accuracy_m[4] == 5.0
+    assert "2 photo geotags" in m.source
+    assert with_geotags(g, None) is g
