@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import datetime
 import logging
-import shutil
 import tempfile
 import time
 from dataclasses import dataclass, field
@@ -293,71 +292,6 @@ def _write_sparse(res, folder: Path) -> None:
         for f in folder.iterdir():
             if f.is_file() and f.name not in {n.name for n in new}:
                 f.unlink()
-
-
-def _stats(x) -> dict[str, Any]:
-    x = np.asarray(x, dtype=float)
-    if not x.size:
-        return {"n": 0}
-    return {"n": int(x.size), "median": round(float(np.median(x)), 4),
-            "rms": round(float(np.sqrt(np.mean(x**2))), 4), "max": round(float(x.max()), 4)}
-
-
-def _camera_from_device_for(m, sync) -> np.ndarray:
-    """The camera_from_device that reads a photo's own accelerometer vector: the estimated or
-    calibrated one, else the phone default for the pixels' aspect."""
-    if sync["cfd_method"] != "phone default":
-        return np.asarray(sync["camera_from_device"], dtype=float)
-    return LANDSCAPE_CAMERA_FROM_DEVICE if (m.width or 0) > (m.height or 0) \
-        else PHONE_CAMERA_FROM_DEVICE
-
-
-def _agreement(res, by_name, centres, W_enu, origin, sync) -> dict[str, Any]:
-    """How the final cameras agree with what each photo said of itself: the angle between a
-    camera's levelled up vector and its own accelerometer vector (Mapillary), and the distance
-    from its final centre to its EXIF geotag (horizontal, vertical)."""
-    up_cam = W_enu[:, 2, :]  # ENU up in each camera's axes
-    acc_deg, d_h, d_v = [], [], []
-    for i, name in enumerate(res.names):
-        m = by_name[name]
-        if m.accel_device_g is not None and np.linalg.norm(m.accel_device_g) > 0.5:
-            a = _camera_from_device_for(m, sync) @ np.asarray(m.accel_device_g, dtype=float)
-            a /= np.linalg.norm(a)
-            acc_deg.append(np.degrees(np.arccos(np.clip(a @ up_cam[i], -1.0, 1.0))))
-        if m.lat_deg is not None and m.lon_deg is not None:
-            e, n, u = pymap3d.geodetic2enu(m.lat_deg, m.lon_deg, m.alt_m or origin["h_m"],
-                                           origin["lat_deg"], origin["lon_deg"], origin["h_m"])
-            d_h.append(float(np.hypot(centres[i, 0] - e, centres[i, 1] - n)))
-            if m.alt_m is not None:
-                d_v.append(abs(float(centres[i, 2] - u)))
-    return {"up_vs_photo_accelerometer_deg": _stats(acc_deg),
-            "centre_vs_geotag_horizontal_m": _stats(d_h),
-            "centre_vs_geotag_vertical_m": _stats(d_v)}
-
-
-def _capture_date(photo_t) -> datetime.date | None:
-    """The UTC day of the first photo (the LAS header's creation day)."""
-    ok = np.isfinite(photo_t)
-    if not ok.any():
-        return None
-    return datetime.datetime.fromtimestamp(float(np.min(photo_t[ok])), datetime.UTC).date()
-
-
-def _write_sparse(res, folder: Path) -> None:
-    """The COLMAP model (local SfM frame), replaced atomically as a folder."""
-    tmp = folder.parent / f".{folder.name}.tmp"
-    if tmp.exists():
-        shutil.rmtree(tmp)
-    tmp.mkdir(parents=True)
-    res.reconstruction.write(tmp)
-    old = folder.parent / f".{folder.name}.old"
-    if folder.exists():
-        if old.exists():
-            shutil.rmtree(old)
-        folder.rename(old)
-    tmp.rename(folder)
-    if old.exists():
-        shutil.rmtree(old)
 
 
 def _sfm_headings(res, sim3, sync, photo_t, fused, options: RunOptions

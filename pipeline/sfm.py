@@ -52,8 +52,7 @@ class SfmOptions:
     spatial_neighbours: int = 8  # longer geotagged sets: also each against its N nearest
     threads: int = 2  # pycolmap threads
     seed: int = 0  # mapper random seed
-    mapping_attempts: int = 4  # mapper seeds tried when a run leaves photos out or splits
-    mapping_good_fraction: float = 0.9  # ... i.e. registers fewer than this share in one model
+    mapping_attempts: int = 3  # mapper seeds tried (seed, seed + 1, ...); the best model kept
     min_model_size: int = 3  # smaller models are dropped
     single_camera: bool = True  # one camera for all photos (one phone); False: one per photo
     # a walk is forward motion: COLMAP's defaults (0.95, 16 deg, 100) find no initial pair in
@@ -110,7 +109,8 @@ def image_pairs(names: list[str], options: SfmOptions,
     if options.spatial_neighbours > 0 and len(tagged) > options.spatial_neighbours:
         from scipy.spatial import cKDTree
 
-        ll = np.array([geotags[i] for i in tagged], dtype=float)  # type: ignore[index]
+        assert geotags is not None
+        ll = np.array([geotags[i] for i in tagged], dtype=np.float64)
         lat0 = np.radians(np.mean(ll[:, 0]))
         xy = np.column_stack([np.radians(ll[:, 1]) * np.cos(lat0), np.radians(ll[:, 0])])
         xy *= 6.371e6
@@ -198,8 +198,7 @@ def run(images_dir: Path, names: list[str], work_dir: Path, options: SfmOptions,
     k_match = cache_key(k_feat, pairs)
     k_map = cache_key(k_match, options.seed, options.threads, options.min_model_size,
                       options.init_max_forward_motion, options.init_min_tri_angle_deg,
-                      options.init_min_num_inliers, options.mapping_attempts,
-                      options.mapping_good_fraction)
+                      options.init_min_num_inliers, options.mapping_attempts)
     hit = cache.get("sfm", k_map)
     if hit is not None:
         meta = json.loads((hit / "meta.json").read_text())
@@ -226,27 +225,29 @@ def run(images_dir: Path, names: list[str], work_dir: Path, options: SfmOptions,
         cache.put("matches", k_match, db)
     t0 = time.perf_counter()
     say("SfM: incremental mapping")
-    rec, sizes, best, best_seed, attempts = None, {}, None, options.seed, 0
+    # the mapper's choices are random, and an unlucky start can fold a model (seed 2 of the
+    # simulated walk: the first photos 25 m off, RMSE 8 m against 0.08 m for other seeds) or
+    # split it; mapping is cheap next to matching, so a few seeds are tried and the model that
+    # registers most photos kept, ties going to the lowest mean reprojection error (a folded
+    # model fits its own observations worse: 0.72 px against 0.44 px there)
+    candidates = []
     for attempt in range(max(1, options.mapping_attempts)):
-        # the mapper's choices are random: an unlucky start on a hard (forward-moving) set
-        # can split it into pieces; then other seeds are tried and the largest model kept
         seed = options.seed + attempt
-        attempts = attempt + 1
         models = _map(db, images_dir, maps / str(attempt), options, seed, len(names))
         if not models:
             continue
         sz = {k: m.num_reg_images() for k, m in models.items()}
         k_best = max(sz, key=lambda k: sz[k])
-        if rec is None or sz[k_best] > sizes[best]:
-            rec, sizes, best, best_seed = models[k_best], sz, k_best, seed
-        if sizes[best] >= options.mapping_good_fraction * len(names) and len(sizes) == 1:
-            break
-        log.info("SfM: mapping seed %d registered %d of %d photos in %d models; trying "
-                 "another", seed, sz[k_best], len(names), len(sz))
-    timings["map"] = time.perf_counter() - t0
-    if rec is None:
+        err = float(np.mean([p.error for p in models[k_best].points3D.values()]) or 0.0)
+        candidates.append((-sz[k_best], round(err, 4), seed, models[k_best], sz, k_best))
+        log.info("SfM: mapper seed %d registered %d of %d photos (%d models), mean "
+                 "reprojection error %.3f px", seed, sz[k_best], len(names), len(sz), err)
+    attempts = max(1, options.mapping_attempts)
+    if not candidates:
         raise SfmFailed("no model: the photos do not overlap enough (take photos closer "
                         "together, with more texture in view)")
+    _, best_err, best_seed, rec, sizes, best = min(candidates, key=lambda c: c[:3])
+    timings["map"] = time.perf_counter() - t0
     report_progress("register photos", sizes[best], sizes[best], "photos")
     others = sorted((v for k, v in sizes.items() if k != best), reverse=True)
     timings = {k: round(v, 3) for k, v in timings.items()}
@@ -256,7 +257,8 @@ def run(images_dir: Path, names: list[str], work_dir: Path, options: SfmOptions,
     (entry / "model").mkdir(parents=True)
     rec.write(str(entry / "model"))
     rec = pycolmap.Reconstruction(str(entry / "model"))
-    mapping = f"mapper seed {best_seed} ({attempts} tried)"
+    mapping = (f"mapper seed {best_seed} of {attempts} tried (most photos, then the lowest "
+               f"mean reprojection error: {best_err:.3f} px)")
     (entry / "meta.json").write_text(json.dumps({"other_models": others, "mapping": mapping,
                                                  "timings_s": timings}))
     cache.put("sfm", k_map, entry)

@@ -174,3 +174,23 @@ def test_killed_run_leaves_earlier_outputs_whole(photo_project, tmp_path):
                  and ".cache" not in p.parent.parts]
     assert leftovers == []
     assert [p.name for p in (out / ".cache").glob(".*")] == []
+
+
+def test_log_json_quiet_and_summary(log_project, tmp_path):
+    out = tmp_path / "j"
+    r = fusemap("--log-json", "fuse", str(log_project), "--out", str(out))
+    records = [json.loads(line) for line in r.stderr.splitlines()]  # every line is JSON
+    assert records and all({"t_s", "level", "logger", "message"} <= set(x) for x in records)
+    sweeps = [x["progress"] for x in records if x.get("progress", {}).get("task")
+              == "fusion sweeps"]
+    assert sweeps and sweeps[-1]["done"] == sweeps[-1]["total"] > 0
+    assert all(a["done"] <= b["done"] for a, b in zip(sweeps, sweeps[1:], strict=False))
+    summary = json.loads(r.stdout.strip().splitlines()[-1])
+    assert summary["summary"] == "fusemap fuse" and str(out / "report.json") in summary["outputs"]
+    assert "rows rejected" in summary and "accuracy (median 1 sigma)" in summary
+    q = fusemap("--quiet", "fuse", str(log_project), "--out", str(out))
+    assert q.stdout == "" and q.stderr == ""
+    plain = fusemap("fuse", str(log_project), "--out", str(out), "--force")
+    # in a pipe a progress task is one line when it finishes, on stderr
+    assert "fusion sweeps" in plain.stderr and "fusion sweeps" not in plain.stdout
+    assert "rigid bodies" in plain.stdout and "wrote:" in plain.stdout
