@@ -841,8 +841,13 @@ def read_photo_meta(path: str | os.PathLike[str], *, tz_offset_h: tzinfo | float
     if size is None:
         if not complete:
             data = Path(path).read_bytes()
-        decoded = cv2.imdecode(np.frombuffer(data, np.uint8),
-                               cv2.IMREAD_GRAYSCALE | cv2.IMREAD_IGNORE_ORIENTATION)
+        level = cv2.utils.logging.getLogLevel()
+        cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_SILENT)  # its TIFF/PNG errors:
+        try:  # the BadInputError below says it better
+            decoded = cv2.imdecode(np.frombuffer(data, np.uint8),
+                                   cv2.IMREAD_GRAYSCALE | cv2.IMREAD_IGNORE_ORIENTATION)
+        finally:
+            cv2.utils.logging.setLogLevel(level)
         if decoded is None:
             raise BadInputError(f"{kind.upper()} header is truncated or damaged "
                                 f"({scan.problem or 'no image size'}) and OpenCV cannot decode it",

@@ -228,15 +228,15 @@ def _check_units(name: str, xyz: NDArray[np.float64], label: str) -> None:
         return
     with np.errstate(over="ignore", invalid="ignore"):  # absurd rows are screened afterwards
         norms = np.linalg.norm(xyz, axis=1)
-    if name == "gyroscope":
         p90 = float(np.percentile(norms, 90))
+        med = float(np.median(norms))
+    if name == "gyroscope":
         if p90 > GYRO_DEG_S_SUSPECT_RAD_S:
             raise BadInputError(
                 f"gyroscope rates are implausible for rad/s (90th percentile {p90:.1f}): they"
                 " look like deg/s", path=label,
                 fix="export the gyroscope in rad/s, or multiply the values by pi/180")
     elif name == "magnetometer":
-        med = float(np.median(norms))
         if med > 2000.0:
             raise BadInputError(f"magnetic field median {med:.0f} is implausible for uT: it"
                                 " looks like nT", path=label, fix="export the field in uT")
@@ -468,7 +468,7 @@ def _sl_location(tb: Table, rej: _Rejects) -> GnssFixes:
 def _sl_orientation(tb: Table, rej: _Rejects) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     t = tb.times_ns(tb.require("time"))
     q = np.column_stack([tb.floats(tb.require(c)) for c in ("qw", "qx", "qy", "qz")])
-    with np.errstate(invalid="ignore"):
+    with np.errstate(over="ignore", invalid="ignore"):
         not_unit = np.abs(np.linalg.norm(q, axis=1) - 1.0) > 0.01
     keep = _screen(rej, tb.label, t, q, [(not_unit, "not a unit quaternion")])
     if keep.size == 0:
@@ -828,8 +828,9 @@ def _gpx(text: str, label: str) -> SensorLog:
         logger.warning("%s: no <geoidheight>: <ele> taken as ellipsoidal height", label)
     with np.errstate(over="ignore"):  # absurd heights are screened in _fixes
         h = np.where(has_geoid, ele + geoid, ele)
-    gnss = _fixes(label, t, vals[:, 0], vals[:, 1], h, vals[:, 4] * HDOP_TO_ACCURACY_M,
-                  vals[:, 5] * HDOP_TO_ACCURACY_M, vals[:, 6], vals[:, 7], rej,
+    with np.errstate(over="ignore"):  # a huge DOP is an unknown accuracy, made NaN in _fixes
+        hacc, vacc = vals[:, 4] * HDOP_TO_ACCURACY_M, vals[:, 5] * HDOP_TO_ACCURACY_M
+    gnss = _fixes(label, t, vals[:, 0], vals[:, 1], h, hacc, vacc, vals[:, 6], vals[:, 7], rej,
                   checks=[(bad_time, "missing or unreadable <time>")])
     return _finish(SensorLog("gpx", gnss=gnss, metadata=meta, source=label), rej)
 
@@ -947,7 +948,9 @@ def _nmea(text: str, label: str) -> SensorLog:
     order = np.argsort(np.array(seqs, dtype=np.int64), kind="stable")  # file order
     t_s = np.array(times, dtype=np.float64)[order]
     v = np.array(fix_rows, dtype=np.float64).reshape(-1, 6)[order]
-    gnss = _fixes(label, t_s, v[:, 0], v[:, 1], v[:, 2], v[:, 3] * HDOP_TO_ACCURACY_M,
+    with np.errstate(over="ignore"):  # a huge HDOP is an unknown accuracy, made NaN in _fixes
+        hacc = v[:, 3] * HDOP_TO_ACCURACY_M
+    gnss = _fixes(label, t_s, v[:, 0], v[:, 1], v[:, 2], hacc,
                   np.full(t_s.size, np.nan), v[:, 4], v[:, 5], rej)
     return _finish(SensorLog("nmea", gnss=gnss, source=label), rej)
 

@@ -46,6 +46,8 @@ from pipeline.fuse import FuseOptions
 from pipeline.sensorlog import SensorLog, read_log
 from pipeline.sfm import SfmOptions
 
+#: a reader is quiet on bad input: a numpy RuntimeWarning (overflow, invalid value) fails
+pytestmark = pytest.mark.filterwarnings("error::RuntimeWarning")
 #: a reader that takes longer than this on a file of a few kB hangs
 CASE_DEADLINE_S = 10.0
 #: a CLI run that fails on bad input does so before any processing
@@ -545,18 +547,18 @@ TABLE: list[Case] = [
     Case("time in 2100", "photo", exif(capture_time=datetime(2100, 6, 1, tzinfo=UTC)),
          Warns("gives the year 2100, outside 1980..2100", "time_unix_s", count=3)),
     # --- absurd values
-    *per_log("|a| > 1000 g", rows("accel", {3: {"x": "2e4"}, 4: {"x": "-1.5e4"},
+    *per_log("a > 1000 g", rows("accel", {3: {"x": "2e4"}, 4: {"x": "-1.5e4"},
                                             7: {"x": "1e300"}}),
              Skips({"norm > 1000 g": 3}, "accel", "accelerometer"),
              only=("sl-folder", "sl-zip", "sl-json", "phyphox", "gnsslogger")),
     *per_log("height 1e6 m", rows("gnss", {3: {"h": "1e6"}}), Skips({HEIGHT: 1}),
              nmea=Skips({HEIGHT: 1}, "file")),
-    Case("|a| > 1000 g", "photo",
+    Case("a > 1000 g", "photo",
          exif(image_description={"MAPAccelerometerVector": {"x": 5000.0, "y": 0.0, "z": 0.0}}),
          Warns("beyond 1000 g", "accel_device_g")),
-    Case("|a| > 1000 g", "calibration", replace_text("offset_m_s2 = [0.1149", "offset_m_s2 = [1e4"),
+    Case("a > 1000 g", "calibration", replace_text("offset_m_s2 = [0.1149", "offset_m_s2 = [1e4"),
          Bad(r"outside \|offset\| <= 5.0 m/s\^2")),
-    Case("|a| > 1000 g", "options", replace_text("threads = 2", "threads = 100000"),
+    Case("a > 1000 g", "options", replace_text("threads = 2", "threads = 100000"),
          Bad("threads = 100000 is out of range")),
     # --- numbers too long for a float or an int conversion, nesting too deep
     Case("huge integer", "sl-folder", rows("gnss", {2: {"time": "9" * 400}}), Skips({NAN: 1})),
@@ -585,9 +587,9 @@ TABLE: list[Case] = [
     Case("zip bomb", "sl-zip", zip_bomb(A), Bad("zip bomb")),
     Case("zip bomb", "phyphox-zip", zip_bomb("Accelerometer.csv"), Bad("zip bomb")),
     Case("zip bomb, sizes lie", "sl-zip", zip_sizes_lie(A),
-         Bad(f"{A}: (cannot decompress|the entry is larger than its header)")),
+         Bad(f"{A}: cannot decompress the entry \\(Bad CRC-32")),
     Case("zip bomb, sizes lie", "phyphox-zip", zip_sizes_lie("Accelerometer.csv"),
-         Bad("Accelerometer.csv: (cannot decompress|the entry is larger than its header)")),
+         Bad(r"Accelerometer.csv: cannot decompress the entry \(Bad CRC-32")),
     # --- a photo folder with non-images
     Case("non-images", "photo-folder",
          add_files({"README.txt": b"photos of the street\n", "renamed.jpg": b"not a jpeg\n",
