@@ -149,17 +149,15 @@ _SL_VECTOR_FIELDS = {"time": "time", "x": "x"}
 class Sample:
     """One reader's input: `path` is what the reader is given; `files` are the files a
     whole-file corruption may hit (by name), `main` the default one; `tables` the row editors
-    ("gnss", "accel", "mag"); `labels` how `SensorLog.rejected` names rows of a table or "file".
-    `pack()` finishes the input after corruption (zips a folder), then runs `after_pack`."""
+    ("gnss", "accel", "mag").  `pack()` finishes the input after corruption (zips a folder),
+    then runs `after_pack`."""
 
     path: Path
     files: dict[str, Path]
     main: str
     tables: dict[str, RowTable] = field(default_factory=dict)
-    labels: dict[str, str] = field(default_factory=dict)
     pack_folder: Path | None = None  # zipped into `path` by pack()
     after_pack: list[Callable[[Sample], None]] = field(default_factory=list)
-    extra: dict[str, Any] = field(default_factory=dict)
 
     def file(self, name: str | None = None) -> Path:
         return self.files[name or self.main]
@@ -172,9 +170,8 @@ class Sample:
         return self.path
 
     def label(self, table: str) -> str:
-        if table == "file":
-            return str(self.path)
-        return self.tables[table].label if table in self.tables else self.labels[table]
+        """How `SensorLog.rejected` names the rows of `table`, or ("file") of the whole input."""
+        return str(self.path) if table == "file" else self.tables[table].label
 
 
 def sensorlogger_folder(root: Path, zipped: bool = False) -> Sample:
