@@ -13,9 +13,10 @@ model three ways:
 * ``fusemap_log_no_geotags``: the same without the geotags in the fusion.
 
 Metrics against the simulator's truth: up-vector error (degrees between the true and estimated
-"up" in the SfM frame), camera-centre RMSE (m), scale error (%), and for the log route the clock
-offset error (ms) and camera_from_device error (degrees).  One JSON line per seed and route,
-then a summary line.  Timings: SfM vs everything else.
+"up" in the SfM frame, the true one from the cameras' rotations; ``up_error_vs_centres_deg``
+takes it from Umeyama on the centres instead), camera-centre RMSE (m), scale error (%), and for
+the log route the clock offset error (ms) and camera_from_device error (degrees).  One JSON
+line per seed and route, then a summary line.  Timings: SfM vs everything else.
 
     python benchmarks/bench_georef.py [--seeds 3]
 """
@@ -50,9 +51,21 @@ from pipeline.simulate import (  # noqa: E402
 
 
 def _true_similarity(res, truth: dict) -> tuple[float, np.ndarray, np.ndarray]:
+    """The SfM-to-ENU similarity the truth implies.  Rotation: the chordal mean of the true
+    world_from_camera times the SfM camera_from_world over all cameras (SfM rotations are
+    good to ~0.15 deg per camera here); scale and translation: least squares on the centres
+    with that rotation.  (Umeyama on the centres alone leaves the roll about a nearly straight
+    walk poorly fixed: 0.3-0.5 deg off the rotations' answer on these walks.)"""
     by = {c["image"]: c for c in truth["cameras"]}
     ref = np.array([by[n]["centre_enu_m"] for n in res.names])
-    return umeyama(res.centres, ref)
+    Wt = np.array([by[n]["world_from_camera"] for n in res.names])
+    M = np.einsum("nij,nkj->ik", Wt, res.world_from_camera)
+    U, _, Vt = np.linalg.svd(M)
+    R = U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
+    c = res.centres - res.centres.mean(0)
+    r = ref - ref.mean(0)
+    s = float(np.sum((c @ R.T) * r) / np.sum(c * c))
+    return s, R, ref.mean(0) - s * R @ res.centres.mean(0)
 
 
 def _metrics(s, R, t, res, truth, s_true, R_true) -> dict:
@@ -60,8 +73,11 @@ def _metrics(s, R, t, res, truth, s_true, R_true) -> dict:
     ref = np.array([by[n]["centre_enu_m"] for n in res.names])
     est = s * res.centres @ R.T + t
     up_est, up_true = R.T[:, 2], R_true.T[:, 2]
+    _, R_cen, _ = umeyama(res.centres, ref)
     return {
         "up_error_deg": float(np.degrees(np.arccos(np.clip(up_est @ up_true, -1, 1)))),
+        "up_error_vs_centres_deg": float(np.degrees(np.arccos(np.clip(
+            up_est @ R_cen.T[:, 2], -1, 1)))),
         "camera_rmse_m": float(np.sqrt(np.mean(np.sum((est - ref) ** 2, axis=1)))),
         "scale_error_pct": float(100 * abs(s / s_true - 1)),
     }
