@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import datetime
 import logging
+import os
 import tempfile
 import time
 from dataclasses import dataclass, field
@@ -79,7 +80,7 @@ def _photos(project: Project) -> tuple[list[Path], list[Any], list[str]]:
         raise BadInputError("no images/ folder", path=str(project.root),
                             fix="put the photos in PROJECT/images/")
     paths, non_images = list_photos(project.images_dir)
-    warnings = [f"{p}: not an image, skipped" for p in non_images]
+    warnings = [f"skipped {line}" for line in non_images]
     metas = []
     keep = []
     for p in paths:
@@ -91,7 +92,9 @@ def _photos(project: Project) -> tuple[list[Path], list[Any], list[str]]:
         keep.append(p)
         metas.append(m)
         for w in m.warnings:
-            warnings.append(f"{p.name}: {w}")
+            # a name that is not UTF-8 is shown escaped (printing it would fail)
+            name = os.fsencode(p.name).decode("utf-8", errors="backslashreplace")
+            warnings.append(f"{name}: {w}")
     if not keep:
         raise BadInputError("no usable photos", path=str(project.images_dir),
                             fix="add JPEG/PNG/TIFF photos of the scene")
