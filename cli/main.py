@@ -536,4 +536,10 @@ def _demo(args: argparse.Namespace) -> int:
 
 
 def entry() -> None:
-    sys.exit(main())
+    import signal
+
+    code = main()
+    # the work is done and its outputs are in place: a Ctrl-C during the interpreter's own
+    # shutdown must not turn a finished run into a failed one
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    sys.exit(code)

@@ -109,7 +109,11 @@ def test_run_threads_1_is_byte_identical_and_cached(photo_project, tmp_path):
     first = snapshot(a, RUN_OUTPUTS)
     assert first == snapshot(b, RUN_OUTPUTS)
     r = fusemap("run", str(photo_project), "--out", str(a), "--threads", "1")
-    assert reused(a) == ["sfm", "fusion"]
+    # every stage from the cache (the second fusion, with the SfM cameras' headings, when the
+    # first run made one)
+    second = json.loads(first["report.json"])["log"]["heading"]["source"].startswith(
+        "georeferenced SfM")
+    assert reused(a) == ["sfm", "fusion"] + (["refusion"] if second else [])
     assert "cached stages reused" in r.stdout
     cached = snapshot(a, RUN_OUTPUTS)
     assert {n: v for n, v in cached.items() if n not in SAYS_CACHE} == \
@@ -118,7 +122,7 @@ def test_run_threads_1_is_byte_identical_and_cached(photo_project, tmp_path):
     (photo_project / "fusemap.toml").write_text("[sfm]\ninit_min_num_inliers = 25\n")
     try:
         fusemap("run", str(photo_project), "--out", str(a), "--threads", "1", "--no-view")
-        assert reused(a) == ["matches", "fusion"]
+        assert reused(a)[:2] == ["matches", "fusion"]
     finally:
         (photo_project / "fusemap.toml").unlink()
     fusemap("run", str(photo_project), "--out", str(a), "--threads", "1", "--force")
@@ -158,7 +162,7 @@ def test_killed_run_leaves_earlier_outputs_whole(photo_project, tmp_path):
         outcomes.append(code)
         assert "Traceback" not in err
         if sig == signal.SIGINT and code != 0:
-            assert code == 130 and "interrupted" in err
+            assert code == 130 and "interrupted" in err, err
         for n in RUN_OUTPUTS:
             got = (out / n).read_bytes()
             assert got in (old[n], new[n]), f"{n} is neither the earlier nor the new file"
