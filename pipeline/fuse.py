@@ -202,11 +202,14 @@ def with_geotags(gnss, geotags: dict[str, Any] | None):
 
 def fuse_streams(streams: dict[str, Any], options: FuseOptions,
                  geotags: dict[str, Any] | None = None,
-                 headings: dict[str, Any] | None = None) -> FuseResult:
+                 headings: dict[str, Any] | None = None,
+                 positions: dict[str, Any] | None = None) -> FuseResult:
     """The fusion itself, on streams already read (UTC unix seconds); ``geotags`` (see
     :func:`with_geotags`) join the GNSS fixes; ``headings`` (``t_s`` UTC, ``heading_rad``,
     ``sigma_rad``, ``source``: e.g. the georeferenced SfM cameras) are constant nodes on the
-    device heading, used instead of the heading from motion."""
+    device heading, used instead of the heading from motion; ``positions`` (``t_s`` UTC,
+    ``enu_m``, ``sigma_m`` about ``origin``, ``outlier_prob``: e.g. the georeferenced SfM camera
+    centres) are more position constant nodes."""
     t_start = time.perf_counter()
     acc, gyr = streams.get("accel"), streams.get("gyro")
     n_log_fixes = 0 if streams.get("gnss") is None else streams["gnss"].t_s.size
@@ -221,6 +224,11 @@ def fuse_streams(streams: dict[str, Any], options: FuseOptions,
     t0 = float(min(starts))
     origin, enu, sig = _gnss_enu(gnss, options)
     fixes = PositionFixes(gnss.t_s - t0, enu, sig, outlier_prob=options.gnss_outlier_prob)
+    n_pos = 0
+    if positions is not None and len(positions["t_s"]):
+        n_before = fixes.t_s.size
+        fixes = _with_positions(fixes, positions, origin, t0)
+        n_pos = fixes.t_s.size - n_before
     accel = None if acc is None else SpecificForce(acc[0] - t0, acc[1], options.accel_sigma_m_s2)
     gyro = None if gyr is None else AngularRate(gyr[0] - t0, gyr[1], options.gyro_sigma_rad_s)
     hd = None
@@ -235,7 +243,32 @@ def fuse_streams(streams: dict[str, Any], options: FuseOptions,
     if gnss.t_s.size != n_log_fixes:
         res.report["sensors"]["gnss_fixes"] = int(n_log_fixes)
         res.report["sensors"]["photo_geotags"] = int(gnss.t_s.size - n_log_fixes)
+    if n_pos:
+        res.report["sensors"]["gnss_fixes"] = int(n_log_fixes)
+        res.report["sensors"]["sfm_camera_positions"] = int(n_pos)
     return res
+
+
+def _with_positions(fixes: PositionFixes, positions: dict[str, Any], origin: dict[str, float],
+                    t0: float) -> PositionFixes:
+    """The fixes with more position constant nodes (ENU about ``positions["origin"]``, moved
+    into this fusion's frame when the origins differ).  One stream has one outlier
+    probability: the larger of the two is kept."""
+    enu = np.asarray(positions["enu_m"], dtype=float)
+    o = positions.get("origin", origin)
+    if o != origin:
+        lat, lon, h = pymap3d.enu2geodetic(enu[:, 0], enu[:, 1], enu[:, 2], o["lat_deg"],
+                                           o["lon_deg"], o["h_m"])
+        enu = np.column_stack(pymap3d.geodetic2enu(lat, lon, h, origin["lat_deg"],
+                                                   origin["lon_deg"], origin["h_m"]))
+    t = np.asarray(positions["t_s"], dtype=float) - t0
+    keep = np.isfinite(t) & ~np.isin(t, fixes.t_s)
+    t_all = np.concatenate([fixes.t_s, t[keep]])
+    order = np.argsort(t_all, kind="stable")
+    return PositionFixes(
+        t_all[order], np.vstack([fixes.enu_m, enu[keep]])[order],
+        np.vstack([fixes.sigma_m, np.asarray(positions["sigma_m"], dtype=float)[keep]])[order],
+        outlier_prob=max(fixes.outlier_prob, float(positions.get("outlier_prob", 0.05))))
 
 
 def fuse_local(fixes: PositionFixes, accel: SpecificForce | None, gyro: AngularRate | None,
@@ -498,22 +531,23 @@ _RESULT_ARRAYS = ("t_unix_s", "enu_m", "sigma_enu_m", "velocity_m_s", "world_fro
 
 def fuse_cached(project: Project, streams: dict[str, Any], options: FuseOptions,
                 cache: StageCache | None, geotags: dict[str, Any] | None = None,
-                headings: dict[str, Any] | None = None, stage: str = "fusion"
-                ) -> FuseResult:
+                headings: dict[str, Any] | None = None, stage: str = "fusion",
+                positions: dict[str, Any] | None = None) -> FuseResult:
     """:func:`fuse_streams`, reused from ``cache`` (as ``stage``) when the project's logs, its
     calibration.toml, the geotags, headings and the options are unchanged."""
     cache = cache or StageCache(None)
     files = sorted(p for p in project.sensors_dir.rglob("*") if p.is_file())
     cal = project.calibration_path
     k = cache_key("fusion", tree_digest(files, project.sensors_dir),
-                  file_digest(cal) if cal.exists() else None, options, geotags, headings)
+                  file_digest(cal) if cal.exists() else None, options, geotags, headings,
+                  positions)
     hit = cache.get(stage, k)
     if hit is not None:
         with np.load(hit, allow_pickle=False) as z:
             arrays = {a: z[a] for a in _RESULT_ARRAYS}
             meta = json.loads(str(z["meta"]))
         return FuseResult(**arrays, origin=meta["origin"], report=meta["report"])
-    res = fuse_streams(streams, options, geotags, headings)
+    res = fuse_streams(streams, options, geotags, headings, positions)
     if cache.folder is not None:
         buf = io.BytesIO()
         np.savez(buf, **{a: getattr(res, a) for a in _RESULT_ARRAYS},

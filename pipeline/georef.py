@@ -46,9 +46,25 @@ class Similarity:
     R: NDArray[np.float64]  # enu_from_sfm rotation
     t: NDArray[np.float64]
     report: dict = field(default_factory=dict)
+    #: covariance of (log scale, rotation vector in ENU, translation), Gauss-Newton
+    cov: NDArray[np.float64] | None = None
 
     def apply(self, x: NDArray[np.float64]) -> NDArray[np.float64]:
         return self.scale * x @ self.R.T + self.t
+
+    def predicted_cov(self, x: NDArray[np.float64]) -> NDArray[np.float64]:
+        """(n, 3, 3) covariance of :meth:`apply` at SfM points ``x`` from the fit's own
+        uncertainty: J = [s R x, -[s R x]_x, I] against (log s, rotation, translation)."""
+        y = self.scale * np.asarray(x, dtype=float) @ self.R.T
+        n = y.shape[0]
+        J = np.zeros((n, 3, 7))
+        J[:, :, 0] = y
+        J[:, 0, 2], J[:, 0, 3] = y[:, 2], -y[:, 1]  # -[y]_x
+        J[:, 1, 1], J[:, 1, 3] = -y[:, 2], y[:, 0]
+        J[:, 2, 1], J[:, 2, 2] = y[:, 1], -y[:, 0]
+        J[:, :, 4:] = np.eye(3)
+        cov = self.cov if self.cov is not None else np.full((7, 7), np.inf)
+        return np.einsum("nij,jk,nlk->nil", J, cov, J)
 
 
 def umeyama(src: NDArray[np.float64], dst: NDArray[np.float64]) -> tuple[float,
@@ -131,6 +147,7 @@ def estimate_similarity(centres: NDArray[np.float64], world_from_camera: NDArray
         rot_sigma_deg = np.degrees(np.sqrt(np.clip(np.diag(cov)[1:4], 0, None))).tolist()
         scale_sigma = float(np.sqrt(max(cov[0, 0], 0.0)))
     except np.linalg.LinAlgError:
+        cov = None
         rot_sigma_deg, scale_sigma = [float("inf")] * 3, float("inf")
     r = resid(sol.x)
     npos = 3 * int(have_p.sum())
@@ -146,4 +163,4 @@ def estimate_similarity(centres: NDArray[np.float64], world_from_camera: NDArray
         "collinear_track": bool(collinear),
         "loss": loss,
     }
-    return Similarity(float(s), R, t, report)
+    return Similarity(float(s), R, t, report, cov)

@@ -69,6 +69,10 @@ class RunOptions:
     sfm_headings: bool = True
     sfm_heading_min_sigma_deg: float = 0.5  # floor on the similarity's yaw sigma
     sfm_heading_photo_sigma_deg: float = 1.0  # per photo: SfM rotation noise, hand wobble
+    # the trajectory's fusion gets the georeferenced SfM camera centres as position constant
+    # nodes (sigma: the similarity's predictive sigma and sfm_position_sigma_m)
+    sfm_positions_in_trajectory: bool = True
+    sfm_position_sigma_m: float = 0.05  # SfM camera centre noise and the lever arm, one sigma
     sfm: SfmOptions = field(default_factory=SfmOptions)
     fuse: FuseOptions = field(default_factory=FuseOptions)
 
@@ -160,6 +164,17 @@ def run(project: Project, options: RunOptions | None = None, *, sfm_result: Any 
                                 stage="refusion")
             priors, how = _priors(res, by_name, fused, sync, origin, photo_t, options)
             sim3 = georef.estimate_similarity(res.centres, res.world_from_camera, priors)
+        track = fused
+        if fused is not None and options.sfm_positions_in_trajectory:
+            # the similarity's message back to the photos' rigid bodies: each camera's
+            # georeferenced SfM centre with the fit's predictive covariance, as position
+            # constant nodes of the trajectory's fusion (the fit itself stays on the fusion
+            # without them, so that it is not fed its own answer)
+            log.info("fusing the trajectory with the georeferenced SfM cameras")
+            track = fuse_cached(project, streams, options.fuse, cache, geotags, sfm_heading,
+                                stage="trajectory",
+                                positions=_sfm_positions(res, sim3, photo_t, sync, origin,
+                                                         options))
         pos_sig = float(np.median(priors.pos_sigma_m[np.isfinite(priors.pos_enu_m[:, 0])]))
         if sim3.report["position_residual_rms_m"] > 3.0 * max(pos_sig, 0.1) * np.sqrt(3.0):
             warnings.append(
@@ -185,9 +200,9 @@ def run(project: Project, options: RunOptions | None = None, *, sfm_result: Any 
                      export.cameras_geojson(res.names, t_cam, centres, W_enu, sig, origin))
         _write_sparse(res, out / "sparse")
         outputs = ["cloud.ply", "cloud.las", "cameras.geojson", "sparse/"]
-        if fused is not None:
-            atomic_write(out / "trajectory.csv", trajectory_csv(fused))
-            atomic_write(out / "trajectory.geojson", trajectory_geojson(fused))
+        if track is not None:
+            atomic_write(out / "trajectory.csv", trajectory_csv(track))
+            atomic_write(out / "trajectory.geojson", trajectory_geojson(track))
             outputs += ["trajectory.csv", "trajectory.geojson"]
     report: dict[str, Any] = {
         "enu_origin": origin,
@@ -206,8 +221,8 @@ def run(project: Project, options: RunOptions | None = None, *, sfm_result: Any 
         "cache": {"reused": cache.hits},
         "timings_s": timings,
     }
-    if fused is not None:
-        report["log"] = {**log_part, **{k: fused.report[k] for k in (
+    if track is not None:
+        report["log"] = {**log_part, **{k: track.report[k] for k in (
             "rigid_bodies", "sensors", "heading", "converged")}}
     if options.render_view:
         try:
@@ -225,8 +240,8 @@ def run(project: Project, options: RunOptions | None = None, *, sfm_result: Any 
     log.info("writing report.html")
     write_html_report(
         project, report, views=options.render_view,
-        inputs=lambda: report_html.fusion_inputs(fused, streams, options.fuse)
-        if fused is not None else {},
+        inputs=lambda: report_html.fusion_inputs(track, streams, options.fuse)
+        if track is not None else {},
         geotags=report_html.geotags_from_photos(by_name, origin, sync["time_offset_s"]))
     return report
 
@@ -326,6 +341,19 @@ def _sfm_headings(res, sim3, sync, photo_t, fused, options: RunOptions
             "heading_rad": heading_of(Rwd).round(9).tolist(),
             "sigma_rad": [round(float(sig), 9)] * n, "outlier_prob": 0.05,
             "source": f"georeferenced SfM cameras ({n} photos)"}
+
+
+def _sfm_positions(res, sim3, photo_t, sync, origin, options: RunOptions) -> dict[str, Any]:
+    """The georeferenced SfM camera centres at the photo times (log clock), one sigma per axis
+    from the similarity's predictive covariance and the SfM centres' own noise."""
+    ok = np.isfinite(photo_t)
+    c = res.centres[ok]
+    cov = sim3.predicted_cov(c)
+    var = np.einsum("nii->ni", cov) + options.sfm_position_sigma_m**2
+    return {"t_s": (photo_t[ok] - (sync["time_offset_s"] or 0.0)).round(6).tolist(),
+            "enu_m": sim3.apply(c).round(6).tolist(),
+            "sigma_m": np.sqrt(np.clip(var, 0.0, None)).round(6).tolist(),
+            "origin": origin, "outlier_prob": 0.05}
 
 
 def _geotag_fixes(names: list[str], by_name, t_log, options: RunOptions

@@ -8,6 +8,7 @@ import cv2
 import numpy as np
 import pytest
 
+from pipeline.georef import umeyama
 from pipeline.render import (
     CAMERA_FROM_DEVICE,
     Marker,
@@ -52,18 +53,6 @@ def _project(K: np.ndarray, world_from_camera: np.ndarray, centre: np.ndarray,
              p: np.ndarray) -> np.ndarray:
     q = K @ (world_from_camera.T @ (p - centre))
     return q[:2] / q[2]
-
-
-def _umeyama(src: np.ndarray, dst: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
-    """Similarity dst ~ s R src + t (least squares, Umeyama 1991)."""
-    mu_s, mu_d = src.mean(axis=0), dst.mean(axis=0)
-    a, b = src - mu_s, dst - mu_d
-    U, S, Vt = np.linalg.svd(b.T @ a / len(src))
-    D = np.eye(3)
-    D[2, 2] = np.sign(np.linalg.det(U @ Vt))
-    R = U @ D @ Vt
-    s = float(np.trace(np.diag(S) @ D) / np.mean(np.sum(a**2, axis=1)))
-    return s, R, mu_d - s * R @ mu_s
 
 
 def test_camera_from_device_is_the_rear_camera():
@@ -233,7 +222,7 @@ def test_sfm_reconstructs_the_rendered_walk(tmp_path):
     by_name = {im.name: im for im in model.images.values()}
     sfm = np.array([by_name[n].projection_center() for n in registered])
     truth = np.array([photos[names.index(n)]["centre_enu_m"] for n in registered])
-    s, R, t_enu = _umeyama(sfm, truth)
+    s, R, t_enu = umeyama(sfm, truth)
     residual = truth - (s * sfm @ R.T + t_enu)
     rmse = float(np.sqrt(np.mean(np.sum(residual**2, axis=1))))
     print(f"SfM: {len(registered)}/12 registered, centre RMSE {rmse:.4f} m")
