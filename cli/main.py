@@ -450,7 +450,10 @@ def _run(args: argparse.Namespace) -> int:
         fuse_o = dataclasses.replace(fuse_o, threads=args.threads)
     if args.max_image_size is not None:
         sfm_o = dataclasses.replace(sfm_o, max_image_size=args.max_image_size)
-    opts = run_stage.RunOptions(render_view=not args.no_view, sfm=sfm_o, fuse=fuse_o)
+    run_o = apply_section(run_stage.RunOptions(), sections.get("run"), project.options_path,
+                          "run")
+    opts = dataclasses.replace(run_o, render_view=run_o.render_view and not args.no_view,
+                               sfm=sfm_o, fuse=fuse_o)
     with _status(args, "fusemap run: starting"):
         rep = run_stage.run(project, opts, force=args.force)
     _print_run_summary(args, rep, project)

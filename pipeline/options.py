@@ -63,10 +63,13 @@ RANGES: dict[str, dict[str, Range]] = {
         "exhaustive_max_images": Range(0), "sequential_overlap": _COUNT, "threads": _THREADS,
         "seed": Range(0), "min_model_size": Range(2), "init_max_forward_motion":
             Range(0.0, False, 1.0), "init_min_tri_angle_deg": Range(0.0, False, 90.0),
-        "init_min_num_inliers": _COUNT,
+        "init_min_num_inliers": _COUNT, "spatial_neighbours": Range(0),
+        "mapping_attempts": Range(1, hi=20),
     },
     "run": {
         "default_geotag_accuracy_m": _POSITIVE, "time_offset_search_s": _NON_NEGATIVE,
+        "sfm_heading_min_sigma_deg": _POSITIVE, "sfm_heading_photo_sigma_deg": _POSITIVE,
+        "sfm_position_sigma_m": _POSITIVE,
     },
 }
 
@@ -114,6 +117,15 @@ def read_options_file(path: Path) -> dict[str, dict[str, Any]]:
     return doc
 
 
+def _toml(value: Any) -> str:
+    """A value as it is written in TOML (true/false, quoted strings)."""
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, str):
+        return f'"{value}"'
+    return repr(value)
+
+
 def _short(value: Any, limit: int = 40) -> str:
     try:
         text = repr(value)
@@ -150,20 +162,21 @@ def apply_section(options: T, section: dict[str, Any] | None, path: Path, name: 
         else:
             raise bad("cannot be set in fusemap.toml", f"remove {k} from [{name}]")
         if not ok:
-            raise bad(f"has the wrong type (expected {type(cur).__name__})", f"e.g. {k} = {cur!r}")
+            raise bad(f"has the wrong type (expected {type(cur).__name__})",
+                      f"e.g. {k} = {_toml(cur)}")
         if isinstance(cur, bool) or isinstance(cur, str):
             changes[k] = v
             continue
         if isinstance(cur, int) and abs(v) > MAX_INT:
-            raise bad(f"is too large (more than {MAX_INT})", f"e.g. {k} = {cur!r}")
+            raise bad(f"is too large (more than {MAX_INT})", f"e.g. {k} = {_toml(cur)}")
         try:
             x = float(v)
         except OverflowError:
             x = math.inf
         if not math.isfinite(x):
-            raise bad("is not a finite number", f"e.g. {k} = {cur!r}")
+            raise bad("is not a finite number", f"e.g. {k} = {_toml(cur)}")
         rng = ranges.get(k)
         if rng is not None and not rng.holds(x):
-            raise bad(f"is out of range: {rng.text(k)}", f"e.g. {k} = {cur!r}")
+            raise bad(f"is out of range: {rng.text(k)}", f"e.g. {k} = {_toml(cur)}")
         changes[k] = x if isinstance(cur, float) else v
     return dataclasses.replace(options, **changes)  # type: ignore[type-var]
