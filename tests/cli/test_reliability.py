@@ -110,10 +110,10 @@ def test_run_threads_1_is_byte_identical_and_cached(photo_project, tmp_path):
     assert first == snapshot(b, RUN_OUTPUTS)
     r = fusemap("run", str(photo_project), "--out", str(a), "--threads", "1")
     # every stage from the cache (the second fusion, with the SfM cameras' headings, when the
-    # first run made one)
+    # first run made one, and the trajectory's fusion with their centres)
     second = json.loads(first["report.json"])["log"]["heading"]["source"].startswith(
         "georeferenced SfM")
-    assert reused(a) == ["sfm", "fusion"] + (["refusion"] if second else [])
+    assert reused(a) == ["sfm", "fusion"] + (["refusion"] if second else []) + ["trajectory"]
     assert "cached stages reused" in r.stdout
     cached = snapshot(a, RUN_OUTPUTS)
     assert {n: v for n, v in cached.items() if n not in SAYS_CACHE} == \
