@@ -474,6 +474,7 @@ def _print_run_summary(args: argparse.Namespace, rep: dict, project) -> None:
         ("rows rejected", "n/a" if lg is None else _rejected_rows(lg)),
         ("georeferenced with", g["priors"]["positions"]),
         ("levelled with", g["priors"]["up"]),
+        ("heading from", g["priors"].get("heading", "positions (and the log)")),
         ("camera residual", f"{g['position_residual_rms_m']:.2f} m RMS"),
     ]
     if rep["time_offset_s"] is not None:

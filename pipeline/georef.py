@@ -7,12 +7,14 @@ has priors in the world (ENU) frame:
   EXIF geotag);
 * an "up" direction in its own camera frame u_i (from the fused device orientation and
   camera_from_device, or the photo's orientation flag with the paper's 45 degrees, or the
-  Mapillary accelerometer vector), with an angular sigma.
+  Mapillary accelerometer vector), with an angular sigma;
+* where the photo has one, a compass azimuth a_i of its viewing direction, with a sigma.
 
 The similarity x_enu = s R x_sfm + t is the robust least-squares fit of
 
     r_pos,i = (s R c_i + t - p_i) / sigma_i                  (3 per camera)
     r_up,i  = horizontal part of R W_i u_i / sigma_up,i        (2 per camera)
+    r_az,i  = wrap(azimuth(R W_i e_z) - a_i) |horizontal part| / sigma_az,i   (1 per camera)
 
 where c_i, W_i are the SfM camera centre and world_from_camera.  Positions alone (COLMAP's
 ``align_reconstruction_to_locations``) leave a ground-level scene tilted: its cameras lie near a
@@ -38,6 +40,10 @@ class CameraPriors:
     pos_sigma_m: NDArray[np.float64]  # (n, 3)
     up_cam: NDArray[np.float64]  # (n, 3) unit vector in the camera frame, NaN where unknown
     up_sigma_rad: NDArray[np.float64]  # (n,)
+    #: (n,) azimuth of the camera's viewing direction (clockwise from true north; the photo's
+    #: compass), NaN where unknown, and its one sigma
+    compass_rad: NDArray[np.float64] | None = None
+    compass_sigma_rad: NDArray[np.float64] | None = None
 
 
 @dataclass
@@ -127,14 +133,27 @@ def estimate_similarity(centres: NDArray[np.float64], world_from_camera: NDArray
     def unpack(x: NDArray[np.float64]) -> tuple[float, NDArray[np.float64], NDArray[np.float64]]:
         return s0 * np.exp(x[0]), exp_so3(x[1:4]) @ R0, t0 + x[4:7]
 
+    have_c = (np.isfinite(priors.compass_rad) if priors.compass_rad is not None
+              else np.zeros(len(centres), dtype=bool))
+    view_sfm = world_from_camera[have_c][:, :, 2]  # camera z (viewing direction), SfM frame
+    az = priors.compass_rad[have_c] if priors.compass_rad is not None else np.zeros(0)
+    sig_c = (priors.compass_sigma_rad[have_c] if priors.compass_sigma_rad is not None
+             else np.zeros(0))
+
     def resid(x: NDArray[np.float64]) -> NDArray[np.float64]:
         s, R, t = unpack(x)
-        rp = ((s * c @ R.T + t - p) / sig_p).ravel()
+        parts = [((s * c @ R.T + t - p) / sig_p).ravel()]
         if ups.size:
             uw = ups @ R.T
-            ru = (uw[:, :2] / sig_u[:, None]).ravel()
-            return np.concatenate([rp, ru])
-        return rp
+            parts.append((uw[:, :2] / sig_u[:, None]).ravel())
+        if az.size:
+            # azimuth of the viewing direction, weighted by how horizontal it is (a camera
+            # looking straight down has none)
+            d = view_sfm @ R.T
+            dh = np.hypot(d[:, 0], d[:, 1])
+            err = np.angle(np.exp(1j * (np.arctan2(d[:, 0], d[:, 1]) - az)))
+            parts.append(err * dh / sig_c)
+        return np.concatenate(parts)
 
     x0 = np.zeros(7)
     sol = least_squares(resid, x0, loss=loss, f_scale=1.0, x_scale=np.r_[0.01, [0.01] * 3,
@@ -155,11 +174,14 @@ def estimate_similarity(centres: NDArray[np.float64], world_from_camera: NDArray
     report = {
         "cameras_with_position": int(have_p.sum()),
         "cameras_with_up": int(have_u.sum()),
+        "cameras_with_compass": int(have_c.sum()),
         "scale": s, "scale_sigma_rel": scale_sigma,
         "rotation_sigma_deg": rot_sigma_deg,
         "position_residual_rms_m": float(np.sqrt(np.mean(np.sum(pos_res**2, axis=1)))),
         "up_residual_rms_deg": float(np.degrees(np.sqrt(np.mean(
-            (r[npos:] * np.repeat(sig_u, 2)) ** 2)))) if ups.size else None,
+            (r[npos:npos + 2 * len(ups)] * np.repeat(sig_u, 2)) ** 2)))) if ups.size else None,
+        "compass_residual_rms_deg": float(np.degrees(np.sqrt(np.mean(
+            (r[npos + 2 * len(ups):] * sig_c) ** 2)))) if az.size else None,
         "collinear_track": bool(collinear),
         "loss": loss,
     }

@@ -69,7 +69,7 @@ RANGES: dict[str, dict[str, Range]] = {
     "run": {
         "default_geotag_accuracy_m": _POSITIVE, "time_offset_search_s": _NON_NEGATIVE,
         "sfm_heading_min_sigma_deg": _POSITIVE, "sfm_heading_photo_sigma_deg": _POSITIVE,
-        "sfm_position_sigma_m": _POSITIVE,
+        "sfm_position_sigma_m": _POSITIVE, "compass_default_sigma_deg": _POSITIVE,
     },
 }
 

@@ -43,6 +43,8 @@ log.addHandler(logging.NullHandler())
 ORIENTATION_FLAG_SIGMA_RAD = float(np.radians(45.0))
 #: a Mapillary accelerometer vector (gravity at the shot, hand-held): one sigma
 PHOTO_ACCEL_SIGMA_RAD = float(np.radians(3.0))
+#: photo compasses whose residual against the fit is beyond this (RMS) are dropped
+COMPASS_DISAGREE_DEG = 45.0
 #: the phone's rear camera: camera x = device x, y = -device y, z = -device z
 PHONE_CAMERA_FROM_DEVICE = np.diag([1.0, -1.0, -1.0])
 #: a phone whose stored pixels are landscape with the device's +x up (the sensor's native
@@ -59,6 +61,7 @@ class RunOptions:
 
     default_geotag_accuracy_m: float = 10.0  # when a photo reports none (the paper's phone)
     time_offset_search_s: float = 10.0  # camera clock offset search range, +- s
+    compass_default_sigma_deg: float = 15.0  # a photo compass without an accuracy (phones)
     render_view: bool = True  # write view.png (headless open3d)
     # the photos' geotags join the log's GNSS fixes as constant nodes on rigid bodies at the
     # photo times (when the camera app and the logger read the same receiver their errors are
@@ -111,7 +114,7 @@ def run(project: Project, options: RunOptions | None = None, *, sfm_result: Any 
     timings.json).  ``sfm_result`` reuses an SfM model of the same photos (benchmarks compare
     alignments on one model); ``use_log=False`` ignores ``sensors/`` (the photos-only route).
     Stage results are cached in ``OUT/.cache`` (``use_cache``); ``force`` recomputes them."""
-    from pipeline import export, georef, sfm
+    from pipeline import export, sfm
     from pipeline.fuse import fuse_cached, load_log, trajectory_csv, trajectory_geojson
 
     options = options or RunOptions()
@@ -153,7 +156,7 @@ def run(project: Project, options: RunOptions | None = None, *, sfm_result: Any 
         origin = _origin(fused, [by_name[n] for n in res.names])
         priors, how = _priors(res, by_name, fused, sync, origin, photo_t, options)
         log.info("georeferencing and levelling")
-        sim3 = georef.estimate_similarity(res.centres, res.world_from_camera, priors)
+        sim3 = _fit_similarity(res, priors, how, warnings)
         sfm_heading = _sfm_headings(res, sim3, sync, photo_t, fused, options)
         if sfm_heading is not None:
             # the georeferenced SfM cameras give the device's heading at every photo: a
@@ -163,7 +166,7 @@ def run(project: Project, options: RunOptions | None = None, *, sfm_result: Any 
             fused = fuse_cached(project, streams, options.fuse, cache, geotags, sfm_heading,
                                 stage="refusion")
             priors, how = _priors(res, by_name, fused, sync, origin, photo_t, options)
-            sim3 = georef.estimate_similarity(res.centres, res.world_from_camera, priors)
+            sim3 = _fit_similarity(res, priors, how, warnings)
         track = fused
         if fused is not None and options.sfm_positions_in_trajectory:
             # the similarity's message back to the photos' rigid bodies: each camera's
@@ -343,6 +346,26 @@ def _sfm_headings(res, sim3, sync, photo_t, fused, options: RunOptions
             "source": f"georeferenced SfM cameras ({n} photos)"}
 
 
+def _fit_similarity(res, priors, how: dict[str, str], warnings: list[str]):
+    """The SfM-to-ENU similarity; photo compasses that disagree with everything else as a
+    whole (a phone writing the heading of another device axis) are dropped with a warning."""
+    from pipeline.georef import estimate_similarity
+
+    sim3 = estimate_similarity(res.centres, res.world_from_camera, priors)
+    rms = sim3.report.get("compass_residual_rms_deg")
+    if rms is not None and rms > COMPASS_DISAGREE_DEG:
+        msg = (f"the photos' compass headings disagree with the cameras' fitted viewing "
+               f"directions by {rms:.0f} deg RMS: not used (the camera app may write the "
+               "heading of another device axis)")
+        if msg not in warnings:
+            warnings.append(msg)
+        priors.compass_rad = None
+        priors.compass_sigma_rad = None
+        how.pop("heading", None)
+        sim3 = estimate_similarity(res.centres, res.world_from_camera, priors)
+    return sim3
+
+
 def _sfm_positions(res, sim3, photo_t, sync, origin, options: RunOptions) -> dict[str, Any]:
     """The georeferenced SfM camera centres at the photo times (log clock), one sigma per axis
     from the similarity's predictive covariance and the SfM centres' own noise."""
@@ -478,6 +501,19 @@ def _priors(res, by_name, fused, sync, origin, photo_t, options: RunOptions):
     if np.all(~np.isfinite(pos[:, 0])):
         raise FusemapError("no camera has a position prior (no geotags, no log at the photo "
                            "times): cannot georeference")
+    compass = np.full(n, np.nan)
+    compass_sig = np.full(n, np.nan)
+    for i, name in enumerate(res.names):
+        m = by_name[name]
+        if m.compass_deg is not None:
+            compass[i] = np.radians(m.compass_deg)
+            acc = m.compass_accuracy_deg or options.compass_default_sigma_deg
+            if "magnetic" in m.compass_source.lower():
+                acc = max(acc, options.compass_default_sigma_deg)  # no declination applied
+            compass_sig[i] = np.radians(max(acc, 1.0))
+    if np.isfinite(compass).any():
+        how["heading"] = f"photo compass ({int(np.isfinite(compass).sum())} photos)"
     return CameraPriors(pos, np.where(np.isfinite(sig), sig, 1e3), up,
-                        np.where(np.isfinite(up_sig), up_sig, np.pi)), how
+                        np.where(np.isfinite(up_sig), up_sig, np.pi), compass,
+                        compass_sig), how
 

@@ -64,3 +64,36 @@ def test_predicted_covariance_matches_monte_carlo():
     s_emp = np.sqrt(np.einsum("kii->ki", emp))
     s_mod = np.sqrt(np.einsum("kii->ki", model))
     assert np.all(np.abs(s_mod / s_emp - 1) < max_sigma_rel_error), (s_mod, s_emp)
+
+
+#: a short track (6 m) under 4 m geotag noise: the compass must fix the yaw to this
+max_yaw_error_with_compass_deg = 3.0
+
+
+def _yaw_error_deg(R, R_true):
+    d = (R @ R_true.T)[:2, 0]  # where east goes
+    return abs(np.degrees(np.arctan2(d[1], d[0])))
+
+
+def test_compass_fixes_the_yaw_of_a_short_track_and_outliers_are_outvoted():
+    enu, sfm, W_sfm, W_enu, (_, R_true, _) = _walk(n=12, seed=3)
+    enu_short = enu * 0.1  # 6 m
+    sfm_short = sfm * 0.1
+    rng = np.random.default_rng(5)
+    view = W_enu[:, :, 2]  # viewing directions in ENU
+    az_true = np.arctan2(view[:, 0], view[:, 1])
+    errs = {"none": [], "compass": [], "outliers": []}
+    for _ in range(20):
+        pri = _priors(enu_short, W_enu, np.array([4.0, 4.0, 6.0]), 2.0, rng)
+        errs["none"].append(_yaw_error_deg(estimate_similarity(sfm_short, W_sfm, pri).R,
+                                           R_true))
+        pri.compass_rad = az_true + np.radians(5.0) * rng.normal(size=12)
+        pri.compass_sigma_rad = np.full(12, np.radians(5.0))
+        errs["compass"].append(_yaw_error_deg(estimate_similarity(sfm_short, W_sfm, pri).R,
+                                              R_true))
+        pri.compass_rad[:3] += np.radians(90.0)  # a quarter of the compasses read another axis
+        errs["outliers"].append(_yaw_error_deg(estimate_similarity(sfm_short, W_sfm, pri).R,
+                                               R_true))
+    med = {k: float(np.median(v)) for k, v in errs.items()}
+    assert med["compass"] < max_yaw_error_with_compass_deg < med["none"], med
+    assert med["outliers"] < 2 * max_yaw_error_with_compass_deg, med
