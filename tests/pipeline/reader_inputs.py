@@ -16,8 +16,10 @@ import io
 import json
 import math
 import shutil
+import signal
 import zipfile
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from datetime import UTC, datetime, timedelta, timezone
 from pathlib import Path
@@ -452,3 +454,23 @@ def read_options(path: Path) -> dict[str, Any]:
     sections = read_options_file(path)
     return {name: apply_section(cls(), sections.get(name), path, name)
             for name, cls in (("fuse", FuseOptions), ("sfm", SfmOptions))}
+
+
+# --- a deadline for every case ---------------------------------------------------------------
+
+class Hang(BaseException):
+    """Raised by the alarm; a BaseException so that no reader's except clause swallows it."""
+
+
+@contextmanager
+def deadline(seconds: float) -> Iterator[None]:
+    def on_alarm(signum: int, frame: Any) -> None:
+        raise Hang(f"no answer within {seconds} s")
+
+    old = signal.signal(signal.SIGALRM, on_alarm)
+    signal.setitimer(signal.ITIMER_REAL, seconds)
+    try:
+        yield
+    finally:
+        signal.setitimer(signal.ITIMER_REAL, 0.0)
+        signal.signal(signal.SIGALRM, old)

@@ -22,13 +22,11 @@ from __future__ import annotations
 import logging
 import re
 import shutil
-import signal
 import struct
 import subprocess
 import sys
 import zipfile
-from collections.abc import Callable, Iterator
-from contextlib import contextmanager
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
@@ -55,24 +53,6 @@ CLI_DEADLINE_S = 120.0
 #: binary garbage: seeded random bytes (with NULs)
 GARBAGE = np.random.default_rng(5).integers(0, 256, 4096, dtype=np.uint8).tobytes()
 ZIP_BOMB_BYTES = 11 * 2**20  # above ZipLimits.ratio_min_bytes, compresses ~1000:1
-
-
-class Hang(BaseException):
-    """Raised by the alarm; a BaseException so that no reader's except clause swallows it."""
-
-
-@contextmanager
-def deadline(seconds: float) -> Iterator[None]:
-    def on_alarm(signum: int, frame: Any) -> None:
-        raise Hang(f"no answer within {seconds} s")
-
-    old = signal.signal(signal.SIGALRM, on_alarm)
-    signal.setitimer(signal.ITIMER_REAL, seconds)
-    try:
-        yield
-    finally:
-        signal.setitimer(signal.ITIMER_REAL, 0.0)
-        signal.signal(signal.SIGALRM, old)
 
 
 # ----------------------------------------------------------------------------- corruptions
@@ -603,11 +583,11 @@ TABLE: list[Case] = [
 def read_with_deadline(read: Callable[[Path], Any], path: Path) -> Any:
     """`read(path)`: its result or its FusemapError; any other exception fails the case."""
     try:
-        with deadline(CASE_DEADLINE_S):
+        with ri.deadline(CASE_DEADLINE_S):
             return read(path)
     except FusemapError as e:
         return e
-    except Hang as e:
+    except ri.Hang as e:
         pytest.fail(f"{path}: {e}")
     except Exception as e:  # noqa: BLE001 - the point of the table
         pytest.fail(f"{path}: {type(e).__name__} escaped the reader: {e}")

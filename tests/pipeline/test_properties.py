@@ -17,11 +17,9 @@ from __future__ import annotations
 import math
 import os
 import re
-import signal
 import zipfile
 from collections import Counter
-from collections.abc import Callable, Iterator
-from contextlib import contextmanager
+from collections.abc import Callable
 from dataclasses import fields
 from pathlib import Path
 from typing import Any
@@ -62,24 +60,6 @@ def examples(name: str) -> int:
     if sweep.endswith("x"):
         return int(float(sweep[:-1]) * n)
     return int(sweep) if sweep else n
-
-
-class Hang(BaseException):
-    """Raised by the alarm; a BaseException so that no reader's except clause swallows it."""
-
-
-@contextmanager
-def deadline(seconds: float) -> Iterator[None]:
-    def on_alarm(signum: int, frame: Any) -> None:
-        raise Hang(f"no answer within {seconds} s")
-
-    old = signal.signal(signal.SIGALRM, on_alarm)
-    signal.setitimer(signal.ITIMER_REAL, seconds)
-    try:
-        yield
-    finally:
-        signal.setitimer(signal.ITIMER_REAL, 0.0)
-        signal.signal(signal.SIGALRM, old)
 
 
 # ----------------------------------------------------------------------------- mutations
@@ -202,13 +182,13 @@ def run_property(name: str, read: Callable[[], Any], check: Callable[[Any, str],
                  label: str, outcomes: Counter[str]) -> None:
     """One example: read, then check the result or the error; anything else fails."""
     try:
-        with deadline(EXAMPLE_DEADLINE_S):
+        with ri.deadline(EXAMPLE_DEADLINE_S):
             result = read()
     except FusemapError as e:
         check_error(e, label)
         outcomes[type(e).__name__] += 1
         return
-    except Hang as e:
+    except ri.Hang as e:
         pytest.fail(f"{name}: {e}")
     check(result, label)
     outcomes["valid"] += 1
