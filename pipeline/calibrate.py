@@ -124,7 +124,7 @@ class Calibration:
                      (self.time_offset_s, other.time_offset_s)):
             if (a is None) != (b is None):
                 return False
-            if a is not None and not np.allclose(a, b, rtol=0.0, atol=atol):
+            if a is not None and b is not None and not np.allclose(a, b, rtol=0.0, atol=atol):
                 return False
         return all(np.allclose(a, b, rtol=0.0, atol=atol) for a, b in (
             (self.accel_scale, other.accel_scale),
@@ -612,7 +612,7 @@ def run(log: Any, out_path: str | os.PathLike[str]) -> CalibrationReport:
         from pipeline.sensorlog import read_log  # lazy: the reader is optional for array users
 
         where = str(log)
-        log = read_log(log)
+        log = read_log(Path(log))
     acc: _Stream | None = getattr(log, "accelerometer", None)
     gyr: _Stream | None = getattr(log, "gyroscope", None)
     if acc is None or len(acc.t_s) == 0:

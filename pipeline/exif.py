@@ -520,7 +520,7 @@ def _gravity(mapillary: Mapping[str, Any], notes: _Notes) -> tuple[float, float,
     if any(v is None for v in xyz):
         notes.broken(f"MAPAccelerometerVector = {_short(vec)} is not {{x, y, z}} numbers: ignored")
         return None
-    norm = math.hypot(*xyz)  # type: ignore[arg-type]
+    norm = math.hypot(*xyz)
     if not norm <= MAX_GRAVITY_G:
         notes.broken(f"MAPAccelerometerVector |a| = {norm:.3g} g is beyond {MAX_GRAVITY_G:g} g: "
                      "ignored")

@@ -115,7 +115,8 @@ def estimate_similarity(centres: NDArray[np.float64], world_from_camera: NDArray
     if not collinear:
         s0, R0, t0 = umeyama(c, p)
     else:
-        s0 = float(np.linalg.norm(p[-1] - p[0]) / max(np.linalg.norm(c[-1] - c[0]), 1e-12))
+        s0 = float(np.linalg.norm(p[-1] - p[0])) / max(float(np.linalg.norm(c[-1] - c[0])),
+                                                       1e-12)
         R0 = np.eye(3)
         t0 = p.mean(0) - s0 * c.mean(0)
     if have_u.any():

@@ -157,7 +157,7 @@ def _point_segment_distance(p: NDArray[np.float64], a: NDArray[np.float64],
                             b: NDArray[np.float64]) -> NDArray[np.float64]:
     """Distances of points p (M, 2) to the segment a-b (2,)."""
     ab = b - a
-    w = np.clip(((p - a) @ ab) / max(ab @ ab, 1e-12), 0.0, 1.0)
+    w = np.clip(((p - a) @ ab) / max(float(ab @ ab), 1e-12), 0.0, 1.0)
     return np.linalg.norm(p - (a + w[:, None] * ab), axis=1)
 
 
@@ -550,7 +550,7 @@ def photo_times(t0_s: float, t1_s: float, every_s: float = 2.0) -> NDArray[np.fl
     if t1_s < t0_s:
         raise ValueError(f"need t0_s <= t1_s, got {t0_s} > {t1_s}")
     n = int(np.ceil((t1_s - t0_s) / every_s - 1e-9))
-    return t0_s + every_s * np.arange(max(n, 0))
+    return t0_s + every_s * np.arange(max(n, 0), dtype=np.float64)
 
 
 def _interpolate_pose(t_s: NDArray[np.float64], enu_m: NDArray[np.float64],

@@ -326,7 +326,8 @@ def _arrays(d: Mapping[str, Any] | None, *keys: str) -> dict[str, Any] | None:
 def _style(name: str) -> Iterator[None]:
     import matplotlib
 
-    with matplotlib.rc_context({**_RC, "svg.hashsalt": f"fusemap-report-{name}"}):
+    rc: Any = {**_RC, "svg.hashsalt": f"fusemap-report-{name}"}
+    with matplotlib.rc_context(rc):
         yield
 
 
@@ -538,7 +539,7 @@ def _sigma_figures(track, gnss, t0: float) -> list[str]:
         sh = np.hypot(track["sigma"][i, 0], track["sigma"][i, 1])
         segs = np.stack([xy[:-1], xy[1:]], axis=1)
         hi = float(np.nanmax(sh)) if sh.size else 1.0
-        lc = LineCollection(segs, array=(sh[:-1] + sh[1:]) / 2, cmap="viridis",
+        lc = LineCollection(list(segs), array=(sh[:-1] + sh[1:]) / 2, cmap="viridis",
                             norm=Normalize(0.0, hi if hi > 0 else 1.0), linewidths=3.0)
         ax.add_collection(lc)
         ax.autoscale_view()

@@ -159,6 +159,7 @@ def run(project: Project, options: RunOptions | None = None, *, sfm_result: Any 
         sim3 = _fit_similarity(res, priors, how, warnings)
         sfm_heading = _sfm_headings(res, sim3, sync, photo_t, fused, options)
         if sfm_heading is not None:
+            assert streams is not None  # a heading pass needs a fusion, so a log
             # the georeferenced SfM cameras give the device's heading at every photo: a
             # second fusion with them as constant nodes (the IMU's horizontal force now
             # counts in ENU), then the similarity again from its trajectory
@@ -168,7 +169,7 @@ def run(project: Project, options: RunOptions | None = None, *, sfm_result: Any 
             priors, how = _priors(res, by_name, fused, sync, origin, photo_t, options)
             sim3 = _fit_similarity(res, priors, how, warnings)
         track = fused
-        if fused is not None and options.sfm_positions_in_trajectory:
+        if fused is not None and streams is not None and options.sfm_positions_in_trajectory:
             # the similarity's message back to the photos' rigid bodies: each camera's
             # georeferenced SfM centre with the fit's predictive covariance, as position
             # constant nodes of the trajectory's fusion (the fit itself stays on the fusion
@@ -244,7 +245,7 @@ def run(project: Project, options: RunOptions | None = None, *, sfm_result: Any 
     write_html_report(
         project, report, views=options.render_view,
         inputs=lambda: report_html.fusion_inputs(track, streams, options.fuse)
-        if track is not None else {},
+        if track is not None and streams is not None else {},
         geotags=report_html.geotags_from_photos(by_name, origin, sync["time_offset_s"]))
     return report
 
@@ -415,8 +416,9 @@ def _sync(res, photo_t, streams, project: Project, options: RunOptions) -> dict[
 
     cal = read_calibration(project.calibration_path) if project.calibration_path.exists() \
         else None
-    out = {"time_offset_s": None, "method": "no log: not needed",
-           "camera_from_device": PHONE_CAMERA_FROM_DEVICE, "cfd_method": "phone default"}
+    out: dict[str, Any] = {"time_offset_s": None, "method": "no log: not needed",
+                           "camera_from_device": PHONE_CAMERA_FROM_DEVICE,
+                           "cfd_method": "phone default"}
     if cal is not None and cal.camera_from_device is not None:
         out["camera_from_device"] = cal.camera_from_device
         out["cfd_method"] = "calibration.toml"
@@ -503,14 +505,14 @@ def _priors(res, by_name, fused, sync, origin, photo_t, options: RunOptions):
                            "times): cannot georeference")
     compass = np.full(n, np.nan)
     compass_sig = np.full(n, np.nan)
-    for i, name in enumerate(res.names):
+    for k, name in enumerate(res.names):
         m = by_name[name]
         if m.compass_deg is not None:
-            compass[i] = np.radians(m.compass_deg)
+            compass[k] = np.radians(m.compass_deg)
             acc = m.compass_accuracy_deg or options.compass_default_sigma_deg
             if "magnetic" in m.compass_source.lower():
                 acc = max(acc, options.compass_default_sigma_deg)  # no declination applied
-            compass_sig[i] = np.radians(max(acc, 1.0))
+            compass_sig[k] = np.radians(max(acc, 1.0))
     if np.isfinite(compass).any():
         how["heading"] = f"photo compass ({int(np.isfinite(compass).sum())} photos)"
     return CameraPriors(pos, np.where(np.isfinite(sig), sig, 1e3), up,

@@ -139,7 +139,7 @@ class _Motion:
         # the error is O(h^2 * jerk * T), far below a millimetre here)
         T = float(t.max()) if t.size else 0.0
         n = int(np.ceil(T / fine_dt)) + 2
-        tf = np.arange(n + 1) * fine_dt
+        tf = np.asarray(np.arange(n + 1) * fine_dt, dtype=np.float64)
         sf, _ = self.speed(tf)
         bf, _ = self.course(tf)
         vf = np.column_stack([sf * np.cos(bf), sf * np.sin(bf)])

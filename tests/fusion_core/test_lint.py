@@ -1,4 +1,4 @@
-"""ruff on the whole tree and a type check of fusion_core run with the tests."""
+"""ruff on the whole tree and a type check of the packages run with the tests."""
 
 from __future__ import annotations
 
@@ -18,6 +18,6 @@ def test_ruff_is_clean():
     assert r.returncode == 0, r.stdout + r.stderr
 
 
-def test_fusion_core_type_checks():
-    r = run("mypy", "fusion_core")
+def test_packages_type_check():
+    r = run("mypy", "fusion_core", "pipeline", "cli")
     assert r.returncode == 0, r.stdout + r.stderr
