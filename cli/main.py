@@ -375,13 +375,23 @@ def _status(args: argparse.Namespace, first: str):
         TimeElapsedColumn,
         TimeRemainingColumn,
     )
+    from rich.text import Text
+
+    class Counts(MofNCompleteColumn):
+        def render(self, task):  # the stage line has no count
+            return Text("") if task.total is None else super().render(task)
+
+    class Eta(TimeRemainingColumn):
+        def render(self, task):
+            return Text("") if task.total is None else Text.assemble(
+                "eta ", super().render(task))
 
     console = Console(stderr=True)
     root = logging.getLogger()
     old = list(root.handlers)
-    with Progress(SpinnerColumn(), TextColumn("{task.description}"), BarColumn(),
-                  MofNCompleteColumn(), TextColumn("{task.fields[unit]}"), TimeElapsedColumn(),
-                  TextColumn("eta"), TimeRemainingColumn(), console=console) as live:
+    with Progress(SpinnerColumn(), TextColumn("{task.description}"), BarColumn(), Counts(),
+                  TextColumn("{task.fields[unit]}"), TimeElapsedColumn(), Eta(),
+                  console=console) as live:
         handler = _LiveHandler(live)
         live.update(handler.stage, description=first)
         for h in old:
