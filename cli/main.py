@@ -260,10 +260,6 @@ def _print_fuse_summary(args: argparse.Namespace, report: dict, project) -> None
     _summary(args, "fusemap fuse", rows, [str(project.output(n)) for n in report["outputs"]])
 
 
-def _is_progress(record: logging.LogRecord) -> bool:
-    return getattr(record, "progress", None) is not None
-
-
 class _PlainHandler(logging.StreamHandler):
     """Pipes, CI and --verbose: messages as lines; a progress task only when it finishes."""
 

@@ -17,6 +17,8 @@ import shutil
 from pathlib import Path
 from typing import Any
 
+from pipeline.project import remove_stale_temporaries
+
 log = logging.getLogger(__name__)
 log.addHandler(logging.NullHandler())
 
@@ -71,7 +73,6 @@ class StageCache:
         self.folder = folder
         self.force = force
         self.hits: list[str] = []
-        self.misses: list[str] = []
 
     def _entry(self, stage: str, k: str) -> Path:
         assert self.folder is not None
@@ -80,15 +81,13 @@ class StageCache:
     def get(self, stage: str, k: str) -> Path | None:
         """The cached entry of ``stage`` under key ``k``, or None (miss, forced, disabled)."""
         if self.folder is None or self.force:
-            self.misses.append(stage)
             return None
         p = self._entry(stage, k)
-        if p.exists():
-            self.hits.append(stage)
-            log.info("%s: reusing the cached result", stage)
-            return p
-        self.misses.append(stage)
-        return None
+        if not p.exists():
+            return None
+        self.hits.append(stage)
+        log.info("%s: reusing the cached result", stage)
+        return p
 
     def put(self, stage: str, k: str, src: Path) -> Path | None:
         """Move ``src`` (a file or folder) into the cache as the entry of ``stage``/``k`` and
@@ -112,10 +111,8 @@ class StageCache:
 
     def clean_temporaries(self) -> None:
         """Remove what a killed run left half-made."""
-        if self.folder is None or not self.folder.is_dir():
-            return
-        for p in self.folder.glob(".*.tmp"):
-            _remove(p)
+        if self.folder is not None:
+            remove_stale_temporaries(self.folder)
 
 
 def _remove(p: Path) -> None:

@@ -529,18 +529,27 @@ _RESULT_ARRAYS = ("t_unix_s", "enu_m", "sigma_enu_m", "velocity_m_s", "world_fro
                   "heading_sigma_rad")
 
 
+def log_digest(project: Project) -> list:
+    """What a fusion reads from the project: the bytes of every file in sensors/ and of
+    calibration.toml (their SHA-256)."""
+    files = sorted(p for p in project.sensors_dir.rglob("*") if p.is_file())
+    cal = project.calibration_path
+    return [tree_digest(files, project.sensors_dir), file_digest(cal) if cal.exists() else None]
+
+
 def fuse_cached(project: Project, streams: dict[str, Any], options: FuseOptions,
                 cache: StageCache | None, geotags: dict[str, Any] | None = None,
                 headings: dict[str, Any] | None = None, stage: str = "fusion",
-                positions: dict[str, Any] | None = None) -> FuseResult:
+                positions: dict[str, Any] | None = None,
+                inputs: list | None = None) -> FuseResult:
     """:func:`fuse_streams`, reused from ``cache`` (as ``stage``) when the project's logs, its
-    calibration.toml, the geotags, headings and the options are unchanged."""
+    calibration.toml (``inputs``: their :func:`log_digest`, computed here when not given), the
+    geotags, headings and the options are unchanged."""
     cache = cache or StageCache(None)
-    files = sorted(p for p in project.sensors_dir.rglob("*") if p.is_file())
-    cal = project.calibration_path
-    k = cache_key("fusion", tree_digest(files, project.sensors_dir),
-                  file_digest(cal) if cal.exists() else None, options, geotags, headings,
-                  positions)
+    k = ""
+    if cache.folder is not None:
+        k = cache_key("fusion", *(inputs if inputs is not None else log_digest(project)),
+                      options, geotags, headings, positions)
     hit = cache.get(stage, k)
     if hit is not None:
         with np.load(hit, allow_pickle=False) as z:
@@ -563,15 +572,16 @@ def split_timings(report: dict[str, Any]) -> tuple[dict[str, Any], dict[str, Any
     """report.json's content without wall-clock times (so that equal inputs give equal bytes)
     and the times, which go to timings.json."""
     def strip(d: Any, path: str, out: dict[str, Any]) -> Any:
-        if isinstance(d, dict):
-            keep = {}
-            for k, v in d.items():
-                if k == "timings_s":
-                    out[path + k if not path else f"{path}.{k}"] = v
-                else:
-                    keep[k] = strip(v, f"{path}.{k}" if path else k, out)
-            return keep
-        return d
+        if not isinstance(d, dict):
+            return d
+        keep = {}
+        for k, v in d.items():
+            where = f"{path}.{k}" if path else k
+            if k == "timings_s":
+                out[where] = v
+            else:
+                keep[k] = strip(v, where, out)
+        return keep
 
     times: dict[str, Any] = {}
     return strip(report, "", times), times

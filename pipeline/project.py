@@ -34,7 +34,7 @@ def atomic_open(path: Path) -> Iterator[IO[bytes]]:
             yield f
             f.flush()
             os.fsync(f.fileno())
-        os.chmod(tmp, 0o666 & ~_umask())
+        os.chmod(tmp, 0o666 & ~_UMASK)
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
@@ -65,6 +65,11 @@ def _umask() -> int:
     old = os.umask(0)
     os.umask(old)
     return old
+
+
+#: read once at import: os.umask can only be read by setting it, which would race with
+#: files another thread creates meanwhile
+_UMASK = _umask()
 
 
 @dataclass

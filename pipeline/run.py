@@ -115,7 +115,13 @@ def run(project: Project, options: RunOptions | None = None, *, sfm_result: Any 
     alignments on one model); ``use_log=False`` ignores ``sensors/`` (the photos-only route).
     Stage results are cached in ``OUT/.cache`` (``use_cache``); ``force`` recomputes them."""
     from pipeline import export, sfm
-    from pipeline.fuse import fuse_cached, load_log, trajectory_csv, trajectory_geojson
+    from pipeline.fuse import (
+        fuse_cached,
+        load_log,
+        log_digest,
+        trajectory_csv,
+        trajectory_geojson,
+    )
 
     options = options or RunOptions()
     t_all = time.perf_counter()
@@ -140,6 +146,7 @@ def run(project: Project, options: RunOptions | None = None, *, sfm_result: Any 
         fused = None
         streams = None
         geotags = None
+        inputs = None
         log_part: dict[str, Any] = {}
         photo_t = np.array([by_name[n].time_unix_s if by_name[n].time_unix_s is not None
                             else np.nan for n in res.names])
@@ -152,7 +159,9 @@ def run(project: Project, options: RunOptions | None = None, *, sfm_result: Any 
                 " with the photos' geotags" if options.geotags_in_fusion else ""))
             geotags = _geotag_fixes(res.names, by_name, photo_t - (sync["time_offset_s"] or 0.0),
                                     options) if options.geotags_in_fusion else None
-            fused = fuse_cached(project, streams, options.fuse, cache, geotags)
+            # the log's bytes are hashed once for the cache keys of all the fusions below
+            inputs = log_digest(project) if cache.folder is not None else None
+            fused = fuse_cached(project, streams, options.fuse, cache, geotags, inputs=inputs)
         origin = _origin(fused, [by_name[n] for n in res.names])
         priors, how = _priors(res, by_name, fused, sync, origin, photo_t, options)
         log.info("georeferencing and levelling")
@@ -165,7 +174,7 @@ def run(project: Project, options: RunOptions | None = None, *, sfm_result: Any 
             # counts in ENU), then the similarity again from its trajectory
             log.info("fusing again with the SfM cameras' headings")
             fused = fuse_cached(project, streams, options.fuse, cache, geotags, sfm_heading,
-                                stage="refusion")
+                                stage="refusion", inputs=inputs)
             priors, how = _priors(res, by_name, fused, sync, origin, photo_t, options)
             sim3 = _fit_similarity(res, priors, how, warnings)
         track = fused
@@ -178,7 +187,7 @@ def run(project: Project, options: RunOptions | None = None, *, sfm_result: Any 
             track = fuse_cached(project, streams, options.fuse, cache, geotags, sfm_heading,
                                 stage="trajectory",
                                 positions=_sfm_positions(res, sim3, photo_t, sync, origin,
-                                                         options))
+                                                         options), inputs=inputs)
         pos_sig = float(np.median(priors.pos_sigma_m[np.isfinite(priors.pos_enu_m[:, 0])]))
         if sim3.report["position_residual_rms_m"] > 3.0 * max(pos_sig, 0.1) * np.sqrt(3.0):
             warnings.append(
