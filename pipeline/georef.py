@@ -69,8 +69,9 @@ class Similarity:
         J[:, 1, 1], J[:, 1, 3] = -y[:, 2], y[:, 0]
         J[:, 2, 1], J[:, 2, 2] = y[:, 1], -y[:, 0]
         J[:, :, 4:] = np.eye(3)
-        cov = self.cov if self.cov is not None else np.full((7, 7), np.inf)
-        return np.einsum("nij,jk,nlk->nil", J, cov, J)
+        if self.cov is None:  # a singular fit: nothing is known of the prediction
+            return np.broadcast_to(np.diag(np.full(3, np.inf)), (n, 3, 3)).copy()
+        return np.einsum("nij,jk,nlk->nil", J, self.cov, J)
 
 
 def umeyama(src: NDArray[np.float64], dst: NDArray[np.float64]) -> tuple[float,

@@ -178,7 +178,8 @@ def run(project: Project, options: RunOptions | None = None, *, sfm_result: Any 
             priors, how = _priors(res, by_name, fused, sync, origin, photo_t, options)
             sim3 = _fit_similarity(res, priors, how, warnings)
         track = fused
-        if fused is not None and streams is not None and options.sfm_positions_in_trajectory:
+        if (fused is not None and streams is not None and options.sfm_positions_in_trajectory
+                and sim3.cov is not None):
             # the similarity's message back to the photos' rigid bodies: each camera's
             # georeferenced SfM centre with the fit's predictive covariance, as position
             # constant nodes of the trajectory's fusion (the fit itself stays on the fusion

@@ -97,3 +97,11 @@ def test_compass_fixes_the_yaw_of_a_short_track_and_outliers_are_outvoted():
     med = {k: float(np.median(v)) for k, v in errs.items()}
     assert med["compass"] < max_yaw_error_with_compass_deg < med["none"], med
     assert med["outliers"] < 2 * max_yaw_error_with_compass_deg, med
+
+
+def test_a_singular_fit_predicts_an_unknown_position_not_nan():
+    from pipeline.georef import Similarity
+
+    sim = Similarity(1.0, np.eye(3), np.zeros(3))  # no covariance
+    cov = sim.predicted_cov(np.array([[1.0, 2.0, 3.0], [0.0, 0.0, 0.0]]))
+    assert np.all(np.isinf(np.einsum("nii->ni", cov))) and not np.isnan(cov).any()
