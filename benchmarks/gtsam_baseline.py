@@ -7,8 +7,12 @@ The graph is what a sensor-fusion engineer would build with GTSAM:
   ``PreintegrationParams.MakeSharedU(9.81)`` (navigation frame = local ENU, z up);
 * a ``GPSFactor`` on every keyframe that has a GNSS fix (per-axis sigmas), either plain Gaussian or
   Huber-robust (``noiseModel.Robust`` + ``mEstimator.Huber``);
-* one constant IMU bias node ``B(0)`` shared by all ImuFactors (or, with ``accel_bias_rw`` /
-  ``gyro_bias_rw``, a bias node per keyframe chained by ``BetweenFactorConstantBias``);
+* the IMU bias (``bias_model``): one constant node ``B(0)`` shared by all ImuFactors
+  (``"constant"``, the default); a bias node per keyframe chained by ``BetweenFactorConstantBias``
+  random-walk factors (``"between"``); or GTSAM's ``CombinedImuFactor`` (``"combined"``:
+  ``PreintegratedCombinedMeasurements``, whose covariance carries the bias random walk from
+  ``PreintegrationCombinedParams.setBiasAccCovariance`` / ``setBiasOmegaCovariance``, and which
+  ties the bias nodes of consecutive keyframes itself);
 * priors on the first pose, velocity and bias; Levenberg-Marquardt.
 
 Run ``python benchmarks/gtsam_baseline.py`` (or ``python -m benchmarks.gtsam_baseline`` from the
@@ -21,6 +25,7 @@ import argparse
 import json
 import time
 from dataclasses import dataclass
+from typing import Any
 
 import gtsam
 import numpy as np
@@ -32,6 +37,13 @@ _G_W = np.array([0.0, 0.0, -GRAVITY_M_S2])
 #: body vector whose horizontal projection is taken as the walking direction for the GNSS-track
 #: heading: +y - z in Android axes (phone in portrait in front of the walker, flat or upright)
 _FORWARD_BODY = np.array([0.0, 1.0, -1.0]) / np.sqrt(2.0)
+
+#: ``bias_model`` values accepted by :func:`solve`
+BIAS_MODELS = ("constant", "between", "combined")
+#: default bias random walks (bias instability of a phone MEMS IMU), per sqrt(s): accelerometer
+#: m/s^2/sqrt(s), gyroscope rad/s/sqrt(s); used by the "between" and "combined" bias models
+DEFAULT_ACCEL_BIAS_RW = 2e-3
+DEFAULT_GYRO_BIAS_RW = 2e-5
 
 
 @dataclass
@@ -48,6 +60,7 @@ class GtsamResult:
     accel_bias_m_s2: np.ndarray | None = None  # (n,3) estimated accelerometer bias
     gyro_bias_rad_s: np.ndarray | None = None  # (n,3) estimated gyro bias
     has_gnss: np.ndarray | None = None  # (n,) bool: keyframe carries a GPSFactor
+    bias_model: str = "constant"  # the bias model solved with (see ``solve``)
 
 
 # --------------------------------------------------------------------------------------------
@@ -184,6 +197,7 @@ def solve(accel_t_s, accel_m_s2, gyro_t_s, gyro_rad_s, gnss_t_s, gnss_enu_m, gns
           init_world_from_body: np.ndarray | None = None,
           init_velocity_m_s=None,
           init_rotation_sigma_rad: float | None = None,
+          bias_model: str | None = None,
           accel_bias_rw: float | None = None, gyro_bias_rw: float | None = None,
           heading_window_s: float = 60.0,
           max_iterations: int = 100) -> GtsamResult:
@@ -196,8 +210,22 @@ def solve(accel_t_s, accel_m_s2, gyro_t_s, gyro_rad_s, gnss_t_s, gnss_enu_m, gns
     Noise: ``accel_sigma_m_s2`` / ``gyro_sigma_rad_s`` are the white noise of ONE sample at the
     stream's own rate; GTSAM wants a density, so its covariance is ``sigma**2 * median sample
     period`` of that stream.  ``accel_bias_sigma`` / ``gyro_bias_sigma`` are the prior sigmas of
-    the (zero-mean) bias.  By default the bias is one constant node; ``accel_bias_rw`` /
-    ``gyro_bias_rw`` (per sqrt(s)) switch to a bias node per keyframe with a random walk.
+    the (zero-mean) bias on the first bias node.
+
+    Bias model (``bias_model``, one of :data:`BIAS_MODELS`):
+
+    * ``"constant"``: one bias node ``B(0)`` shared by every ``ImuFactor``;
+    * ``"between"``: a bias node per keyframe, ``ImuFactor(..., B(k))`` and a
+      ``BetweenFactorConstantBias(B(k), B(k+1))`` with sigmas ``rw * sqrt(dt)``;
+    * ``"combined"``: a bias node per keyframe and a
+      ``CombinedImuFactor(X(k), V(k), X(k+1), V(k+1), B(k), B(k+1))``; the random walk enters
+      as the continuous-time covariances ``setBiasAccCovariance(accel_bias_rw**2 I)`` and
+      ``setBiasOmegaCovariance(gyro_bias_rw**2 I)`` (GTSAM multiplies them by the interval).
+
+    ``accel_bias_rw`` (m/s^2/sqrt(s)) / ``gyro_bias_rw`` (rad/s/sqrt(s)) are the random-walk
+    densities of those two models (a missing one takes :data:`DEFAULT_ACCEL_BIAS_RW` /
+    :data:`DEFAULT_GYRO_BIAS_RW`).  ``bias_model=None`` keeps the historical rule: ``"between"``
+    if either random walk is given, else ``"constant"``.
 
     IMU pairing: the streams may have different rates and clock offsets.  Integration runs on
     the sorted union of accel, gyro and keyframe times; each step [t_i, t_i+1] uses both signals
@@ -241,6 +269,15 @@ def solve(accel_t_s, accel_m_s2, gyro_t_s, gyro_rad_s, gnss_t_s, gnss_enu_m, gns
     t_start = time.perf_counter()
     if robust not in (None, "huber"):
         raise ValueError(f"robust must be None or 'huber', not {robust!r}")
+    if bias_model is None:
+        bias_model = ("between" if accel_bias_rw is not None or gyro_bias_rw is not None
+                      else "constant")
+    if bias_model not in BIAS_MODELS:
+        raise ValueError(f"bias_model must be one of {BIAS_MODELS}, not {bias_model!r}")
+    accel_bias_rw = DEFAULT_ACCEL_BIAS_RW if accel_bias_rw is None else float(accel_bias_rw)
+    gyro_bias_rw = DEFAULT_GYRO_BIAS_RW if gyro_bias_rw is None else float(gyro_bias_rw)
+    if accel_bias_rw <= 0.0 or gyro_bias_rw <= 0.0:
+        raise ValueError("accel_bias_rw and gyro_bias_rw must be positive")
     at = np.asarray(accel_t_s, float)
     af = np.asarray(accel_m_s2, float).reshape(-1, 3)
     wt = np.asarray(gyro_t_s, float)
@@ -268,14 +305,23 @@ def solve(accel_t_s, accel_m_s2, gyro_t_s, gyro_rad_s, gnss_t_s, gnss_enu_m, gns
                 fix_of[k] = j
 
     # ---- preintegration (zero bias linearisation point) -------------------------------------
-    params = gtsam.PreintegrationParams.MakeSharedU(GRAVITY_M_S2)
+    combined = bias_model == "combined"
+    params: Any  # PreintegrationCombinedParams (a PreintegrationParams) or PreintegrationParams
+    if combined:
+        params = gtsam.PreintegrationCombinedParams.MakeSharedU(GRAVITY_M_S2)
+        params.setBiasAccCovariance(np.eye(3) * accel_bias_rw**2)
+        params.setBiasOmegaCovariance(np.eye(3) * gyro_bias_rw**2)
+    else:
+        params = gtsam.PreintegrationParams.MakeSharedU(GRAVITY_M_S2)
     params.setAccelerometerCovariance(
         np.eye(3) * accel_sigma_m_s2**2 * float(np.median(np.diff(at))))
     params.setGyroscopeCovariance(np.eye(3) * gyro_sigma_rad_s**2 * float(np.median(np.diff(wt))))
     params.setIntegrationCovariance(np.eye(3) * 1e-8)
     zero_bias = gtsam.imuBias.ConstantBias()
     a_s, w_s, dt_s, seg = _pair_imu(at, af, wt, wf, kt)
-    pims = [gtsam.PreintegratedImuMeasurements(params, zero_bias) for _ in range(n - 1)]
+    pim_type = (gtsam.PreintegratedCombinedMeasurements if combined
+                else gtsam.PreintegratedImuMeasurements)
+    pims: list[Any] = [pim_type(params, zero_bias) for _ in range(n - 1)]
     for a, w, dt, k in zip(a_s, w_s, dt_s, seg, strict=True):
         pims[k].integrateMeasurement(a, w, dt)
     dR = [p.deltaRij().matrix() for p in pims]
@@ -303,7 +349,7 @@ def solve(accel_t_s, accel_m_s2, gyro_t_s, gyro_rad_s, gnss_t_s, gnss_enu_m, gns
                 gtsam.noiseModel.mEstimator.Huber.Create(huber_k), base)
         gps_noise.append(base)
 
-    rw = accel_bias_rw is not None or gyro_bias_rw is not None
+    rw = bias_model != "constant"  # a bias node per keyframe
 
     def bias_key(k: int) -> int:
         return B(k) if rw else B(0)
@@ -333,14 +379,19 @@ def solve(accel_t_s, accel_m_s2, gyro_t_s, gyro_rad_s, gnss_t_s, gnss_enu_m, gns
                 graph.add(gtsam.GPSFactor(X(k), gp[fix_of[k]], gps_noise[k]))
             if k == 0:
                 continue
-            graph.add(gtsam.ImuFactor(X(k - 1), V(k - 1), X(k), V(k), bias_key(k - 1),
-                                      pims[k - 1]))
-            if rw:
+            if combined:
+                graph.add(gtsam.CombinedImuFactor(X(k - 1), V(k - 1), X(k), V(k), B(k - 1), B(k),
+                                                  pims[k - 1]))
+            else:
+                graph.add(gtsam.ImuFactor(X(k - 1), V(k - 1), X(k), V(k), bias_key(k - 1),
+                                          pims[k - 1]))
+            if bias_model == "between":
                 dt = kt[k] - kt[k - 1]
-                sig = np.r_[np.full(3, (accel_bias_rw or 1e-6) * np.sqrt(dt)),
-                            np.full(3, (gyro_bias_rw or 1e-6) * np.sqrt(dt))]
+                sig = np.r_[np.full(3, accel_bias_rw * np.sqrt(dt)),
+                            np.full(3, gyro_bias_rw * np.sqrt(dt))]
                 graph.add(gtsam.BetweenFactorConstantBias(
                     B(k - 1), B(k), zero_bias, gtsam.noiseModel.Diagonal.Sigmas(sig)))
+            if rw:
                 values.insert(B(k), zero_bias)
         return graph, values
 
@@ -398,6 +449,7 @@ def solve(accel_t_s, accel_m_s2, gyro_t_s, gyro_rad_s, gnss_t_s, gnss_enu_m, gns
         accel_bias_m_s2=np.array([b.accelerometer() for b in biases]),
         gyro_bias_rad_s=np.array([b.gyroscope() for b in biases]),
         has_gnss=fix_of >= 0,
+        bias_model=bias_model,
     )
 
 
@@ -538,7 +590,7 @@ def _report(name: str, sim: _Sim, res: GtsamResult, **extra) -> dict:
 def _run(name, sim, **kw):
     res = solve(sim.accel_t, sim.accel, sim.gyro_t, sim.gyro, sim.gnss_t, sim.gnss,
                 sim.gnss_sigma, **kw)
-    return _report(name, sim, res, robust=kw.get("robust"))
+    return _report(name, sim, res, robust=kw.get("robust"), bias_model=res.bias_model)
 
 
 def main() -> None:
@@ -549,7 +601,9 @@ def main() -> None:
 
     # 60 s circle, radius 20 m at 1.4 m/s
     circle = _simulate(60.0, speed=1.4, turn_rate=1.4 / 20.0, seed=1)
-    rows = [_run("circle60", circle), _run("circle60", circle, robust="huber")]
+    rows = [_run("circle60", circle), _run("circle60", circle, robust="huber"),
+            _run("circle60", circle, bias_model="combined"),
+            _run("circle60", circle, bias_model="combined", robust="huber")]
     R_true0 = circle.truth_R(np.array([0.0]))[0]
     _run("circle60_init_true", circle, init_world_from_body=R_true0)
     # on a constant-rate circle heading is unobservable (it trades against a ~0.4 deg tilt), so
@@ -567,6 +621,9 @@ def main() -> None:
         walk = _simulate(120.0, speed=1.4, turns=turns, seed=3)
         _run("walk120", walk)
         _run("walk120", walk, robust="huber")
+        _run("walk120", walk, bias_model="between")
+        _run("walk120", walk, bias_model="combined")
+        _run("walk120", walk, bias_model="combined", robust="huber")
         Rw0 = walk.truth_R(np.array([0.0]))[0]
         for e in (30.0, 90.0):
             _run(f"walk120_init_yaw_err{e:.0f}", walk,

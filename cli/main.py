@@ -57,11 +57,17 @@ def build_parser() -> argparse.ArgumentParser:
         description="Simulate a phone log and write PROJECT/sensors/ as a Sensor Logger export "
                     "(Android files and headers) with the ground truth beside the project in "
                     "PROJECT_truth/.\n\nScenarios: stationary (paper Section 4.3, Table 1 noise),"
-                    " walk (1.4 m/s with gait, GNSS sigma 3 m), drive (10-15 m/s), calibration "
-                    "(8 static poses for fusemap calibrate).\n\nExample:\n"
-                    "  fusemap simulate walk --out projects/walk --seed 3 --outliers 0.1",
+                    " walk (1.4 m/s with gait, GNSS sigma 3 m), drive (10-15 m/s), ellipse "
+                    "(a 60 m x 35 m loop at a constant 1.5 m/s with gait, moving from the first "
+                    "sample), cruise (a car at a constant 12 m/s from the first sample, gentle "
+                    "turns, no vibration), calibration (8 static poses for fusemap calibrate)."
+                    "\n\nExamples:\n"
+                    "  fusemap simulate walk --out projects/walk --seed 3 --outliers 0.1\n"
+                    "  fusemap simulate ellipse --out projects/ellipse --bias-drift "
+                    "--accel-hz 59 --gyro-hz 59",
         formatter_class=argparse.RawDescriptionHelpFormatter)
-    sm.add_argument("scenario", choices=["stationary", "walk", "drive", "calibration"])
+    sm.add_argument("scenario", choices=["stationary", "walk", "drive", "ellipse", "cruise",
+                                         "calibration"])
     sm.add_argument("--out", type=Path, required=True, help="project folder to create")
     sm.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     sm.add_argument("--duration", type=float, default=None, help="log length, s")
@@ -82,6 +88,19 @@ def build_parser() -> argparse.ArgumentParser:
                     help="with --photos: leave sensors/ out (a photos-only project)")
     sm.add_argument("--turn", type=float, default=None,
                     help="walk: turn angle, degrees (default 90; 20 with --photos)")
+    sm.add_argument("--start-still", type=float, default=None, metavar="S",
+                    help="standing still at the start, s; 0: moving from the first sample "
+                         "(default 5 walk and drive, 0 ellipse and cruise)")
+    sm.add_argument("--accel-hz", type=float, default=100.0,
+                    help="accelerometer rate, Hz (default 100)")
+    sm.add_argument("--gyro-hz", type=float, default=200.0, help="gyroscope rate, Hz (default 200)")
+    sm.add_argument("--accel-bias", type=float, nargs=3, default=None, metavar=("X", "Y", "Z"),
+                    help="residual accelerometer bias, device frame, m/s^2")
+    sm.add_argument("--gyro-bias", type=float, nargs=3, default=None, metavar=("X", "Y", "Z"),
+                    help="residual gyroscope bias, device frame, rad/s")
+    sm.add_argument("--bias-drift", action="store_true",
+                    help="add a phone's bias drift: random walks of 0.002 m/s^2 "
+                         "(accelerometer) and 2e-5 rad/s (gyroscope) per sqrt(s)")
     fu = sub.add_parser(
         "fuse", help="fuse a project's sensor log into a georeferenced trajectory",
         description="Read every log in PROJECT/sensors/ (Sensor Logger, phyphox, GnssLogger, "
@@ -92,7 +111,7 @@ def build_parser() -> argparse.ArgumentParser:
         formatter_class=argparse.RawDescriptionHelpFormatter)
     fu.add_argument("project", type=Path, help="project folder (with sensors/)")
     fu.add_argument("--out", type=Path, default=None, help="output folder (default PROJECT/out)")
-    fu.add_argument("--mode", choices=["default", "paper"], default=None,
+    fu.add_argument("--mode", choices=["default", "blocks", "paper"], default=None,
                     help="default: rigid bodies at GNSS times + rate_hz; paper: one per sample")
     fu.add_argument("--rate", type=float, default=None, help="default mode: rigid bodies per s")
     fu.add_argument("--threads", type=int, default=None, help="engine threads (default 2)")
@@ -189,9 +208,21 @@ def _simulate(args: argparse.Namespace) -> int:
             jitter_s=args.jitter,
             gnss_sigma_m=None if args.gnss_sigma is None else tuple(args.gnss_sigma),
             photos=args.photos,
-            turn_deg=args.turn if args.turn is not None else (20.0 if args.photos else 90.0))
+            turn_deg=args.turn if args.turn is not None else (20.0 if args.photos else 90.0),
+            start_still_s=args.start_still,
+            accel_bias_m_s2=(0.0, 0.0, 0.0) if args.accel_bias is None else tuple(args.accel_bias),
+            gyro_bias_rad_s=(0.0, 0.0, 0.0) if args.gyro_bias is None else tuple(args.gyro_bias),
+            accel_bias_rw=simulate.PHONE_ACCEL_BIAS_RW if args.bias_drift else 0.0,
+            gyro_bias_rw=simulate.PHONE_GYRO_BIAS_RW if args.bias_drift else 0.0,
+            accel_hz=args.accel_hz, gyro_hz=args.gyro_hz)
         if not 0.0 <= opts.outlier_fraction < 1.0:
             print("fusemap simulate: --outliers must be in [0, 1)", file=sys.stderr)
+            return EXIT_USAGE
+        if not (opts.accel_hz > 0 and opts.gyro_hz > 0):
+            print("fusemap simulate: --accel-hz and --gyro-hz must be positive", file=sys.stderr)
+            return EXIT_USAGE
+        if opts.start_still_s is not None and not opts.start_still_s >= 0:
+            print("fusemap simulate: --start-still must be >= 0", file=sys.stderr)
             return EXIT_USAGE
         sim = simulate.simulate(opts)
         summary = simulate.write_project(sim, project, sensors=not args.no_log)

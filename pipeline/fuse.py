@@ -36,6 +36,14 @@ from fusion_core import (
     SolveOptions,
     SpecificForce,
 )
+from fusion_core.graph import VelocityFixes
+from fusion_core.inertial import (
+    ImuSamples,
+    InertialEngine,
+    InertialMeasurements,
+    InertialOptions,
+    InertialStatus,
+)
 from fusion_core.motion import MotionHeadingOptions, motion_headings
 from fusion_core.rotation import heading_of, quat_from_matrix, wrap_angle
 from fusion_core.summarise import (
@@ -57,6 +65,14 @@ from pipeline.project import Project, atomic_write, remove_stale_temporaries
 log = logging.getLogger(__name__)
 log.addHandler(logging.NullHandler())
 
+#: the fusion modes (FuseOptions.mode)
+FUSE_MODES = ("default", "blocks", "paper")
+#: GNSS speed and bearing count as a velocity measurement from this speed on (below it the
+#: bearing of a phone is noise), with these one-sigmas (the logs give no usable accuracy)
+GNSS_VELOCITY_MIN_SPEED_M_S = 2.0
+GNSS_SPEED_SIGMA_M_S = 0.5
+GNSS_BEARING_SIGMA_DEG = 10.0
+
 #: 68 % radius of a 2-D Gaussian (what phones report as horizontal accuracy) per axis sigma
 HORIZONTAL_ACCURACY_PER_SIGMA = float(np.sqrt(-2.0 * np.log(0.32)))
 
@@ -65,8 +81,10 @@ HORIZONTAL_ACCURACY_PER_SIGMA = float(np.sqrt(-2.0 * np.log(0.32)))
 class FuseOptions:
     """``[fuse]`` in fusemap.toml."""
 
-    mode: str = "default"  # "default" (summarised IMU) or "paper" (a rigid body per sample)
-    rate_hz: float = 20.0  # default mode: rigid bodies per second (plus one at every fix)
+    mode: str = "default"  # "default" (joint inertial chain: motion, IMU biases, heading
+    #                        mixture), "blocks" (per-axis mixture blocks, IMU summarised) or
+    #                        "paper" (per-axis blocks, a rigid body per sample)
+    rate_hz: float = 10.0  # default / blocks mode: rigid bodies per second (plus every fix)
     jerk_psd: float = 0.0  # white jerk PSD of the motion model, (m/s^3)^2/Hz; 0 = from data
     accel_sigma_m_s2: float = 0.03  # accelerometer white noise, one sigma (paper Table 1)
     gyro_sigma_rad_s: float = float(np.deg2rad(0.055))  # gyroscope white noise (Table 1)
@@ -84,6 +102,13 @@ class FuseOptions:
     max_iterations: int = 20  # engine sweeps
     threads: int = 2  # engine threads
     kernels: int = 5  # Gaussian kernels per message (K)
+    accel_bias_sigma_m_s2: float = 0.1  # default mode: prior one-sigma of the residual
+    #                                     accelerometer bias (calibration.toml is its mean)
+    gyro_bias_sigma_deg_s: float = 0.1  # default mode: prior one-sigma, gyroscope bias
+    accel_bias_rw: float = 0.002  # default mode: accelerometer bias drift, m/s^2 per sqrt(s)
+    gyro_bias_rw_deg_s: float = 0.001  # default mode: gyro bias drift, deg/s per sqrt(s)
+    heading_kernels: int = 12  # default mode: kernels of the initial heading mixture
+    gnss_velocity: bool = True  # default mode: the fixes' speed and bearing as velocity
 
 
 @dataclass
@@ -98,6 +123,10 @@ class FuseResult:
     heading_sigma_rad: NDArray[np.float64]
     origin: dict[str, float]
     report: dict[str, Any] = field(default_factory=dict)
+    #: every position fix the fusion saw (log fixes, geotags, SfM centres; UTC) and whether
+    #: it was rejected: the one source of the rejected-fix counts and marks
+    fix_t_unix_s: NDArray[np.float64] = field(default_factory=lambda: np.zeros(0))
+    fix_rejected: NDArray[np.bool_] = field(default_factory=lambda: np.zeros(0, dtype=bool))
 
 
 def _pick(logs: list, attr: str):
@@ -217,9 +246,9 @@ def fuse_streams(streams: dict[str, Any], options: FuseOptions,
     if gnss is None or gnss.t_s.size == 0:
         raise BadInputError("the log has no GNSS fixes", fix="record Location / GPS in the "
                             "app: fusemap needs at least a few fixes to georeference")
-    if options.mode not in ("default", "paper"):
+    if options.mode not in FUSE_MODES:
         raise BadInputError(f"unknown fuse mode {options.mode!r}",
-                            fix='use mode = "default" or "paper"')
+                            fix='use mode = "default", "blocks" or "paper"')
     starts = [gnss.t_s[0]] + [s[0][0] for s in (acc, gyr) if s is not None]
     t0 = float(min(starts))
     origin, enu, sig = _gnss_enu(gnss, options)
@@ -237,8 +266,9 @@ def fuse_streams(streams: dict[str, Any], options: FuseOptions,
                       np.asarray(headings["heading_rad"], dtype=float),
                       np.asarray(headings["sigma_rad"], dtype=float),
                       float(headings.get("outlier_prob", 0.05)))
+    vel = _gnss_velocities(gnss, t0) if options.gnss_velocity else None
     res = fuse_local(fixes, accel, gyro, options, t0, origin, hd,
-                     headings.get("source", "external") if headings else "")
+                     headings.get("source", "external") if headings else "", vel)
     res.report["timings_s"]["total"] = round(time.perf_counter() - t_start, 4)
     if gnss.t_s.size != n_log_fixes:
         res.report["sensors"]["gnss_fixes"] = int(n_log_fixes)
@@ -271,13 +301,43 @@ def _with_positions(fixes: PositionFixes, positions: dict[str, Any], origin: dic
         outlier_prob=max(fixes.outlier_prob, float(positions.get("outlier_prob", 0.05))))
 
 
+#: the inertial chain needs both IMU streams at this rate at least, over this share of the
+#: fixes' time span (else the per-axis blocks fuse what there is)
+MIN_IMU_RATE_HZ = 5.0
+MIN_IMU_COVER = 0.5
+
+
+def _imu_covers(accel: SpecificForce, gyro: AngularRate, fixes: PositionFixes) -> bool:
+    """Whether the log has an IMU the inertial chain can run on."""
+    if min(accel.t_s.size, gyro.t_s.size) < 10:
+        return False
+    lo, hi = max(accel.t_s[0], gyro.t_s[0]), min(accel.t_s[-1], gyro.t_s[-1])
+    rate = min(accel.t_s.size, gyro.t_s.size) / max(hi - lo, 1e-9)
+    span = max(float(np.ptp(fixes.t_s)), 1e-9)
+    cover = (min(hi, fixes.t_s[-1]) - max(lo, fixes.t_s[0])) / span
+    return bool(rate >= MIN_IMU_RATE_HZ and cover >= MIN_IMU_COVER)
+
+
 def fuse_local(fixes: PositionFixes, accel: SpecificForce | None, gyro: AngularRate | None,
                options: FuseOptions, t0: float = 0.0,
                origin: dict[str, float] | None = None, headings: Headings | None = None,
-               headings_source: str = "external headings") -> FuseResult:
+               headings_source: str = "external headings",
+               velocities: VelocityFixes | None = None) -> FuseResult:
     """Fuse streams already in the local frame (times in s from t0, positions ENU m)."""
-    t_start = time.perf_counter()
     origin = origin or {"lat_deg": 0.0, "lon_deg": 0.0, "h_m": 0.0}
+    if (options.mode == "default" and accel is not None and gyro is not None
+            and _imu_covers(accel, gyro, fixes)):
+        return fuse_inertial(fixes, accel, gyro, options, t0, origin, headings,
+                             headings_source, velocities)
+    return _fuse_blocks(fixes, accel, gyro, options, t0, origin, headings, headings_source)
+
+
+def _fuse_blocks(fixes: PositionFixes, accel: SpecificForce | None, gyro: AngularRate | None,
+                 options: FuseOptions, t0: float, origin: dict[str, float],
+                 headings: Headings | None, headings_source: str) -> FuseResult:
+    """The per-axis mixture blocks (``blocks`` and ``paper`` modes, and logs without both
+    IMU streams)."""
+    t_start = time.perf_counter()
     stop = max(fixes.t_s[-1], *(s.t_s[-1] for s in (accel, gyro) if s is not None))
     jerk_psd = options.jerk_psd
     if not jerk_psd > 0 and accel is not None:
@@ -326,7 +386,7 @@ def fuse_local(fixes: PositionFixes, accel: SpecificForce | None, gyro: AngularR
     t_prep = time.perf_counter() - t_start
 
     used = {"fixes": fixes}
-    refine = (headings is None and options.heading_from_motion and options.mode == "default"
+    refine = (headings is None and options.heading_from_motion and options.mode != "paper"
               and options.preintegrate and options.refine_heading and accel is not None)
     # progress in sweeps: each solve has max_iterations of them (one that converges early
     # jumps to its share); the plan is the first solve, the heading profile's three and the
@@ -433,7 +493,212 @@ def fuse_local(fixes: PositionFixes, accel: SpecificForce | None, gyro: AngularR
                       "total": round(total, 4)},
         "options": asdict(options),
     }
-    return FuseResult(graph.t_s + t0, x, sx, v, Rwd, engine.heading_sigma(), origin, report)
+    rejected = np.zeros(fixes.t_s.size, dtype=bool)
+    if n_rejected_3d:
+        rejected = ~np.isin(fixes.t_s, used["fixes"].t_s)
+    return FuseResult(graph.t_s + t0, x, sx, v, Rwd, engine.heading_sigma(), origin, report,
+                      fixes.t_s + t0, rejected)
+
+
+def _gnss_velocities(gnss, t0: float) -> VelocityFixes | None:
+    """The fixes' speed and bearing (Doppler, on phones) as horizontal velocity measurements
+    where the speed is at least GNSS_VELOCITY_MIN_SPEED_M_S; the vertical is left free."""
+    if gnss is None:
+        return None
+    sp, br = gnss.speed_m_s, gnss.bearing_deg
+    ok = np.isfinite(sp) & np.isfinite(br) & (sp >= GNSS_VELOCITY_MIN_SPEED_M_S)
+    if not ok.any():
+        return None
+    b = np.radians(br[ok])
+    v = np.column_stack([sp[ok] * np.sin(b), sp[ok] * np.cos(b), np.zeros(int(ok.sum()))])
+    cross = sp[ok] * np.radians(GNSS_BEARING_SIGMA_DEG)
+    s_h = np.sqrt(GNSS_SPEED_SIGMA_M_S**2 + cross**2)
+    sig = np.column_stack([s_h, s_h, np.full(s_h.size, 1e3)])
+    return VelocityFixes(gnss.t_s[ok] - t0, v, sig)
+
+
+def _gyro_at_rest(gyro: AngularRate, t_s: NDArray[np.float64], sigma_rad_s: float,
+                  half_window_s: float = 0.25, floor_rad_s: float = float(np.radians(0.002))
+                  ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+    """Where the phone is at rest its gyro reads its own bias: the mean reading of the
+    window around each rest node, one-sigma sigma / sqrt(n) (and a floor for slow motion the
+    rest test cannot see).  Nodes closer than the window to the previous one are skipped so
+    that no sample counts twice."""
+    keep: list[int] = []
+    last = -np.inf
+    for i, t in enumerate(t_s):
+        if t - last >= 2 * half_window_s:
+            keep.append(i)
+            last = t
+    ts = t_s[keep]
+    lo = np.searchsorted(gyro.t_s, ts - half_window_s)
+    hi = np.searchsorted(gyro.t_s, ts + half_window_s)
+    n = hi - lo
+    ok = n >= 5
+    cs = np.vstack([np.zeros((1, 3)), np.cumsum(gyro.w_rad_s, axis=0)])
+    mean = (cs[hi] - cs[lo]) / np.maximum(n, 1)[:, None]
+    sig = np.sqrt(sigma_rad_s**2 / np.maximum(n, 1) + floor_rad_s**2)
+    return ts[ok], mean[ok], np.repeat(sig[ok, None], 3, axis=1)
+
+
+def fuse_inertial(fixes: PositionFixes, accel: SpecificForce, gyro: AngularRate,
+                  options: FuseOptions, t0: float, origin: dict[str, float],
+                  headings: Headings | None = None, headings_source: str = "external headings",
+                  velocities: VelocityFixes | None = None) -> FuseResult:
+    """The default fusion: one joint chain of rigid bodies (position, velocity, orientation
+    and both IMU biases) with the heading as a mixture (:mod:`fusion_core.inertial`)."""
+    t_start = time.perf_counter()
+    io_ = InertialOptions(
+        rate_hz=options.rate_hz, accel_sigma_m_s2=options.accel_sigma_m_s2,
+        gyro_sigma_rad_s=options.gyro_sigma_rad_s,
+        accel_bias_sigma_m_s2=options.accel_bias_sigma_m_s2,
+        gyro_bias_sigma_rad_s=float(np.radians(options.gyro_bias_sigma_deg_s)),
+        accel_bias_rw=options.accel_bias_rw,
+        gyro_bias_rw=float(np.radians(options.gyro_bias_rw_deg_s)),
+        gnss_outlier_prob=options.gnss_outlier_prob, n_headings=options.heading_kernels,
+        max_imu_gap_s=options.max_imu_gap_s,
+        heading_outlier_prob=headings.outlier_prob if headings is not None else 0.05)
+    imu = ImuSamples(accel.t_s, accel.f_m_s2, gyro.t_s, gyro.w_rad_s)
+    # zero-velocity constant nodes where the IMU is quiet and the GNSS does not move
+    vt, vz, vs = np.zeros(0), np.zeros((0, 3)), np.zeros((0, 3))
+    n_zv = 0
+    gt, gz, gs = np.zeros(0), np.zeros((0, 3)), np.zeros((0, 3))
+    if options.zero_velocity:
+        lo, hi = max(accel.t_s[0], gyro.t_s[0]), min(accel.t_s[-1], gyro.t_s[-1])
+        grid = np.arange(lo, hi, 1.0 / options.rate_hz)
+        zv = zero_velocity(accel, gyro, grid, fixes=fixes)
+        if velocities is not None and velocities.t_s.size:
+            # a fix showing speed overrules a quiet IMU (a smooth drive is not rest)
+            near = np.abs(velocities.t_s[np.clip(np.searchsorted(velocities.t_s, zv.t_s), 0,
+                                                 velocities.t_s.size - 1)] - zv.t_s) < 1.5
+            zv = VelocityFixes(zv.t_s[~near], zv.enu_m_s[~near], zv.sigma_m_s[~near])
+        vt, vz, vs, n_zv = zv.t_s, zv.enu_m_s, np.broadcast_to(zv.sigma_m_s, zv.enu_m_s.shape), \
+            zv.t_s.size
+        gt, gz, gs = _gyro_at_rest(gyro, zv.t_s, options.gyro_sigma_rad_s)
+    n_gv = 0
+    if velocities is not None and velocities.t_s.size:
+        n_gv = velocities.t_s.size
+        vt = np.concatenate([vt, velocities.t_s])
+        vz = np.vstack([vz, velocities.enu_m_s])
+        vs = np.vstack([vs, velocities.sigma_m_s])
+        o = np.argsort(vt, kind="stable")
+        vt, vz, vs = vt[o], vz[o], vs[o]
+    meas = InertialMeasurements(
+        fixes.t_s, fixes.enu_m, fixes.sigma_m, vt, vz, np.ascontiguousarray(vs), gt, gz, gs,
+        *((headings.t_s, headings.heading_rad, np.asarray(headings.sigma_rad, dtype=float))
+          if headings is not None
+          else (np.zeros(0), np.zeros(0), np.zeros(0))))
+    engine = InertialEngine(imu, meas, io_)
+    t_prep = time.perf_counter() - t_start
+
+    def on_pass(i: int, n: int) -> None:
+        progress("fusion passes", i, n, "passes")
+
+    r = engine.solve(on_pass)
+    t_solve = time.perf_counter() - t_start - t_prep
+    rejected = r.fix_rejected
+    outside = r.fix_node < 0
+    acc = ~rejected & ~outside
+    nres = r.fix_normalised_residual
+    dist = np.full(fixes.t_s.size, np.nan)
+    ok = r.fix_node >= 0
+    dist[ok] = np.linalg.norm(fixes.enu_m[ok] - r.enu_m[r.fix_node[ok]], axis=1)
+    warnings: list[str] = list(r.messages) if r.status is not InertialStatus.OK else []
+    worst = float(np.nanmax(np.abs(nres[acc]))) if acc.any() else 0.0
+    n_far = int(np.sum(np.any(np.abs(nres[acc]) > 3.0, axis=1))) if acc.any() else 0
+    if r.status is InertialStatus.DIVERGED:
+        warnings.append("the fused track diverged from the GNSS fixes: positions are not "
+                        "trustworthy (check the log's IMU rates, calibration.toml and the "
+                        "fixes' accuracy)")
+    rej_share = float(rejected.sum() / max(int(ok.sum()), 1))
+    if rej_share > io_.max_rejected_share:
+        warnings.append(f"{int(rejected.sum())} of {int(ok.sum())} GNSS fixes rejected as "
+                        f"outliers ({rej_share:.0%}, more than "
+                        f"{io_.max_rejected_share:.0%}): the log disagrees with its own fixes")
+    # accepted fixes beyond 3 sigma on an axis happen at 0.3 % per axis by chance; more than
+    # 3 % of them (or any beyond 6 sigma) means the track and the fixes disagree
+    if acc.any() and (n_far > max(2, 0.03 * acc.sum()) or worst > 6.0):
+        warnings.append(f"{n_far} accepted GNSS fixes lie more than 3 sigma from the fused "
+                        f"track (worst {worst:.1f} sigma): the track or the fixes' stated "
+                        "accuracy is wrong")
+    if np.any(r.fix_sigma_scale >= io_.max_variance_factor):
+        warnings.append(f"the GNSS fixes scatter about the track more than "
+                        f"{io_.max_variance_factor:g}x their stated accuracy: their sigmas "
+                        "were scaled by that much, and the track may still be off")
+    elif np.any(r.fix_sigma_scale > 1.0):
+        log.info("fusion: the fixes scatter %.2fx (horizontal) and %.2fx (vertical) their "
+                 "stated accuracy: their sigmas were scaled", r.fix_sigma_scale[0],
+                 r.fix_sigma_scale[2])
+    if outside.any():
+        warnings.append(f"{int(outside.sum())} GNSS fixes lie outside the IMU's time span "
+                        "and were not used")
+    hd_end = float(np.degrees(heading_of(r.world_from_device[-1:]))[0])
+    heading_part: dict[str, Any] = {
+        "resolved": r.heading_resolved,
+        "sigma_deg": round(float(np.degrees(np.median(r.heading_sigma_rad))), 4),
+        "sigma_deg_end": round(float(np.degrees(r.heading_sigma_rad[-1])), 4),
+        "end_deg": round(hd_end, 3),
+        "kernels": io_.n_headings,
+        "modes": [{"heading_deg": round(float(np.degrees(m.heading_rad)), 3),
+                   "sigma_deg": round(float(np.degrees(m.sigma_rad)), 3),
+                   "weight": round(m.weight, 6)} for m in r.heading_modes[:6]],
+    }
+    if r.heading_resolved:
+        heading_part["source"] = ("motion (IMU + GNSS) in the graph" if headings is None
+                                  else headings_source)
+    else:
+        heading_part["source"] = (f"none: unobservable in this log ({len(r.heading_modes)} "
+                                  "modes of the heading mixture remain)")
+        heading_part.pop("sigma_deg")
+    if headings is not None:
+        heading_part["constant_nodes"] = int(headings.t_s.size)
+    sx = r.sigma_enu_m
+
+    def bias_part(b: NDArray[np.float64], s: NDArray[np.float64], scale: float,
+                  unit: str) -> dict[str, Any]:
+        return {f"mean_{unit}": (b.mean(axis=0) * scale).round(6).tolist(),
+                f"start_{unit}": (b[0] * scale).round(6).tolist(),
+                f"end_{unit}": (b[-1] * scale).round(6).tolist(),
+                f"sigma_end_{unit}": (s[-1] * scale).round(6).tolist()}
+
+    report = {
+        "enu_origin": origin,
+        "mode": options.mode,
+        "engine": "inertial chain (motion, IMU biases, heading mixture)",
+        "rigid_bodies": int(r.t_s.size),
+        "sensors": {"gnss_fixes": int(fixes.t_s.size),
+                    "accelerometer_samples": int(accel.t_s.size),
+                    "gyroscope_samples": int(gyro.t_s.size)},
+        "constant_nodes": {"gnss_fixes": int(ok.sum()), "zero_velocity": int(n_zv),
+                           "gnss_velocity": int(n_gv),
+                           "headings": 0 if headings is None else int(headings.t_s.size)},
+        "gnss_fixes_rejected_3d": int(rejected.sum()),
+        "gnss_sigma_scale": r.fix_sigma_scale.round(4).tolist(),
+        "gnss_fixes_outside_imu": int(outside.sum()),
+        "gnss_fix_residuals": {
+            "normalised_rms": round(float(np.sqrt(np.mean(nres[acc] ** 2))), 4)
+            if acc.any() else None,
+            "max_normalised": round(worst, 4),
+            "beyond_3_sigma": n_far,
+            "max_distance_m": round(float(np.nanmax(dist[acc])), 3) if acc.any() else None},
+        "sigma_median_m": np.median(sx, axis=0).round(4).tolist(),
+        "iterations": [r.passes],
+        "converged": r.status is not InertialStatus.DIVERGED,
+        "status": r.status.value,
+        "heading": heading_part,
+        "imu_biases": {
+            "accelerometer": bias_part(r.accel_bias_m_s2, r.sigma_accel_bias_m_s2, 1.0, "m_s2"),
+            "gyroscope": bias_part(r.gyro_bias_rad_s, r.sigma_gyro_bias_rad_s,
+                                   float(np.degrees(1.0)), "deg_s")},
+        "warnings": warnings,
+        "timings_s": {"prepare": round(t_prep, 4), "solves": [round(t_solve, 4)],
+                      "total": round(time.perf_counter() - t_start, 4)},
+        "options": asdict(options),
+    }
+    for w in warnings:
+        log.warning("fusion: %s", w)
+    return FuseResult(r.t_s + t0, r.enu_m, sx, r.velocity_m_s, r.world_from_device,
+                      r.heading_sigma_rad, origin, report, fixes.t_s + t0, rejected)
 
 
 def _screen_fixes(fixes: PositionFixes, graph: RigidBodyGraph, engine: Engine,
@@ -526,7 +791,7 @@ def trajectory_geojson(res: FuseResult, max_points: int = 5000) -> bytes:
 
 
 _RESULT_ARRAYS = ("t_unix_s", "enu_m", "sigma_enu_m", "velocity_m_s", "world_from_device",
-                  "heading_sigma_rad")
+                  "heading_sigma_rad", "fix_t_unix_s", "fix_rejected")
 
 
 def log_digest(project: Project) -> list:
