@@ -10,7 +10,7 @@ import numpy as np
 import pymap3d
 import pytest
 
-from cli.main import EXIT_BAD_INPUT, EXIT_OK, main
+from cli.main import EXIT_BAD_INPUT, EXIT_OK, EXIT_USAGE, main
 from pipeline.calibrate import TABLE2, read_calibration
 
 max_geodetic_mismatch_m = 1e-3
@@ -62,6 +62,35 @@ def test_simulate_then_fuse(tmp_path):
     assert rmse < max_fused_rmse_m
     gj = json.loads((out / "trajectory.geojson").read_text())
     assert gj["features"][0]["geometry"]["type"] == "LineString"
+
+
+def test_simulate_new_scenarios_and_imu_flags(tmp_path):
+    from pipeline.simulate import PHONE_ACCEL_BIAS_RW, PHONE_GYRO_BIAS_RW
+
+    proj = tmp_path / "ellipse"
+    assert main(["--quiet", "simulate", "ellipse", "--out", str(proj), "--duration", "20",
+                 "--accel-hz", "59", "--gyro-hz", "59", "--accel-bias", "0.05", "-0.02", "0.1",
+                 "--gyro-bias", "0.001", "0", "-0.002", "--bias-drift"]) == EXIT_OK
+    truth_dir = tmp_path / "ellipse_truth"
+    truth = json.loads((truth_dir / "truth.json").read_text())
+    assert truth["scenario"] == "ellipse" and truth["start_still_s"] == 0.0
+    assert truth["rates_hz"]["accelerometer"] == truth["rates_hz"]["gyroscope"] == 59.0
+    acc, gyr = truth["imu_bias"]["accelerometer"], truth["imu_bias"]["gyroscope"]
+    assert acc["constant"] == [0.05, -0.02, 0.1] and gyr["constant"] == [0.001, 0.0, -0.002]
+    assert acc["random_walk_per_sqrt_s"] == PHONE_ACCEL_BIAS_RW
+    assert gyr["random_walk_per_sqrt_s"] == PHONE_GYRO_BIAS_RW
+    assert acc["start"] == [0.05, -0.02, 0.1] and acc["end"] != acc["start"]
+    for name, bias in (("TotalAcceleration.csv", acc), ("Gyroscope.csv", gyr)):
+        assert len(_rows(proj / "sensors" / name)) == len(_rows(truth_dir / bias["csv"])) == 1180
+    cruise = tmp_path / "cruise"
+    assert main(["--quiet", "simulate", "cruise", "--out", str(cruise), "--duration", "30",
+                 "--start-still", "3"]) == EXIT_OK
+    truth = json.loads((tmp_path / "cruise_truth" / "truth.json").read_text())
+    assert truth["start_still_s"] == 3.0 and truth["imu_bias"]["accelerometer"]["csv"] is None
+    assert not (tmp_path / "cruise_truth" / "accel_bias.csv").exists()
+    for bad in (["--start-still", "-1"], ["--accel-hz", "0"]):
+        assert main(["--quiet", "simulate", "walk", "--out", str(tmp_path / "bad"),
+                     *bad]) == EXIT_USAGE
 
 
 def test_fuse_reports_bad_input(tmp_path, capsys):
