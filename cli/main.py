@@ -10,6 +10,8 @@ import sys
 from pathlib import Path
 
 EXIT_OK, EXIT_USAGE, EXIT_BAD_INPUT, EXIT_FAILED = 0, 1, 2, 3
+STRICT_HELP = ("exit 3 when the fused track disagrees with the GNSS fixes beyond their "
+               "accuracy (diverged, too many fixes rejected); the outputs are still written")
 
 DESCRIPTION = """\
 fusemap: phone photos + phone sensor logs -> georeferenced, levelled 3D point clouds,
@@ -112,7 +114,10 @@ def build_parser() -> argparse.ArgumentParser:
     fu.add_argument("project", type=Path, help="project folder (with sensors/)")
     fu.add_argument("--out", type=Path, default=None, help="output folder (default PROJECT/out)")
     fu.add_argument("--mode", choices=["default", "blocks", "paper"], default=None,
-                    help="default: rigid bodies at GNSS times + rate_hz; paper: one per sample")
+                    help="default: one joint inertial chain (motion, IMU biases, heading "
+                         "mixture); blocks: per-axis mixtures, IMU summarised; paper: per-axis "
+                         "mixtures, a rigid body per sample")
+    fu.add_argument("--strict", action="store_true", help=STRICT_HELP)
     fu.add_argument("--rate", type=float, default=None, help="default mode: rigid bodies per s")
     fu.add_argument("--threads", type=int, default=None, help="engine threads (default 2)")
     fu.add_argument("--force", action="store_true",
@@ -138,6 +143,7 @@ def build_parser() -> argparse.ArgumentParser:
     ru.add_argument("--max-image-size", type=int, default=None,
                     help="longest image side for SfM features, px (default 1024)")
     ru.add_argument("--no-view", action="store_true", help="do not render view.png")
+    ru.add_argument("--strict", action="store_true", help=STRICT_HELP)
     ru.add_argument("--force", action="store_true",
                     help="recompute every stage (features, matches, SfM, fusion) instead of "
                          "reusing OUT/.cache")
@@ -266,6 +272,16 @@ def _fuse(args: argparse.Namespace) -> int:
     with _status(args, "fusemap fuse: reading the log"):
         report = fuse.run(project, opts, force=args.force)
     _print_fuse_summary(args, report, project)
+    return _strict_exit(args, report)
+
+
+def _strict_exit(args: argparse.Namespace, fusion: dict | None) -> int:
+    """EXIT_FAILED under --strict when the fusion's track disagrees with its fixes."""
+    if getattr(args, "strict", False) and fusion and fusion.get("track_agrees_with_fixes") is \
+            False:
+        print("fusemap: the fused track disagrees with the GNSS fixes (--strict): see the "
+              "warnings in report.json", file=sys.stderr)
+        return EXIT_FAILED
     return EXIT_OK
 
 
@@ -278,7 +294,8 @@ def _print_fuse_summary(args: argparse.Namespace, report: dict, project) -> None
                          f"{report['converged']}"),
         ("sensors used", ", ".join(f"{k} {v}" for k, v in report["sensors"].items())),
         ("rows rejected", _rejected_rows(report)),
-        ("GNSS fixes dropped", str(report.get("gnss_fixes_rejected_3d", 0))),
+        ("GNSS fixes rejected", str(report.get("gnss_fixes_rejected_3d", 0))),
+        ("status", str(report.get("status", "ok" if report["converged"] else "not converged"))),
         ("accuracy (median 1 sigma)", "n/a" if sig is None else
          f"E {sig[0]:.2f} m, N {sig[1]:.2f} m, U {sig[2]:.2f} m"),
         ("heading", h["source"] + (f" (sigma {h['sigma_deg']:.1f} deg)"
@@ -288,6 +305,15 @@ def _print_fuse_summary(args: argparse.Namespace, report: dict, project) -> None
         ("cached stages reused", ", ".join(report.get("cache", {}).get("reused", [])) or "none"),
         ("time", f"{report['timings_s']['total']:.2f} s"),
     ]
+    if report.get("imu_biases"):
+        b = report["imu_biases"]
+        rows.insert(4, ("IMU biases (end)", "accel " + " ".join(
+            f"{x:+.3f}" for x in b["accelerometer"]["end_m_s2"]) + " m/s^2, gyro " + " ".join(
+            f"{x:+.3f}" for x in b["gyroscope"]["end_deg_s"]) + " deg/s"))
+    rows.insert(0, ("warnings", str(len(report.get("warnings", [])))))
+    if not args.quiet and not args.log_json:
+        for w in report.get("warnings", []):
+            print(f"warning: {w}")
     _summary(args, "fusemap fuse", rows, [str(project.output(n)) for n in report["outputs"]])
 
 
@@ -494,7 +520,7 @@ def _run(args: argparse.Namespace) -> int:
     with _status(args, "fusemap run: starting"):
         rep = run_stage.run(project, opts, force=args.force)
     _print_run_summary(args, rep, project)
-    return EXIT_OK
+    return _strict_exit(args, rep.get("log"))
 
 
 def _print_run_summary(args: argparse.Namespace, rep: dict, project) -> None:

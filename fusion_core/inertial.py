@@ -100,6 +100,8 @@ class InertialOptions:
     tilt_sigma_rad: float = float(np.deg2rad(10.0))  # initial tilt one-sigma (from |f| mean)
     velocity_sigma_m_s: float = 2.0  # initial velocity one-sigma about the GNSS track's slope
     iterations: int = 3  # Gauss-Newton passes after the first smoothing
+    smoothing_heading_sigma_rad: float = float(np.deg2rad(180.0))  # the chosen heading kernel's
+    #                                    prior sigma in the smoothing passes
     max_imu_gap_s: float = 0.2  # longer steps between IMU samples count as gaps
     gap_accel_psd: float = 4.0  # (m/s^2)^2 s: the motion's freedom inside an IMU gap
     gap_gyro_psd: float = 0.25  # (rad/s)^2 s: the orientation's freedom inside a gyro gap
@@ -879,7 +881,10 @@ class InertialEngine:
                 on_pass(i + 1, m + o.iterations + 1)
         w = np.exp(ll - np.logaddexp.reduce(ll))
         best = int(np.argmax(ll))
-        prior = self._prior(float(centres[best]), hs, self.meas)
+        # the chosen kernel only starts the smoothing: its prior is widened so that the whole
+        # log, not the kernel's spacing, decides where in the mode the heading lies
+        prior = self._prior(float(centres[best]), max(hs, o.smoothing_heading_sigma_rad),
+                            self.meas)
         R, p, v, ba, bg, Ps, ll_s, wf, passes = self._smooth(prior, False)
         status = InertialStatus.OK
         messages: list[str] = []
@@ -910,7 +915,9 @@ class InertialEngine:
         # the heading mixture at the end: kernels whose passes ended within 3 sigma merge
         hsig_end = float(np.sqrt(Ps[-1][IT + 2, IT + 2]))
         h_end[best] = float(heading_of(R[-1]))
-        modes = _circular_modes(h_end, np.full(m, hsig_end), w)
+        # (the merge radius is capped: kernels whose passes ended apart stay apart even
+        # when the heading is too loose to tell which is right)
+        modes = _circular_modes(h_end, np.full(m, min(hsig_end, np.radians(10.0))), w)
         resolved = modes[0].weight > 0.95 and hsig_end < np.radians(20.0)
         hsig = np.sqrt(Ps[:, IT + 2, IT + 2])
         if not resolved:

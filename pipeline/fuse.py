@@ -36,7 +36,7 @@ from fusion_core import (
     SolveOptions,
     SpecificForce,
 )
-from fusion_core.graph import VelocityFixes
+from fusion_core.graph import MAX_ACCEL_M_S2, VelocityFixes
 from fusion_core.inertial import (
     ImuSamples,
     InertialEngine,
@@ -258,6 +258,14 @@ def fuse_streams(streams: dict[str, Any], options: FuseOptions,
         n_before = fixes.t_s.size
         fixes = _with_positions(fixes, positions, origin, t0)
         n_pos = fixes.t_s.size - n_before
+    n_beyond = 0
+    if acc is not None:
+        # the paper's limit (1000 g): a sample beyond it is a broken row, never a failed fusion
+        fine = np.linalg.norm(acc[1], axis=1) <= MAX_ACCEL_M_S2
+        n_beyond = int((~fine).sum())
+        if n_beyond:
+            log.warning("%d accelerometer samples beyond 1000 g skipped", n_beyond)
+            acc = (acc[0][fine], acc[1][fine])
     accel = None if acc is None else SpecificForce(acc[0] - t0, acc[1], options.accel_sigma_m_s2)
     gyro = None if gyr is None else AngularRate(gyr[0] - t0, gyr[1], options.gyro_sigma_rad_s)
     hd = None
@@ -270,6 +278,8 @@ def fuse_streams(streams: dict[str, Any], options: FuseOptions,
     res = fuse_local(fixes, accel, gyro, options, t0, origin, hd,
                      headings.get("source", "external") if headings else "", vel)
     res.report["timings_s"]["total"] = round(time.perf_counter() - t_start, 4)
+    if n_beyond:
+        res.report["accelerometer_rows_beyond_1000g"] = n_beyond
     if gnss.t_s.size != n_log_fixes:
         res.report["sensors"]["gnss_fixes"] = int(n_log_fixes)
         res.report["sensors"]["photo_geotags"] = int(gnss.t_s.size - n_log_fixes)
@@ -604,6 +614,7 @@ def fuse_inertial(fixes: PositionFixes, accel: SpecificForce, gyro: AngularRate,
     ok = r.fix_node >= 0
     dist[ok] = np.linalg.norm(fixes.enu_m[ok] - r.enu_m[r.fix_node[ok]], axis=1)
     warnings: list[str] = list(r.messages) if r.status is not InertialStatus.OK else []
+    agrees = r.status is not InertialStatus.DIVERGED
     worst = float(np.nanmax(np.abs(nres[acc]))) if acc.any() else 0.0
     n_far = int(np.sum(np.any(np.abs(nres[acc]) > 3.0, axis=1))) if acc.any() else 0
     if r.status is InertialStatus.DIVERGED:
@@ -612,16 +623,19 @@ def fuse_inertial(fixes: PositionFixes, accel: SpecificForce, gyro: AngularRate,
                         "fixes' accuracy)")
     rej_share = float(rejected.sum() / max(int(ok.sum()), 1))
     if rej_share > io_.max_rejected_share:
+        agrees = False
         warnings.append(f"{int(rejected.sum())} of {int(ok.sum())} GNSS fixes rejected as "
                         f"outliers ({rej_share:.0%}, more than "
                         f"{io_.max_rejected_share:.0%}): the log disagrees with its own fixes")
     # accepted fixes beyond 3 sigma on an axis happen at 0.3 % per axis by chance; more than
     # 3 % of them (or any beyond 6 sigma) means the track and the fixes disagree
     if acc.any() and (n_far > max(2, 0.03 * acc.sum()) or worst > 6.0):
+        agrees = False
         warnings.append(f"{n_far} accepted GNSS fixes lie more than 3 sigma from the fused "
                         f"track (worst {worst:.1f} sigma): the track or the fixes' stated "
                         "accuracy is wrong")
     if np.any(r.fix_sigma_scale >= io_.max_variance_factor):
+        agrees = False
         warnings.append(f"the GNSS fixes scatter about the track more than "
                         f"{io_.max_variance_factor:g}x their stated accuracy: their sigmas "
                         "were scaled by that much, and the track may still be off")
@@ -684,6 +698,7 @@ def fuse_inertial(fixes: PositionFixes, accel: SpecificForce, gyro: AngularRate,
         "sigma_median_m": np.median(sx, axis=0).round(4).tolist(),
         "iterations": [r.passes],
         "converged": r.status is not InertialStatus.DIVERGED,
+        "track_agrees_with_fixes": agrees,
         "status": r.status.value,
         "heading": heading_part,
         "imu_biases": {
@@ -695,8 +710,6 @@ def fuse_inertial(fixes: PositionFixes, accel: SpecificForce, gyro: AngularRate,
                       "total": round(time.perf_counter() - t_start, 4)},
         "options": asdict(options),
     }
-    for w in warnings:
-        log.warning("fusion: %s", w)
     return FuseResult(r.t_s + t0, r.enu_m, sx, r.velocity_m_s, r.world_from_device,
                       r.heading_sigma_rad, origin, report, fixes.t_s + t0, rejected)
 
@@ -886,6 +899,9 @@ def run(project: Project, options: FuseOptions | None = None, *,
     streams, part = load_log(project)
     t_read = time.perf_counter() - t0
     res = fuse_cached(project, streams, options, cache)
+    n_beyond = res.report.get("accelerometer_rows_beyond_1000g")
+    if n_beyond:
+        part["rows_rejected"] = {**part["rows_rejected"], "accelerometer beyond 1000 g": n_beyond}
     report = {**part, **res.report, "cache": {"reused": cache.hits},
               "outputs": ["trajectory.csv", "trajectory.geojson", "report.json",
                           "timings.json", "report.html"]}

@@ -122,9 +122,9 @@ def gnss_from_streams(streams: Mapping[str, Any] | Any, origin: Mapping[str, flo
 
     ``sigma`` is the one-sigma per axis the fusion gave each fix (from the reported accuracy,
     :class:`pipeline.fuse.FuseOptions` ``options`` for the defaults).  With ``fused``,
-    ``rejected`` marks the fixes beyond the fusion's whole-fix test (3-D chi-square
-    ``reject_fix_chi2`` of the residual against the fused track; the fusion applies it to its
-    first solve, so the marks may differ from ``gnss_fixes_rejected_3d`` by a fix or two)."""
+    ``rejected`` marks the fixes the fusion rejected: its own mask
+    (:attr:`pipeline.fuse.FuseResult.fix_rejected`, the one source of every rejected-fix
+    count), matched by time."""
     from pipeline.fuse import FuseOptions, _gnss_enu
 
     g = streams.get("gnss") if isinstance(streams, Mapping) else streams
@@ -139,7 +139,12 @@ def gnss_from_streams(streams: Mapping[str, Any] | Any, origin: Mapping[str, flo
     out: dict[str, Any] = {"t": np.asarray(g.t_s, dtype=float), "enu": enu, "sigma": sigma,
                            "rejected": None}
     chi2 = float(getattr(options, "reject_fix_chi2", 0.0))
-    if fused is not None and chi2 > 0:
+    mask_t = getattr(fused, "fix_t_unix_s", None)
+    if fused is not None and mask_t is not None and len(mask_t):
+        # the fusion's own marks (fixes at the same time, to the microsecond)
+        bad = np.round(np.asarray(mask_t)[np.asarray(fused.fix_rejected, dtype=bool)], 6)
+        out["rejected"] = np.isin(np.round(out["t"], 6), bad)
+    elif fused is not None and chi2 > 0:
         track = track_from_fused(fused)
         x, sx, inside = _at_times(track, out["t"])
         d2 = np.sum((enu - x) ** 2 / (sigma**2 + sx**2), axis=1)
@@ -823,7 +828,7 @@ def _warnings(report: Mapping[str, Any], gnss, notes: Sequence[str]) -> list[tup
     if n_rej:
         n_all = _either(report, "sensors", "gnss_fixes")
         out.append(("warn", f"{_esc(n_rej)} of {_esc(n_all)} GNSS fixes rejected as outliers "
-                            "(3-D test against the first solve)"))
+                            "by the fusion"))
     elif gnss is not None and _rejected(gnss).any():
         out.append(("warn", f"{int(_rejected(gnss).sum())} GNSS fixes beyond the fusion's "
                             "outlier test against the fused track"))

@@ -238,6 +238,14 @@ def run(project: Project, options: RunOptions | None = None, *, sfm_result: Any 
     if track is not None:
         report["log"] = {**log_part, **{k: track.report[k] for k in (
             "rigid_bodies", "sensors", "heading", "converged")}}
+        for k in ("status", "gnss_fixes_rejected_3d", "gnss_sigma_scale", "imu_biases",
+                  "gnss_fix_residuals", "track_agrees_with_fixes", "warnings"):
+            if k in track.report:
+                report["log"][k] = track.report[k]
+        # the fusion's warnings are the run's (each once)
+        for w in track.report.get("warnings", []):
+            if f"fusion: {w}" not in warnings:
+                warnings.append(f"fusion: {w}")
     if options.render_view:
         try:
             from pipeline import view
