@@ -108,6 +108,8 @@ class InertialOptions:
     max_rejected_share: float = 0.10  # more rejected fixes than this counts as divergence
     max_normalised_rms: float = 3.0  # RMS of accepted fixes' normalised residuals allowed
     reset_after_rejections: int = 4  # consecutive rejected fixes that re-initialise the pass
+    repreintegrate_accel_bias_m_s2: float = 0.2  # bias change that re-integrates the IMU
+    repreintegrate_gyro_bias_rad_s: float = float(np.deg2rad(0.5))  # (first order below)
     refit_variance_factor: float = 1.2  # the fixes scatter this much more than stated: refit
     max_variance_factor: float = 3.0  # the largest scale applied to the fixes' sigmas
 
@@ -715,6 +717,7 @@ class InertialEngine:
         #: the fixes' sigmas as used: their stated ones times the variance factor (if any)
         self.fix_sigma_m = np.array(meas.fix_sigma_m, dtype=float)
         self.fix_sigma_scale = np.ones(3)
+        self._pre0: tuple | None = None  # the IMU integrated about zero biases
 
     # -------------------------------------------------------------------- building blocks
     def _preint(self, ba_ref: NDArray, bg_ref: NDArray):
@@ -804,13 +807,18 @@ class InertialEngine:
         n_int = self.t.size - 1
         ba_ref = np.zeros((n_int, 3))
         bg_ref = np.zeros((n_int, 3))
-        pre = self._preint(ba_ref, bg_ref)
+        if self._pre0 is None:
+            self._pre0 = self._preint(ba_ref, bg_ref)
+        pre = self._pre0
         R, p, v, ba, bg, Ps, ll, wf, wh = self._run(prior, pre, ba_ref, bg_ref, reset=True)
         passes = 1
         for _ in range(o.iterations):
-            # relinearise the IMU about the current biases, then one Gauss-Newton pass
-            ba_ref, bg_ref = ba[:-1].copy(), bg[:-1].copy()
-            pre = self._preint(ba_ref, bg_ref)
+            # the IMU is re-integrated about the current biases only when they have moved
+            # beyond where the first-order bias Jacobians hold; then one Gauss-Newton pass
+            if (np.max(np.abs(ba[:-1] - ba_ref)) > o.repreintegrate_accel_bias_m_s2
+                    or np.max(np.abs(bg[:-1] - bg_ref)) > o.repreintegrate_gyro_bias_rad_s):
+                ba_ref, bg_ref = ba[:-1].copy(), bg[:-1].copy()
+                pre = self._preint(ba_ref, bg_ref)
             wf, wh = self._weights(p, Ps, R)
             R2, p2, v2, ba2, bg2, Ps, ll, _, _ = self._run(
                 prior, pre, ba_ref, bg_ref, fixed=True, nominal=(R, p, v, ba, bg), fw=wf,
@@ -868,7 +876,7 @@ class InertialEngine:
         hs = np.pi / m if m > 1 else np.pi
         n_int = self.t.size - 1
         zeros = np.zeros((n_int, 3))
-        pre0 = self._preint(zeros, zeros)
+        pre0 = self._pre0 = self._preint(zeros, zeros)
         # one forward pass per kernel of the heading mixture: its log evidence and end heading
         ll = np.empty(m)
         h_end = np.empty(m)
