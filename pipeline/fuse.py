@@ -109,6 +109,8 @@ class FuseOptions:
     gyro_bias_rw_deg_s: float = 0.001  # default mode: gyro bias drift, deg/s per sqrt(s)
     heading_kernels: int = 12  # default mode: kernels of the initial heading mixture
     gnss_velocity: bool = True  # default mode: the fixes' speed and bearing as velocity
+    compass: bool = True  # default mode: headings from the phone's orientation stream or
+    #                       magnetometer (WMM declination) as constant nodes
 
 
 @dataclass
@@ -166,10 +168,16 @@ def load_log(project: Project) -> tuple[dict[str, Any], dict[str, Any]]:
     for lg in logs:
         for k, v in lg.rejected.items():
             rejected[k] = rejected.get(k, 0) + int(v)
+    mag = _pick(logs, "magnetometer")
+    with_ori = [lg for lg in logs
+                if lg.orientation_t_s is not None and lg.orientation_wxyz is not None]
+    ori = max(with_ori, key=_orientation_count, default=None)
     streams = {
         "accel": None if acc is None else (acc.t_s, cal.apply_accel(acc.xyz)),
         "gyro": None if gyr is None else (gyr.t_s, cal.apply_gyro(gyr.xyz)),
         "gnss": gnss,
+        "magnetometer": None if mag is None else (mag.t_s, mag.xyz),
+        "orientation": None if ori is None else (ori.orientation_t_s, ori.orientation_wxyz),
     }
     part = {
         "logs": [{"format": lg.format, "source": str(lg.source),
@@ -179,6 +187,10 @@ def load_log(project: Project) -> tuple[dict[str, Any], dict[str, Any]]:
         "calibration": "calibration.toml" if project.calibration_path.exists() else "none",
     }
     return streams, part
+
+
+def _orientation_count(lg: Any) -> int:
+    return 0 if lg.orientation_t_s is None else int(lg.orientation_t_s.size)
 
 
 def _gnss_enu(gnss, options: FuseOptions) -> tuple[dict[str, float], NDArray[np.float64],
@@ -275,6 +287,21 @@ def fuse_streams(streams: dict[str, Any], options: FuseOptions,
                       np.asarray(headings["sigma_rad"], dtype=float),
                       float(headings.get("outlier_prob", 0.05)))
     vel = _gnss_velocities(gnss, t0) if options.gnss_velocity else None
+    compass, compass_source = (_compass_headings(streams, origin, t0) if options.compass
+                               else (None, ""))
+    if compass is not None and compass.t_s.size:
+        if hd is None:
+            hd, headings = compass, {"source": compass_source}
+        else:
+            both = np.concatenate([hd.t_s, compass.t_s])
+            o = np.argsort(both, kind="stable")
+            hd = Headings(both[o], np.concatenate([hd.heading_rad, compass.heading_rad])[o],
+                          np.concatenate([np.broadcast_to(hd.sigma_rad, hd.t_s.shape),
+                                          np.broadcast_to(compass.sigma_rad,
+                                                          compass.t_s.shape)])[o],
+                          max(hd.outlier_prob, compass.outlier_prob))
+            headings = {**(headings or {}), "source": f"{(headings or {}).get('source', '')} "
+                        f"+ {compass_source}"}
     res = fuse_local(fixes, accel, gyro, options, t0, origin, hd,
                      headings.get("source", "external") if headings else "", vel)
     res.report["timings_s"]["total"] = round(time.perf_counter() - t_start, 4)
@@ -317,6 +344,12 @@ MIN_IMU_RATE_HZ = 5.0
 MIN_IMU_COVER = 0.5
 
 
+#: fixes worse than this (median horizontal sigma, e.g. indoors) cannot bound an inertial
+#: chain's drift (a phone's bias integrates to hundreds of metres in a minute): such logs are
+#: fused by the per-axis blocks, whose motion prior keeps the track smooth
+MAX_INERTIAL_GNSS_SIGMA_M = 10.0
+
+
 def _imu_covers(accel: SpecificForce, gyro: AngularRate, fixes: PositionFixes) -> bool:
     """Whether the log has an IMU the inertial chain can run on."""
     if min(accel.t_s.size, gyro.t_s.size) < 10:
@@ -336,7 +369,8 @@ def fuse_local(fixes: PositionFixes, accel: SpecificForce | None, gyro: AngularR
     """Fuse streams already in the local frame (times in s from t0, positions ENU m)."""
     origin = origin or {"lat_deg": 0.0, "lon_deg": 0.0, "h_m": 0.0}
     if (options.mode == "default" and accel is not None and gyro is not None
-            and _imu_covers(accel, gyro, fixes)):
+            and _imu_covers(accel, gyro, fixes)
+            and float(np.median(fixes.sigma_m[:, :2])) <= MAX_INERTIAL_GNSS_SIGMA_M):
         return fuse_inertial(fixes, accel, gyro, options, t0, origin, headings,
                              headings_source, velocities)
     return _fuse_blocks(fixes, accel, gyro, options, t0, origin, headings, headings_source)
@@ -483,9 +517,15 @@ def _fuse_blocks(fixes: PositionFixes, accel: SpecificForce | None, gyro: Angula
     v, _ = engine.velocity()
     Rwd = engine.world_from_device()
     total = time.perf_counter() - t_start
+    why = ("" if options.mode != "default" else
+           ": the log lacks an IMU the inertial chain can use" if accel is None or gyro is None
+           or not _imu_covers(accel, gyro, fixes) else
+           f": the fixes (median sigma {float(np.median(fixes.sigma_m[:, :2])):.0f} m) are too "
+           "poor to bound an inertial chain")
     report = {
         "enu_origin": origin,
         "mode": options.mode,
+        "engine": f"per-axis mixture blocks{why}",
         "jerk_psd": round(float(jerk_psd), 6),
         "rigid_bodies": graph.n_nodes,
         "sensors": {k: int(v) for k, v in {
@@ -508,6 +548,31 @@ def _fuse_blocks(fixes: PositionFixes, accel: SpecificForce | None, gyro: Angula
         rejected = ~np.isin(fixes.t_s, used["fixes"].t_s)
     return FuseResult(graph.t_s + t0, x, sx, v, Rwd, engine.heading_sigma(), origin, report,
                       fixes.t_s + t0, rejected)
+
+
+def _compass_headings(streams: dict[str, Any], origin: dict[str, float], t0: float
+                      ) -> tuple[Headings | None, str]:
+    """Heading constant nodes from the phone's own orientation stream (Android rotation
+    vector) or else its magnetometer (tilt-compensated with the accelerometer), magnetic
+    north turned to true north with the World Magnetic Model's declination."""
+    from pipeline.headings import declination_deg, magnetometer_headings, orientation_headings
+
+    ori, mag, acc = streams.get("orientation"), streams.get("magnetometer"), streams.get("accel")
+    if ori is None and (mag is None or acc is None):
+        return None, ""
+    src = "phone orientation stream (rotation vector)" if ori is not None else "magnetometer"
+    first = ori if ori is not None else mag
+    t_first = float(first[0][0]) if first is not None else 0.0
+    dec = float(np.radians(declination_deg(origin["lat_deg"], origin["lon_deg"], origin["h_m"],
+                                           t_first)))
+    if ori is not None:
+        h = orientation_headings(ori[0], ori[1], dec)
+    elif mag is not None and acc is not None:
+        h = magnetometer_headings(mag[0], mag[1], acc[0], acc[1], dec)
+    if h.t_s.size == 0:
+        return None, ""
+    return (Headings(h.t_s - t0, h.heading_rad, h.sigma_rad, h.outlier_prob),
+            f"{src}, declination {np.degrees(dec):+.2f} deg (WMM)")
 
 
 def _gnss_velocities(gnss, t0: float) -> VelocityFixes | None:
