@@ -1,0 +1,123 @@
+"""Render ``bench_fusion.py`` JSON lines as a markdown table and check fusemap default mode's bars.
+
+    python benchmarks/fusion_table.py benchmarks/results/fusion_latest.jsonl
+
+Bars (default mode, per row): ratio (default RMSE / better GTSAM) <= 1.1; RMSE <= raw GNSS;
+heading error at the end <= 3 deg where GTSAM's (the better of plain and Huber) is <= 3 deg;
+2-sigma coverage within [0.85, 0.99] on each axis; walk_600s under 10 s; accelerometer and gyro
+bias at the end within 20 % of the truth (bias scenarios).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+BIAS_SCENARIOS = ("walk_bias_const", "walk_bias_drift", "ellipse_bias_0.1")
+D = "fusemap_default_"
+
+
+def _f(x, nd=2) -> str:
+    if x is None:
+        return "-"
+    if isinstance(x, bool):
+        return "yes" if x else "no"
+    if isinstance(x, float):
+        return f"{x:.{nd}f}"
+    return str(x)
+
+
+def table(rows: list[dict]) -> str:
+    head = ("| scenario | seed | raw | default | blocks | GTSAM plain | GTSAM Huber | ratio | "
+            "cov2 e/n/u | hdg err end (sigma) | resolved | GTSAM hdg err end p/H | default s |")
+    lines = [head, "|" + "|".join(["---"] * (head.count("|") - 1)) + "|"]
+    for r in rows:
+        if "error" in r and D + "rmse_m" not in r:
+            lines.append(f"| {r.get('scenario')} | {_f(r.get('seed'))} | ERROR: {r['error']} |")
+            continue
+        cov = "/".join(_f(r.get(D + f"cov2_{a}")) for a in "enu")
+        hd = f"{_f(r.get(D + 'heading_err_end_deg'))} ({_f(r.get(D + 'heading_sigma_end_deg'))})"
+        gh = (f"{_f(r.get('gtsam_plain_heading_err_end_deg'))}/"
+              f"{_f(r.get('gtsam_huber_heading_err_end_deg'))}")
+        default = _f(r.get(D + "rmse_m"), 3) if D + "error" not in r else "ERROR"
+        lines.append(
+            f"| {r['scenario']} | {_f(r.get('seed'))} | {_f(r.get('raw_gnss_rmse_m'), 3)} | "
+            f"{default} | {_f(r.get('fusemap_blocks_rmse_m'), 3)} | "
+            f"{_f(r.get('gtsam_plain_rmse_m'), 3)} | {_f(r.get('gtsam_huber_rmse_m'), 3)} | "
+            f"{_f(r.get('ratio'), 3)} | {cov} | {hd} | {_f(r.get(D + 'heading_resolved'))} | "
+            f"{gh} | {_f(r.get(D + 's'))} |")
+    return "\n".join(lines)
+
+
+def failures(rows: list[dict]) -> list[str]:
+    out = []
+    for r in rows:
+        tag = f"{r.get('scenario')} seed {r.get('seed')}"
+        if "error" in r or D + "error" in r:
+            out.append(f"{tag}: fusemap default raised: {r.get(D + 'error') or r.get('error')}")
+            continue
+        rm, raw, ratio = r.get(D + "rmse_m"), r.get("raw_gnss_rmse_m"), r.get("ratio")
+        if ratio is not None and ratio > 1.1:
+            out.append(f"{tag}: ratio {ratio:.3f} > 1.1 (default {rm}, better GTSAM "
+                       f"{r.get('better_gtsam')})")
+        if rm is not None and raw is not None and rm > raw:
+            out.append(f"{tag}: RMSE {rm} > raw GNSS {raw}")
+        gh = [x for x in (r.get("gtsam_plain_heading_err_end_deg"),
+                          r.get("gtsam_huber_heading_err_end_deg")) if x is not None]
+        he = r.get(D + "heading_err_end_deg")
+        if gh and min(gh) <= 3.0 and he is not None and he > 3.0:
+            out.append(f"{tag}: heading error at end {he} deg > 3 (GTSAM {min(gh)} deg; "
+                       f"reported sigma {r.get(D + 'heading_sigma_end_deg')}, resolved "
+                       f"{r.get(D + 'heading_resolved')})")
+        for a in "enu":
+            c = r.get(D + f"cov2_{a}")
+            if c is not None and not 0.85 <= c <= 0.99:
+                out.append(f"{tag}: 2-sigma coverage {a} = {c} outside [0.85, 0.99]")
+        if r.get("scenario") == "walk_600s" and (r.get(D + "s") or 0) >= 10.0:
+            out.append(f"{tag}: default took {r.get(D + 's')} s >= 10 s")
+        if r.get("scenario") in BIAS_SCENARIOS:
+            for k in ("accel_bias", "gyro_bias"):
+                e = r.get(D + f"{k}_rel_err")
+                if e is None or e > 0.2:
+                    out.append(f"{tag}: {k} at end {r.get(D + k + '_end')} vs truth "
+                               f"{r.get(D + k + '_truth_end')}: relative error {e} > 0.2")
+    return out
+
+
+def pooled_coverage(rows: list[dict]) -> str:
+    """2-sigma coverage averaged over each scenario's seeds (and over all simulated rows): one
+    run's errors are strongly correlated along the track (mostly the mean GNSS error), so a
+    single run's coverage is close to 0 or 1 and only the pooled share is a calibration check."""
+    groups: dict[str, list[dict]] = {}
+    for r in rows:
+        if D + "cov2_e" in r:
+            groups.setdefault(r["scenario"], []).append(r)
+    sims = [r for k, v in groups.items() if not k.startswith("independent") for r in v]
+    lines = ["| scenario | runs | cov2 e | cov2 n | cov2 u |", "|---|---|---|---|---|"]
+    for name, v in [*groups.items(), ("all simulated", sims)]:
+        if not v:
+            continue
+        c = [sum(r[D + f"cov2_{a}"] for r in v) / len(v) for a in "enu"]
+        lines.append(f"| {name} | {len(v)} | {c[0]:.3f} | {c[1]:.3f} | {c[2]:.3f} |")
+    return "\n".join(lines)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("jsonl", type=Path)
+    a = ap.parse_args()
+    rows = [json.loads(x) for x in a.jsonl.read_text().splitlines() if x.strip()]
+    print(table(rows))
+    print()
+    print("## 2-sigma coverage pooled over seeds")
+    print(pooled_coverage(rows))
+    print()
+    fails = failures(rows)
+    print(f"## bar failures ({len(fails)})")
+    for f in fails:
+        print(f"- {f}")
+
+
+if __name__ == "__main__":
+    main()
