@@ -546,6 +546,10 @@ def _fuse_blocks(fixes: PositionFixes, accel: SpecificForce | None, gyro: Angula
     rejected = np.zeros(fixes.t_s.size, dtype=bool)
     if n_rejected_3d:
         rejected = ~np.isin(fixes.t_s, used["fixes"].t_s)
+    check = fix_agreement(fixes, graph.t_s, x, sx, rejected)
+    report["gnss_fix_residuals"] = check.summary
+    report["warnings"] = check.warnings
+    report["track_agrees_with_fixes"] = check.agrees
     return FuseResult(graph.t_s + t0, x, sx, v, Rwd, engine.heading_sigma(), origin, report,
                       fixes.t_s + t0, rejected)
 
@@ -616,6 +620,63 @@ def _gyro_at_rest(gyro: AngularRate, t_s: NDArray[np.float64], sigma_rad_s: floa
     return ts[ok], mean[ok], np.repeat(sig[ok, None], 3, axis=1)
 
 
+@dataclass
+class FixAgreement:
+    """How the fused track agrees with the fixes it was given (the one place that judges it;
+    the summary, report.json and report.html all show this)."""
+
+    agrees: bool
+    warnings: list[str]
+    summary: dict[str, Any]
+
+
+#: accepted fixes beyond 3 sigma on an axis happen at 0.3 % per axis by chance: more than this
+#: share of them, or any beyond FIX_WORST_SIGMA, means the track and the fixes disagree
+FIX_FAR_SHARE = 0.03
+FIX_WORST_SIGMA = 6.0
+
+
+def fix_agreement(fixes: PositionFixes, t_s: NDArray[np.float64], enu_m: NDArray[np.float64],
+                  sigma_enu_m: NDArray[np.float64], rejected: NDArray[np.bool_],
+                  used: NDArray[np.bool_] | None = None,
+                  sigma_scale: NDArray[np.float64] | None = None,
+                  max_rejected_share: float = 0.10) -> FixAgreement:
+    """Check every accepted fix against the fused track (times in the fixes' frame): its
+    residual normalised by sqrt(sigma_fix^2 + sigma_track^2) per axis, and the share of fixes
+    rejected."""
+    used = np.ones(fixes.t_s.size, dtype=bool) if used is None else used
+    scale = np.ones(3) if sigma_scale is None else np.asarray(sigma_scale, dtype=float)
+    inside = used & (fixes.t_s >= t_s[0]) & (fixes.t_s <= t_s[-1])
+    x = np.column_stack([np.interp(fixes.t_s, t_s, enu_m[:, k]) for k in range(3)])
+    sx = np.column_stack([np.interp(fixes.t_s, t_s, sigma_enu_m[:, k]) for k in range(3)])
+    z = (fixes.enu_m - x) / np.sqrt((fixes.sigma_m * scale) ** 2 + sx**2)
+    acc = inside & ~rejected
+    warnings: list[str] = []
+    agrees = True
+    n_used = int(inside.sum())
+    share = float((rejected & inside).sum() / max(n_used, 1))
+    if share > max_rejected_share:
+        agrees = False
+        warnings.append(f"{int((rejected & inside).sum())} of {n_used} GNSS fixes rejected as "
+                        f"outliers ({share:.0%}, more than {max_rejected_share:.0%}): the log "
+                        "disagrees with its own fixes")
+    worst = float(np.max(np.abs(z[acc]))) if acc.any() else 0.0
+    n_far = int(np.sum(np.any(np.abs(z[acc]) > 3.0, axis=1))) if acc.any() else 0
+    if acc.any() and (n_far > max(2, FIX_FAR_SHARE * acc.sum()) or worst > FIX_WORST_SIGMA):
+        agrees = False
+        warnings.append(f"{n_far} accepted GNSS fixes lie more than 3 sigma from the fused "
+                        f"track (worst {worst:.1f} sigma): the track or the fixes' stated "
+                        "accuracy is wrong")
+    dist = np.linalg.norm(fixes.enu_m - x, axis=1)
+    summary = {
+        "normalised_rms": round(float(np.sqrt(np.mean(z[acc] ** 2))), 4) if acc.any() else None,
+        "max_normalised": round(worst, 4),
+        "beyond_3_sigma": n_far,
+        "max_distance_m": round(float(np.max(dist[acc])), 3) if acc.any() else None,
+        "rejected_share": round(share, 4)}
+    return FixAgreement(agrees, warnings, summary)
+
+
 def fuse_inertial(fixes: PositionFixes, accel: SpecificForce, gyro: AngularRate,
                   options: FuseOptions, t0: float, origin: dict[str, float],
                   headings: Headings | None = None, headings_source: str = "external headings",
@@ -673,32 +734,16 @@ def fuse_inertial(fixes: PositionFixes, accel: SpecificForce, gyro: AngularRate,
     t_solve = time.perf_counter() - t_start - t_prep
     rejected = r.fix_rejected
     outside = r.fix_node < 0
-    acc = ~rejected & ~outside
-    nres = r.fix_normalised_residual
-    dist = np.full(fixes.t_s.size, np.nan)
-    ok = r.fix_node >= 0
-    dist[ok] = np.linalg.norm(fixes.enu_m[ok] - r.enu_m[r.fix_node[ok]], axis=1)
+    ok = ~outside
     warnings: list[str] = list(r.messages) if r.status is not InertialStatus.OK else []
-    agrees = r.status is not InertialStatus.DIVERGED
-    worst = float(np.nanmax(np.abs(nres[acc]))) if acc.any() else 0.0
-    n_far = int(np.sum(np.any(np.abs(nres[acc]) > 3.0, axis=1))) if acc.any() else 0
     if r.status is InertialStatus.DIVERGED:
         warnings.append("the fused track diverged from the GNSS fixes: positions are not "
                         "trustworthy (check the log's IMU rates, calibration.toml and the "
                         "fixes' accuracy)")
-    rej_share = float(rejected.sum() / max(int(ok.sum()), 1))
-    if rej_share > io_.max_rejected_share:
-        agrees = False
-        warnings.append(f"{int(rejected.sum())} of {int(ok.sum())} GNSS fixes rejected as "
-                        f"outliers ({rej_share:.0%}, more than "
-                        f"{io_.max_rejected_share:.0%}): the log disagrees with its own fixes")
-    # accepted fixes beyond 3 sigma on an axis happen at 0.3 % per axis by chance; more than
-    # 3 % of them (or any beyond 6 sigma) means the track and the fixes disagree
-    if acc.any() and (n_far > max(2, 0.03 * acc.sum()) or worst > 6.0):
-        agrees = False
-        warnings.append(f"{n_far} accepted GNSS fixes lie more than 3 sigma from the fused "
-                        f"track (worst {worst:.1f} sigma): the track or the fixes' stated "
-                        "accuracy is wrong")
+    check = fix_agreement(fixes, r.t_s, r.enu_m, r.sigma_enu_m, rejected, ok,
+                          r.fix_sigma_scale, io_.max_rejected_share)
+    warnings += check.warnings
+    agrees = check.agrees and r.status is not InertialStatus.DIVERGED
     if np.any(r.fix_sigma_scale >= io_.max_variance_factor):
         agrees = False
         warnings.append(f"the GNSS fixes scatter about the track more than "
@@ -754,12 +799,7 @@ def fuse_inertial(fixes: PositionFixes, accel: SpecificForce, gyro: AngularRate,
         "gnss_fixes_rejected_3d": int(rejected.sum()),
         "gnss_sigma_scale": r.fix_sigma_scale.round(4).tolist(),
         "gnss_fixes_outside_imu": int(outside.sum()),
-        "gnss_fix_residuals": {
-            "normalised_rms": round(float(np.sqrt(np.mean(nres[acc] ** 2))), 4)
-            if acc.any() else None,
-            "max_normalised": round(worst, 4),
-            "beyond_3_sigma": n_far,
-            "max_distance_m": round(float(np.nanmax(dist[acc])), 3) if acc.any() else None},
+        "gnss_fix_residuals": check.summary,
         "sigma_median_m": np.median(sx, axis=0).round(4).tolist(),
         "iterations": [r.passes],
         "converged": r.status is not InertialStatus.DIVERGED,

@@ -97,3 +97,20 @@ def test_geotags_join_the_gnss_fixes_in_time_order():
     assert m.lat_deg[1] == 55.70002 and np.isnan(m.h_m[1]) and m.horizontal_accuracy_m[4] == 5.0
     assert "2 photo geotags" in m.source
     assert with_geotags(g, None) is g
+
+
+def test_good_log_has_no_warnings_and_a_jump_is_reported():
+    """No silent wrong answers: a clean simulated walk fuses without a warning; the same walk
+    whose fixes jump 40 m for its second half (a datum or multipath step the IMU contradicts)
+    is reported as disagreeing with its fixes."""
+    sim = simulate(SimulationOptions(scenario="walk", duration_s=60.0, seed=9))
+    good = fuse_local(sim.gnss, sim.accel, sim.gyro, FuseOptions())
+    assert good.report["warnings"] == []
+    assert good.report["track_agrees_with_fixes"] is True
+    half = sim.gnss.t_s > 30.0
+    sim.gnss.enu_m[half, 0] += 40.0
+    bad = fuse_local(sim.gnss, sim.accel, sim.gyro, FuseOptions())
+    assert bad.report["track_agrees_with_fixes"] is False
+    assert any("GNSS fixes" in w for w in bad.report["warnings"])
+    # the counts come from the mask the result carries
+    assert bad.report["gnss_fixes_rejected_3d"] == int(bad.fix_rejected.sum())
