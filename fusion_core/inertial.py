@@ -69,6 +69,8 @@ from numpy.typing import NDArray
 
 from fusion_core.rotation import G, heading_of, rz, tilt_from_up, wrap_angle
 
+#: the preintegrated covariance is propagated over steps of at least this (s)
+COV_STEP_S = 0.02
 #: error-state layout
 IP, IV, IT, IBA, IBG = 0, 3, 6, 9, 12
 NX = 15
@@ -297,37 +299,30 @@ def _preintegrate(seg, dt, a_mid, w_mid, gap, n_int, ba_ref, bg_ref, na, ng, qa_
     for k in range(n_int):
         dR[k] = np.eye(3)
     eye = np.eye(3)
+    # the covariance is propagated over macro steps of at least COV_STEP_S (the deltas and
+    # Jacobians at every step): its transition over a macro step uses the rotation across it
+    # and the mean force, which is exact to first order in the step
+    m_h = 0.0
+    m_R0 = np.eye(3)
+    m_a = np.zeros(3)
+    m_gap = False
     for i in range(seg.size):
         k = seg[i]
         h = dt[i]
         a = a_mid[i] - ba_ref[k]
         w = w_mid[i] - bg_ref[k]
         R = dR[k].copy()
+        if m_h == 0.0:
+            m_R0 = R
+            m_a = np.zeros(3)
+            m_gap = False
+        m_h += h
+        m_a += a * h
+        m_gap = m_gap or gap[i]
         Ra = R @ a
         Rax = R @ _skew(a)
-        # covariance of (dphi, dv, dp): A S A^T + B Q B^T
         inc = _exp(w * h)
         Jr = _right_jacobian(w * h)
-        A = np.eye(9)
-        A[0:3, 0:3] = inc.T
-        A[3:6, 0:3] = -Rax * h
-        A[6:9, 0:3] = -0.5 * Rax * h * h
-        A[6:9, 3:6] = eye * h
-        Sk = A @ S[k] @ A.T
-        qa = na / h
-        qg = ng / h
-        if gap[i]:
-            qa += qa_gap / h
-            qg += qg_gap / h
-        Bg = Jr * h
-        Sk[0:3, 0:3] += qg * (Bg @ Bg.T)
-        Ba_v = R * h
-        Ba_p = 0.5 * R * h * h
-        Sk[3:6, 3:6] += qa * (Ba_v @ Ba_v.T)
-        Sk[3:6, 6:9] += qa * (Ba_v @ Ba_p.T)
-        Sk[6:9, 3:6] += qa * (Ba_p @ Ba_v.T)
-        Sk[6:9, 6:9] += qa * (Ba_p @ Ba_p.T)
-        S[k] = Sk
         # bias Jacobians (old dR, old Jacobians)
         JRg = J[k, 0].copy()
         J[k, 3] += J[k, 1] * h - 0.5 * R * h * h
@@ -339,6 +334,33 @@ def _preintegrate(seg, dt, a_mid, w_mid, gap, n_int, ba_ref, bg_ref, na, ng, qa_
         dp[k] += dv[k] * h + 0.5 * Ra * h * h
         dv[k] += Ra * h
         dR[k] = R @ inc
+        last = i + 1 == seg.size or seg[i + 1] != k
+        if m_h >= COV_STEP_S or last or gap[i]:
+            # covariance of (dphi, dv, dp) over the macro step: A S A^T + noise; the noise
+            # terms are isotropic (R R^T = I, Jr Jr^T = I to first order)
+            H = m_h
+            abar = m_a / H
+            Minc = m_R0.T @ dR[k]
+            Max = m_R0 @ _skew(abar)
+            A = np.eye(9)
+            A[0:3, 0:3] = Minc.T
+            A[3:6, 0:3] = -Max * H
+            A[6:9, 0:3] = -0.5 * Max * H * H
+            A[6:9, 3:6] = eye * H
+            Sk = A @ S[k] @ A.T
+            qa = na
+            qg = ng
+            if m_gap:
+                qa += qa_gap
+                qg += qg_gap
+            for j in range(3):
+                Sk[j, j] += qg * H
+                Sk[3 + j, 3 + j] += qa * H
+                Sk[3 + j, 6 + j] += qa * H * H / 2.0
+                Sk[6 + j, 3 + j] += qa * H * H / 2.0
+                Sk[6 + j, 6 + j] += qa * H * H * H / 3.0
+            S[k] = Sk
+            m_h = 0.0
     return dR, dv, dp, J, S
 
 
