@@ -728,7 +728,7 @@ def fuse_inertial(fixes: PositionFixes, accel: SpecificForce, gyro: AngularRate,
     t_prep = time.perf_counter() - t_start
 
     def on_pass(i: int, n: int) -> None:
-        progress("fusion passes", i, n, "passes")
+        progress("fusion sweeps", i, n, "passes")
 
     r = engine.solve(on_pass)
     t_solve = time.perf_counter() - t_start - t_prep

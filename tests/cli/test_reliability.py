@@ -86,9 +86,9 @@ def test_fuse_is_byte_identical_fresh_and_cached(log_project, tmp_path):
 def test_fuse_cache_follows_inputs_and_options(log_project, tmp_path):
     out = tmp_path / "o"
     fusemap("fuse", str(log_project), "--out", str(out))
-    fusemap("fuse", str(log_project), "--out", str(out), "--rate", "10")  # an option changed
+    fusemap("fuse", str(log_project), "--out", str(out), "--rate", "5")  # an option changed
     assert reused(out) == []
-    fusemap("fuse", str(log_project), "--out", str(out), "--rate", "10")
+    fusemap("fuse", str(log_project), "--out", str(out), "--rate", "5")
     assert reused(out) == ["fusion"]
     # an input changed: one more (valid) row in the GNSS file
     loc = log_project / "sensors" / "Location.csv"
@@ -96,7 +96,7 @@ def test_fuse_cache_follows_inputs_and_options(log_project, tmp_path):
     try:
         lines = original.decode().splitlines()
         loc.write_text("\n".join(lines[:-1]) + "\n")  # drop the last fix
-        fusemap("fuse", str(log_project), "--out", str(out), "--rate", "10")
+        fusemap("fuse", str(log_project), "--out", str(out), "--rate", "5")
         assert reused(out) == []
     finally:
         loc.write_bytes(original)
