@@ -67,6 +67,8 @@ import numpy as np
 from numba import njit
 from numpy.typing import NDArray
 
+from fusion_core.mixture import BoundedGMM
+from fusion_core.reduce import reduce_runnalls
 from fusion_core.rotation import G, heading_of, rz, tilt_from_up, wrap_angle
 
 #: the preintegrated covariance is propagated over steps of at least this (s)
@@ -110,6 +112,7 @@ class InertialOptions:
     max_rejected_share: float = 0.10  # more rejected fixes than this counts as divergence
     max_normalised_rms: float = 3.0  # RMS of accepted fixes' normalised residuals allowed
     reset_after_rejections: int = 4  # consecutive rejected fixes that re-initialise the pass
+    heading_belief_k: int = 5  # kernels of the reported heading belief (K of eq. 5)
     repreintegrate_accel_bias_m_s2: float = 0.2  # bias change that re-integrates the IMU
     repreintegrate_gyro_bias_rad_s: float = float(np.deg2rad(0.5))  # (first order below)
     refit_variance_factor: float = 1.2  # the fixes scatter this much more than stated: refit
@@ -181,6 +184,9 @@ class InertialResult:
     messages: list[str] = field(default_factory=list)
     #: the variance factor applied to the fixes' stated sigmas (east, north, up)
     fix_sigma_scale: NDArray[np.float64] = field(default_factory=lambda: np.ones(3))
+    #: the heading's belief at the end of the log: a bounded circular mixture of at most K
+    #: kernels (the heading mixture's modes, reduced)
+    heading_belief: BoundedGMM | None = None
 
     @property
     def sigma_enu_m(self) -> NDArray[np.float64]:
@@ -948,6 +954,12 @@ class InertialEngine:
         # (the merge radius is capped: kernels whose passes ended apart stay apart even
         # when the heading is too loose to tell which is right)
         modes = _circular_modes(h_end, np.full(m, min(hsig_end, np.radians(10.0))), w)
+        # the heading belief at the end as a bounded circular mixture (eq. 5), reduced to
+        # K kernels by Runnalls' merges
+        belief = reduce_runnalls(BoundedGMM([md.heading_rad for md in modes],
+                                            [max(hsig_end, 1e-6) ** 2] * len(modes),
+                                            [max(md.weight, 0.0) for md in modes], 0.0,
+                                            -np.pi, np.pi, circular=True), o.heading_belief_k)
         resolved = modes[0].weight > 0.95 and hsig_end < np.radians(20.0)
         hsig = np.sqrt(Ps[:, IT + 2, IT + 2])
         if not resolved:
@@ -973,4 +985,4 @@ class InertialEngine:
             sigma_gyro_bias_rad_s=d(IBG, IBG + 3), fix_node=self.fix_node, fix_weight=weight,
             fix_normalised_residual=nres, heading_modes=modes, heading_resolved=bool(resolved),
             status=status, passes=passes, log_evidence=float(ll_s), messages=messages,
-            fix_sigma_scale=self.fix_sigma_scale)
+            fix_sigma_scale=self.fix_sigma_scale, heading_belief=belief)

@@ -182,6 +182,12 @@ def test_heading_resolved_after_one_turn_from_a_wrong_start():
     assert res.heading_resolved
     assert abs(err) < heading_after_turn_tol_deg
     assert res.heading_modes[0].weight > 0.95
+    # the reported belief is a bounded circular mixture of at most K kernels whose largest
+    # kernel sits on the answer
+    b = res.heading_belief
+    assert b is not None and b.circular and b.n_kernels <= InertialOptions().heading_belief_k
+    top = b.means[np.argmax(b.weights)]
+    assert abs(np.degrees(wrap_angle(top - heading_of(res.world_from_device[-1])))) < 1.0
 
 
 def test_heading_of_a_still_phone_stays_a_spread_mixture():
@@ -189,6 +195,10 @@ def test_heading_of_a_still_phone_stays_a_spread_mixture():
     res = _engine_on(sim).solve()
     assert not res.heading_resolved
     assert res.heading_modes[0].weight < 0.5  # nothing tells the kernels apart
+    b = res.heading_belief
+    assert b is not None and b.n_kernels == InertialOptions().heading_belief_k
+    max_kernel_weight = 0.5
+    assert b.weights.max() < max_kernel_weight  # still spread around the circle
     assert np.degrees(res.heading_sigma_rad.min()) > 90.0
 
 
