@@ -163,20 +163,25 @@ def run(project: Project, options: RunOptions | None = None, *, sfm_result: Any 
             inputs = log_digest(project) if cache.folder is not None else None
             fused = fuse_cached(project, streams, options.fuse, cache, geotags, inputs=inputs)
         origin = _origin(fused, [by_name[n] for n in res.names])
-        priors, how = _priors(res, by_name, fused, sync, origin, photo_t, options)
+        # the fit and the graph exchange messages until they agree: the fused poses at the
+        # photo times are the fit's priors; the georeferenced SfM cameras give the device's
+        # heading at every photo, constant nodes of the next fusion (the IMU's horizontal
+        # force then counts in ENU) when they are known better than the log's own heading
         log.info("georeferencing and levelling")
-        sim3 = _fit_similarity(res, priors, how, warnings)
-        sfm_heading = _sfm_headings(res, sim3, sync, photo_t, fused, options)
-        if sfm_heading is not None:
-            assert streams is not None  # a heading pass needs a fusion, so a log
-            # the georeferenced SfM cameras give the device's heading at every photo: a
-            # second fusion with them as constant nodes (the IMU's horizontal force now
-            # counts in ENU), then the similarity again from its trajectory
-            log.info("fusing again with the SfM cameras' headings")
-            fused = fuse_cached(project, streams, options.fuse, cache, geotags, sfm_heading,
-                                stage="refusion", inputs=inputs)
+        sfm_heading = None
+        for exchange in range(1, MAX_EXCHANGE_ROUNDS + 1):
             priors, how = _priors(res, by_name, fused, sync, origin, photo_t, options)
             sim3 = _fit_similarity(res, priors, how, warnings)
+            new = _sfm_headings(res, sim3, sync, photo_t, fused, options)
+            if new is None or _headings_agree(new, sfm_heading) or \
+                    exchange == MAX_EXCHANGE_ROUNDS:
+                break
+            assert streams is not None  # a heading from SfM needs a fusion, so a log
+            sfm_heading = new
+            log.info("fusing again with the SfM cameras' headings")
+            fused = fuse_cached(project, streams, options.fuse, cache, geotags, sfm_heading,
+                                stage="refusion" if exchange == 1 else f"refusion{exchange}",
+                                inputs=inputs)
         track = fused
         if (fused is not None and streams is not None and options.sfm_positions_in_trajectory
                 and sim3.cov is not None):
@@ -332,6 +337,23 @@ def _write_sparse(res, folder: Path) -> None:
         for f in folder.iterdir():
             if f.is_file() and f.name not in {n.name for n in new}:
                 f.unlink()
+
+
+#: rounds of the exchange between the similarity fit and the fusion (each round after the
+#: first is one more fusion with the SfM cameras' headings)
+MAX_EXCHANGE_ROUNDS = 3
+
+
+def _headings_agree(new: dict[str, Any], old: dict[str, Any] | None,
+                    share_of_sigma: float = 0.25) -> bool:
+    """Whether a round of the exchange changed the SfM cameras' headings by less than
+    ``share_of_sigma`` of their sigma (on average): the fit and the fusion agree."""
+    if old is None or len(new["t_s"]) != len(old["t_s"]):
+        return False
+    d = np.angle(np.exp(1j * (np.asarray(new["heading_rad"]) - np.asarray(old["heading_rad"]))))
+    n = len(new["t_s"])
+    return bool(abs(float(np.mean(d))) < share_of_sigma * float(np.median(new["sigma_rad"]))
+                / np.sqrt(n))
 
 
 def _sfm_headings(res, sim3, sync, photo_t, fused, options: RunOptions
