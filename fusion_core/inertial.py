@@ -61,6 +61,7 @@ from __future__ import annotations
 
 import enum
 import math
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -113,6 +114,7 @@ class InertialOptions:
     max_normalised_rms: float = 3.0  # RMS of accepted fixes' normalised residuals allowed
     reset_after_rejections: int = 4  # consecutive rejected fixes that re-initialise the pass
     heading_belief_k: int = 5  # kernels of the reported heading belief (K of eq. 5)
+    threads: int = 2  # threads for the heading kernels' passes
     repreintegrate_accel_bias_m_s2: float = 0.2  # bias change that re-integrates the IMU
     repreintegrate_gyro_bias_rad_s: float = float(np.deg2rad(0.5))  # (first order below)
     refit_variance_factor: float = 1.2  # the fixes scatter this much more than stated: refit
@@ -416,7 +418,7 @@ def _logdet_inv3(S):
     return ld, np.linalg.inv(S)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _chain(R0, p0, v0, ba0, bg0, P0, dx0, fixed, nomR, nomp, nomv, nomba, nombg,
            dt_int, dR, dv, dp, J, S, ba_ref, bg_ref, qba, qbg,
            fk, fz, fvar, feps, fw, log_u, vk, voff, vz, vvar, hk, hz, hvar, heps, hw,
@@ -908,13 +910,19 @@ class InertialEngine:
         # one forward pass per kernel of the heading mixture: its log evidence and end heading
         ll = np.empty(m)
         h_end = np.empty(m)
-        for i, c in enumerate(centres):
-            R, *_rest, lli, _, _ = self._run(self._prior(float(c), hs, self.meas), pre0, zeros,
-                                            zeros, store=False)
-            ll[i] = lli
-            h_end[i] = float(heading_of(R[-1]))
-            if on_pass:
-                on_pass(i + 1, m + o.iterations + 1)
+        priors = [self._prior(float(c), hs, self.meas) for c in centres]
+
+        def kernel_pass(i: int):
+            return self._run(priors[i], pre0, zeros, zeros, store=False)
+
+        # the kernels' passes are independent (numba releases the GIL): one thread each core;
+        # the results do not depend on the number of threads
+        with ThreadPoolExecutor(max_workers=max(1, int(o.threads))) as pool:
+            for i, out in enumerate(pool.map(kernel_pass, range(m))):
+                ll[i] = out[6]
+                h_end[i] = float(heading_of(out[0][-1]))
+                if on_pass:
+                    on_pass(i + 1, m + o.iterations + 1)
         w = np.exp(ll - np.logaddexp.reduce(ll))
         best = int(np.argmax(ll))
         # the chosen kernel only starts the smoothing: its prior is widened so that the whole

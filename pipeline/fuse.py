@@ -692,7 +692,7 @@ def fuse_inertial(fixes: PositionFixes, accel: SpecificForce, gyro: AngularRate,
         accel_bias_rw=options.accel_bias_rw,
         gyro_bias_rw=float(np.radians(options.gyro_bias_rw_deg_s)),
         gnss_outlier_prob=options.gnss_outlier_prob, n_headings=options.heading_kernels,
-        max_imu_gap_s=options.max_imu_gap_s,
+        max_imu_gap_s=options.max_imu_gap_s, threads=options.threads,
         heading_outlier_prob=headings.outlier_prob if headings is not None else 0.05)
     imu = ImuSamples(accel.t_s, accel.f_m_s2, gyro.t_s, gyro.w_rad_s)
     # zero-velocity constant nodes where the IMU is quiet and the GNSS does not move
