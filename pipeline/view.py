@@ -1,6 +1,14 @@
 """Look at the outputs: ``cloud.ply`` (coloured points) with the cameras of ``cameras.geojson``
 (frusta, joined in time order), rendered headless to a PNG or shown in an open3d window.
 
+``view.png`` (``render_png(..., view="panels")``) is one image of three panels
+(`panel_layout`): the perspective view (from the south-west, above) on the left, the top view
+(orthographic, north up) on its right and the side view (orthographic, looking north) along the
+bottom, each labelled, the orthographic ones with a scale bar.  The frusta are sized to the scene
+(`Scene.frustum_depth_m`): a fraction of the cloud's robust extent, of the cameras' spread and
+of the spacing between neighbouring cameras, so that they never swamp the cloud, whether it is
+a few centimetres across or kilometres.
+
 Headless rendering uses open3d's ``OffscreenRenderer`` (Filament). Without a GPU it runs on
 Mesa's llvmpipe Vulkan driver, i.e. Debian's ``libvulkan1`` and ``mesa-vulkan-drivers``; where
 those are missing ``render_png(..., backend="auto")`` falls back to a matplotlib scatter plot,
@@ -34,7 +42,22 @@ from pipeline.project import atomic_write
 logger = logging.getLogger(__name__)
 logger.addHandler(logging.NullHandler())
 
-VIEWS = ("perspective", "top", "side")
+#: "panels": the three views below in one image (`panel_layout`)
+VIEWS = ("panels", "perspective", "top", "side")
+#: default image sizes (width, height), pixels: of the three panels, of one view
+PANELS_SIZE_PX = (1600, 1000)
+SINGLE_VIEW_SIZE_PX = (1280, 960)
+#: the panels' split: the perspective view's share of the width, the upper row's of the height
+PANEL_SPLIT = (0.6, 0.64)
+#: gap between panels, pixels, and its colour
+PANEL_GAP_PX = 4
+PANEL_GAP_RGB = (0.82, 0.82, 0.82)
+#: the smallest panels image, pixels a side
+MIN_PANELS_PX = 64
+#: colour of the panels' labels and scale bars
+LABEL_RGB = (0.2, 0.2, 0.2)
+PANEL_LABELS = {"perspective": "perspective (from the south-west)", "top": "top (north up)",
+                "side": "side (looking north)"}
 BACKENDS = ("auto", "open3d", "matplotlib")
 #: vertical field of view of the perspective view, degrees
 PERSPECTIVE_FOV_DEG = 50.0
@@ -44,12 +67,23 @@ PERSPECTIVE_FROM = (-0.55, -1.0, 0.75)
 LINE_WIDTH_PX = 2.0
 #: margin around the scene's bounds, as a fraction of them
 VIEW_MARGIN = 0.08
-#: per-axis percentile of the cloud left out of the view's bounds at each end (outliers)
-BOUNDS_PERCENTILE = 0.5
+#: per-axis percentile of the cloud left out of the view's bounds at each end (outliers: a
+#: sparse SfM cloud has stray points tens of metres out), for clouds of BOUNDS_MIN_POINTS+
+BOUNDS_PERCENTILE = 2.0
+BOUNDS_MIN_POINTS = 200
 #: the view is fitted to at most this many cloud points
 MAX_FIT_POINTS = 100_000
-#: camera frustum depth, as a fraction of the scene's diagonal
-FRUSTUM_FRACTION = 0.04
+#: camera frustum depth (`Scene.frustum_depth_m`): at most these fractions of the cloud's
+#: robust extent (the diagonal of its FRUSTUM_CLOUD_PERCENTILE..100-FRUSTUM_CLOUD_PERCENTILE
+#: box) and of the cameras' spread (the diagonal of their centres' box) ...
+FRUSTUM_CLOUD_FRACTION = 0.05
+FRUSTUM_SPREAD_FRACTION = 0.1
+FRUSTUM_CLOUD_PERCENTILE = 2.0
+#: ... and of the median distance between neighbouring cameras, so that neighbouring frusta
+#: (base width 1.07 x the depth) do not overlap ...
+FRUSTUM_SPACING_FRACTION = 0.35
+#: ... but at least this fraction of the larger of the two extents, so that they stay visible
+FRUSTUM_MIN_FRACTION = 0.004
 #: frustum aspect (width / height) and half-angle tangent of its height
 FRUSTUM_ASPECT = 4.0 / 3.0
 FRUSTUM_TAN_HALF_HEIGHT = 0.4
@@ -74,9 +108,10 @@ class Scene:
 
     def bounds(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """(min, max) corners of the camera centres and of the cloud without its outliers (the
-        ``BOUNDS_PERCENTILE`` tails on each axis are left out of clouds of 1000+ points)."""
+        ``BOUNDS_PERCENTILE`` tails on each axis are left out of clouds of ``BOUNDS_MIN_POINTS``
+        or more)."""
         parts = [self.camera_enu_m]
-        if len(self.xyz_enu_m) >= 1000:
+        if len(self.xyz_enu_m) >= BOUNDS_MIN_POINTS:
             parts.append(np.percentile(self.xyz_enu_m, [BOUNDS_PERCENTILE,
                                                         100 - BOUNDS_PERCENTILE], axis=0))
         else:
@@ -86,9 +121,53 @@ class Scene:
             return np.zeros(3), np.zeros(3)
         return pts.min(axis=0), pts.max(axis=0)
 
+    def cloud_extent_m(self) -> float:
+        """The cloud's robust extent: the diagonal of its box without the
+        ``FRUSTUM_CLOUD_PERCENTILE`` tails on each axis (clouds of 50+ points; at most
+        ``MAX_FIT_POINTS``, evenly strided, are looked at); 0 without a cloud."""
+        xyz = self.xyz_enu_m[::max(1, len(self.xyz_enu_m) // MAX_FIT_POINTS)]
+        if len(xyz) == 0:
+            return 0.0
+        if len(xyz) >= 50:
+            lo, hi = np.percentile(xyz, [FRUSTUM_CLOUD_PERCENTILE,
+                                         100 - FRUSTUM_CLOUD_PERCENTILE], axis=0)
+        else:
+            lo, hi = xyz.min(axis=0), xyz.max(axis=0)
+        return float(np.linalg.norm(hi - lo))
+
+    def camera_spread_m(self) -> float:
+        """The diagonal of the camera centres' box (0 for fewer than two cameras)."""
+        cam = self.camera_enu_m
+        return float(np.linalg.norm(np.ptp(cam, axis=0))) if len(cam) > 1 else 0.0
+
+    def camera_spacing_m(self) -> float:
+        """The median distance from a camera to its nearest neighbour, cameras at the same
+        place left out (0 when no two cameras are apart)."""
+        cam = self.camera_enu_m
+        if len(cam) < 2:
+            return 0.0
+        from scipy.spatial import cKDTree
+
+        dist, _ = cKDTree(cam).query(cam, k=2)
+        d = dist[:, 1]
+        d = d[d > 1e-9 * self.camera_spread_m()]
+        return float(np.median(d)) if len(d) else 0.0
+
     def frustum_depth_m(self) -> float:
-        lo, hi = self.bounds()
-        return max(float(np.linalg.norm(hi - lo)) * FRUSTUM_FRACTION, 1e-2)
+        """How deep the camera frusta are drawn, sized to the scene so that they never swamp
+        the cloud: the least of ``FRUSTUM_CLOUD_FRACTION`` of the cloud's robust extent,
+        ``FRUSTUM_SPREAD_FRACTION`` of the cameras' spread and ``FRUSTUM_SPACING_FRACTION`` of
+        their spacing (the terms that are not 0), but at least ``FRUSTUM_MIN_FRACTION`` of the
+        larger extent.  Scales with the scene: the same scene in millimetres or kilometres
+        looks the same."""
+        cloud, spread = self.cloud_extent_m(), self.camera_spread_m()
+        terms = [f * x for f, x in ((FRUSTUM_CLOUD_FRACTION, cloud),
+                                    (FRUSTUM_SPREAD_FRACTION, spread),
+                                    (FRUSTUM_SPACING_FRACTION, self.camera_spacing_m()))
+                 if x > 0]
+        if not terms:  # one camera and no cloud: nothing to compare it with
+            return 1.0
+        return max(min(terms), FRUSTUM_MIN_FRACTION * max(cloud, spread))
 
     def fit_points(self) -> NDArray[np.float64]:
         """What the view must show: cloud points within ``bounds()`` (at most ``MAX_FIT_POINTS``,
@@ -370,19 +449,132 @@ def _render_matplotlib(scene: Scene, width: int, height: int, view: str,
     return np.ascontiguousarray(image)
 
 
+# --- panels --------------------------------------------------------------------------------------
+
+def panel_layout(width: int, height: int) -> dict[str, tuple[int, int, int, int]]:
+    """Where each view goes in the panels image: ``{view: (x, y, w, h)}`` in pixels, ``(x, y)``
+    the panel's top-left corner.  The perspective view takes the upper left (``PANEL_SPLIT``:
+    60 % of the width, 64 % of the height), the top view the upper right, the side view the
+    whole width below them; ``PANEL_GAP_PX`` apart."""
+    width, height = int(width), int(height)
+    if width < MIN_PANELS_PX or height < MIN_PANELS_PX:
+        raise ValueError(f"the panels need width >= {MIN_PANELS_PX} and height >= "
+                         f"{MIN_PANELS_PX} pixels; got {width}x{height}")
+    g = PANEL_GAP_PX
+    pw = round(width * PANEL_SPLIT[0])
+    th = round(height * PANEL_SPLIT[1])
+    return {"perspective": (0, 0, pw, th), "top": (pw + g, 0, width - pw - g, th),
+            "side": (0, th + g, width, height - th - g)}
+
+
+def _nice_length(x: float) -> float:
+    """The largest 1, 2 or 5 x 10^k not above ``x`` (> 0)."""
+    k = math.floor(math.log10(x))
+    for m in (5.0, 2.0, 1.0):
+        if m * 10.0**k <= x:
+            return m * 10.0**k
+    return 10.0**k
+
+
+def _length_text(m: float) -> str:
+    if m >= 1000:
+        return f"{m / 1000:g} km"
+    if m >= 1:
+        return f"{m:g} m"
+    if m >= 0.01:
+        return f"{m * 100:g} cm"
+    return f"{m * 1000:g} mm"
+
+
+def _font(size: int) -> Any:
+    from PIL import ImageFont
+
+    try:
+        return ImageFont.load_default(size=size)
+    except TypeError:  # Pillow < 10.1: the fixed bitmap font
+        return ImageFont.load_default()
+
+
+def _annotate(image: NDArray[np.uint8], view: str, scene: Scene) -> NDArray[np.uint8]:
+    """The panel's label (top left) and, on an orthographic view, a scale bar (bottom left)."""
+    from PIL import Image, ImageDraw
+
+    h, w = image.shape[:2]
+    pil = Image.fromarray(image)
+    draw = ImageDraw.Draw(pil)
+    ink = tuple(round(255 * c) for c in LABEL_RGB)
+    paper = tuple(round(255 * c) for c in BACKGROUND_RGB)
+    size = max(11, min(18, h // 24))
+    font = _font(size)
+    pad = max(4, size // 2)
+
+    def text(xy: tuple[int, int], words: str) -> None:  # on a patch of background
+        box = draw.textbbox(xy, words, font=font)
+        draw.rectangle((box[0] - 3, box[1] - 2, box[2] + 3, box[3] + 2), fill=paper)
+        draw.text(xy, words, fill=ink, font=font)
+
+    text((pad, pad), PANEL_LABELS[view])
+    if view != "perspective":
+        lo, hi = scene.bounds()
+        setup = _view_setup(scene.fit_points() - (lo + hi) / 2, view, w / h)
+        m_per_px = 2.0 * setup.half_h / h
+        length = _nice_length(0.2 * w * m_per_px)
+        bar = length / m_per_px
+        y = h - pad - 2
+        x0, x1 = pad, pad + round(bar)
+        label = _length_text(length)
+        right = draw.textbbox((x1 + pad, y - size), label, font=font)[2]
+        draw.rectangle((x0 - 3, y - size - 2, right + 3, y + 3), fill=paper)
+        draw.line([(x0, y), (x1, y)], fill=ink, width=2)
+        for x in (x0, x1):
+            draw.line([(x, y - size // 3), (x, y)], fill=ink, width=2)
+        draw.text((x1 + pad, y - size), label, fill=ink, font=font)
+    return np.asarray(pil, dtype=np.uint8)[:, :, :3]
+
+
+def _render_view(scene: Scene, width: int, height: int, view: str, point_size_px: float,
+                 backend: str) -> tuple[NDArray[np.uint8], str]:
+    """One view with ``backend`` ("open3d", "matplotlib" or "auto": open3d, else matplotlib
+    with a warning): the image and the backend that drew it."""
+    if backend in ("auto", "open3d"):
+        try:
+            return _render_open3d(scene, width, height, view, point_size_px), "open3d"
+        except FusemapError as e:
+            if backend == "open3d":
+                raise
+            logger.warning("%s; falling back to a matplotlib render", e)
+    return _render_matplotlib(scene, width, height, view, point_size_px), "matplotlib"
+
+
+def _render_panels(scene: Scene, width: int, height: int, point_size_px: float,
+                   backend: str) -> tuple[NDArray[np.uint8], str]:
+    """The three views in one image (`panel_layout`), drawn by one backend."""
+    image = np.empty((height, width, 3), dtype=np.uint8)
+    image[:] = np.round(np.asarray(PANEL_GAP_RGB) * 255).astype(np.uint8)
+    used = backend
+    for view, (x, y, w, h) in panel_layout(width, height).items():
+        panel, used = _render_view(scene, w, h, view, point_size_px, used)
+        if used == "open3d":  # the matplotlib figures have titles and axes of their own
+            panel = _annotate(panel, view, scene)
+        image[y:y + h, x:x + w] = panel
+    return image, used
+
+
 # --- entry points --------------------------------------------------------------------------------
 
 def render_png(source: Path | str | Sequence[Path | str], png_path: Path | str, *,
-               width: int = 1280, height: int = 960, view: str = "perspective",
+               width: int | None = None, height: int | None = None, view: str = "panels",
                point_size_px: float = 3.0, backend: str = "auto") -> str:
     """Render the cloud and cameras to a PNG (written atomically), headless.
 
     Args:
         source: an output folder (its ``cloud.ply`` and ``cameras.geojson``), or the files.
         png_path: the image to write.
-        width, height: image size in pixels, 16..8192.
-        view: ``"perspective"`` (from the south-west, above), ``"top"`` (orthographic,
-            north up) or ``"side"`` (orthographic, looking north, east to the right).
+        width, height: image size in pixels, 16..8192 (64.. for the panels); default
+            ``PANELS_SIZE_PX`` for the panels, ``SINGLE_VIEW_SIZE_PX`` for one view.
+        view: ``"panels"`` (the three views below in one image, `panel_layout`: view.png),
+            ``"perspective"`` (from the south-west, above), ``"top"`` (orthographic, north up)
+            or ``"side"`` (orthographic, looking north, east to the right).
         point_size_px: point diameter in pixels.
         backend: ``"open3d"`` (OffscreenRenderer; FusemapError if it cannot start),
             ``"matplotlib"``, or ``"auto"`` (open3d, else matplotlib with a warning).
@@ -394,22 +586,19 @@ def render_png(source: Path | str | Sequence[Path | str], png_path: Path | str, 
         raise ValueError(f"view {view!r} is not one of {', '.join(VIEWS)}")
     if backend not in BACKENDS:
         raise ValueError(f"backend {backend!r} is not one of {', '.join(BACKENDS)}")
+    default_w, default_h = PANELS_SIZE_PX if view == "panels" else SINGLE_VIEW_SIZE_PX
+    width = default_w if width is None else int(width)
+    height = default_h if height is None else int(height)
     for name, v in (("width", width), ("height", height)):
-        if not 16 <= int(v) <= 8192:
+        if not 16 <= v <= 8192:
             raise ValueError(f"{name} {v} out of range: 16 <= {name} <= 8192 pixels")
+    if view == "panels":
+        panel_layout(width, height)  # the size is checked before anything is read
     scene = load_scene(source)
-    used = backend
-    if backend in ("auto", "open3d"):
-        try:
-            image = _render_open3d(scene, int(width), int(height), view, point_size_px)
-            used = "open3d"
-        except FusemapError as e:
-            if backend == "open3d":
-                raise
-            logger.warning("%s; falling back to a matplotlib render", e)
-            used = "matplotlib"
-    if used == "matplotlib":
-        image = _render_matplotlib(scene, int(width), int(height), view, point_size_px)
+    if view == "panels":
+        image, used = _render_panels(scene, width, height, point_size_px, backend)
+    else:
+        image, used = _render_view(scene, width, height, view, point_size_px, backend)
     if image.shape[:2] != (height, width):
         raise FusemapError(f"{used} drew {image.shape[1]}x{image.shape[0]} pixels, not "
                            f"{width}x{height}")

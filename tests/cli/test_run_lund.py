@@ -53,7 +53,9 @@ def test_outputs(lund_run):
     assert g["position_residual_rms_m"] < max_camera_residual_m
     assert g["up_residual_rms_deg"] < max_up_residual_deg
     las = laspy.read(lund_run / "cloud.las")
-    assert las.header.parse_crs().to_epsg() == 32633  # Lund is in UTM zone 33N
+    crs = las.header.parse_crs()
+    assert crs.is_projected and len(crs.axis_info) == 3  # heights stated in the CRS
+    assert crs.to_2d().to_epsg() == 32633  # Lund is in UTM zone 33N
     assert len(las.points) == rep["points"]
     cams = json.loads((lund_run / "cameras.geojson").read_text())
     lon, lat = np.array([f["geometry"]["coordinates"][:2] for f in cams["features"]]).T

@@ -3,13 +3,19 @@ independent oracles (open3d's PLY reader, laspy + pyproj for LAS, a quaternion p
 
 from __future__ import annotations
 
+import datetime
 import json
+import os
+import struct
+from pathlib import Path
 
 import laspy
 import numpy as np
 import open3d as o3d
 import pymap3d
 import pyproj
+import pyproj.enums
+import pyproj.network
 import pytest
 from pyproj.aoi import AreaOfInterest
 from pyproj.database import query_utm_crs_info
@@ -117,16 +123,52 @@ def test_utm_epsg_matches_pyproj_database():
 
 # --- LAS -----------------------------------------------------------------------------------------
 
+#: LAS 1.4 R15 header: global encoding (uint16) at byte 6, its WKT bit is bit 4
+GLOBAL_ENCODING_OFFSET = 6
+WKT_BIT = 1 << 4
+#: the synthetic geoid's undulation N (EGM2008 H = h - N), metres
+SYNTHETIC_UNDULATION_M = 40.0
+
+
+def _wkt_vlrs(las):
+    return [v for v in las.header.vlrs if v.user_id == "LASF_Projection" and v.record_id == 2112]
+
+
+def _geotiff_vlrs(las):
+    return [v for v in las.header.vlrs
+            if v.user_id == "LASF_Projection" and v.record_id in (34735, 34736, 34737)]
+
+
+def _check_wkt_header(path, las):
+    """The WKT bit is set in the file's bytes and laspy sees it; one WKT VLR, no GeoTIFF keys;
+    the WKT is WKT1 (no WKT2 keywords). Returns the CRS pyproj parses from the VLR."""
+    raw = path.read_bytes()
+    assert raw[:4] == b"LASF"
+    encoding = int.from_bytes(raw[GLOBAL_ENCODING_OFFSET:GLOBAL_ENCODING_OFFSET + 2], "little")
+    assert encoding & WKT_BIT
+    assert las.header.global_encoding.wkt
+    (vlr,) = _wkt_vlrs(las)
+    assert _geotiff_vlrs(las) == []
+    wkt = vlr.string
+    assert wkt.startswith(("COMPD_CS[", "PROJCS[")), wkt[:40]
+    for wkt2_keyword in ("PROJCRS[", "COMPOUNDCRS[", "BASEGEOGCRS[", "ENSEMBLE["):
+        assert wkt2_keyword not in wkt
+    return pyproj.CRS.from_wkt(wkt), wkt
+
+
 @pytest.mark.parametrize(("origin", "epsg"), [(PERTH, 32750), (LUND, 32633)])
 def test_las_round_trip(tmp_path, rng, origin, epsg):
     xyz, rgb = _cloud(rng)
     path = tmp_path / "cloud.las"
     info = export.write_las(path, xyz, rgb, origin)
     assert info["epsg"] == epsg and info["scale"] == [0.001] * 3 and info["count"] == len(xyz)
+    assert info["file"] == "cloud.las" and info["format"] == "las"
+    assert info["heights"] == "ellipsoidal"
 
     las = laspy.read(path)
     assert str(las.header.version) == "1.4" and las.header.point_format.id == 7
-    assert las.header.parse_crs().to_epsg() == epsg
+    crs = las.header.parse_crs()
+    assert crs.to_2d().to_epsg() == epsg
     np.testing.assert_array_equal(las.header.scales, [0.001] * 3)
     np.testing.assert_array_equal(las.header.offsets, info["offsets"])
     assert "ellipsoidal" in las.header.system_identifier
@@ -135,9 +177,9 @@ def test_las_round_trip(tmp_path, rng, origin, epsg):
     lat0, lon0, h0 = origin["lat_deg"], origin["lon_deg"], origin["h_m"]
     lat_ref, lon_ref, h_ref = pymap3d.enu2geodetic(xyz[:, 0], xyz[:, 1], xyz[:, 2],
                                                    lat0, lon0, h0)
-    to_geo = pyproj.Transformer.from_crs(las.header.parse_crs(), "EPSG:4326", always_xy=True)
-    lon, lat = to_geo.transform(np.asarray(las.x), np.asarray(las.y))
-    h = np.asarray(las.z)
+    # through the file's own 3-D CRS to WGS84 3-D: Z comes back as the ellipsoidal height
+    to_geo = pyproj.Transformer.from_crs(crs, "EPSG:4979", always_xy=True)
+    lon, lat, h = to_geo.transform(np.asarray(las.x), np.asarray(las.y), np.asarray(las.z))
     # the difference, in metres, about each reference point
     de, dn, du = pymap3d.geodetic2enu(lat, lon, h, lat_ref, lon_ref, h_ref)
     assert np.sqrt(de**2 + dn**2 + du**2).max() <= las_max_error_m
@@ -152,6 +194,135 @@ def test_las_round_trip(tmp_path, rng, origin, epsg):
     rgb16 = np.column_stack([las.red, las.green, las.blue])
     np.testing.assert_array_equal(rgb16 // 257, rgb)
     np.testing.assert_array_equal(rgb16 % 257, 0)
+
+
+@pytest.mark.parametrize(("origin", "epsg"), [(PERTH, 32750), (LUND, 32633)])
+def test_las_crs_is_wkt1_with_ellipsoidal_heights(tmp_path, rng, origin, epsg):
+    xyz, rgb = _cloud(rng, 100)
+    path = tmp_path / "cloud.las"
+    export.write_las(path, xyz, rgb, origin)
+    crs, wkt = _check_wkt_header(path, laspy.read(path))
+    # WKT1 has no 3-D projected CRS: GDAL's and PDAL's form, a COMPD_CS with an ellipsoidal
+    # VERT_CS (datum type 2002), which PROJ reads back as the UTM zone made 3-D
+    assert wkt.startswith(f'COMPD_CS["{pyproj.CRS.from_epsg(epsg).name} + Ellipsoid (metre)"')
+    assert 'VERT_DATUM["Ellipsoid",2002]' in wkt
+    assert crs.is_projected and not crs.is_compound
+    assert len(crs.axis_info) == 3
+    assert [a.direction for a in crs.axis_info] == ["east", "north", "up"]
+    assert "ellipsoidal height" in crs.axis_info[2].name.lower()
+    assert crs.axis_info[2].unit_name == "metre"
+    geodetic = crs.geodetic_crs
+    assert geodetic is not None and len(geodetic.axis_info) == 3
+    assert "ellipsoidal height" in geodetic.axis_info[2].name.lower()
+    assert geodetic.datum.name.startswith("World Geodetic System 1984")
+    assert crs.to_2d().to_epsg() == epsg
+    assert crs == pyproj.CRS.from_epsg(epsg).to_3d()
+    # what PROJ writes for the CRS it read is what the file holds
+    assert crs.to_wkt(pyproj.enums.WktVersion.WKT1_GDAL) == wkt
+    assert export.las_crs(epsg) == crs
+
+
+def test_laz_round_trip(tmp_path, rng):
+    xyz, rgb = _cloud(rng, 5000)
+    las_path, laz_path = tmp_path / "cloud.las", tmp_path / "cloud.laz"
+    day = datetime.date(2024, 5, 17)
+    info_las = export.write_las(las_path, xyz, rgb, LUND, day)
+    info_laz = export.write_las(laz_path, xyz, rgb, LUND, day)
+    assert info_laz["file"] == "cloud.laz" and info_laz["format"] == "laz"
+    assert {k: v for k, v in info_laz.items() if k not in ("file", "format")} \
+        == {k: v for k, v in info_las.items() if k not in ("file", "format")}
+    assert laz_path.stat().st_size < 0.7 * las_path.stat().st_size
+    a, b = laspy.read(las_path), laspy.read(laz_path)
+    assert b.header.point_format.id == 7 and str(b.header.version) == "1.4"
+    assert b.header.are_points_compressed and not a.header.are_points_compressed
+    np.testing.assert_array_equal(b.points.array, a.points.array)
+    np.testing.assert_array_equal(b.header.offsets, a.header.offsets)
+    np.testing.assert_array_equal(b.header.scales, a.header.scales)
+    crs_a, wkt_a = _check_wkt_header(las_path, a)
+    crs_b, wkt_b = _check_wkt_header(laz_path, b)
+    assert wkt_b == wkt_a and crs_b == crs_a
+    assert b.header.system_identifier == a.header.system_identifier
+    # the same bytes for the same cloud
+    export.write_las(tmp_path / "again.laz", xyz, rgb, LUND, day)
+    assert (tmp_path / "again.laz").read_bytes() == laz_path.read_bytes()
+
+
+def test_las_options_checked(tmp_path, rng):
+    xyz, rgb = _cloud(rng, 10)
+    with pytest.raises(ValueError, match="ellipsoidal, egm2008"):
+        export.write_las(tmp_path / "cloud.las", xyz, rgb, LUND, heights="geoid")
+    with pytest.raises(ValueError, match=r"\.las or \.laz"):
+        export.write_las(tmp_path / "cloud.xyz", xyz, rgb, LUND)
+    with pytest.raises(ValueError, match="las, laz"):
+        export.check_las_options("ellipsoidal", "copc")
+    assert export.las_file_name("laz") == "cloud.laz" and export.las_file_name() == "cloud.las"
+    export.check_las_options("ellipsoidal", "laz")
+    assert list(tmp_path.iterdir()) == []
+
+
+@pytest.fixture
+def proj_data_dir():
+    """Restores PROJ's data folder and network setting after a test that changes them."""
+    original = pyproj.datadir.get_data_dir()
+    network = pyproj.network.is_network_enabled()
+    yield Path(original.split(os.pathsep)[0])
+    pyproj.datadir.set_data_dir(original)
+    pyproj.network.set_network_enabled(network)
+
+
+def test_egm2008_missing_grid(tmp_path, rng, proj_data_dir):
+    # PROJ sees its database and no grid; downloads are switched on, and must not be used
+    data = tmp_path / "proj"
+    data.mkdir()
+    (data / "proj.db").symlink_to(proj_data_dir / "proj.db")
+    pyproj.datadir.set_data_dir(str(data))
+    pyproj.network.set_network_enabled(True)
+    out = tmp_path / "out"
+    out.mkdir()
+    xyz, rgb = _cloud(rng, 10)
+    with pytest.raises(BadInputError) as err:
+        export.write_las(out / "cloud.las", xyz, rgb, LUND, heights="egm2008")
+    text = str(err.value)
+    if "needs PROJ's EGM2008" not in text:  # pragma: no cover - a grid in PROJ's user folder
+        pytest.skip(f"the EGM2008 grid is installed outside PROJ_DATA here: {text}")
+    assert "\n" not in text
+    assert export.EGM2008_GRID in text and "pyproj sync" in text and "PROJ_DATA" in text
+    assert 'las_heights = "egm2008"' in text and 'las_heights = "ellipsoidal"' in text
+    assert pyproj.network.is_network_enabled()  # restored
+    with pytest.raises(BadInputError, match=export.EGM2008_GRID):
+        export.check_las_options("egm2008", "las")
+    assert list(out.iterdir()) == []  # nothing half-written
+
+
+def _write_constant_gtx(path, undulation_m):
+    """A world-wide NOAA .gtx geoid grid (10-degree cells) of one undulation. PROJ finds
+    EGM2008's grid by its old name egm08_25.gtx too, so this stands in for us_nga_egm08_25.tif."""
+    rows, cols = 19, 37
+    header = struct.pack(">4d2i", -90.0, -180.0, 10.0, 10.0, rows, cols)
+    path.write_bytes(header + np.full(rows * cols, undulation_m, dtype=">f4").tobytes())
+
+
+def test_egm2008_heights_with_a_grid(tmp_path, rng, proj_data_dir):
+    grids = tmp_path / "grids"
+    grids.mkdir()
+    _write_constant_gtx(grids / "egm08_25.gtx", SYNTHETIC_UNDULATION_M)
+    pyproj.datadir.append_data_dir(str(grids))
+    xyz, rgb = _cloud(rng, 500)
+    e_path, o_path = tmp_path / "ellipsoidal.las", tmp_path / "egm2008.laz"
+    export.write_las(e_path, xyz, rgb, LUND)
+    info = export.write_las(o_path, xyz, rgb, LUND, heights="egm2008")
+    assert info["heights"] == "egm2008" and "3855" in info["crs"]
+    e, o = laspy.read(e_path), laspy.read(o_path)
+    np.testing.assert_array_equal(o.x, e.x)
+    np.testing.assert_array_equal(o.y, e.y)
+    assert np.abs(np.asarray(o.z) - (np.asarray(e.z) - SYNTHETIC_UNDULATION_M)).max() <= 1e-3
+    assert "EGM2008" in o.header.system_identifier
+    crs, wkt = _check_wkt_header(o_path, o)
+    assert wkt.startswith("COMPD_CS[") and "VERT_CS[\"EGM2008 height\"" in wkt
+    assert crs.is_compound
+    horizontal, vertical = crs.sub_crs_list
+    assert horizontal.to_epsg() == 32633 and vertical.to_epsg() == 3855
+    assert vertical.axis_info[0].direction == "up"
 
 
 # --- cameras.geojson -----------------------------------------------------------------------------
@@ -275,3 +446,26 @@ def test_failed_first_write_leaves_nothing(tmp_path, rng, monkeypatch):
     with pytest.raises(OSError):
         export.write_ply(tmp_path / "cloud.ply", xyz, rgb, PERTH)
     assert list(tmp_path.iterdir()) == []
+
+
+# --- [run] las_heights, las_format and --laz -----------------------------------------------------
+
+def test_las_options_in_fusemap_toml_and_cli(tmp_path):
+    from cli.main import build_parser
+    from pipeline.options import CHOICES, apply_section
+    from pipeline.run import RunOptions
+
+    assert CHOICES["run"]["las_heights"] == export.LAS_HEIGHTS
+    assert CHOICES["run"]["las_format"] == export.LAS_FORMATS
+    toml = tmp_path / "fusemap.toml"
+    o = apply_section(RunOptions(), {"las_heights": "egm2008", "las_format": "laz"}, toml, "run")
+    assert (o.las_heights, o.las_format) == ("egm2008", "laz")
+    assert (RunOptions().las_heights, RunOptions().las_format) == ("ellipsoidal", "las")
+    for key, value in (("las_heights", "orthometric"), ("las_format", "copc"),
+                       ("las_format", 1)):
+        with pytest.raises(BadInputError, match=f"las_.* = .*{value}") as err:
+            apply_section(RunOptions(), {key: value}, toml, "run")
+        assert str(toml) in str(err.value)
+    parser = build_parser()
+    assert parser.parse_args(["run", "proj", "--laz"]).laz
+    assert not parser.parse_args(["run", "proj"]).laz

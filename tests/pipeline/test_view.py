@@ -1,4 +1,6 @@
-"""pipeline.view: headless PNG renders of a synthetic out/ folder written by pipeline.export."""
+"""pipeline.view: headless PNG renders of synthetic out/ folders written by pipeline.export: one
+view, and view.png's three panels; frusta sized to the scene from a 5 cm object to an 800 m
+survey."""
 
 from __future__ import annotations
 
@@ -14,6 +16,11 @@ from pipeline.errors import BadInputError, FusemapError
 min_pixel_std = 5.0
 min_fraction_not_background = 0.01
 min_camera_pixels = 20
+#: in each panel of view.png: the cloud covers at least this share of the panel's pixels, the
+#: frusta at most this share, and at most this many frustum pixels per cloud pixel
+min_cloud_share = 0.04
+max_frusta_share = 0.10
+max_frusta_per_cloud_pixel = 0.35
 
 ORIGIN = {"lat_deg": 55.7, "lon_deg": 13.19, "h_m": 70.0}
 
@@ -83,7 +90,9 @@ def test_render_png_from_files_default_size(out_dir, tmp_path):
     _open3d_or_skip()
     png = tmp_path / "cloud.png"
     view.render_png([out_dir / "cloud.ply", out_dir / "cameras.geojson"], png)
-    _check_image(png, 1280, 960)
+    _check_image(png, *view.PANELS_SIZE_PX)
+    view.render_png(out_dir, png, view="top")
+    _check_image(png, *view.SINGLE_VIEW_SIZE_PX)
 
 
 @pytest.mark.parametrize("view_name", ["perspective", "top"])
@@ -113,8 +122,198 @@ def test_render_png_bad_input(out_dir, tmp_path):
         view.render_png(out_dir, tmp_path / "x.png", view="front")
     with pytest.raises(ValueError, match="16 <= width <= 8192"):
         view.render_png(out_dir, tmp_path / "x.png", width=4)
+    with pytest.raises(ValueError, match="panels need width >= 64"):
+        view.render_png(out_dir, tmp_path / "x.png", width=300, height=40)
     empty = tmp_path / "empty"
     empty.mkdir()
     with pytest.raises(BadInputError, match="nothing to show"):
         view.render_png(empty, tmp_path / "x.png")
     assert not (tmp_path / "x.png").exists()
+
+
+# --- view.png: three panels, frusta sized to the scene -------------------------------------------
+
+def _look_at(centres, target):
+    """COLMAP world_from_camera rotations of cameras at ``centres`` looking at ``target``."""
+    R = []
+    for c in centres:
+        z = (target - c) / np.linalg.norm(target - c)
+        x = np.cross(z, [0.0, 0.0, 1.0])
+        x /= np.linalg.norm(x)
+        R.append(np.column_stack([x, np.cross(z, x), z]))
+    return np.array(R)
+
+
+def _write_scene(folder, xyz, rgb, centres, R):
+    folder.mkdir(parents=True, exist_ok=True)
+    export.write_ply(folder / "cloud.ply", xyz, rgb, ORIGIN)
+    n = len(centres)
+    data = export.cameras_geojson([f"IMG_{i:04d}.jpg" for i in range(n)],
+                                  1.7e9 + np.arange(n), centres, R, np.full((n, 3), 0.5), ORIGIN)
+    (folder / "cameras.geojson").write_bytes(data)
+    return folder
+
+
+def _object_scan(rng, scale, n_cameras):
+    """A statue (a blue blob) on a green ground disc, photographed from a ring of cameras, the
+    whole scaled by ``scale`` (1: ground 8 m across, ring 10 m across)."""
+    disc = rng.uniform(-1.0, 1.0, size=(6000, 2))
+    disc = disc[np.linalg.norm(disc, axis=1) < 1.0] * 4.0
+    ground = np.column_stack([disc, rng.normal(0.0, 0.02, len(disc))])
+    body = rng.normal(size=(6000, 3)) * [0.8, 0.8, 1.2] + [0.0, 0.0, 1.5]
+    rgb = np.vstack([np.tile([40, 150, 70], (len(ground), 1)),
+                     np.column_stack([np.full(len(body), 30), 90 + 40 * np.tanh(body[:, 0]),
+                                      np.clip(120 + 50 * body[:, 2], 0, 255)])])
+    a = np.linspace(0.0, 2 * np.pi, n_cameras, endpoint=False)
+    centres = np.column_stack([5 * np.cos(a), 5 * np.sin(a), np.full(n_cameras, 1.6)])
+    R = _look_at(centres, np.array([0.0, 0.0, 1.2]))
+    shift = np.array([12.0, -7.0, 2.0])
+    return ((np.vstack([ground, body]) + shift) * scale, rgb.astype(np.uint8),
+            (centres + shift) * scale, R)
+
+
+def _survey(rng, side_m=800.0, grid=12, height_m=120.0):
+    """A drone survey: rolling green ground with blue buildings 10-40 m tall, nadir cameras at
+    ``height_m`` on a lawnmower grid (12 x 12: 61 m apart)."""
+    g = rng.uniform(-side_m / 2, side_m / 2, size=(60000, 2))
+    z = 12 * np.sin(g[:, 0] / 90) * np.cos(g[:, 1] / 130)
+    buildings = np.vstack([rng.uniform([-15, -15, 0], [15, 15, hh], size=(800, 3)) + [cx, cy, 0]
+                           for cx, cy, hh in rng.uniform([-300, -300, 10], [300, 300, 40],
+                                                         size=(25, 3))])
+    xyz = np.vstack([np.column_stack([g, z]), buildings])
+    rgb = np.vstack([np.column_stack([np.full(len(g), 60), 120 + 4 * z, np.full(len(g), 60)]),
+                     np.tile([40, 90, 170], (len(buildings), 1))]).astype(np.uint8)
+    s = np.linspace(-side_m * 0.42, side_m * 0.42, grid)
+    centres = np.array([[x, y, height_m] for j, y in enumerate(s)
+                        for x in (s if j % 2 == 0 else s[::-1])])
+    nadir = np.column_stack([[1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, -1.0]])
+    return xyz, rgb, centres, np.tile(nadir, (len(centres), 1, 1))
+
+
+SCENES = {
+    # a 5 cm object ringed by 72 photos 2 mm apart (a fixed 1 cm frustum would hide it)
+    "tiny": lambda rng: _object_scan(rng, 0.005, 72),
+    "statue": lambda rng: _object_scan(rng, 1.0, 8),
+    # 144 nadir photos over 800 m (a frustum of a fixed share of the scene would cover it)
+    "large": _survey,
+}
+
+
+def _panel_pixels(png, width, height):
+    """{view: (cloud share, frusta share, frusta pixels per cloud pixel)} of a panels image.
+    Cloud pixels are green or blue (the scenes have no grey, red or orange points); frustum
+    pixels are CAMERA_RGB red."""
+    img = imread(png)
+    assert img.shape[:2] == (height, width)
+    rgb = np.round(img[:, :, :3] * 255).astype(int)
+    out = {}
+    for name, (x, y, w, h) in view.panel_layout(width, height).items():
+        p = rgb[y:y + h, x:x + w]
+        r, g, b = p[..., 0], p[..., 1], p[..., 2]
+        cloud = (np.maximum(g, b) - r) > 40
+        red = (r > 150) & (g < 80) & (b < 80)
+        out[name] = (cloud.mean(), red.mean(), red.sum() / max(cloud.sum(), 1))
+    return out
+
+
+def test_panel_layout_tiles_the_image():
+    for width, height in ((1600, 1000), (640, 480), (64, 64), (3001, 997)):
+        layout = view.panel_layout(width, height)
+        assert list(layout) == ["perspective", "top", "side"]
+        covered = np.zeros((height, width), dtype=int)
+        for x, y, w, h in layout.values():
+            assert w >= 16 and h >= 16 and x + w <= width and y + h <= height
+            covered[y:y + h, x:x + w] += 1
+        assert covered.max() == 1  # no overlap
+        assert (covered == 0).mean() < 0.02 + 2 * view.PANEL_GAP_PX / min(width, height)
+    persp, top, side = view.panel_layout(1600, 1000).values()
+    assert persp[:2] == (0, 0) and top[1] == 0 and top[0] > persp[2]  # top view to its right
+    assert side[1] > persp[3] and side[2] == 1600  # side view below, the whole width
+    with pytest.raises(ValueError, match="width >= 64"):
+        view.panel_layout(63, 500)
+
+
+def test_view_png_has_three_panels(out_dir, tmp_path):
+    _open3d_or_skip()
+    width, height = 1200, 750
+    png = tmp_path / "view.png"
+    assert view.render_png(out_dir, png, width=width, height=height) == "open3d"
+    rgb = _check_image(png, width, height)
+    gap = np.round(np.array(view.PANEL_GAP_RGB) * 255).astype(int)
+    background = np.round(np.array(view.BACKGROUND_RGB) * 255).astype(int)
+    ink = np.round(np.array(view.LABEL_RGB) * 255).astype(int)
+    layout = view.panel_layout(width, height)
+    (px, py, pw, ph), (tx, _, _, _), (_, sy, _, _) = layout.values()
+    assert np.all(rgb[:ph, pw:tx] == gap)  # between the perspective and the top view
+    assert np.all(rgb[ph:sy, :] == gap)  # above the side view
+    for name, (x, y, w, h) in layout.items():
+        panel = rgb[y:y + h, x:x + w]
+        assert np.any(panel != background, axis=2).mean() > min_fraction_not_background, name
+        camera_red = (panel[:, :, 0] > 150) & (panel[:, :, 1] < 80) & (panel[:, :, 2] < 80)
+        assert camera_red.sum() >= min_camera_pixels, name
+        corner = panel[:h // 8, :w // 3]  # the label
+        assert (np.abs(corner - ink).max(axis=2) < 30).sum() > 20, name
+
+
+@pytest.mark.parametrize("scene", list(SCENES))
+def test_frusta_sized_to_the_scene(tmp_path, rng, scene):
+    _open3d_or_skip()
+    folder = _write_scene(tmp_path / scene, *SCENES[scene](rng))
+    width, height = 1200, 750
+    png = tmp_path / f"{scene}.png"
+    view.render_png(folder, png, width=width, height=height, backend="open3d")
+    for name, (cloud, frusta, per_cloud_pixel) in _panel_pixels(png, width, height).items():
+        assert cloud >= min_cloud_share, (scene, name, cloud)
+        assert 0 < frusta <= max_frusta_share, (scene, name, frusta)
+        assert per_cloud_pixel <= max_frusta_per_cloud_pixel, (scene, name, per_cloud_pixel)
+
+
+def _scene(rng, which, scale=1.0):
+    xyz, rgb, centres, R = SCENES[which](rng)
+    return view.Scene(xyz * scale, rgb, centres * scale, R, ORIGIN)
+
+
+def test_frustum_depth_follows_the_scene():
+    for which in SCENES:
+        base = _scene(np.random.default_rng(3), which)
+        depth = base.frustum_depth_m()
+        # the same scene in other units: the frusta scale with it
+        for scale in (1e-3, 1e4):
+            scaled = _scene(np.random.default_rng(3), which, scale)
+            assert scaled.frustum_depth_m() == pytest.approx(depth * scale, rel=1e-9)
+        # never more than the shares of the cloud, of the cameras' spread and spacing
+        assert depth <= view.FRUSTUM_CLOUD_FRACTION * base.cloud_extent_m() * (1 + 1e-12)
+        assert depth <= view.FRUSTUM_SPREAD_FRACTION * base.camera_spread_m() * (1 + 1e-12)
+        assert depth <= view.FRUSTUM_SPACING_FRACTION * base.camera_spacing_m() * (1 + 1e-12)
+        # and so neighbouring frusta (base 2 x depth x tan x aspect wide) do not touch
+        width = 2 * depth * view.FRUSTUM_TAN_HALF_HEIGHT * view.FRUSTUM_ASPECT
+        assert width < base.camera_spacing_m()
+    survey = _scene(np.random.default_rng(3), "large")
+    assert survey.camera_spacing_m() == pytest.approx(800 * 0.84 / 11)
+    # no cameras to compare with: a share of the cloud; one camera, no cloud: 1 m
+    lone = view.Scene(survey.xyz_enu_m, None, survey.camera_enu_m[:1],
+                      survey.world_from_camera[:1], ORIGIN)
+    assert lone.frustum_depth_m() == pytest.approx(
+        view.FRUSTUM_CLOUD_FRACTION * survey.cloud_extent_m())
+    alone = view.Scene(np.zeros((0, 3)), None, np.zeros((1, 3)), np.eye(3)[None], ORIGIN)
+    assert alone.frustum_depth_m() == 1.0
+    # cameras at the same place (a tripod) are no spacing
+    tripod = view.Scene(survey.xyz_enu_m, None, np.zeros((5, 3)), np.tile(np.eye(3), (5, 1, 1)),
+                        ORIGIN)
+    assert tripod.camera_spacing_m() == 0.0 and tripod.frustum_depth_m() > 0
+
+
+def test_view_png_matplotlib_panels(out_dir, tmp_path, monkeypatch, caplog):
+    png = tmp_path / "mpl.png"
+    assert view.render_png(out_dir, png, width=900, height=600, backend="matplotlib") \
+        == "matplotlib"
+    _check_image(png, 900, 600)
+
+    def no_vulkan(*args, **kwargs):
+        raise FusemapError("open3d's OffscreenRenderer is unavailable (simulated)")
+
+    monkeypatch.setattr(view, "_render_open3d", no_vulkan)
+    with caplog.at_level(logging.WARNING, logger="pipeline.view"):
+        assert view.render_png(out_dir, png, width=900, height=600) == "matplotlib"
+    assert caplog.text.count("falling back") == 1  # once, not once a panel
+    _check_image(png, 900, 600)
