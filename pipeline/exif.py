@@ -1,12 +1,12 @@
-"""Photo metadata: what a phone writes into a JPEG (EXIF via piexif, Mapillary-app JSON), read
-tolerantly, and a writer that writes it the same way.
+"""Photo metadata: what a phone or a drone writes into a JPEG or a HEIC (EXIF via piexif, XMP,
+Mapillary-app JSON), read tolerantly, and a writer that writes EXIF the way a phone does.
 
 `read_photo_meta` returns a `PhotoMeta` whose fields are ``None`` when the photo does not say, and
 whose ``warnings`` name every fallback taken and every broken tag ignored (like OpenSfM's
-``exif.py``, each fallback is also logged). A damaged EXIF segment costs only the damaged tags: the
-TIFF structure is checked entry by entry before piexif sees it, and entries that point outside
-the segment are dropped with a warning. Only a file that is not an image at all (empty, garbage,
-a truncated header) raises `BadInputError`.
+``exif.py``; each is also logged, at DEBUG). A damaged EXIF segment costs only the damaged tags:
+the TIFF structure is checked entry by entry before piexif sees it, and entries that point outside
+the segment are dropped with a warning; a broken XMP packet costs only the XMP fields. Only a file
+that is not an image at all (empty, garbage, a truncated header) raises `BadInputError`.
 
 Conventions:
 
@@ -18,6 +18,20 @@ Conventions:
   time zone was applied.
 - ``compass_deg`` is clockwise from north, ``compass_source`` says true or magnetic.
 - ``accel_device_g`` is the Mapillary app's gravity vector in g, device frame.
+- ``gimbal_*_deg``/``flight_*_deg`` are the camera's and the airframe's attitude as the drone
+  writes them in XMP, degrees, unconverted: DJI (``drone-dji:GimbalPitchDegree`` ...) has pitch 0
+  level and -90 nadir, yaw clockwise from north; Pix4D/Sentera ``Camera:Yaw/Pitch/Roll`` go to
+  ``gimbal_*_deg`` in their writer's own convention. ``attitude_source`` says which
+  (``"drone-dji XMP"``, ``"Camera XMP"``). ``relative_altitude_m`` is DJI's height above the
+  take-off point, ``absolute_altitude_m`` its altitude (barometric/GNSS, m).
+- HEIC/HEIF (iPhones since iOS 11) is read through pillow-heif: ``width``/``height`` are the
+  pixel grid before the HEIF's rotation/mirroring (as for a JPEG, the grid the sensor wrote) and
+  ``orientation`` the EXIF flag that turns it upright, so a HEIC and the JPEG of the same shot
+  give the same `PhotoMeta`. pycolmap cannot read HEIC: `heif_to_jpeg` writes the JPEG copy SfM
+  reads (that grid, with the EXIF and its Orientation).
+
+Notes (``PhotoMeta.warnings``) are per photo; `summarize_notes` turns a folder's notes into one
+line per kind, with a count and the first file, for the terminal and the run report.
 """
 
 from __future__ import annotations
@@ -30,7 +44,9 @@ import os
 import re
 import struct
 import tempfile
-from collections.abc import Callable, Mapping
+import xml.etree.ElementTree as ET
+import zlib
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from datetime import UTC, datetime, timedelta, timezone, tzinfo
 from pathlib import Path
@@ -45,8 +61,12 @@ from pipeline.errors import BadInputError
 
 __all__ = [
     "PhotoMeta",
+    "heif_to_jpeg",
+    "is_heif",
     "list_photos",
+    "parse_timezone",
     "read_photo_meta",
+    "summarize_notes",
     "write_photo_exif",
 ]
 
@@ -71,6 +91,15 @@ _HEAD_BYTES = 1 << 20
 
 _MAGIC = {b"\xff\xd8\xff": "jpeg", b"\x89PNG\r\n\x1a\n": "png", b"II*\x00": "tiff",
           b"MM\x00*": "tiff"}
+#: major brands of a HEIF still image's ``ftyp`` box (ISO/IEC 23008-12; AVIF is not read)
+_HEIF_BRANDS = frozenset({b"heic", b"heix", b"heim", b"heis", b"hevc", b"hevx", b"hevm", b"hevs",
+                          b"mif1", b"msf1"})
+#: bytes a file's kind is sniffed from (a HEIF ``ftyp`` box starts at byte 4)
+_SNIFF_BYTES = 32
+#: JPEG quality of the copy pycolmap reads of a HEIC photo, and the copy's format version (a
+#: change of either invalidates the cached copies)
+HEIF_JPEG_QUALITY = 95
+HEIF_COPY_VERSION = 1
 _FIX_NOT_IMAGE = "remove it from the images folder, or re-export it from the phone as JPEG"
 _FIX_DAMAGED = "re-export or re-copy the photo from the phone, or remove it from the images folder"
 
@@ -81,6 +110,20 @@ _POINTER_TAGS = {("0th", _IMG.ExifTag): "Exif", ("0th", _IMG.GPSTag): "GPS",
 _TIFF_TYPE_SIZE = {1: 1, 2: 1, 3: 2, 4: 4, 5: 8, 6: 1, 7: 1, 8: 2, 9: 4, 10: 8, 11: 4, 12: 8}
 _UNKNOWN_TAG = 0xFFFF  # a tag number piexif does not know: it skips such entries
 _FOCAL_PLANE_UNIT_MM = {2: 25.4, 3: 10.0, 4: 1.0, 5: 0.001}
+
+# XMP (Adobe XMP spec part 3: the JPEG APP1 packet, PNG iTXt, TIFF tag 700)
+_XMP_APP1 = b"http://ns.adobe.com/xap/1.0/\x00"
+_XMP_EXTENSION_APP1 = b"http://ns.adobe.com/xmp/extension/\x00"
+_RDF_NS = "http://www.w3.org/1999/02/22-rdf-syntax-ns#"
+#: namespace URIs (without a trailing slash, lower case) -> the prefix the notes use
+_XMP_NAMESPACES = {"http://www.dji.com/drone-dji/1.0": "drone-dji",
+                   "http://pix4d.com/camera/1.0": "Camera"}
+#: XMP attitude angles beyond this magnitude (deg) are refused
+MAX_XMP_ANGLE_DEG = 360.0
+#: XMP altitudes beyond this magnitude (m) are refused
+MAX_XMP_ALTITUDE_M = 100_000.0
+#: a kind of note with more distinct texts than this is summarised as one line
+MAX_NOTE_VARIANTS = 3
 
 _EXIF_DATETIME = re.compile(r"(\d{4})[:\-](\d\d)[:\-](\d\d)[ T](\d\d):(\d\d):(\d\d)(?:\.(\d+))?")
 _UTC_OFFSET = re.compile(r"([+-])(\d\d):?(\d\d)")
@@ -111,11 +154,24 @@ class PhotoMeta:
     compass_accuracy_deg: float | None = None
     compass_source: str = "none"  # e.g. "GPSImgDirection (true)", "MAPCompassHeading.TrueHeading"
     accel_device_g: tuple[float, float, float] | None = None  # gravity, g, device frame
+    # attitude from XMP, degrees as written (DJI: pitch -90 = nadir, yaw clockwise from north)
+    gimbal_pitch_deg: float | None = None
+    gimbal_yaw_deg: float | None = None
+    gimbal_roll_deg: float | None = None
+    flight_pitch_deg: float | None = None
+    flight_yaw_deg: float | None = None
+    flight_roll_deg: float | None = None
+    relative_altitude_m: float | None = None  # DJI: above the take-off point
+    absolute_altitude_m: float | None = None  # DJI: the aircraft's altitude
+    attitude_source: str = "none"  # "drone-dji XMP", "Camera XMP"
+    file_format: str = ""  # "jpeg", "png", "tiff", "heif" (from the content)
     warnings: list[str] = field(default_factory=list)
 
 
 class _Notes:
-    """Collects a photo's warnings and logs each one (fallbacks at INFO, broken tags at WARNING)."""
+    """Collects a photo's warnings (fallbacks taken, broken tags ignored), each logged at DEBUG:
+    a folder's notes reach the terminal and the run report once per kind, through
+    `summarize_notes`, not once per photo."""
 
     def __init__(self, path: str) -> None:
         self.path = path
@@ -123,22 +179,33 @@ class _Notes:
 
     def fallback(self, message: str) -> None:
         self.items.append(message)
-        logger.info("%s: %s", self.path, message)
+        logger.debug("%s: %s", self.path, message)
 
     def broken(self, message: str) -> None:
         self.items.append(message)
-        logger.warning("%s: %s", self.path, message)
+        logger.debug("%s: broken: %s", self.path, message)
 
 
 # ----------------------------------------------------------------------------- file structure
 
 
 def _sniff(head: bytes) -> str | None:
-    """``"jpeg"``, ``"png"``, ``"tiff"`` from a file's first bytes, else None."""
+    """``"jpeg"``, ``"png"``, ``"tiff"``, ``"heif"`` from a file's first bytes, else None."""
     for magic, kind in _MAGIC.items():
         if head.startswith(magic):
             return kind
+    if head[4:8] == b"ftyp" and head[8:12] in _HEIF_BRANDS:
+        return "heif"
     return None
+
+
+def is_heif(path: str | os.PathLike[str]) -> bool:
+    """Whether the file is a HEIC/HEIF image, by content (False if it cannot be read)."""
+    try:
+        with open(path, "rb") as f:
+            return _sniff(f.read(_SNIFF_BYTES)) == "heif"
+    except OSError:
+        return False
 
 
 @dataclass(slots=True)
@@ -147,6 +214,9 @@ class _Scan:
     tiff: bytes | None = None  # the EXIF TIFF structure (after "Exif\0\0")
     problem: str = ""  # why the structure walk stopped early, "" if it did not
     image_data_at: int = -1  # JPEG: where the first scan (the entropy-coded data) starts
+    xmp: bytes | None = None  # the XMP packet (JPEG APP1, PNG iTXt, HEIF item)
+    extended_xmp: bool = False  # JPEG: an extended XMP part (not read) is present
+    heif_orientation: int | None = None  # HEIF: the EXIF flag its irot/imir amount to
 
 
 _SOF_MARKERS = frozenset(range(0xC0, 0xD0)) - {0xC4, 0xC8, 0xCC}
@@ -183,6 +253,10 @@ def _scan_jpeg(data: bytes) -> _Scan:
         payload = data[pos + 4:end]
         if marker == 0xE1 and payload.startswith(b"Exif\x00\x00") and scan.tiff is None:
             scan.tiff = payload[6:]
+        elif marker == 0xE1 and payload.startswith(_XMP_APP1) and scan.xmp is None:
+            scan.xmp = payload[len(_XMP_APP1):]
+        elif marker == 0xE1 and payload.startswith(_XMP_EXTENSION_APP1):
+            scan.extended_xmp = True
         elif marker in _SOF_MARKERS and len(payload) >= 5 and scan.size is None:
             height, width = struct.unpack_from(">HH", payload, 1)
             if width > 0 and height > 0:
@@ -206,10 +280,155 @@ def _scan_png(data: bytes) -> _Scan:
                 scan.size = (width, height)
         elif kind == b"eXIf" and scan.tiff is None:
             scan.tiff = body[6:] if body.startswith(b"Exif\x00\x00") else body
+        elif kind == b"iTXt" and body.startswith(b"XML:com.adobe.xmp\x00") and scan.xmp is None:
+            scan.xmp = _png_itxt_text(body)
         elif kind in (b"IDAT", b"IEND"):
             return scan
         pos += 12 + length
     scan.problem = "file ends before the image data"
+    return scan
+
+
+def _png_itxt_text(body: bytes) -> bytes:
+    """The text of a PNG iTXt chunk (keyword, flags, language and translated keyword skipped;
+    inflated when compressed); what cannot be unpacked is returned as is, for the XMP parser to
+    report."""
+    parts = body.split(b"\x00", 1)
+    rest = parts[1] if len(parts) == 2 else b""
+    if len(rest) < 2:
+        return rest
+    compressed, text = rest[0], rest[2:]
+    fields = text.split(b"\x00", 2)  # language, translated keyword, text
+    text = fields[2] if len(fields) == 3 else text
+    if compressed:
+        try:
+            return zlib.decompressobj().decompress(text, 1 << 24)
+        except zlib.error:
+            return text
+    return text
+
+
+def _tiff_from_heif_exif(exif: bytes) -> bytes:
+    """The TIFF structure in the EXIF bytes pillow-heif returns (``Exif\\0\\0`` + TIFF; some
+    writers keep the HEIF item's 4-byte offset before it)."""
+    if exif.startswith(b"Exif\x00\x00"):
+        return exif[6:]
+    for at in range(0, min(len(exif), 16)):
+        if exif[at:at + 4] in (b"II*\x00", b"MM\x00*"):
+            return exif[at:]
+    return exif  # _sanitize_tiff reports that it has no TIFF header
+
+
+def _display_transform(a: np.ndarray, orientation: int) -> np.ndarray:
+    """The stored grid ``a`` as EXIF ``orientation`` says to show it (rows, columns first)."""
+    return {1: lambda x: x, 2: lambda x: x[:, ::-1], 3: lambda x: x[::-1, ::-1],
+            4: lambda x: x[::-1], 5: lambda x: np.swapaxes(x, 0, 1),
+            6: lambda x: np.rot90(x, -1), 7: lambda x: np.rot90(x, -1)[::-1],
+            8: lambda x: np.rot90(x, 1)}[orientation](a)
+
+
+def _stored_from_display(a: np.ndarray, orientation: int) -> np.ndarray:
+    """Undo `_display_transform`: the grid a sensor wrote, from the upright image."""
+    inverse = {6: 8, 8: 6}.get(orientation, orientation)  # the others are their own inverse
+    return _display_transform(a, inverse)
+
+
+def _heif_orientation(transformations: Any) -> int | None:
+    """The EXIF orientation that a HEIF image's transformations (pillow-heif's tuple of
+    ``("irot", ccw_deg)``, ``("imir", axis)``, ``("clap", ...)``, applied in order) amount to, or
+    None when they are not known."""
+    if not isinstance(transformations, tuple):
+        return None
+    probe = np.arange(6).reshape(2, 3)
+    out = probe
+    for t in transformations:
+        if not isinstance(t, tuple) or not t:
+            return None
+        if t[0] == "clap":  # a crop keeps the orientation
+            continue
+        if t[0] == "irot" and len(t) == 2 and isinstance(t[1], int) and t[1] % 90 == 0:
+            out = np.rot90(out, t[1] // 90)  # counter-clockwise
+        elif t[0] == "imir" and len(t) == 2 and t[1] in (0, 1):
+            out = out[:, ::-1] if t[1] == 1 else out[::-1]  # 1: left-right, 0: top-bottom
+        else:
+            return None
+    for orientation in range(1, 9):
+        shown = _display_transform(probe, orientation)
+        if shown.shape == out.shape and np.array_equal(shown, out):
+            return orientation
+    return None  # pragma: no cover - the eight cover every rotation and mirroring
+
+
+def _open_heif(path: str | os.PathLike[str], p: str) -> Any:
+    """pillow-heif's HeifFile (lazy: the pixels are decoded when used); BadInputError when
+    pillow-heif is missing or libheif cannot parse the container."""
+    try:
+        import pillow_heif
+    except ImportError as e:  # pragma: no cover - pillow-heif is a dependency
+        raise BadInputError("a HEIC/HEIF photo, and pillow-heif (which reads them) is not "
+                            "installed", path=p, fix="pip install pillow-heif, or export the "
+                            "photos from the phone as JPEG") from e
+    try:
+        heif = pillow_heif.open_heif(path, convert_hdr_to_8bit=True)
+        if len(heif) == 0:
+            raise ValueError("no image in the file")
+        return heif
+    except (ValueError, RuntimeError, EOFError, SyntaxError, OSError, IndexError) as e:
+        raise BadInputError(f"HEIC/HEIF container is damaged or unsupported (libheif: "
+                            f"{str(e).strip() or type(e).__name__})", path=p,
+                            fix=_FIX_DAMAGED) from None
+
+
+def _heif_boxes_problem(path: str | os.PathLike[str]) -> str:
+    """Why the top-level ISO-BMFF boxes of a HEIF do not tile the file ("" when they do): a
+    box running past the end is a truncated file, whose pixels will not decode (libheif reads
+    them lazily, so the header alone does not tell)."""
+    try:
+        with open(path, "rb") as f:
+            end = os.fstat(f.fileno()).st_size
+            pos = 0
+            while pos + 8 <= end:
+                f.seek(pos)
+                size, kind = struct.unpack(">I4s", f.read(8))
+                label = kind.decode("latin-1")
+                if size == 1:  # a 64-bit size follows
+                    raw = f.read(8)
+                    if len(raw) < 8:
+                        return f"box {label!r} at byte {pos} is cut short"
+                    (size,) = struct.unpack(">Q", raw)
+                elif size == 0:  # the box runs to the end of the file
+                    return ""
+                if size < 8:
+                    return f"box {label!r} at byte {pos} has an invalid size {size}"
+                if pos + size > end:
+                    return (f"box {label!r} at byte {pos} runs past the end of the file: the "
+                            "file is truncated, its pixels will not decode")
+                pos += size
+            return "" if pos == end else f"{end - pos} stray bytes at the end of the file"
+    except OSError as e:  # pragma: no cover - it was just read
+        return f"cannot be read again ({e.strerror or e})"
+
+
+def _scan_heif(path: str | os.PathLike[str], p: str) -> _Scan:
+    """Display size, EXIF, XMP and the rotation/mirroring of a HEIF's primary image."""
+    heif = _open_heif(path, p)
+    scan = _Scan()
+    scan.problem = _heif_boxes_problem(path)
+    info = heif.info
+    w, h = heif.size
+    if w > 0 and h > 0:
+        scan.size = (int(w), int(h))  # upright: after the HEIF's transformations
+    exif = info.get("exif")
+    if isinstance(exif, bytes | bytearray) and exif:
+        scan.tiff = _tiff_from_heif_exif(bytes(exif))
+    xmp = info.get("xmp")
+    if isinstance(xmp, bytes | bytearray) and xmp:
+        scan.xmp = bytes(xmp)
+    try:  # pillow-heif keeps the transformations on its C image (not a public attribute)
+        primary = heif[heif.primary_index]
+        scan.heif_orientation = _heif_orientation(primary._c_image.transformations)
+    except (AttributeError, IndexError, TypeError):
+        scan.heif_orientation = None
     return scan
 
 
@@ -557,7 +776,176 @@ def _focal_px(meta: PhotoMeta, exif: Mapping[int, Any], sensor_width_mm: float |
     return None
 
 
+# ----------------------------------------------------------------------------- XMP
+
+#: (XMP property, PhotoMeta field, limit, unit) read from DJI's drone-dji namespace
+_DJI_XMP = (("GimbalPitchDegree", "gimbal_pitch_deg", MAX_XMP_ANGLE_DEG, "deg"),
+            ("GimbalYawDegree", "gimbal_yaw_deg", MAX_XMP_ANGLE_DEG, "deg"),
+            ("GimbalRollDegree", "gimbal_roll_deg", MAX_XMP_ANGLE_DEG, "deg"),
+            ("FlightPitchDegree", "flight_pitch_deg", MAX_XMP_ANGLE_DEG, "deg"),
+            ("FlightYawDegree", "flight_yaw_deg", MAX_XMP_ANGLE_DEG, "deg"),
+            ("FlightRollDegree", "flight_roll_deg", MAX_XMP_ANGLE_DEG, "deg"),
+            ("RelativeAltitude", "relative_altitude_m", MAX_XMP_ALTITUDE_M, "m"),
+            ("AbsoluteAltitude", "absolute_altitude_m", MAX_XMP_ALTITUDE_M, "m"))
+#: Pix4D/Sentera Camera namespace: the camera's attitude, into the gimbal fields
+_CAMERA_XMP = (("Pitch", "gimbal_pitch_deg"), ("Yaw", "gimbal_yaw_deg"),
+               ("Roll", "gimbal_roll_deg"))
+_BOMS = ((b"\x00\x00\xfe\xff", "utf-32-be"), (b"\xff\xfe\x00\x00", "utf-32-le"),
+         (b"\xef\xbb\xbf", "utf-8"), (b"\xfe\xff", "utf-16-be"), (b"\xff\xfe", "utf-16-le"))
+_XML_DECLARATION = re.compile(r"\s*<\?xml\b[^>]*\?>")
+
+
+def _xmp_text(packet: bytes, notes: _Notes) -> str | None:
+    """An XMP packet as text: UTF-8, or UTF-16/32 by a byte-order mark (the encodings XMP
+    allows); the padding after it (spaces, NULs) and an XML declaration are cut."""
+    codec = "utf-8"
+    for bom, name in _BOMS:
+        if packet.startswith(bom):
+            codec, packet = name, packet[len(bom):]
+            break
+    else:
+        if packet[:2] == b"<\x00":
+            codec = "utf-16-le"
+        elif packet[:2] == b"\x00<":
+            codec = "utf-16-be"
+    try:
+        text = packet.decode(codec)
+    except UnicodeDecodeError as e:
+        notes.broken(f"XMP packet is not {codec.upper()} text (byte {e.start}): XMP ignored")
+        return None
+    return _XML_DECLARATION.sub("", text.rstrip("\x00 \t\r\n"), count=1)
+
+
+def _xmp_properties(packet: bytes, notes: _Notes) -> dict[tuple[str, str], str]:
+    """``{(prefix, name): text}`` of the simple properties in the namespaces of
+    `_XMP_NAMESPACES` (matched by URI, not by prefix) of every ``rdf:Description``, written as
+    attributes or as child elements. A packet that does not parse is reported and gives ``{}``."""
+    text = _xmp_text(packet, notes)
+    if text is None:
+        return {}
+    if "<!DOCTYPE" in text or "<!ENTITY" in text:
+        notes.broken("XMP packet has a DTD (<!DOCTYPE or <!ENTITY, never part of XMP): "
+                     "XMP ignored")
+        return {}
+    try:
+        root = ET.fromstring(text)
+    except (ET.ParseError, ValueError) as e:
+        notes.broken(f"XMP packet is not well-formed XML ({e}): XMP ignored, EXIF kept")
+        return {}
+    props: dict[tuple[str, str], str] = {}
+
+    def add(tag: str, value: str | None) -> None:
+        if value is None or not tag.startswith("{"):
+            return
+        uri, _, name = tag[1:].partition("}")
+        prefix = _XMP_NAMESPACES.get(uri.rstrip("/").lower())
+        if prefix is not None and (prefix, name) not in props:
+            props[prefix, name] = value
+
+    for desc in root.iter(f"{{{_RDF_NS}}}Description"):
+        for tag, value in desc.attrib.items():
+            add(tag, value)
+        for child in desc:
+            if len(child) == 0:
+                add(child.tag, child.text)
+    return props
+
+
+def _xmp_number(props: Mapping[tuple[str, str], str], prefix: str, name: str, limit: float,
+                unit: str, notes: _Notes) -> float | None:
+    """A property's value (``"+39.80"``, ``"-89.90"``), None when absent; an unreadable or
+    out-of-range value is reported and ignored."""
+    if (prefix, name) not in props:
+        return None
+    text = props[prefix, name].strip()
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    if not math.isfinite(value):
+        notes.broken(f"XMP {prefix}:{name} = {_short(text)} is not a number: ignored")
+        return None
+    if abs(value) > limit:
+        notes.broken(f"XMP {prefix}:{name} = {value:g} {unit} is beyond +-{limit:g} {unit}: "
+                     "ignored")
+        return None
+    return value
+
+
+def _xmp_attitude(meta: PhotoMeta, packet: bytes | None, notes: _Notes) -> None:
+    """The gimbal/flight attitude and altitudes from DJI's XMP, else the camera attitude from
+    Pix4D/Sentera's Camera namespace, into ``meta``."""
+    if packet is None:
+        return
+    props = _xmp_properties(packet, notes)
+    if not props:
+        return
+    sources = []
+    for name, attr, limit, unit in _DJI_XMP:
+        setattr(meta, attr, _xmp_number(props, "drone-dji", name, limit, unit, notes))
+    if any(getattr(meta, attr) is not None for _, attr, _, unit in _DJI_XMP if unit == "deg"):
+        sources.append("drone-dji XMP")
+    camera = {attr: _xmp_number(props, "Camera", name, MAX_XMP_ANGLE_DEG, "deg", notes)
+              for name, attr in _CAMERA_XMP}
+    if any(v is not None for v in camera.values()):
+        if any(getattr(meta, attr) is not None for attr in camera):
+            notes.fallback("XMP has drone-dji gimbal angles and Camera:Yaw/Pitch/Roll: "
+                           "using drone-dji's")
+        else:
+            for attr, value in camera.items():
+                setattr(meta, attr, value)
+            sources.append("Camera XMP")
+    meta.attitude_source = " + ".join(sources) or "none"
+
+
 # ----------------------------------------------------------------------------- time
+
+
+#: what the notes call the option that sets the camera clock's zone (``fusemap run``)
+TIMEZONE_OPTION = "--timezone or [run] timezone"
+_TIMEZONE_OFFSET = re.compile(r"(?:UTC|GMT)?([+-])(\d{1,2})(?::?(\d\d))?", re.IGNORECASE)
+
+
+def parse_timezone(text: str) -> tzinfo:
+    """A camera clock's time zone from ``--timezone`` / ``[run] timezone``: an IANA name
+    (``"Europe/Berlin"``, daylight saving applied per photo), ``"UTC"``/``"Z"``, or a fixed UTC
+    offset (``"+02:00"``, ``"-0700"``, ``"+5:45"``, ``"UTC+2"``).
+
+    Raises
+    ------
+    ValueError
+        Anything else; the message (one line, to follow the value: ``"is not an IANA time zone
+        name ..."``) says what is accepted.
+    """
+    value = text.strip() if isinstance(text, str) else ""
+    accepted = "an IANA time zone name (e.g. Europe/Berlin) or a UTC offset (e.g. +02:00)"
+    if not value:
+        raise ValueError(f"is empty: give {accepted}")
+    if value.upper() in ("UTC", "Z", "GMT"):
+        return UTC
+    m = _TIMEZONE_OFFSET.fullmatch(value)
+    if m is not None:
+        hours, minutes = int(m[2]), int(m[3] or 0)
+        if hours * 60 + minutes > 14 * 60 or minutes > 59:
+            raise ValueError("is beyond the UTC offsets -14:00..+14:00")
+        total = hours * 60 + minutes
+        return timezone(timedelta(minutes=-total if m[1] == "-" else total))
+    try:
+        return ZoneInfo(value)
+    except (ZoneInfoNotFoundError, ValueError, OSError):
+        raise ValueError(f"is not {accepted}") from None
+
+
+def _zone_label(tz: tzinfo) -> str:
+    """``Europe/Berlin`` for a named zone, ``+02:00`` for a fixed offset."""
+    key = getattr(tz, "key", None)
+    if isinstance(key, str):
+        return key
+    offset = tz.utcoffset(None)
+    if offset is None:  # pragma: no cover - a tzinfo without a fixed offset and no name
+        return str(tz)
+    minutes = round(offset.total_seconds() / 60)
+    return f"{'-' if minutes < 0 else '+'}{abs(minutes) // 60:02d}:{abs(minutes) % 60:02d}"
 
 
 def _as_tzinfo(tz: tzinfo | float | None) -> tzinfo | None:
@@ -684,12 +1072,22 @@ def _capture_time(exif: Mapping[int, Any], gps: Mapping[int, Any],
         if zone is not None:
             t = naive.replace(tzinfo=zone).timestamp() + frac
             return (t, label) if _in_range(t, label, notes) else (None, "none")
+        as_utc = naive.replace(tzinfo=UTC).timestamp() + frac
         if tz is not None:
             t = naive.replace(tzinfo=tz).timestamp() + frac
-            notes.fallback(f"{label} has no time zone: used the tz argument "
-                           f"({naive.replace(tzinfo=tz):%z})")
-            return (t, f"{label}+tz argument") if _in_range(t, label, notes) else (None, "none")
-        as_utc = naive.replace(tzinfo=UTC).timestamp() + frac
+            given = naive.replace(tzinfo=tz)
+            notes.fallback(f"{label} has no time zone: used the given timezone "
+                           f"{_zone_label(tz)} ({TIMEZONE_OPTION}), UTC offset {given:%z}")
+            if gps_t is not None:
+                quarter = round((as_utc - gps_t) / 900.0) * 900.0
+                implied = naive.replace(tzinfo=timezone(timedelta(seconds=quarter)))
+                if (abs(as_utc - gps_t - quarter) <= TZ_INFER_TOLERANCE_S
+                        and abs(quarter) <= 14 * 3600 and abs(as_utc - t - quarter) > 1.0):
+                    notes.broken(f"{label}: the given timezone {_zone_label(tz)} (UTC offset "
+                                 f"{given:%z}) disagrees with the GPS time stamp, which implies "
+                                 f"UTC offset {implied:%z}: check {TIMEZONE_OPTION}")
+            return ((t, f"{label}+timezone option") if _in_range(t, label, notes)
+                    else (None, "none"))
         if gps_t is not None:
             delta = as_utc - gps_t
             quarter = round(delta / 900.0) * 900.0
@@ -700,8 +1098,9 @@ def _capture_time(exif: Mapping[int, Any], gps: Mapping[int, Any],
                 t = as_utc - quarter
                 return ((t, f"{label}+offset from GPS time") if _in_range(t, label, notes)
                         else (None, "none"))
-        notes.broken(f"{label} has no time zone and no tz argument was given: taken as UTC "
-                     "(may be off by hours)")
+        notes.broken(f"{label} has no time zone and no GPS time to infer one from: taken as UTC "
+                     f"(may be off by hours; give the camera's zone with {TIMEZONE_OPTION}, e.g. "
+                     "Europe/Berlin or +02:00)")
         return (as_utc, f"{label} taken as UTC") if _in_range(as_utc, label, notes) else (
             None, "none")
 
@@ -760,11 +1159,12 @@ def read_photo_meta(path: str | os.PathLike[str], *, tz_offset_h: tzinfo | float
     Parameters
     ----------
     path
-        A JPEG, PNG or TIFF file (recognised by content, not name).
+        A JPEG, PNG, TIFF or HEIC/HEIF file (recognised by content, not name).
     tz_offset_h
         Time zone of the camera clock when the photo records none: hours east of UTC
-        (-14..14) or a `tzinfo` (``ZoneInfo("Europe/Stockholm")`` gets daylight saving right).
-        Used only when neither OffsetTimeOriginal nor MAPLocalTimeZone is present.
+        (-14..14) or a `tzinfo` (``ZoneInfo("Europe/Stockholm")`` gets daylight saving right;
+        `parse_timezone` reads ``--timezone``). Used only when neither OffsetTimeOriginal nor
+        MAPLocalTimeZone is present; a GPS time stamp that implies another offset is reported.
     default_dop_to_m
         Metres per unit of GPSDOP, used only when neither GPSHPositioningError nor
         MAPGPSAccuracyMeters is present. A DOP has no unit (accuracy ~ DOP x ~5 m UERE), but
@@ -780,11 +1180,14 @@ def read_photo_meta(path: str | os.PathLike[str], *, tz_offset_h: tzinfo | float
     `tz_offset_h`, else an offset inferred from the GPS time stamp, else is taken as UTC with a
     warning. DateTime (IFD0) is not used: editors rewrite it.
 
+    XMP (the JPEG APP1 packet, PNG iTXt, TIFF XMLPacket, the HEIF's XMP item) gives the drone
+    attitude fields; a packet that does not parse is a warning, and the EXIF is still read.
+
     Raises
     ------
     BadInputError
-        The file cannot be read, is empty, is not a JPEG/PNG/TIFF, or its header is truncated or
-        damaged so that not even its size can be read.
+        The file cannot be read, is empty, is not a JPEG/PNG/TIFF/HEIF, its header is truncated
+        or damaged so that not even its size can be read, or libheif cannot parse a HEIF.
     """
     p = str(path)
     try:
@@ -798,15 +1201,17 @@ def read_photo_meta(path: str | os.PathLike[str], *, tz_offset_h: tzinfo | float
         raise BadInputError("empty file, not an image", path=p, fix=_FIX_NOT_IMAGE)
     kind = _sniff(data)
     if kind is None:
-        raise BadInputError(f"not a JPEG, PNG or TIFF image (starts with {data[:8]!r})",
-                            path=p, fix=_FIX_NOT_IMAGE)
-    if not complete and kind != "jpeg":
+        raise BadInputError(f"not a JPEG, PNG or TIFF image, nor HEIC/HEIF (starts with "
+                            f"{data[:8]!r})", path=p, fix=_FIX_NOT_IMAGE)
+    if not complete and kind not in ("jpeg", "heif"):
         data = Path(path).read_bytes()
         complete = True
     notes = _Notes(p)
 
     scan = _Scan()
-    if kind == "jpeg":
+    if kind == "heif":
+        scan = _scan_heif(path, p)
+    elif kind == "jpeg":
         scan = _scan_jpeg(data)
         if scan.size is None and not complete:
             data = Path(path).read_bytes()
@@ -816,6 +1221,8 @@ def read_photo_meta(path: str | os.PathLike[str], *, tz_offset_h: tzinfo | float
         scan = _scan_png(data)
     else:
         scan.tiff = data
+    if scan.extended_xmp:
+        notes.fallback("extended XMP (a second packet beyond 64 KB) is not read: main packet only")
     if scan.problem:
         notes.broken(f"{kind.upper()} structure: {scan.problem}")
     elif kind == "jpeg" and scan.image_data_at >= 0:
@@ -834,6 +1241,8 @@ def read_photo_meta(path: str | os.PathLike[str], *, tz_offset_h: tzinfo | float
     zeroth, exif, gps = ifds["0th"], ifds["Exif"], ifds["GPS"]
 
     size = scan.size
+    if size is None and kind == "heif":
+        raise BadInputError("HEIC/HEIF primary image has no size", path=p, fix=_FIX_DAMAGED)
     if size is None and kind == "tiff":
         w = _integer(zeroth.get(_IMG.ImageWidth))
         h = _integer(zeroth.get(_IMG.ImageLength))
@@ -855,7 +1264,17 @@ def read_photo_meta(path: str | os.PathLike[str], *, tz_offset_h: tzinfo | float
         size = (int(decoded.shape[1]), int(decoded.shape[0]))
         notes.broken(f"image size not in the {kind.upper()} header: taken from decoding it")
 
-    meta = PhotoMeta(path=p, width=size[0], height=size[1])
+    orientation = _tag(zeroth, _IMG.Orientation, _integer, "Orientation", notes)
+    if orientation is not None and not 1 <= orientation <= 8:
+        notes.broken(f"EXIF Orientation = {orientation} is not 1..8: ignored")
+        orientation = None
+    if kind == "heif":
+        orientation, size = _heif_grid(scan, size, orientation, notes)
+    if orientation is None and _IMG.Orientation not in zeroth:
+        notes.fallback("no EXIF Orientation: caller should assume 1 (upright)")
+
+    meta = PhotoMeta(path=p, width=size[0], height=size[1], file_format=kind)
+    meta.orientation = orientation
     exif_w = _tag(exif, _EXF.PixelXDimension, _integer, "PixelXDimension", notes)
     exif_h = _tag(exif, _EXF.PixelYDimension, _integer, "PixelYDimension", notes)
     if exif_w is not None and exif_h is not None and (exif_w, exif_h) != size:
@@ -873,14 +1292,6 @@ def read_photo_meta(path: str | os.PathLike[str], *, tz_offset_h: tzinfo | float
             setattr(meta, attr, value.strip())
             notes.fallback(f"no EXIF {attr.capitalize()}: using {key}")
 
-    orientation = _tag(zeroth, _IMG.Orientation, _integer, "Orientation", notes)
-    if orientation is not None and not 1 <= orientation <= 8:
-        notes.broken(f"EXIF Orientation = {orientation} is not 1..8: ignored")
-        orientation = None
-    if orientation is None and _IMG.Orientation not in zeroth:
-        notes.fallback("no EXIF Orientation: caller should assume 1 (upright)")
-    meta.orientation = orientation
-
     focal = _tag(exif, _EXF.FocalLength, _number, "FocalLength", notes)
     meta.focal_length_mm = focal if focal is not None and focal > 0 else None
     f35 = _tag(exif, _EXF.FocalLengthIn35mmFilm, _integer, "FocalLengthIn35mmFilm", notes)
@@ -895,12 +1306,46 @@ def read_photo_meta(path: str | os.PathLike[str], *, tz_offset_h: tzinfo | float
     meta.compass_deg, meta.compass_accuracy_deg, meta.compass_source = _compass(gps, mapillary,
                                                                                 notes)
     meta.accel_device_g = _gravity(mapillary, notes)
+    xmp = scan.xmp
+    if xmp is None and _IMG.XMLPacket in zeroth:  # TIFF (and some JPEGs): XMP in IFD0 tag 700
+        packet = zeroth[_IMG.XMLPacket]
+        xmp = bytes(packet) if isinstance(packet, bytes | tuple) else None
+    try:
+        _xmp_attitude(meta, xmp, notes)
+    except (ValueError, TypeError, OverflowError) as e:  # a value the parser let through
+        notes.broken(f"XMP unreadable ({type(e).__name__}: {e}): XMP ignored")
     meta.warnings = notes.items
     return meta
 
 
+def _heif_grid(scan: _Scan, size: tuple[int, int], exif_orientation: int | None,
+               notes: _Notes) -> tuple[int | None, tuple[int, int]]:
+    """(orientation, stored grid size) of a HEIF whose ``size`` is the upright (displayed)
+    one: libheif applies the HEIF's own rotation/mirroring (irot/imir), which is what viewers
+    show, so that wins over a disagreeing EXIF Orientation."""
+    heif = scan.heif_orientation
+    if heif is None:  # not known (another pillow-heif): Apple writes both alike
+        orientation = exif_orientation
+        if (exif_orientation or 1) != 1:
+            notes.fallback("the HEIF's own rotation is not known to this pillow-heif: taken "
+                           f"to be the EXIF Orientation {exif_orientation}")
+    elif exif_orientation is None:
+        orientation = heif if heif != 1 else None
+        if heif != 1:
+            notes.fallback(f"no EXIF Orientation: {heif} from the HEIF's own rotation/mirroring")
+    elif exif_orientation != heif:
+        notes.broken(f"EXIF Orientation {exif_orientation} disagrees with the HEIF's own "
+                     f"rotation/mirroring ({heif}), which viewers apply: using {heif}")
+        orientation = heif
+    else:
+        orientation = heif
+    w, h = size
+    return orientation, ((h, w) if (orientation or 1) >= 5 else (w, h))
+
+
 def list_photos(images_dir: str | os.PathLike[str]) -> tuple[list[Path], list[str]]:
-    """The JPEG/PNG/TIFF files directly in ``images_dir``, recognised by content, sorted by name.
+    """The JPEG/PNG/TIFF/HEIC/HEIF files directly in ``images_dir``, recognised by content
+    (a HEIF by its ``ftyp`` brand), sorted by name.
 
     Returns ``(photos, skipped)``: ``skipped`` has one line per other entry (text files, empty
     files, folders, unreadable files) saying why; they are not an error.
@@ -924,7 +1369,7 @@ def list_photos(images_dir: str | os.PathLike[str]) -> tuple[list[Path], list[st
             continue
         try:
             with open(entry, "rb") as f:
-                head = f.read(16)
+                head = f.read(_SNIFF_BYTES)
         except OSError as e:
             skipped.append(f"{name}: cannot read ({e.strerror or e})")
             continue
@@ -933,10 +1378,166 @@ def list_photos(images_dir: str | os.PathLike[str]) -> tuple[list[Path], list[st
         elif not head:
             skipped.append(f"{name}: empty file")
         else:
-            skipped.append(f"{name}: not a JPEG, PNG or TIFF (starts with {head[:8]!r})")
+            skipped.append(f"{name}: not a JPEG, PNG or TIFF, nor HEIC/HEIF (starts with "
+                           f"{head[:8]!r})")
     for line in skipped:
         logger.info("%s: skipped %s", root, line)
     return photos, skipped
+
+
+# ----------------------------------------------------------------------------- notes
+
+_NOTE_VALUE = re.compile(r"b?'[^']*'|\"[^\"]*\"|[-+]?\d+(?:[.:x]\d+)*(?:e[-+]?\d+)?")
+
+
+def _note_kind(note: str) -> str:
+    """A note with its values (numbers, quoted text) masked: notes of one kind share it."""
+    return _NOTE_VALUE.sub("#", note)
+
+
+def summarize_notes(notes_by_file: Mapping[str, Sequence[str]]) -> list[str]:
+    """One line per kind of note over a folder of photos, in the order they first appear.
+
+    ``notes_by_file`` maps a file name to its `PhotoMeta.warnings` (in the folder's order). A note
+    that only one photo has is ``"IMG_0007.jpg: <note>"``; one that several have is
+    ``"23 photos: <note> (first: IMG_0001.jpg)"``. Notes of one kind whose values differ (UTC
+    offsets, sizes) get a line per distinct text while there are at most `MAX_NOTE_VARIANTS` of
+    them, else one line for the kind, naming the first photo's values.
+    """
+    kinds: dict[str, dict[str, list[str]]] = {}
+    for name, notes in notes_by_file.items():
+        for note in dict.fromkeys(notes):  # a photo counts once per note
+            kinds.setdefault(_note_kind(note), {}).setdefault(note, []).append(name)
+
+    def line(text: str, files: list[str], varied: bool = False) -> str:
+        if len(files) == 1:
+            return f"{files[0]}: {text}"
+        more = "; the values differ from photo to photo: each photo's notes are under " \
+               "photos.notes in report.json" if varied else ""
+        return f"{len(files)} photos: {text} (first: {files[0]}{more})"
+
+    out: list[str] = []
+    for texts in kinds.values():
+        if len(texts) <= MAX_NOTE_VARIANTS:
+            out.extend(line(text, files) for text, files in texts.items())
+        else:
+            files = list(dict.fromkeys(f for fs in texts.values() for f in fs))
+            order = {name: i for i, name in enumerate(notes_by_file)}
+            files.sort(key=order.__getitem__)
+            first = next(t for t, fs in texts.items() if files[0] in fs)
+            out.append(line(first, files, varied=True))
+    return out
+
+
+# ----------------------------------------------------------------------------- HEIF -> JPEG
+
+
+def _exif_for_copy(tiff: bytes | None, orientation: int | None) -> bytes | None:
+    """EXIF for the JPEG copy of a HEIF: its tags (those piexif knows, without the maker note
+    and the thumbnail) with ``Orientation`` set to ``orientation``; the tags COLMAP reads (make,
+    model, focal lengths, GPS) alone when the whole does not fit a JPEG APP1 segment or does
+    not dump; None when there is nothing to write."""
+    ifds: dict[str, dict[int, Any]] = {"0th": {}, "Exif": {}, "GPS": {}}
+    clean = _sanitize_tiff(tiff, _Notes("")) if tiff else None  # read_photo_meta reported it
+    if clean is not None:
+        try:
+            loaded = piexif.load(b"Exif\x00\x00" + clean)
+        except (struct.error, ValueError, IndexError, KeyError, TypeError):
+            loaded = {}
+        for name, table in (("0th", "Image"), ("Exif", "Exif"), ("GPS", "GPS")):
+            known = piexif.TAGS[table]
+            ifds[name] = {k: v for k, v in (loaded.get(name) or {}).items() if k in known}
+    ifds["0th"].pop(_IMG.ExifTag, None)
+    ifds["0th"].pop(_IMG.GPSTag, None)
+    ifds["0th"].pop(_IMG.XMLPacket, None)
+    ifds["Exif"].pop(_EXF.InteroperabilityTag, None)
+    ifds["Exif"].pop(_EXF.MakerNote, None)
+    ifds["0th"].pop(_IMG.Orientation, None)
+    if orientation is not None:
+        ifds["0th"][_IMG.Orientation] = orientation
+    keep = {"0th": (_IMG.Make, _IMG.Model, _IMG.Orientation),
+            "Exif": (_EXF.FocalLength, _EXF.FocalLengthIn35mmFilm, _EXF.DateTimeOriginal,
+                     _EXF.SubSecTimeOriginal, _EXF.OffsetTimeOriginal,
+                     _EXF.FocalPlaneXResolution, _EXF.FocalPlaneYResolution,
+                     _EXF.FocalPlaneResolutionUnit)}
+    minimal = {k: {t: v for t, v in ifd.items() if k == "GPS" or t in keep[k]}
+               for k, ifd in ifds.items()}
+    for attempt in (ifds, minimal):
+        if not any(attempt.values()):
+            return None
+        try:
+            out = piexif.dump({**attempt, "1st": {}, "thumbnail": None})
+        except (struct.error, ValueError, KeyError, TypeError, AttributeError):
+            continue
+        if len(out) + 2 <= 0xFFFF:
+            return out
+    return None
+
+
+def heif_to_jpeg(src: str | os.PathLike[str], dst: str | os.PathLike[str], *,
+                 quality: int = HEIF_JPEG_QUALITY) -> PhotoMeta:
+    """Write a HEIC/HEIF photo as the JPEG pycolmap reads in its place (atomically).
+
+    The JPEG holds the pixel grid before the HEIF's rotation (the grid `read_photo_meta`
+    reports as ``width`` x ``height``) and the photo's EXIF with ``Orientation`` = its
+    ``orientation``, so COLMAP rotates it and sets its gravity prior as for a phone's JPEG, and
+    reads the same focal length and GPS. Returns the photo's `PhotoMeta`; a note is added when
+    the EXIF could not be carried over.
+
+    Raises
+    ------
+    BadInputError
+        ``src`` is not a HEIC/HEIF photo, or libheif cannot decode its pixels.
+    """
+    p = str(src)
+    meta = read_photo_meta(src)
+    if meta.file_format != "heif":
+        raise BadInputError(f"not a HEIC/HEIF photo but {meta.file_format.upper()}", path=p,
+                            fix="convert only HEIC/HEIF photos")
+    heif = _open_heif(src, p)
+    try:
+        pixels = np.asarray(heif[heif.primary_index])  # decoded, upright
+    except (ValueError, RuntimeError, EOFError, SyntaxError, OSError, TypeError) as e:
+        raise BadInputError(f"HEIC/HEIF image data cannot be decoded (libheif: "
+                            f"{str(e).strip() or type(e).__name__})", path=p,
+                            fix=_FIX_DAMAGED) from None
+    if pixels.dtype == np.uint16:  # HDR that pillow-heif did not reduce (scaled to 16 bits)
+        pixels = (pixels >> 8).astype(np.uint8)
+    elif pixels.dtype != np.uint8:
+        raise BadInputError(f"HEIC/HEIF pixels of type {pixels.dtype} are not supported",
+                            path=p, fix="export the photo from the phone as JPEG")
+    if pixels.ndim == 3 and pixels.shape[2] in (2, 4):  # an alpha channel: dropped
+        pixels = pixels[..., :-1]
+    stored = np.ascontiguousarray(_stored_from_display(pixels, meta.orientation or 1))
+    if stored.ndim == 3 and stored.shape[2] == 3:
+        stored = cv2.cvtColor(stored, cv2.COLOR_RGB2BGR)
+    elif stored.ndim == 3:
+        stored = stored[..., 0]
+    ok, buf = cv2.imencode(".jpg", stored, [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
+    if not ok:  # pragma: no cover - OpenCV encodes any uint8 grid
+        raise BadInputError("HEIC/HEIF pixels cannot be written as JPEG", path=p,
+                            fix=_FIX_DAMAGED)
+    jpeg = buf.tobytes()
+    exif = heif.info.get("exif")
+    exif_bytes = _exif_for_copy(_tiff_from_heif_exif(bytes(exif)) if exif else None,
+                                meta.orientation)
+    if exif_bytes is not None:
+        out = io.BytesIO()
+        piexif.insert(exif_bytes, jpeg, out)
+        jpeg = out.getvalue()
+    elif exif:
+        meta.warnings.append("EXIF not carried into the JPEG copy SfM reads: SfM assumes a "
+                             "default focal length and no orientation")
+    target = Path(dst)
+    fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(jpeg)
+        os.replace(tmp, target)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return meta
 
 
 # ----------------------------------------------------------------------------- writer
