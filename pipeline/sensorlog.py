@@ -6,7 +6,8 @@ Formats (DESIGN.md, "A project folder"):
   ``"sensorlogger-json"``);
 - phyphox: a folder or zip of CSVs, optional ``meta/time.csv`` (``"phyphox"``);
 - Android GnssLogger ``.txt`` (``"gnsslogger"``), GPX 1.1 tracks (``"gpx"``), NMEA 0183 GGA + RMC
-  (``"nmea"``).
+  (``"nmea"``);
+- GoPro GPMF telemetry in an MP4 (``"gopro-gpmf"``, `pipeline.gpmf`).
 
 Every reader reads columns by header name, returns time-sorted streams in UTC seconds in the
 Android device frame (x right, y up the screen, z out of the screen) and in SI units (m/s^2, rad/s,
@@ -132,6 +133,7 @@ class SensorLog:
     """Everything fusemap takes from one sensor log."""
 
     format: str  # "sensorlogger" | "sensorlogger-json" | "phyphox" | "gnsslogger" | "gpx" | "nmea"
+    #              | "gopro-gpmf"
     accelerometer: Vector3Stream | None = None
     gyroscope: Vector3Stream | None = None
     magnetometer: Vector3Stream | None = None
@@ -989,7 +991,7 @@ def _text_kind(text: str) -> str | None:
 
 
 _UNKNOWN_FIX = ("supported: a Sensor Logger folder/zip/JSON export, a phyphox export, a"
-                " GnssLogger .txt, GPX or NMEA; move other files out of sensors/")
+                " GnssLogger .txt, GPX, NMEA or a GoPro .MP4; move other files out of sensors/")
 
 
 def _read_text_log(text: str, kind: str, label: str) -> SensorLog:
@@ -1071,7 +1073,8 @@ def read_log(path: str | Path, *, zip_limits: ZipLimits = DEFAULT_ZIP_LIMITS) ->
     Parameters
     ----------
     path : a folder of Sensor Logger / phyphox CSVs, a .zip of one, or a single file (Sensor
-        Logger JSON, GnssLogger .txt, GPX, NMEA, or one Sensor Logger / phyphox CSV)
+        Logger JSON, GnssLogger .txt, GPX, NMEA, one Sensor Logger / phyphox CSV, or a GoPro
+        .MP4 with GPMF telemetry: `pipeline.gpmf`)
     zip_limits : bounds that refuse zip bombs (total uncompressed bytes, compression ratio)
 
     Raises
@@ -1082,6 +1085,10 @@ def read_log(path: str | Path, *, zip_limits: ZipLimits = DEFAULT_ZIP_LIMITS) ->
     label = str(path)
     if p.is_dir():
         return _read_fileset(folder_fileset(p, label))
+    from pipeline import gpmf  # imports this module: imported here, not at the top
+
+    if gpmf.is_mp4(p):  # GoPro GPMF telemetry; read by seeks, never loaded whole
+        return gpmf.read_gpmf_log(p, label)
     try:
         data = p.read_bytes()
     except OSError as e:
