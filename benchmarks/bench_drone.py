@@ -1,0 +1,139 @@
+"""Drone photos: height, levelling and focal length on rendered DJI nadir sets (issue 11).
+
+For each seed: ``fusemap simulate drone`` (20 nadir photos, 640x480, a DJI FC300S flying a
+4-line lawnmower pattern 40 m over textured ground with box buildings; geotags with 1.5 m /
+2.5 m noise; DJI XMP gimbal attitude with a 0.2 degree common and 0.3 degree per-photo tilt
+error, a 4 degree common and 2 degree per-photo yaw error), pycolmap SfM once, then
+``fusemap run`` on that model two ways:
+
+* ``gimbal``: the photos as written: levelled by the gimbal attitude (up, 2 degrees a photo)
+  and headed by the gimbal yaw;
+* ``no_xmp``: the same JPEGs with the XMP removed, so that only EXIF is left: levelled by the
+  EXIF orientation flag with the paper's 45 degrees (what fusemap did before issue 11).
+
+Metrics (``pipeline.simulate_drone.score_run``): flying height error (the cameras' height above
+the cloud's ground against the truth: the focal-length / scale confound), the ground's absolute
+height error and the geotags' mean vertical error (which no photo-only route can remove), up
+error (degrees between the model's up and the truth), heading error, camera RMSE, and the SfM
+focal length against the truth.  Bars: |flying height error| <= 1 m, up error <= 0.5 degrees
+(``gimbal`` route), focal length within 2 %.  One JSON line per seed and route, then a summary.
+``--flat N`` adds N sets without buildings (``scene: flat``): nadir photos of flat ground, where
+the focal length and the flying height are confounded (field facts: ODM's FC300S set).
+
+    python benchmarks/bench_drone.py [--seeds 3] [--flat 0] [--threads 1]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:  # run as a script from a checkout
+    sys.path.insert(0, str(ROOT))
+
+from pipeline import run as run_stage  # noqa: E402
+from pipeline import sfm  # noqa: E402
+from pipeline.project import Project  # noqa: E402
+from pipeline.simulate_drone import DroneOptions, insert_xmp, score_run, write_drone_project  # noqa: E402,E501
+
+#: the issue's bars
+MAX_FLYING_HEIGHT_ERROR_M = 1.0
+MAX_UP_ERROR_DEG = 0.5
+MAX_FOCAL_ERROR_PCT = 2.0
+
+
+def _strip_xmp(src: Path, dst: Path) -> None:
+    dst.mkdir(parents=True, exist_ok=True)
+    for p in sorted(src.iterdir()):
+        (dst / p.name).write_bytes(insert_xmp(p.read_bytes(), None))
+
+
+def bench_seed(seed: int, threads: int = 1, options: DroneOptions | None = None,
+               scene: str = "buildings") -> list[dict]:
+    opts = options or DroneOptions(seed=seed)
+    rows = []
+    with tempfile.TemporaryDirectory(prefix="fusemap-bench-drone-") as tmp:
+        proj = Project(Path(tmp) / "drone")
+        write_drone_project(proj, opts)
+        names = sorted(p.name for p in proj.images_dir.iterdir())
+        t0 = time.perf_counter()
+        res = sfm.run(proj.images_dir, names, Path(tmp) / "work", sfm.SfmOptions(threads=threads))
+        t_sfm = time.perf_counter() - t0
+        bare = Project(Path(tmp) / "drone_no_xmp")
+        _strip_xmp(proj.images_dir, bare.images_dir)
+        shutil.copytree(proj.truth_dir(), bare.truth_dir())
+        for route, p in (("gimbal", proj), ("no_xmp", bare)):
+            out = Project(p.root, Path(tmp) / f"out_{route}")
+            t0 = time.perf_counter()
+            rep = run_stage.run(out, run_stage.RunOptions(render_view=False), sfm_result=res,
+                                use_log=False, use_cache=False)
+            t_rest = time.perf_counter() - t0
+            score = score_run(out.out_dir, p.truth_dir())
+            g = rep["georeference"]
+            row = {"seed": seed, "scene": scene, "route": route,
+                   **{k: _round(v) for k, v in score.items()},
+                   "scale_observable": g.get("scale_observable"),
+                   **{f"sfm_{k}": rep.get("sfm", {}).get(k)
+                      for k in ("focal_held", "focal_rule", "scene_relief")},
+                   "levelled_with": g["priors"]["up"],
+                   "heading_from": g["priors"].get("heading"),
+                   "up_residual_rms_deg": _round(g.get("up_residual_rms_deg")),
+                   "heading_residual_rms_deg": _round(g.get("heading_residual_rms_deg")),
+                   "height_ok": abs(score["flying_height_error_m"]) <= MAX_FLYING_HEIGHT_ERROR_M,
+                   "up_ok": score["up_error_deg"] <= MAX_UP_ERROR_DEG,
+                   "focal_ok": score["focal_error_pct"] is not None
+                   and abs(score["focal_error_pct"]) <= MAX_FOCAL_ERROR_PCT,
+                   "seconds_after_sfm": round(t_rest, 3), "sfm_seconds": round(t_sfm, 3)}
+            rows.append(row)
+    return rows
+
+
+def _round(v):
+    return round(v, 4) if isinstance(v, float) else v
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--seeds", type=int, default=3)
+    ap.add_argument("--flat", type=int, default=0,
+                    help="also this many seeds of flat ground without buildings")
+    ap.add_argument("--threads", type=int, default=1,
+                    help="pycolmap threads (1: bit-exact, the table can be reproduced)")
+    a = ap.parse_args()
+    rows = []
+    for seed in range(a.seeds):
+        for row in bench_seed(seed, a.threads):
+            rows.append(row)
+            print(json.dumps(row), flush=True)
+    for seed in range(a.flat):
+        for row in bench_seed(seed, a.threads, DroneOptions(seed=seed, buildings=0), "flat"):
+            rows.append(row)
+            print(json.dumps(row), flush=True)
+    summary: dict = {"summary": True, "seeds": a.seeds, "flat": a.flat}
+    for scene, route in (("buildings", "gimbal"), ("buildings", "no_xmp"), ("flat", "gimbal"),
+                         ("flat", "no_xmp")):
+        r = [x for x in rows if x["route"] == route and x["scene"] == scene]
+        if not r:
+            continue
+        s: dict = {}
+        for k in ("flying_height_error_m", "ground_height_error_m", "up_error_deg",
+                  "heading_error_deg", "camera_rmse_m", "focal_error_pct"):
+            v = np.array([x[k] for x in r if x[k] is not None], dtype=float)
+            s[k] = {"median_abs": round(float(np.median(np.abs(v))), 4),
+                    "max_abs": round(float(np.max(np.abs(v))), 4)}
+        for k in ("height_ok", "up_ok", "focal_ok"):
+            s[k] = f"{sum(x[k] for x in r)}/{len(r)}"
+        summary[route if scene == "buildings" else f"{route}_flat"] = s
+    print(json.dumps(summary), flush=True)
+
+
+if __name__ == "__main__":
+    main()
