@@ -12,6 +12,10 @@ model three ways:
   fixes as constant nodes on rigid bodies at the photo times);
 * ``fusemap_log_no_geotags``: the same without the geotags in the fusion.
 
+The fusemap rows also give the scale's relative sigma and whether the positions fix it
+(``scale_observable``: on these walks they always should, with no warning), whether the focal
+length was held at EXIF, and the run's warning count.
+
 Metrics against the simulator's truth: up-vector error (degrees between the true and estimated
 "up" in the SfM frame, the true one from the cameras' rotations; ``up_error_vs_centres_deg``
 takes it from Umeyama on the centres instead), camera-centre RMSE (m), scale error (%), and for
@@ -144,7 +148,13 @@ def bench_seed(seed: int, duration_s: float = 66.0) -> list[dict]:
             s, R, t = umeyama(res.centres, est)  # exact: est is a similarity of the centres
             row = {"seed": seed, "route": route, "registered": len(res.names),
                    **_metrics(s, R, t, res, truth, s_true, R_true),
-                   "seconds_after_sfm": round(t_rest, 3), "sfm_seconds": round(t_sfm, 3)}
+                   "seconds_after_sfm": round(t_rest, 3), "sfm_seconds": round(t_sfm, 3),
+                   # issue 11: the scale's own sigma and whether the positions fix it, and the
+                   # focal-length rule (pipeline.intrinsics)
+                   "scale_sigma_rel": round(rep["georeference"]["scale_sigma_rel"], 5),
+                   "scale_observable": rep["georeference"]["scale_observable"],
+                   "focal_held": rep["sfm"].get("focal_held"),
+                   "warnings": len(rep["warnings"])}
             if use_log:
                 row["time_offset_error_ms"] = round(
                     1000 * abs(rep["time_offset_s"] - truth["time_offset_s"]), 3)

@@ -8,30 +8,107 @@ has priors in the world (ENU) frame:
 * an "up" direction in its own camera frame u_i (from the fused device orientation and
   camera_from_device, or the photo's orientation flag with the paper's 45 degrees, or the
   Mapillary accelerometer vector), with an angular sigma;
-* where the photo has one, a compass azimuth a_i of its viewing direction, with a sigma.
+* where the photo has one, a compass azimuth a_i of its viewing direction, with a sigma;
+* where the photo has one (a drone's gimbal yaw), a heading: the azimuth b_i of a given
+  camera-frame axis h_i (for a nadir photo its viewing direction has no azimuth; DJI's yaw is
+  that of the gimbal's horizontal forward axis, camera -y at nadir), with a sigma.
 
 The similarity x_enu = s R x_sfm + t is the robust least-squares fit of
 
     r_pos,i = (s R c_i + t - p_i) / sigma_i                  (3 per camera)
     r_up,i  = horizontal part of R W_i u_i / sigma_up,i        (2 per camera)
     r_az,i  = wrap(azimuth(R W_i e_z) - a_i) |horizontal part| / sigma_az,i   (1 per camera)
+    r_hd,i  = wrap(azimuth(R W_i h_i) - b_i) |horizontal part| / sigma_hd,i   (1 per camera)
 
 where c_i, W_i are the SfM camera centre and world_from_camera.  Positions alone (COLMAP's
 ``align_reconstruction_to_locations``) leave a ground-level scene tilted: its cameras lie near a
 plane, so only the vertical GNSS noise pins the roll; the up priors level it.  A soft-L1 loss
 lets a wrong geotag be outvoted.  Started from Umeyama's closed form on the positions (or from
 the mean up vector when the positions are too few or collinear).
+
+The scale
+---------
+The fit above is the maximum of the full likelihood with the priors' own sigmas as the noise
+(the SfM centres are the precise regressors, the position priors the noisy targets).  Its
+Gauss-Newton covariance gives the scale's one sigma, ``scale_sigma_rel`` (of log s, i.e.
+relative), widened by sqrt(variance factor) when the positions scatter more about the fit than
+their sigmas say (a robust one: median of the squared normalised residuals / 0.455).  To first
+order sigma_rel = sigma_p / (s_spread sqrt(n)): the geotag noise against the centred cameras'
+spread.  While that is small the fit is trusted as it is.  When the noise swamps the spread
+the scale is not merely noisy but ill-posed, both ways (measured on three rendered hand-held
+sets, 12 photos 2.2 m apart, geotags 5 m / 8 m, 30 draws each; scale / truth):
+
+* independent geotags: the free yaw aligns the cameras with the noise, so the fitted scale is
+  biased *up* (the modulus of a noisy 2-D regression coefficient): median 2.6x, 73 % of the
+  draws beyond 1.5x;
+* geotags (or a fused track) that do not follow the motion -- a phone repeating a stale fix, a
+  track that smoothed a slow shuffle away -- have a smaller spread than the cameras, and least
+  squares of those targets on the cameras shrinks the model toward a point (the collapse,
+  regression dilution): median 0.24x, 99 % below 1/1.5 (the field's iPhone set shrank 15x).
+  With noisy targets on exact regressors the fit itself is unbiased; the dilution is in
+  targets whose spread is not the cameras'.
+
+Observability is decided on the profile of the likelihood over log s: the scale is
+*unobservable* from the positions when its relative sigma exceeds
+``SCALE_UNOBSERVABLE_SIGMA_REL`` (0.3) or when the fitted scale explains the positions by less
+than ``SCALE_MIN_EVIDENCE_CHI2`` (= 1/0.3^2, chi-square units: twice the robust cost, divided by
+the variance factor) better than the profile's limit s -> 0, every camera shrunk onto one
+point -- the likelihood-ratio test of "the priors saw the cameras move at all" (for a Gaussian
+profile it equals 1/sigma_rel^2, so the two agree; the second catches a flat profile that the
+local curvature misses).  Pure noise passes it about 0.4 % of the time (chi-square, 2 dof).
+
+An unobservable scale is then set by a rule, never by the collapse, and the fit is warned
+about (``Similarity.warnings``), with ``scale_observable = False`` in the report:
+
+1. the cameras' height above the ground under them, in the SfM frame, taken as a hand-held
+   photo's ``HANDHELD_CAMERA_HEIGHT_M`` = 1.5 m with a one sigma of 0.25 m (adults hold a phone
+   at chest to eye height, 1.2-1.7 m; the simulated phone is at 1.4 m).  The ground is the
+   RANSAC plane of the sparse points below the cameras whose normal is within 40 degrees of the
+   up the up priors give (``ground_plane``).  This uses geometry the geotags do not: the SfM
+   model itself and a physical prior, good to ~17 % where the geotags are not good to 30 %.
+   It is a Bayesian fit: the rule is a log-normal prior on s (sigma 0.25 / 1.5 in log s) added
+   to the same likelihood, so the geotags still nudge the scale by what little they know, and
+   the rotation and translation are fitted at that scale with a covariance that carries it.
+   On the sets above: median 1.085x (independent) and 1.073x (stuck), all within 1.5x (the
+   1.5 m rule against the rendered 1.4 m is 1.071x).
+   It assumes hand-held photos of a scene whose ground is in view; a drone's or a tripod's
+   height is not 1.5 m (their tracks are normally long enough for the scale to be observable);
+2. where no ground plane is found: the scale of a RANSAC Sim3 of the centres to the positions
+   (pycolmap's ``estimate_sim3d_robust``, the LO-RANSAC behind
+   ``align_reconstruction_to_locations``; max error 2x the median horizontal sigma), the
+   baseline COLMAP users get, held fixed; the reported sigma is the fit's own (at least
+   0.3: it rests on the same geotags);
+3. if that fails too the fit's scale stays, still flagged unobservable.
+
+What would make it observable: a phone sensor log recorded with the photos (its IMU ties the
+photos' relative positions), photos taken further apart (an RMS spread about their centre of
+~3.3 sigma_p / sqrt(n) or more), or ground control points.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 from scipy.optimize import least_squares
 
 from fusion_core.rotation import exp_so3
+
+#: the scale's relative one sigma beyond which the position priors are taken not to fix it
+SCALE_UNOBSERVABLE_SIGMA_REL = 0.3
+#: the least likelihood-ratio (chi-square units) of the fitted scale against s -> 0 (every
+#: camera shrunk onto one point) for the scale to count as observed; 1 / 0.3^2
+SCALE_MIN_EVIDENCE_CHI2 = 1.0 / SCALE_UNOBSERVABLE_SIGMA_REL**2
+#: the rule for an unobservable scale: a hand-held photo's camera height above the ground
+HANDHELD_CAMERA_HEIGHT_M = 1.5
+HANDHELD_CAMERA_HEIGHT_SIGMA_M = 0.25
+#: a ground plane's normal lies within this of the up the priors give
+GROUND_MAX_TILT_DEG = 40.0
+#: E[chi^2_1] median: a robust variance factor is median(r^2) / this
+_CHI2_1_MEDIAN = 0.4549364231195724
 
 
 @dataclass
@@ -44,6 +121,11 @@ class CameraPriors:
     #: compass), NaN where unknown, and its one sigma
     compass_rad: NDArray[np.float64] | None = None
     compass_sigma_rad: NDArray[np.float64] | None = None
+    #: (n,) azimuth (clockwise from true north) of the camera-frame axis heading_axis_cam (n, 3)
+    #: (a drone gimbal's yaw), NaN where unknown, and its one sigma
+    heading_rad: NDArray[np.float64] | None = None
+    heading_sigma_rad: NDArray[np.float64] | None = None
+    heading_axis_cam: NDArray[np.float64] | None = None
 
 
 @dataclass
@@ -54,6 +136,8 @@ class Similarity:
     report: dict = field(default_factory=dict)
     #: covariance of (log scale, rotation vector in ENU, translation), Gauss-Newton
     cov: NDArray[np.float64] | None = None
+    #: what the caller should tell the user (an unobservable scale and the rule that set it)
+    warnings: list[str] = field(default_factory=list)
 
     def apply(self, x: NDArray[np.float64]) -> NDArray[np.float64]:
         return self.scale * x @ self.R.T + self.t
@@ -101,9 +185,108 @@ def _rotation_between(a: NDArray[np.float64], b: NDArray[np.float64]) -> NDArray
     return exp_so3(v / s * np.arctan2(s, a @ b))
 
 
+def _robust_loss(kind: str, n_quadratic: int) -> Callable[[NDArray[np.float64]],
+                                                          NDArray[np.float64]]:
+    """scipy's ``loss`` (f_scale 1) as a callable whose last ``n_quadratic`` residuals stay
+    quadratic (a prior on the scale is not to be outvoted like a wrong geotag)."""
+    def rho(z: NDArray[np.float64]) -> NDArray[np.float64]:
+        out = np.empty((3, z.size))
+        if kind == "linear":
+            out[0], out[1], out[2] = z, 1.0, 0.0
+        elif kind == "soft_l1":
+            q = 1.0 + z
+            out[0], out[1], out[2] = 2.0 * (np.sqrt(q) - 1.0), q**-0.5, -0.5 * q**-1.5
+        elif kind == "huber":
+            big = z > 1.0
+            zs = np.where(big, z, 1.0)
+            out[0] = np.where(big, 2.0 * np.sqrt(zs) - 1.0, z)
+            out[1] = np.where(big, zs**-0.5, 1.0)
+            out[2] = np.where(big, -0.5 * zs**-1.5, 0.0)
+        elif kind == "cauchy":
+            out[0], out[1], out[2] = np.log1p(z), 1.0 / (1.0 + z), -1.0 / (1.0 + z) ** 2
+        elif kind == "arctan":
+            out[0], out[1], out[2] = np.arctan(z), 1.0 / (1.0 + z**2), \
+                -2.0 * z / (1.0 + z**2) ** 2
+        else:
+            raise ValueError(f"unknown loss {kind!r}")
+        if n_quadratic:
+            out[0, -n_quadratic:] = z[-n_quadratic:]
+            out[1, -n_quadratic:] = 1.0
+            out[2, -n_quadratic:] = 0.0
+        return out
+    return rho
+
+
+def ground_plane(points: NDArray[np.float64], centres: NDArray[np.float64],
+                 up: NDArray[np.float64], max_tilt_deg: float = GROUND_MAX_TILT_DEG,
+                 seed: int = 0) -> tuple[NDArray[np.float64], NDArray[np.float64], int] | None:
+    """The ground under the cameras in the SfM frame: the RANSAC plane with most inliers among
+    the sparse points below the cameras' mean centre (along ``up``) whose normal lies within
+    ``max_tilt_deg`` of ``up`` (facades, being vertical, do not qualify), refined by least
+    squares on its inliers.  Inliers lie within 1 % of the points' median distance from the
+    cameras.  Returns (unit normal pointing up, a point on the plane, inlier count), or None
+    when fewer than 30 points (or 10 % of those below the cameras) support a plane."""
+    up = np.asarray(up, dtype=float) / np.linalg.norm(up)
+    c0 = centres.mean(0)
+    below = points[(points - c0) @ up < 0.0]
+    if len(below) < 30:
+        return None
+    tau = 0.01 * float(np.median(np.linalg.norm(below - c0, axis=1)))
+    rng = np.random.default_rng(seed)
+    cos_max = float(np.cos(np.radians(max_tilt_deg)))
+    trip = below[rng.integers(0, len(below), size=(400, 3))]
+    n = np.cross(trip[:, 1] - trip[:, 0], trip[:, 2] - trip[:, 0])
+    norm = np.linalg.norm(n, axis=1)
+    ok = norm > 1e-12 * max(float(np.max(norm)), 1e-300)
+    n = n[ok] / norm[ok, None]
+    n *= np.sign(n @ up)[:, None]
+    keep = n @ up >= cos_max
+    n, a = n[keep], trip[ok][keep, 0]
+    if not len(n):
+        return None
+    sub = below if len(below) <= 3000 else below[rng.choice(len(below), 3000, replace=False)]
+    counts = (np.abs(sub @ n.T - np.einsum("ij,ij->i", a, n)) < tau).sum(0)
+    k = int(np.argmax(counts))
+    inl = np.abs((below - a[k]) @ n[k]) < tau
+    for _ in range(2):  # least squares on the inliers, then their inliers again
+        if inl.sum() < 3:
+            return None
+        m = below[inl].mean(0)
+        normal = np.linalg.svd(below[inl] - m, full_matrices=False)[2][2]
+        normal *= np.sign(normal @ up) or 1.0
+        inl = np.abs((below - m) @ normal) < tau
+    count = int(inl.sum())
+    if count < max(30, 0.1 * len(below)) or normal @ up < cos_max:
+        return None
+    return normal, m, count
+
+
+def _ransac_scale(c: NDArray[np.float64], p: NDArray[np.float64],
+                  max_error_m: float) -> float | None:
+    """The scale of pycolmap's LO-RANSAC Sim3 of the centres to the positions (None if it
+    finds none)."""
+    try:
+        import pycolmap
+    except ImportError:  # pragma: no cover - pycolmap is a dependency
+        return None
+    opts = pycolmap.RANSACOptions()
+    opts.max_error = float(max_error_m)
+    opts.random_seed = 0
+    found: Any = pycolmap.estimate_sim3d_robust(np.ascontiguousarray(c, dtype=float),
+                                                np.ascontiguousarray(p, dtype=float), opts)
+    if not found:
+        return None
+    # 4.2 returns {"tgt_from_src": Sim3d, "num_inliers", "inlier_mask"} (its stub: a Sim3d)
+    sim = found["tgt_from_src"] if isinstance(found, dict) else found
+    s = float(sim.scale)
+    return s if np.isfinite(s) and s > 0 else None
+
+
 def estimate_similarity(centres: NDArray[np.float64], world_from_camera: NDArray[np.float64],
-                        priors: CameraPriors, loss: str = "soft_l1") -> Similarity:
-    """The robust fit described in the module docstring."""
+                        priors: CameraPriors, loss: str = "soft_l1",
+                        points: NDArray[np.float64] | None = None) -> Similarity:
+    """The robust fit described in the module docstring; ``points`` (the sparse cloud, SfM
+    frame) lets an unobservable scale be set by the cameras' height above the ground."""
     have_p = np.all(np.isfinite(priors.pos_enu_m), axis=1)
     have_u = np.all(np.isfinite(priors.up_cam), axis=1)
     if have_p.sum() < 2:
@@ -141,6 +324,15 @@ def estimate_similarity(centres: NDArray[np.float64], world_from_camera: NDArray
     az = priors.compass_rad[have_c] if priors.compass_rad is not None else np.zeros(0)
     sig_c = (priors.compass_sigma_rad[have_c] if priors.compass_sigma_rad is not None
              else np.zeros(0))
+    have_h = (np.isfinite(priors.heading_rad) if priors.heading_rad is not None
+              and priors.heading_axis_cam is not None and priors.heading_sigma_rad is not None
+              else np.zeros(len(centres), dtype=bool))
+    head_sfm = (np.einsum("nij,nj->ni", world_from_camera[have_h],
+                          priors.heading_axis_cam[have_h])
+                if priors.heading_axis_cam is not None else np.zeros((0, 3)))
+    hd = priors.heading_rad[have_h] if priors.heading_rad is not None else np.zeros(0)
+    sig_h = (priors.heading_sigma_rad[have_h] if priors.heading_sigma_rad is not None
+             else np.zeros(0))
 
     def resid(x: NDArray[np.float64]) -> NDArray[np.float64]:
         s, R, t = unpack(x)
@@ -155,36 +347,133 @@ def estimate_similarity(centres: NDArray[np.float64], world_from_camera: NDArray
             dh = np.hypot(d[:, 0], d[:, 1])
             err = np.angle(np.exp(1j * (np.arctan2(d[:, 0], d[:, 1]) - az)))
             parts.append(err * dh / sig_c)
+        if hd.size:  # the same for the heading axes
+            d = head_sfm @ R.T
+            err = np.angle(np.exp(1j * (np.arctan2(d[:, 0], d[:, 1]) - hd)))
+            parts.append(err * np.hypot(d[:, 0], d[:, 1]) / sig_h)
         return np.concatenate(parts)
 
+    x_scale = np.r_[0.01, [0.01] * 3, [scale_c] * 3]
     x0 = np.zeros(7)
-    sol = least_squares(resid, x0, loss=loss, f_scale=1.0, x_scale=np.r_[0.01, [0.01] * 3,
-                                                                         [scale_c] * 3])
+    sol = least_squares(resid, x0, loss=loss, f_scale=1.0, x_scale=x_scale)
     s, R, t = unpack(sol.x)
-    # covariance of the rotation part from the Jacobian (Gauss-Newton)
-    J = sol.jac
-    try:
-        cov = np.linalg.inv(J.T @ J)
-        rot_sigma_deg = np.degrees(np.sqrt(np.clip(np.diag(cov)[1:4], 0, None))).tolist()
-        scale_sigma = float(np.sqrt(max(cov[0, 0], 0.0)))
-    except np.linalg.LinAlgError:
-        cov = None
-        rot_sigma_deg, scale_sigma = [float("inf")] * 3, float("inf")
-    r = resid(sol.x)
+    cov = _covariance(sol.jac)
     npos = 3 * int(have_p.sum())
+
+    # --- is the scale observed?  Its sigma and the likelihood ratio against the collapse
+    r_pos = sol.fun[:npos]
+    vf = max(1.0, float(np.median(r_pos**2)) / _CHI2_1_MEDIAN)
+    sigma_rel_fit = float(np.sqrt(max(cov[0, 0], 0.0)) * np.sqrt(vf)) if cov is not None \
+        else float("inf")
+    u_collapse = float(np.log(1e-6))  # s = 1e-6 s0: every camera on one point
+
+    def resid_collapse(y: NDArray[np.float64]) -> NDArray[np.float64]:
+        return resid(np.r_[u_collapse, y])
+
+    # (only its cost matters, to ~1e-3: without a compass its yaw is free, a flat valley)
+    sol0 = least_squares(resid_collapse, sol.x[1:], loss=loss, f_scale=1.0,
+                         x_scale=x_scale[1:], ftol=1e-6, max_nfev=100)
+    evidence = 2.0 * float(sol0.cost - sol.cost) / vf
+    observable = bool(sigma_rel_fit <= SCALE_UNOBSERVABLE_SIGMA_REL
+                      and evidence >= SCALE_MIN_EVIDENCE_CHI2)
+    scale_report: dict = {
+        "scale_observable": observable, "scale_method": "fit to the camera positions",
+        "scale_fit": float(s), "scale_fit_sigma_rel": sigma_rel_fit,
+        "scale_evidence_chi2": round(evidence, 3), "position_variance_factor": round(vf, 4),
+    }
+    warnings: list[str] = []
+    sigma_rel = sigma_rel_fit
+    if not observable:
+        # level from the up priors alone (the collapsed fit: positions pull on no rotation)
+        R_level = unpack(np.r_[u_collapse, sol0.x])[1] if have_u.any() else R
+        rule: tuple[float, float | None, str] | None = None
+        if points is not None and len(points):
+            g = ground_plane(np.asarray(points, dtype=float), c, R_level.T[:, 2])
+            if g is not None:
+                normal, on_plane, count = g
+                h = (c - on_plane) @ normal
+                h_med = float(np.median(h))
+                if h_med > 0 and np.mean(h > 0) >= 0.9:
+                    s_rule = HANDHELD_CAMERA_HEIGHT_M / h_med
+                    rule = (s_rule, HANDHELD_CAMERA_HEIGHT_SIGMA_M / HANDHELD_CAMERA_HEIGHT_M,
+                            f"the cameras' height above the SfM ground plane ({count} points) "
+                            f"taken as a hand-held {HANDHELD_CAMERA_HEIGHT_M:g} m")
+                    scale_report["ground_plane_points"] = count
+        if rule is None:
+            sh = float(np.median(sig_p[:, :2]))
+            s_ransac = _ransac_scale(c, p, 2.0 * sh)
+            if s_ransac is not None:
+                rule = (s_ransac, None, f"the RANSAC Sim3 of the cameras to their position "
+                                        f"priors (pycolmap, max error {2.0 * sh:.1f} m)")
+        if rule is not None:
+            s_rule, sig_rule, why = rule
+            u_rule = float(np.log(s_rule / s0))
+            # a Bayesian fit: the rule as a log-normal prior on s (held fixed for RANSAC)
+            sig_fit = sig_rule if sig_rule is not None else 1e-6
+
+            def resid_prior(x: NDArray[np.float64]) -> NDArray[np.float64]:
+                return np.r_[resid(x), (x[0] - u_rule) / sig_fit]
+
+            sol = least_squares(resid_prior, np.r_[u_rule, sol.x[1:]],
+                                loss=_robust_loss(loss, 1), x_scale=x_scale)
+            s, R, t = unpack(sol.x)
+            info = sol.jac.T @ sol.jac
+            info[0, 0] -= 1.0 / sig_fit**2  # the data's information, then the stated prior's
+            sig_q = sig_rule if sig_rule is not None else max(sigma_rel_fit,
+                                                              SCALE_UNOBSERVABLE_SIGMA_REL)
+            info[0, 0] += 1.0 / sig_q**2
+            cov = _covariance(info, information=True)
+            sigma_rel = float(np.sqrt(cov[0, 0])) if cov is not None else sig_q
+            scale_report.update(scale_method=why, scale_rule=float(s_rule))
+        else:
+            why = "none applies (no ground plane, no RANSAC Sim3): the fit's scale is kept"
+            scale_report["scale_method"] = why
+        c_enu = s * c @ R.T
+        span = float(np.max(np.linalg.norm(c_enu[:, None] - c_enu[None], axis=2)))
+        scale_report["camera_span_m"] = round(span, 3)
+        why_not = (f"scale sigma {sigma_rel_fit:.0%}" if sigma_rel_fit
+                   > SCALE_UNOBSERVABLE_SIGMA_REL else
+                   f"the fitted scale explains them only chi^2 {evidence:.1f} better than "
+                   "shrinking every camera onto one point")
+        warnings.append(
+            f"the scale is not observable from the camera positions: their priors scatter "
+            f"{float(np.median(sig_p[:, :2])):.1f} m (one sigma) while the cameras span "
+            f"{span:.1f} m ({why_not}, fitted scale {scale_report['scale_fit']:.4g}); "
+            f"the scale is set from {why} (scale {s:.4g}, {sigma_rel:.0%} one sigma). A phone "
+            "sensor log recorded with the photos, photos taken further apart, or ground "
+            "control points would fix it")
+    # the rotation's sigma from the Jacobian (Gauss-Newton)
+    if cov is not None:
+        rot_sigma_deg = np.degrees(np.sqrt(np.clip(np.diag(cov)[1:4], 0, None))).tolist()
+    else:
+        rot_sigma_deg = [float("inf")] * 3
+    r = resid(sol.x)
     pos_res = (s * c @ R.T + t - p)
     report = {
         "cameras_with_position": int(have_p.sum()),
         "cameras_with_up": int(have_u.sum()),
         "cameras_with_compass": int(have_c.sum()),
-        "scale": s, "scale_sigma_rel": scale_sigma,
+        "cameras_with_heading": int(have_h.sum()),
+        "scale": s, "scale_sigma_rel": sigma_rel,
+        **scale_report,
         "rotation_sigma_deg": rot_sigma_deg,
         "position_residual_rms_m": float(np.sqrt(np.mean(np.sum(pos_res**2, axis=1)))),
         "up_residual_rms_deg": float(np.degrees(np.sqrt(np.mean(
             (r[npos:npos + 2 * len(ups)] * np.repeat(sig_u, 2)) ** 2)))) if ups.size else None,
         "compass_residual_rms_deg": float(np.degrees(np.sqrt(np.mean(
-            (r[npos + 2 * len(ups):] * sig_c) ** 2)))) if az.size else None,
+            (r[npos + 2 * len(ups):npos + 2 * len(ups) + len(az)] * sig_c) ** 2))))
+        if az.size else None,
+        "heading_residual_rms_deg": float(np.degrees(np.sqrt(np.mean(
+            (r[npos + 2 * len(ups) + len(az):len(r)] * sig_h) ** 2)))) if hd.size else None,
         "collinear_track": bool(collinear),
         "loss": loss,
     }
-    return Similarity(float(s), R, t, report, cov)
+    return Similarity(float(s), R, t, report, cov, warnings)
+
+
+def _covariance(m: NDArray[np.float64], information: bool = False) -> NDArray[np.float64] | None:
+    """inv(J^T J) from a Jacobian (or inv of an information matrix); None if singular."""
+    try:
+        return np.asarray(np.linalg.inv(m if information else m.T @ m), dtype=np.float64)
+    except np.linalg.LinAlgError:
+        return None

@@ -3,10 +3,19 @@ covariance against Monte Carlo (the message the shared SfM node sends to the pho
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
+import pytest
 
 from fusion_core.rotation import exp_so3
-from pipeline.georef import CameraPriors, estimate_similarity, umeyama
+from pipeline.georef import (
+    SCALE_UNOBSERVABLE_SIGMA_REL,
+    CameraPriors,
+    estimate_similarity,
+    ground_plane,
+    umeyama,
+)
 
 #: Monte Carlo against the Gauss-Newton predictive covariance: relative error of the sigmas
 max_sigma_rel_error = 0.15
@@ -105,3 +114,420 @@ def test_a_singular_fit_predicts_an_unknown_position_not_nan():
     sim = Similarity(1.0, np.eye(3), np.zeros(3))  # no covariance
     cov = sim.predicted_cov(np.array([[1.0, 2.0, 3.0], [0.0, 0.0, 0.0]]))
     assert np.all(np.isinf(np.einsum("nii->ni", cov))) and not np.isnan(cov).any()
+
+
+# ------------------------------------------------------------------------------ the scale
+def test_scale_sigma_matches_monte_carlo():
+    """An observable scale: the reported relative sigma against the spread of log s."""
+    enu, sfm, W_sfm, W_enu, (s_true, _, _) = _walk()
+    sig_p = np.array([2.0, 2.0, 3.0])
+    rng = np.random.default_rng(12)
+    logs, sigmas = [], []
+    for _ in range(200):
+        sim = estimate_similarity(sfm, W_sfm, _priors(enu, W_enu, sig_p, 2.0, rng),
+                                  loss="linear")
+        assert sim.report["scale_observable"] and not sim.warnings
+        logs.append(np.log(sim.scale / s_true))
+        sigmas.append(sim.report["scale_sigma_rel"])
+    emp = float(np.std(logs))
+    assert abs(float(np.mean(sigmas)) / emp - 1) < max_sigma_rel_error, (np.mean(sigmas), emp)
+    assert abs(float(np.mean(logs))) < 3 * emp / np.sqrt(200)  # no bias
+
+
+#: an unobservable scale set by the rule must land within this factor of the truth
+max_scale_factor = 1.5
+#: the rule's camera height (1.5 m) against the rendered phone's 1.4 m: 7 %; the geotags may
+#: nudge it a little more
+max_rule_scale_error = 0.15
+
+
+def _handheld(n: int = 12, spread_m: float = 2.2, seed: int = 0):
+    """A hand-held set as a person side-stepping along a street takes it: cameras on a 2.2 m
+    line 1.4 m above the ground, looking at the facade across, pitched ~15 degrees down; the
+    ground's sparse points (noisy) in view.  SfM frame = a random similarity of ENU."""
+    rng = np.random.default_rng(seed)
+    x = np.linspace(-spread_m / 2, spread_m / 2, n)
+    enu = np.column_stack([x, 0.15 * rng.normal(size=n), 1.4 + 0.05 * rng.normal(size=n)])
+    W_enu = np.array([_look(90 + rng.uniform(-8, 8), 15 + rng.uniform(-4, 4))
+                      for _ in range(n)])
+    ground = np.column_stack([rng.uniform(-6, 6, 800), rng.uniform(1, 6, 800),
+                              0.01 * rng.normal(size=800)])
+    facade = np.column_stack([rng.uniform(-8, 8, 600), np.full(600, 6.0) + 0.01 *
+                              rng.normal(size=600), rng.uniform(0, 8, 600)])
+    R_true = exp_so3(np.array([0.4, -0.3, 1.1]))
+    s_true, t_true = 0.2, np.array([3.0, -1.0, 2.0])
+    to_sfm = lambda x: (x - t_true) @ R_true / s_true  # noqa: E731
+    W_sfm = np.einsum("ji,njk->nik", R_true, W_enu)
+    return enu, to_sfm(enu), W_sfm, W_enu, to_sfm(np.vstack([ground, facade])), s_true
+
+
+def _look(azimuth_deg: float, down_deg: float) -> np.ndarray:
+    """world_from_camera (x right, y down, z forward) looking at an azimuth (counter-clockwise
+    from east), pitched down."""
+    a, p = np.radians(azimuth_deg), np.radians(down_deg)
+    z = np.array([np.cos(a) * np.cos(p), np.sin(a) * np.cos(p), -np.sin(p)])
+    x = np.cross(z, [0.0, 0.0, 1.0])
+    x /= np.linalg.norm(x)
+    return np.column_stack([x, np.cross(z, x), z])
+
+
+def _flag_priors(geotags, sig_h=5.0, sig_v=11.3):
+    """Priors as a photo-only run builds them: geotags and the orientation flag's up (45 deg)."""
+    n = len(geotags)
+    return CameraPriors(geotags, np.tile([sig_h, sig_h, sig_v], (n, 1)),
+                        np.tile([0.0, -1.0, 0.0], (n, 1)), np.full(n, np.radians(45.0)))
+
+
+@pytest.mark.parametrize("geotags", ["independent", "stuck"])
+def test_an_unobservable_scale_is_flagged_and_set_by_the_ground_not_the_collapse(geotags):
+    """Geotags of 5 m on cameras 2.2 m apart: independent ones let the free yaw fit the noise
+    (the plain fit's scale is median 2x too large), ones stuck on a stale fix shrink the model
+    (median 0.24x).  Both are flagged, warned about, and scaled from the ground."""
+    rng = np.random.default_rng(3)
+    ratios, plain = [], []
+    for k in range(20):
+        enu, sfm, W_sfm, _, pts, s_true = _handheld(seed=k)
+        if geotags == "independent":
+            p = enu + rng.normal(size=enu.shape) * [5.0, 5.0, 8.0]
+        else:
+            p = enu.mean(0) + rng.normal(size=3) * [5.0, 5.0, 8.0] + \
+                0.5 * rng.normal(size=enu.shape)
+        sim = estimate_similarity(sfm, W_sfm, _flag_priors(p), points=pts)
+        rep = sim.report
+        assert rep["scale_observable"] is False
+        assert rep["scale_method"].startswith("the cameras' height above the SfM ground")
+        assert len(sim.warnings) == 1 and "not observable" in sim.warnings[0]
+        assert "sensor log" in sim.warnings[0] and "further apart" in sim.warnings[0]
+        assert rep["scale_fit_sigma_rel"] > SCALE_UNOBSERVABLE_SIGMA_REL or \
+            rep["scale_evidence_chi2"] < 1 / SCALE_UNOBSERVABLE_SIGMA_REL**2
+        # the scale's sigma is the rule's, and the covariance carries it
+        assert rep["scale_sigma_rel"] == pytest.approx(np.sqrt(sim.cov[0, 0]))
+        assert 0.1 < rep["scale_sigma_rel"] < 0.2
+        ratios.append(sim.scale / s_true)
+        plain.append(rep["scale_fit"] / s_true)
+    ratios = np.array(ratios)
+    assert np.all(np.abs(ratios / (1.5 / 1.4) - 1) < max_rule_scale_error), ratios
+    print(f"{geotags}: plain fit scale / truth median {np.median(plain):.2f} "
+          f"(range {min(plain):.2f}-{max(plain):.2f}); ruled {np.median(ratios):.3f}")
+
+
+def test_without_a_ground_the_ransac_baseline_sets_it():
+    enu, sfm, W_sfm, _, pts, s_true = _handheld(seed=1)
+    rng = np.random.default_rng(4)
+    p = enu + rng.normal(size=enu.shape) * [5.0, 5.0, 8.0]
+    sim = estimate_similarity(sfm, W_sfm, _flag_priors(p), points=pts[800:])  # facade only
+    assert sim.report["scale_observable"] is False
+    assert sim.report["scale_method"].startswith("the RANSAC Sim3")
+    assert sim.report["scale_rule"] == pytest.approx(sim.scale, rel=1e-3)  # held fixed
+    assert sim.report["scale_sigma_rel"] >= SCALE_UNOBSERVABLE_SIGMA_REL
+    assert len(sim.warnings) == 1
+
+
+def test_ground_plane_finds_the_ground_not_the_facade():
+    enu, sfm, W_sfm, _, pts, s_true = _handheld(seed=2)
+    R_true = exp_so3(np.array([0.4, -0.3, 1.1]))
+    up = R_true.T @ np.array([0.0, 0.0, 1.0])
+    tilted = exp_so3(np.radians(25.0) * np.array([1.0, 0.0, 0.0])) @ up  # a poor up prior
+    for u in (up, tilted):
+        normal, on, count = ground_plane(pts, sfm, u)
+        assert abs(normal @ up) > np.cos(np.radians(1.0))
+        h = (sfm - on) @ normal * s_true
+        assert np.allclose(h, enu[:, 2], atol=0.05) and count > 600
+    assert ground_plane(pts[800:], sfm, up) is None
+
+
+# ---------------------------------------------------------------- rendered hand-held sets
+ORIGIN = (-31.95, 115.86, 20.0)
+#: the rendered hand-held set: photos, size, side-step, geotag noise (E, N, U, one sigma)
+HANDHELD_PHOTOS, HANDHELD_SIZE, HANDHELD_SPREAD_M = 12, (320, 240), 2.2
+HANDHELD_GEOTAG_SIGMA_M = (5.0, 5.0, 8.0)
+
+
+@pytest.fixture(scope="module")
+def handheld_set(tmp_path_factory):
+    """12 photos (320x240) rendered by pipeline.render of a street a person side-steps
+    2.2 m along, 1.4 m above the ground, facing the facades across and pitched ~15 degrees
+    down; pycolmap SfM once (one thread: repeatable).  Returns the JPEG bytes, the true
+    centres and the SfM result."""
+    pycolmap = pytest.importorskip("pycolmap")
+    import cv2
+
+    from pipeline import sfm
+    from pipeline.render import SceneOptions, build_scene, render
+
+    pycolmap.logging.minloglevel = 2
+    rng = np.random.default_rng(0)
+    w, h = HANDHELD_SIZE
+    opt = SceneOptions(seed=0, width=w, height=h, focal_px=250.0)
+    n = HANDHELD_PHOTOS
+    x = np.linspace(-HANDHELD_SPREAD_M / 2, HANDHELD_SPREAD_M / 2, n)
+    centres = np.column_stack([x, 0.15 * rng.normal(size=n), 0.05 * rng.normal(size=n)])
+    scene = build_scene(np.array([[-30.0, 0.0, 0.0], [30.0, 0.0, 0.0]]), opt)  # ground -1.4 m
+    jpegs = []
+    for k in range(n):
+        R = _look(90 + rng.uniform(-8, 8), 15 + rng.uniform(-4, 4)) @ _roll(rng.uniform(-3, 3))
+        img = render(scene, R, centres[k], opt, rng=np.random.default_rng((0, k)))
+        ok, buf = cv2.imencode(".jpg", cv2.cvtColor(img, cv2.COLOR_RGB2BGR),
+                               [cv2.IMWRITE_JPEG_QUALITY, 90])
+        jpegs.append(buf.tobytes())
+    folder = tmp_path_factory.mktemp("handheld")
+    _write_handheld(folder / "sfm", jpegs, centres, np.zeros_like(centres))
+    names = sorted(p.name for p in (folder / "sfm" / "images").iterdir())
+    res = sfm.run(folder / "sfm" / "images", names, folder / "work",
+                  sfm.SfmOptions(threads=1, mapping_attempts=1, max_image_size=w))
+    assert len(res.names) == n
+    return jpegs, centres, res, folder
+
+
+def _roll(deg: float) -> np.ndarray:
+    b = np.radians(deg)
+    return np.array([[np.cos(b), -np.sin(b), 0.0], [np.sin(b), np.cos(b), 0.0], [0, 0, 1.0]])
+
+
+def _write_handheld(root, jpegs, centres, geotag_error, accuracy_m=None):
+    """The photos with phone EXIF: the geotag (true centre + error) and its accuracy, local
+    time, orientation 1, the 35 mm focal length."""
+    import datetime as dt
+
+    import pymap3d
+
+    from pipeline.exif import write_photo_exif
+    from pipeline.fuse import HORIZONTAL_ACCURACY_PER_SIGMA
+
+    (root / "images").mkdir(parents=True, exist_ok=True)
+    w, h = HANDHELD_SIZE
+    f35 = 250.0 / np.hypot(w, h) * np.hypot(36.0, 24.0)
+    acc = accuracy_m or HANDHELD_GEOTAG_SIGMA_M[0] * HORIZONTAL_ACCURACY_PER_SIGMA
+    tz = dt.timezone(dt.timedelta(hours=8))
+    for k, data in enumerate(jpegs):
+        lat, lon, alt = pymap3d.enu2geodetic(*(centres[k] + geotag_error[k]), *ORIGIN)
+        write_photo_exif(data, root / "images" / f"IMG_{k + 1:04d}.jpg", lat_deg=float(lat),
+                         lon_deg=float(lon), alt_m=float(alt), gps_accuracy_m=acc,
+                         capture_time=dt.datetime.fromtimestamp(1.7e9 + 3 * k, tz),
+                         orientation=1, focal_length_mm=4.0, focal_length_35mm=float(round(f35)),
+                         make="fusemap", model="simulated phone", width=w, height=h)
+
+
+def _run_handheld(handheld_set, name, geotag_error, accuracy_m=None):
+    """fusemap run (photos only) on the set with these geotag errors; returns the report and
+    the fitted camera spread over the true one (the scale against the truth)."""
+    import json
+
+    import pymap3d
+
+    from pipeline import run as run_stage
+    from pipeline.project import Project
+
+    jpegs, centres, res, folder = handheld_set
+    root = folder / name
+    _write_handheld(root, jpegs, centres, geotag_error, accuracy_m)
+    rep = run_stage.run(Project(root), run_stage.RunOptions(render_view=False), sfm_result=res,
+                        use_log=False, use_cache=False)
+    cams = json.loads((root / "out" / "cameras.geojson").read_text())["features"]
+    est = np.array([pymap3d.geodetic2enu(f["geometry"]["coordinates"][1],
+                                         f["geometry"]["coordinates"][0],
+                                         f["geometry"]["coordinates"][2], *ORIGIN)
+                    for f in cams])
+    tru = np.array([centres[int(f["properties"]["image"][4:8]) - 1] for f in cams])
+    ratio = float(np.sqrt(((est - est.mean(0)) ** 2).sum() / ((tru - tru.mean(0)) ** 2).sum()))
+    return rep, ratio
+
+
+@pytest.mark.parametrize("case", ["independent-a", "independent-b", "stuck"])
+def test_rendered_handheld_set_scale_is_ruled_not_collapsed(handheld_set, case):
+    """Geotags of 5 m (as phones state them) on 12 photos 2.2 m apart: the scale within 1.5x
+    of the truth (here: the ground rule, 1.5 m against the rendered 1.4 m) and reported
+    unobservable with a warning that says why and what would help; never a silent collapse."""
+    centres = handheld_set[1]
+    rng = np.random.default_rng({"independent-a": 1, "independent-b": 2, "stuck": 3}[case])
+    sig = np.asarray(HANDHELD_GEOTAG_SIGMA_M)
+    if case == "stuck":  # one stale fix, +-0.5 m: the geotags do not follow the cameras
+        err = rng.normal(size=3) * sig + 0.5 * rng.normal(size=centres.shape) - \
+            (centres - centres.mean(0))
+    else:
+        err = rng.normal(size=centres.shape) * sig
+    rep, ratio = _run_handheld(handheld_set, case, err)
+    g = rep["georeference"]
+    plain = g["scale_fit"] / g["scale"] * ratio  # what the plain fit would have made of it
+    print(f"{case}: scale / truth {ratio:.3f} (plain fit {plain:.3f}), "
+          f"fit sigma {g['scale_fit_sigma_rel']:.2f}")
+    assert 1 / max_scale_factor < ratio < max_scale_factor
+    assert g["scale_observable"] is False
+    assert abs(ratio / (1.5 / 1.4) - 1) < max_rule_scale_error
+    scale_warnings = [w for w in rep["warnings"] if "scale is not observable" in w]
+    assert len(scale_warnings) == 1
+    assert "sensor log" in scale_warnings[0] and "ground plane" in scale_warnings[0]
+    # the focal length is COLMAP's, within 5 % of EXIF: no word about it
+    assert rep["sfm"]["focal_held"] is False and abs(rep["sfm"]["focal_change_rel"]) < 0.05
+    assert not [w for w in rep["warnings"] if "focal length" in w]
+
+
+def test_rendered_handheld_set_with_good_geotags_keeps_its_fit(handheld_set):
+    """The same photos with geotags good to 0.2 m (3 sigma of the cameras' motion over
+    sqrt(n)): observable, the fit's own scale, no warning."""
+    rng = np.random.default_rng(5)
+    err = rng.normal(size=handheld_set[1].shape) * [0.2, 0.2, 0.3]
+    rep, ratio = _run_handheld(handheld_set, "good", err, accuracy_m=0.3)
+    g = rep["georeference"]
+    assert g["scale_observable"] is True and g["scale_method"] == "fit to the camera positions"
+    assert g["scale"] == g["scale_fit"]
+    assert not [w for w in rep["warnings"] if "scale" in w]
+    assert abs(ratio - 1) < 3 * g["scale_sigma_rel"]
+
+
+# ------------------------------------------------------------------------- the sample walk
+WALK = Path(__file__).resolve().parents[2] / "sample_projects" / "walk"
+
+
+def test_sample_walk_scale_is_observable_and_unchanged():
+    """The sample walk (30 photos, 66 s, with its phone log) through fusemap's own priors --
+    the fused trajectory, and the geotags alone -- with the true cameras as the SfM model (in
+    a random similarity frame, 1 cm noise): observable, no warning, the fit's scale."""
+    import json
+    from types import SimpleNamespace
+
+    from pipeline import run as run_stage
+    from pipeline.cache import StageCache
+    from pipeline.fuse import fuse_cached, load_log
+    from pipeline.project import Project
+
+    if not WALK.exists():
+        pytest.skip("sample_projects/walk missing")
+    project = Project(WALK, Path("/nonexistent-out"))
+    truth = json.loads((WALK.parent / "walk_truth" / "cameras.json").read_text())
+    by = {c["image"]: c for c in truth["cameras"]}
+    _, metas, _ = run_stage._photos(project)
+    by_name = {Path(m.path).name: m for m in metas}
+    names = sorted(by_name)
+    rng = np.random.default_rng(8)
+    R_true = exp_so3(np.array([0.3, 0.5, -2.0]))
+    s_true, t_true = 0.15, np.array([1.0, 2.0, -3.0])
+    enu = np.array([by[n]["centre_enu_m"] for n in names])
+    W_enu = np.array([by[n]["world_from_camera"] for n in names])
+    res = SimpleNamespace(names=names, centres=(enu - t_true) @ R_true / s_true
+                          + 0.01 / s_true * rng.normal(size=enu.shape),
+                          world_from_camera=np.einsum("ji,njk->nik", R_true, W_enu))
+    opts = run_stage.RunOptions()
+    photo_t = np.array([by_name[n].time_unix_s for n in names])
+    streams, _ = load_log(project)
+    sync = run_stage._sync(res, photo_t, streams, project, opts)
+    geotags = run_stage._geotag_fixes(names, by_name, photo_t - sync["time_offset_s"], opts)
+    fused = fuse_cached(project, streams, opts.fuse, StageCache(None), geotags)
+    for route in ("log", "photos"):
+        f = fused if route == "log" else None
+        origin = run_stage._origin(f, metas)
+        priors, how = run_stage._priors(res, by_name, f, sync if f is not None else
+                                        {**sync, "time_offset_s": None}, origin, photo_t, opts)
+        sim = estimate_similarity(res.centres, res.world_from_camera, priors)
+        g = sim.report
+        print(f"walk {route}: scale / truth {sim.scale / s_true:.4f}, sigma "
+              f"{g['scale_sigma_rel']:.4f}, evidence {g['scale_evidence_chi2']:.0f}")
+        assert g["scale_observable"] is True and not sim.warnings, (route, how)
+        assert g["scale_method"] == "fit to the camera positions"
+        assert g["scale_sigma_rel"] < 0.05
+        assert abs(sim.scale / s_true - 1) < 4 * g["scale_sigma_rel"] + 0.01
+
+
+# ------------------------------------------------------------------------------ intrinsics
+def test_focal_prior_from_the_camera_table_then_the_35mm_tag():
+    from types import SimpleNamespace
+
+    from pipeline.intrinsics import focal_prior, sensor_width_mm
+
+    assert sensor_width_mm("DJI", "FC300S") == 6.17 == sensor_width_mm(" dji ", "fc300s")
+    assert sensor_width_mm("DJI", "DJI FC300S") == 6.17
+    assert sensor_width_mm("Apple", "iPhone4,1") == 4.54 and sensor_width_mm("x", "y") is None
+    dji = SimpleNamespace(width=4000, height=3000, focal_length_mm=3.61, make="DJI",
+                          model="FC300S", focal_px=20 / 43.2666 * 5000, focal_length_35mm=20.0)
+    p = focal_prior(dji)
+    assert p.focal_px == pytest.approx(3.61 / 6.17 * 4000) and "6.17 mm sensor" in p.source
+    phone = SimpleNamespace(width=640, height=480, focal_length_mm=4.0, make="fusemap",
+                            model="simulated phone", focal_px=499.2, focal_length_35mm=27.0)
+    assert focal_prior(phone).focal_px == 499.2
+    assert focal_prior(phone).source == "FocalLengthIn35mmFilm"
+    bare = SimpleNamespace(width=640, height=480, focal_length_mm=None, make=None, model=None,
+                           focal_px=None, focal_length_35mm=None)
+    assert focal_prior(bare) is None
+
+
+def test_flat_nadir_flight_holds_the_focal_at_the_exif_prior(tmp_path):
+    """12 nadir photos (320x240) of flat ground 40 m below a DJI FC300S: focal length and
+    flying height are confounded, and pycolmap's self-calibration drifts (measured on seeds
+    0-3: -57 %, -15 %, +56 %, -23 %, the flying height 6-23 m off).  The focal is held at
+    FocalLength / the table's sensor width, and the flying height comes out within 1 m."""
+    pytest.importorskip("pycolmap")
+    from pipeline import intrinsics, sfm
+    from pipeline import run as run_stage
+    from pipeline.project import Project
+    from pipeline.simulate_drone import DroneOptions, score_run, write_drone_project
+
+    proj = Project(tmp_path / "flat")
+    truth = write_drone_project(proj, DroneOptions(seed=0, width=320, height=240, lines=3,
+                                                   photos_per_line=4, buildings=0))
+    names = sorted(p.name for p in proj.images_dir.iterdir())
+    res = sfm.run(proj.images_dir, names, tmp_path / "work",
+                  sfm.SfmOptions(threads=1, mapping_attempts=1))
+    rep = run_stage.run(proj, run_stage.RunOptions(render_view=False), sfm_result=res,
+                        use_log=False, use_cache=False)
+    s = rep["sfm"]
+    assert s["focal_held"] is True and s["scene_relief"] < intrinsics.NEAR_PLANAR_RELIEF
+    assert s["focal_px"] == pytest.approx(truth["focal_px"], rel=1e-4)  # 3.61 / 6.17 * 320
+    assert s["focal_exif_source"].startswith("FocalLength 3.61 mm on the DJI FC300S")
+    assert s["rms_reprojection_error_px"]["held"] < 1.05 * s["rms_reprojection_error_px"][
+        "refined"]
+    # the held model: its camera heights follow the held focal, the input model is untouched
+    assert list(res.focal_px.values())[0] == pytest.approx(s["focal_refined_px"], abs=1e-3)
+    score = score_run(proj.out_dir, proj.truth_dir())
+    print(f"flat flight: refined focal {s['focal_change_rel']:+.1%} off EXIF, held; flying "
+          f"height error {score['flying_height_error_m']:+.2f} m")
+    assert abs(score["flying_height_error_m"]) <= 1.0
+    departs = [w for w in rep["warnings"] if "self-calibrated focal length" in w]
+    assert len(departs) == (abs(s["focal_change_rel"]) > intrinsics.FOCAL_WARN_CHANGE)
+    if departs:
+        assert "held at the EXIF value" in departs[0] and "near-planar" in departs[0]
+
+
+def test_a_street_keeps_its_refined_focal_and_warns_when_exif_disagrees(handheld_set):
+    """On the hand-held street (depths 2-70 m) the images determine the focal length: an EXIF
+    prior 15 % off is not imposed (holding it costs > 2 % reprojection error) but warned
+    about; the true EXIF gives no warning."""
+    from types import SimpleNamespace
+
+    from pipeline.intrinsics import check_focal
+
+    res = handheld_set[2]
+    f_true = 250.0
+    for factor, warned in ((1.0, False), (1.15, True), (0.85, True)):
+        metas = {n: SimpleNamespace(width=320, height=240, focal_length_mm=None, make=None,
+                                    model=None, focal_px=f_true * factor,
+                                    focal_length_35mm=27.0) for n in res.names}
+        new, part, warnings = check_focal(res, metas)
+        assert new is res and part["focal_held"] is False
+        assert abs(part["focal_px"] / f_true - 1) < 0.01
+        assert part["scene_relief"] > 0.5
+        assert len(warnings) == warned
+        if warned:
+            assert "kept" in warnings[0] and "refine_focal = false" in warnings[0]
+            assert part["focal_rule"].startswith("refined: holding the EXIF prior raises")
+
+
+def test_refine_focal_false_holds_the_focal_in_the_mapper(tmp_path, monkeypatch):
+    from pipeline import sfm
+    from pipeline.options import apply_section
+
+    o = apply_section(sfm.SfmOptions(), {"refine_focal": False}, tmp_path / "fusemap.toml",
+                      "sfm")
+    assert o.refine_focal is False
+    pycolmap = pytest.importorskip("pycolmap")
+    seen = {}
+
+    def fake_mapping(db, images, out, options, **kw):
+        seen.update(focal=options.ba_refine_focal_length,
+                    pp=options.ba_refine_principal_point, extra=options.ba_refine_extra_params)
+        return {}
+
+    monkeypatch.setattr(pycolmap, "incremental_mapping", fake_mapping)
+    for refine in (True, False):
+        sfm._map(tmp_path / "db", tmp_path, tmp_path / f"out{refine}",
+                 sfm.SfmOptions(refine_focal=refine), 0, 1)
+        assert seen == {"focal": refine, "pp": False, "extra": True}

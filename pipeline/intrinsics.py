@@ -1,0 +1,310 @@
+"""The SfM camera's focal length against the photos' EXIF: a prior, held where the images
+cannot separate focal length from distance.
+
+Incremental SfM self-calibrates the focal length in bundle adjustment.  Where the geometry
+constrains it (a street seen at many depths) that works; where it does not, the focal length
+and the distance to the scene trade off along a valley of nearly equal reprojection error and
+the model drifts along it.  Measured here (pycolmap 4.2.1, SIMPLE_RADIAL):
+
+* rendered DJI FC300S nadir flights over flat ground (``pipeline.simulate_drone``, 12 photos,
+  320x240, 40 m up, seeds 0-3, one thread): the refined focal came out -57 %, -15 %, +56 % and
+  -23 % off the truth (other runs: +19 %, +2 %, -6 %) and the flying height -22.7, -6.4,
+  +22.9 and -9.1 m off; held at FocalLength / sensor width the RMS reprojection error rose by
+  0-2 % and the flying height came out +0.2, -0.7, +1.6 (of which the geotags' 3 % scale
+  error is 1.2 m) and +0.2 m off (the field facts: a focal 18 % long puts the cloud metres
+  too low);
+* the Lund iPhone 4S street set (real, 21 of 29 photos registered): refined 779-806 px
+  against 970 px from FocalLength / sensor width and 1035 px from FocalLengthIn35mmFilm;
+  holding either raises the RMS error by 0.7-1.2 % (the radial term takes up the rest), and
+  the georeference fits its geotags and accelerometer vectors as well (4.87 m, 5.5 degrees
+  RMS, both ways);
+* the rendered hand-held street (12 photos, depths 2-70 m): refined within 0.1 % of the truth;
+  holding an EXIF 15 % off would raise the RMS error 18-34 %.
+
+So the rule, per camera of the model (``check_focal``):
+
+* the **prior** (``focal_prior``): FocalLength (mm) over the sensor width of a known camera
+  (``SENSOR_WIDTH_MM``) times the long side in pixels; else fusemap's EXIF focal
+  (``PhotoMeta.focal_px``: FocalLengthIn35mmFilm by the diagonal rule, else
+  FocalPlaneXResolution).  The table comes first: FocalLength is a precise rational while the
+  35 mm equivalent is an integer makers round or define their own way (the FC300S writes 20
+  for 20.4, the iPhone 4S 35 for 32.7).  No focal tag: no prior (COLMAP guesses
+  1.2 x the long side and refines it freely).  The prior is *trusted* when every photo of the
+  camera gives one and they agree within 1 %;
+* the focal length is **held** at a trusted prior (set, then a global bundle adjustment with
+  the focal constant; principal point constant as in COLMAP, radial term refined) when
+  ``[sfm] refine_focal = false``; when the scene is near-planar or seen at nearly one depth
+  (``scene_relief``, the median over photos of the 5-95 % spread of their points' depths over
+  the median depth, below ``NEAR_PLANAR_RELIEF`` = 0.1: nadir photos of flat ground give
+  ~0.03, a street > 1), where focal and distance cannot be told apart; and when the refined
+  focal departs from the prior by more than ``FOCAL_WARN_CHANGE`` (5 %) but holding it costs
+  less than ``FOCAL_HOLD_MAX_RMS_INCREASE`` (2 %) of RMS reprojection error: the images do not
+  determine it either, so the prior wins;
+* otherwise the refined focal stays; a departure beyond 5 % from the prior is warned about
+  either way (report.json ``sfm.focal_px``, ``focal_exif_px``, ``focal_change_rel``).
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+log = logging.getLogger(__name__)
+log.addHandler(logging.NullHandler())
+
+#: sensor width (long side, mm) by (make, model) as the photos' EXIF Make/Model write them,
+#: lower case.  Drones: the maker's stated optical format (DJI spec sheets: 1/2.3" = 6.17 x
+#: 4.55 mm, 1" = 13.2 x 8.8 mm, 1/2" = 6.4 x 4.8 mm, 4/3" = 17.3 x 13 mm).  Phones: openMVG's
+#: sensor_width_camera_database.txt (iPhone 4/4S/5: 4.54, 5s-X: 4.89, XR/XS: 5.6); phones
+#: normally write FocalLengthIn35mmFilm as well.  Keep entries sourced; add aliases (Mapillary
+#: writes the iPhone 4S as "iPhone4,1").
+SENSOR_WIDTH_MM: dict[tuple[str, str], float] = {
+    ("dji", "fc300s"): 6.17,  # Phantom 3 Advanced / Professional, 1/2.3"
+    ("dji", "fc300x"): 6.17,  # Phantom 3 4K, 1/2.3"
+    ("dji", "fc300c"): 6.17,  # Phantom 3 Standard, 1/2.3"
+    ("dji", "fc330"): 6.17,  # Phantom 4, 1/2.3"
+    ("dji", "fc220"): 6.17,  # Mavic Pro, 1/2.3"
+    ("dji", "fc2103"): 6.17,  # Mavic Air, 1/2.3"
+    ("dji", "fc7203"): 6.17,  # Mavic Mini, 1/2.3"
+    ("dji", "fc3170"): 6.4,  # Mavic Air 2, 1/2"
+    ("dji", "fc6310"): 13.2,  # Phantom 4 Pro / Advanced, 1"
+    ("dji", "fc6310s"): 13.2,  # Phantom 4 Pro V2, 1"
+    ("dji", "fc6310r"): 13.2,  # Phantom 4 RTK, 1"
+    ("dji", "fc3411"): 13.2,  # Air 2S, 1"
+    ("hasselblad", "l1d-20c"): 13.2,  # Mavic 2 Pro, 1"
+    ("dji", "l1d-20c"): 13.2,
+    ("hasselblad", "l2d-20c"): 17.3,  # Mavic 3, 4/3"
+    ("dji", "l2d-20c"): 17.3,
+    ("apple", "iphone 4"): 4.54,
+    ("apple", "iphone 4s"): 4.54,
+    ("apple", "iphone4,1"): 4.54,  # the iPhone 4S's model identifier (Mapillary)
+    ("apple", "iphone 5"): 4.54,
+    ("apple", "iphone 5s"): 4.89,
+    ("apple", "iphone 6"): 4.89,
+    ("apple", "iphone 6s"): 4.89,
+    ("apple", "iphone 7"): 4.89,
+    ("apple", "iphone 8"): 4.89,
+    ("apple", "iphone se"): 4.89,
+    ("apple", "iphone x"): 4.89,
+    ("apple", "iphone xr"): 5.6,
+    ("apple", "iphone xs"): 5.6,
+}
+
+#: a refined focal further than this from the prior is warned about
+FOCAL_WARN_CHANGE = 0.05
+#: below this scene relief (depth spread over depth) focal and distance are confounded
+NEAR_PLANAR_RELIEF = 0.1
+#: holding the focal at the prior may raise the RMS reprojection error this much (relative)
+#: before the images count as determining it
+FOCAL_HOLD_MAX_RMS_INCREASE = 0.02
+#: the photos of one camera agree on the prior within this (relative)
+PRIOR_AGREE = 0.01
+
+
+@dataclass
+class FocalPrior:
+    focal_px: float  # in the pixels of the photo's stored grid
+    source: str
+
+
+def sensor_width_mm(make: str | None, model: str | None) -> float | None:
+    """The table's sensor width for a photo's Make/Model (case and spaces ignored), or None."""
+    if not make or not model:
+        return None
+    mk, md = make.strip().lower(), " ".join(model.strip().lower().split())
+    w = SENSOR_WIDTH_MM.get((mk, md))
+    if w is None and md.startswith(mk + " "):  # "DJI FC300S" written whole in Model
+        w = SENSOR_WIDTH_MM.get((mk, md[len(mk) + 1:]))
+    return w
+
+
+def focal_prior(meta: Any) -> FocalPrior | None:
+    """A photo's focal length in pixels from its EXIF (module docstring: the table first)."""
+    w, h = getattr(meta, "width", None), getattr(meta, "height", None)
+    f_mm = getattr(meta, "focal_length_mm", None)
+    sw = sensor_width_mm(getattr(meta, "make", None), getattr(meta, "model", None))
+    if w and h and f_mm and sw:
+        return FocalPrior(f_mm / sw * max(w, h), f"FocalLength {f_mm:g} mm on the "
+                                                 f"{meta.make} {meta.model}'s {sw:g} mm sensor")
+    f_px = getattr(meta, "focal_px", None)
+    if f_px and np.isfinite(f_px) and f_px > 0:
+        src = ("FocalLengthIn35mmFilm" if getattr(meta, "focal_length_35mm", None)
+               else "FocalLength x FocalPlaneXResolution")
+        return FocalPrior(float(f_px), src)
+    return None
+
+
+def _focal_of(cam) -> float:
+    return float(np.mean([cam.params[i] for i in cam.focal_length_idxs()]))
+
+
+def scene_relief(rec, camera_id: int | None = None) -> float:
+    """Median over the registered photos (of ``camera_id``, or all) of the 5-95 % spread of
+    their observed points' depths divided by the median depth."""
+    xyz_by_id = {i: p.xyz for i, p in rec.points3D.items()}
+    out = []
+    for img in rec.images.values():
+        if not img.has_pose or (camera_id is not None and img.camera_id != camera_id):
+            continue
+        ids = [p.point3D_id for p in img.points2D if p.has_point3D()]
+        if len(ids) < 10:
+            continue
+        xyz = np.array([xyz_by_id[i] for i in ids])
+        T = img.cam_from_world()
+        z = xyz @ np.asarray(T.rotation.matrix())[2] + float(np.asarray(T.translation)[2])
+        med = float(np.median(z))
+        if med > 0:
+            out.append(float(np.percentile(z, 95) - np.percentile(z, 5)) / med)
+    return float(np.median(out)) if out else float("nan")
+
+
+def _rms_error(rec) -> float:
+    e = np.array([p.error for p in rec.points3D.values()], dtype=float)
+    return float(np.sqrt(np.mean(e**2))) if e.size else float("nan")
+
+
+def _held(rec, focal: dict[int, float], threads: int):
+    """A copy of ``rec`` with these cameras' focal lengths set and held through a global bundle
+    adjustment (points, poses and the other intrinsics refined; principal point constant)."""
+    import pycolmap
+
+    out = pycolmap.Reconstruction(rec)
+    for cid, f in focal.items():
+        cam = out.cameras[cid]
+        p = np.array(cam.params, dtype=float)
+        p[list(cam.focal_length_idxs())] = f
+        cam.params = p.tolist()
+    opts = pycolmap.BundleAdjustmentOptions()
+    opts.refine_focal_length = False
+    opts.refine_principal_point = False
+    opts.refine_extra_params = True
+    opts.print_summary = False
+    opts.ceres.solver_options.num_threads = max(1, threads)
+    cfg = pycolmap.BundleAdjustmentConfig()
+    for i in out.reg_image_ids():
+        cfg.add_image(i)
+    cfg.fix_gauge(pycolmap.BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD)
+    # the low-level adjuster: pycolmap.bundle_adjustment resets the log level (it logs)
+    pycolmap.create_default_bundle_adjuster(opts, cfg, out).solve()
+    out.update_point_3d_errors()
+    return out
+
+
+def check_focal(res, metas_by_name: dict[str, Any], refine_focal: bool = True,
+                threads: int = 1) -> tuple[Any, dict[str, Any], list[str]]:
+    """The focal-length rule of the module docstring on an SfM result: returns the result
+    (a new one, from a held copy of the model, when a focal is held; ``res`` is never
+    changed), report.json's ``sfm`` part and the warnings."""
+    from pipeline.sfm import _result
+
+    rec = res.reconstruction
+    if rec is None:
+        return res, {}, []
+    warnings: list[str] = []
+    rows: list[dict[str, Any]] = []
+    hold: dict[int, float] = {}  # camera id -> the focal it is held at
+    why: dict[int, str] = {}  # camera id -> the rule that decided
+    trial: set[int] = set()
+    for cid, cam in sorted(rec.cameras.items()):
+        imgs = [im for im in rec.images.values() if im.camera_id == cid and im.has_pose]
+        if not imgs:
+            continue
+        f_ref = _focal_of(cam)
+        priors = []
+        for im in imgs:
+            m = metas_by_name.get(im.name)
+            pr = focal_prior(m) if m is not None else None
+            long_side = max(getattr(m, "width", 0) or 0, getattr(m, "height", 0) or 0)
+            if pr is not None and long_side:  # the photo's grid -> the camera's
+                pr.focal_px *= max(cam.width, cam.height) / long_side
+            priors.append(pr)
+        known = [p for p in priors if p is not None]
+        f_prior = float(np.median([p.focal_px for p in known])) if known else None
+        trusted = bool(f_prior is not None and len(known) == len(priors)
+                       and max(abs(p.focal_px / f_prior - 1.0) for p in known) <= PRIOR_AGREE)
+        relief = scene_relief(rec, cid)
+        change = f_ref / f_prior - 1.0 if f_prior else None
+        rows.append({
+            "camera_id": int(cid), "images": len(imgs), "model": cam.model_name,
+            "focal_refined_px": round(f_ref, 3),
+            "focal_exif_px": round(f_prior, 3) if f_prior is not None else None,
+            "focal_exif_source": known[0].source if known else
+            "none (no focal tag: COLMAP's guess, 1.2 x the long side)",
+            "focal_exif_trusted": trusted,
+            "focal_change_rel": round(change, 5) if change is not None else None,
+            "scene_relief": round(relief, 4) if np.isfinite(relief) else None,
+        })
+        if not trusted or f_prior is None:
+            why[cid] = "refined: no trusted EXIF prior"
+            if not refine_focal:
+                why[cid] = "held at COLMAP's start value ([sfm] refine_focal = false)"
+                warnings.append(
+                    f"[sfm] refine_focal = false held camera {cid}'s focal length at "
+                    f"{f_ref:.1f} px although its photos give no trusted EXIF focal length "
+                    "(that is COLMAP's guess): set refine_focal = true for such photos")
+        elif not refine_focal:
+            hold[cid], why[cid] = f_prior, "[sfm] refine_focal = false"
+        elif np.isfinite(relief) and relief < NEAR_PLANAR_RELIEF:
+            hold[cid], why[cid] = f_prior, (
+                f"a near-planar scene, relief {relief:.3f} < {NEAR_PLANAR_RELIEF:g}, cannot "
+                "separate focal length from distance")
+        elif change is not None and abs(change) > FOCAL_WARN_CHANGE:
+            hold[cid] = f_prior  # a trial: decided on the held copy's reprojection error
+            trial.add(cid)
+        else:
+            why[cid] = f"refined: within {FOCAL_WARN_CHANGE:.0%} of the EXIF prior"
+    if not rows:
+        return res, {}, []
+    # a focal already at its prior (refine_focal = false with COLMAP's own EXIF value) needs
+    # no adjustment
+    move = {c: f for c, f in hold.items() if abs(_focal_of(rec.cameras[c]) / f - 1.0) > 1e-4}
+    held = None
+    errors: dict[str, float] = {}
+    if move:
+        errors["refined"] = round(_rms_error(rec), 4)
+        held = _held(rec, move, threads)
+        increase = _rms_error(held) / _rms_error(rec) - 1.0
+        for c in sorted(trial):
+            if increase > FOCAL_HOLD_MAX_RMS_INCREASE:  # the images do determine it
+                why[c] = (f"refined: holding the EXIF prior raises the RMS reprojection error "
+                          f"{increase:.1%}")
+                hold.pop(c)
+                move.pop(c)
+            else:
+                why[c] = (f"holding it raises the RMS reprojection error only {increase:.1%}: "
+                          "the images do not determine the focal length")
+        if trial and increase > FOCAL_HOLD_MAX_RMS_INCREASE:
+            held = _held(rec, move, threads) if move else None
+        if held is not None:
+            errors["held"] = round(_rms_error(held), 4)
+    new = res if held is None else _result(held, list(res.names) + list(res.unregistered),
+                                           res.other_models, res.timings_s, res.matching,
+                                           res.mapping)
+    for r in rows:
+        cid = r["camera_id"]
+        r["focal_held"] = cid in hold
+        r["focal_px"] = round(hold[cid], 3) if cid in hold else r["focal_refined_px"]
+        r["focal_rule"] = (f"held at the EXIF prior ({why[cid]})" if cid in hold
+                           else why[cid])
+        ch = r["focal_change_rel"]
+        if ch is not None and abs(ch) > FOCAL_WARN_CHANGE:
+            what = (f"held at the EXIF value ({why[cid]})" if cid in hold else
+                    f"kept ({why[cid]}; check the photos for digital zoom or cropping, or set "
+                    "[sfm] refine_focal = false to hold the EXIF value)")
+            warnings.append(
+                f"SfM's self-calibrated focal length of camera {cid} "
+                f"({r['focal_refined_px']:.1f} px) departs {ch:+.1%} from the photos' EXIF "
+                f"({r['focal_exif_px']:.1f} px, {r['focal_exif_source']}): {what}")
+    main = max(rows, key=lambda r: r["images"])
+    part = {k: main[k] for k in ("focal_px", "focal_exif_px", "focal_change_rel",
+                                 "focal_refined_px", "focal_exif_source", "focal_exif_trusted",
+                                 "focal_held", "focal_rule", "scene_relief")}
+    part["refine_focal"] = bool(refine_focal)
+    if errors:
+        part["rms_reprojection_error_px"] = errors
+    if len(rows) > 1:
+        part["cameras"] = rows
+    return new, part, warnings
