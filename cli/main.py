@@ -62,14 +62,18 @@ def build_parser() -> argparse.ArgumentParser:
                     " walk (1.4 m/s with gait, GNSS sigma 3 m), drive (10-15 m/s), ellipse "
                     "(a 60 m x 35 m loop at a constant 1.5 m/s with gait, moving from the first "
                     "sample), cruise (a car at a constant 12 m/s from the first sample, gentle "
-                    "turns, no vibration), calibration (8 static poses for fusemap calibrate)."
+                    "turns, no vibration), calibration (8 static poses for fusemap calibrate), "
+                    "drone (20 nadir photos of a DJI FC300S flying a lawnmower pattern 40 m "
+                    "over textured ground and box buildings: EXIF geotags with 1.5 m / 2.5 m "
+                    "noise and DJI XMP gimbal attitude; images/ only, no log; --gnss-sigma "
+                    "sets the geotag noise)."
                     "\n\nExamples:\n"
                     "  fusemap simulate walk --out projects/walk --seed 3 --outliers 0.1\n"
                     "  fusemap simulate ellipse --out projects/ellipse --bias-drift "
                     "--accel-hz 59 --gyro-hz 59",
         formatter_class=argparse.RawDescriptionHelpFormatter)
     sm.add_argument("scenario", choices=["stationary", "walk", "drive", "ellipse", "cruise",
-                                         "calibration"])
+                                         "calibration", "drone"])
     sm.add_argument("--out", type=Path, required=True, help="project folder to create")
     sm.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     sm.add_argument("--duration", type=float, default=None, help="log length, s")
@@ -127,8 +131,9 @@ def build_parser() -> argparse.ArgumentParser:
         description="Structure-from-Motion on PROJECT/images/ (pycolmap, CPU), fused with the "
                     "phone log in PROJECT/sensors/ when there is one (else the photos' geotags "
                     "and orientation flags), georeferenced and levelled.  Writes cloud.ply (ENU "
-                    "about report.json's enu_origin), cloud.las (UTM), cameras.geojson, sparse/ "
-                    "(COLMAP model), report.json, timings.json, report.html and view.png to "
+                    "about report.json's enu_origin), cloud.las (UTM; cloud.laz with --laz), "
+                    "cameras.geojson, sparse/ (COLMAP model), report.json, timings.json, "
+                    "report.html and view.png to "
                     "PROJECT/out/ (or --out).  Stages are cached in OUT/.cache/ (--force "
                     "redoes them); --threads 1 gives the same bytes for the same inputs."
                     "\n\nInput layout:\n  PROJECT/images/       the photos (EXIF geotags, "
@@ -143,6 +148,14 @@ def build_parser() -> argparse.ArgumentParser:
     ru.add_argument("--max-image-size", type=int, default=None,
                     help="longest image side for SfM features, px (default 1024)")
     ru.add_argument("--no-view", action="store_true", help="do not render view.png")
+    ru.add_argument("--timezone", default=None, metavar="ZONE",
+                    help="the camera clock's time zone, for photos whose DateTimeOriginal has "
+                         "no UTC offset: an IANA name (Europe/Berlin) or an offset (+02:00); "
+                         "default: inferred from each photo's GPS time stamp (as [run] "
+                         "timezone in fusemap.toml)")
+    ru.add_argument("--laz", action="store_true",
+                    help="write the cloud as cloud.laz (LAZ, compressed) instead of cloud.las "
+                         "(as [run] las_format = \"laz\" in fusemap.toml)")
     ru.add_argument("--strict", action="store_true", help=STRICT_HELP)
     ru.add_argument("--force", action="store_true",
                     help="recompute every stage (features, matches, SfM, fusion) instead of "
@@ -155,7 +168,8 @@ def build_parser() -> argparse.ArgumentParser:
         formatter_class=argparse.RawDescriptionHelpFormatter)
     vi.add_argument("out", type=Path, help="a run's output folder")
     vi.add_argument("--png", type=Path, default=None, help="render to this PNG instead")
-    vi.add_argument("--view", choices=["perspective", "top", "side"], default="perspective")
+    vi.add_argument("--view", choices=["panels", "perspective", "top", "side"], default="panels",
+                    help="with --png: the three views in one image (as view.png), or one")
     ca = sub.add_parser(
         "calibrate", help="estimate accelerometer scale/offset and gyro offset (paper eq. 4)",
         description="Input: LOG, one static recording (a folder, zip or file in any format "
@@ -204,6 +218,8 @@ def _simulate(args: argparse.Namespace) -> int:
         print(f"fusemap simulate: {project.sensors_dir} is not empty; choose a new --out",
               file=sys.stderr)
         return EXIT_USAGE
+    if args.scenario == "drone":
+        return _simulate_drone(args, project)
     if args.scenario == "calibration":
         summary = simulate.write_calibration_project(project, args.seed)
     else:
@@ -239,6 +255,27 @@ def _simulate(args: argparse.Namespace) -> int:
               f"{project.truth_dir()}")
         print(f"next: fusemap fuse {project.root}")
     del summary
+    return EXIT_OK
+
+
+def _simulate_drone(args: argparse.Namespace, project) -> int:
+    from pipeline import simulate_drone
+
+    if project.images_dir.exists() and any(project.images_dir.iterdir()):
+        print(f"fusemap simulate: {project.images_dir} is not empty; choose a new --out",
+              file=sys.stderr)
+        return EXIT_USAGE
+    opts = simulate_drone.DroneOptions(seed=args.seed)
+    if args.gnss_sigma is not None:
+        if not all(v >= 0 for v in args.gnss_sigma):
+            print("fusemap simulate: --gnss-sigma must be >= 0", file=sys.stderr)
+            return EXIT_USAGE
+        opts.gps_sigma_m = tuple(args.gnss_sigma)
+    summary = simulate_drone.write_drone_project(project, opts)
+    if not args.quiet:
+        print(f"wrote {project.images_dir} ({summary['photos']} DJI nadir photos with EXIF and "
+              f"XMP) and the truth in {project.truth_dir()}")
+        print(f"next: fusemap run {project.root}")
     return EXIT_OK
 
 
@@ -502,6 +539,14 @@ def _run(args: argparse.Namespace) -> int:
     from pipeline.options import apply_section
     from pipeline.sfm import SfmOptions
 
+    if args.timezone is not None:
+        from pipeline.exif import parse_timezone
+
+        try:
+            parse_timezone(args.timezone)
+        except ValueError as e:
+            print(f"fusemap run: --timezone {args.timezone!r} {e}", file=sys.stderr)
+            return EXIT_USAGE
     loaded = _project_options(args, "run")
     if loaded is None:
         return EXIT_USAGE
@@ -516,7 +561,9 @@ def _run(args: argparse.Namespace) -> int:
     run_o = apply_section(run_stage.RunOptions(), sections.get("run"), project.options_path,
                           "run")
     opts = dataclasses.replace(run_o, render_view=run_o.render_view and not args.no_view,
-                               sfm=sfm_o, fuse=fuse_o)
+                               las_format="laz" if args.laz else run_o.las_format,
+                               timezone=run_o.timezone if args.timezone is None
+                               else args.timezone, sfm=sfm_o, fuse=fuse_o)
     with _status(args, "fusemap run: starting"):
         rep = run_stage.run(project, opts, force=args.force)
     _print_run_summary(args, rep, project)
@@ -528,9 +575,11 @@ def _print_run_summary(args: argparse.Namespace, rep: dict, project) -> None:
     ph = rep["photos"]
     lg = rep.get("log")
     rows = [
-        ("images registered", f"{ph['registered']} of {ph['found']} ({ph['matching']} "
-                              "matching)" + (f"; other models: {ph['other_models']}"
-                                             if ph["other_models"] else "")),
+        ("images registered", f"{ph['registered']} of {ph['found']}"
+                              + (f" ({ph['heic']} HEIC)" if ph.get("heic") else "")
+                              + f" ({ph['matching']} matching)"
+                              + (f"; other models: {ph['other_models']}"
+                                 if ph["other_models"] else "")),
         ("points", str(rep["points"])),
         ("sensors used", "photos only (geotags + orientation)" if lg is None else
          ", ".join(f"{k} {v}" for k, v in lg["sensors"].items())),

@@ -11,6 +11,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import tomllib
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any, NamedTuple, TypeVar
 
@@ -71,6 +72,33 @@ RANGES: dict[str, dict[str, Range]] = {
         "sfm_heading_min_sigma_deg": _POSITIVE, "sfm_heading_photo_sigma_deg": _POSITIVE,
         "sfm_position_sigma_m": _POSITIVE, "compass_default_sigma_deg": _POSITIVE,
     },
+}
+
+#: allowed values of the string options, by section and key (the same as pipeline.export's
+#: LAS_HEIGHTS and LAS_FORMATS)
+CHOICES: dict[str, dict[str, tuple[str, ...]]] = {
+    "run": {"las_heights": ("ellipsoidal", "egm2008"), "las_format": ("las", "laz")},
+    # pipeline.sfm's EXTRACTORS and PAIRINGS
+    "sfm": {"extractor": ("opencv", "colmap"), "pairing": ("auto", "exhaustive", "sequential")},
+}
+
+
+def _timezone_problem(value: str) -> str | None:
+    """Why ``[run] timezone`` cannot be used, None when it can ("" leaves it unset)."""
+    if not value:
+        return None
+    from pipeline.exif import parse_timezone
+
+    try:
+        parse_timezone(value)
+    except ValueError as e:
+        return str(e)
+    return None
+
+
+#: string options checked by a function (the reason it is refused, or None), by section and key
+CHECKS: dict[str, dict[str, tuple[Callable[[str], str | None], str]]] = {
+    "run": {"timezone": (_timezone_problem, 'e.g. timezone = "Europe/Berlin" or "+02:00"')},
 }
 
 _FIX_SYNTAX = "fix the syntax (see https://toml.io) or delete the file"
@@ -164,6 +192,14 @@ def apply_section(options: T, section: dict[str, Any] | None, path: Path, name: 
         if not ok:
             raise bad(f"has the wrong type (expected {type(cur).__name__})",
                       f"e.g. {k} = {_toml(cur)}")
+        choices = CHOICES.get(name, {}).get(k)
+        if choices is not None and v not in choices:
+            raise bad(f"is not one of {', '.join(_toml(c) for c in choices)}",
+                      f"e.g. {k} = {_toml(cur)}")
+        check = CHECKS.get(name, {}).get(k)
+        problem = check[0](v) if check is not None else None
+        if check is not None and problem:
+            raise bad(problem, check[1])
         if isinstance(cur, bool) or isinstance(cur, str):
             changes[k] = v
             continue

@@ -45,6 +45,17 @@ ORIENTATION_FLAG_SIGMA_RAD = float(np.radians(45.0))
 PHOTO_ACCEL_SIGMA_RAD = float(np.radians(3.0))
 #: photo compasses whose residual against the fit is beyond this (RMS) are dropped
 COMPASS_DISAGREE_DEG = 45.0
+#: a drone gimbal's attitude (DJI XMP): one sigma of the up vector from its pitch and roll
+GIMBAL_UP_SIGMA_RAD = float(np.radians(2.0))
+#: ... and of its yaw: a photo's own error, and the flight's common one (a drone compass errs
+#: and drifts alike for every photo of a flight: spread over the n photos so that together
+#: they count once, sqrt(photo^2 + n flight^2) each)
+GIMBAL_YAW_PHOTO_SIGMA_DEG = 3.0
+GIMBAL_YAW_FLIGHT_SIGMA_DEG = 7.0
+#: the orientation-flag prior is for photos taken roughly level: none for a photo whose
+#: attitude (gimbal pitch) or accelerometer vector puts its optical axis further than this
+#: from the horizon
+FLAG_MAX_PITCH_DEG = 45.0
 #: the phone's rear camera: camera x = device x, y = -device y, z = -device z
 PHONE_CAMERA_FROM_DEVICE = np.diag([1.0, -1.0, -1.0])
 #: a phone whose stored pixels are landscape with the device's +x up (the sensor's native
@@ -63,6 +74,13 @@ class RunOptions:
     time_offset_search_s: float = 10.0  # camera clock offset search range, +- s
     compass_default_sigma_deg: float = 15.0  # a photo compass without an accuracy (phones)
     render_view: bool = True  # write view.png (headless open3d)
+    # the camera clock's zone for photos whose DateTimeOriginal has no offset: an IANA name
+    # ("Europe/Berlin") or a UTC offset ("+02:00"); "" infers it from the GPS time stamp
+    timezone: str = ""
+    # the point cloud's Z: "ellipsoidal" (WGS84 h) or "egm2008" (orthometric, needs PROJ's
+    # geoid grid us_nga_egm08_25.tif on this machine); the CRS in the file says which
+    las_heights: str = "ellipsoidal"
+    las_format: str = "las"  # "las" (cloud.las) or "laz" (cloud.laz, lazrs)
     # the photos' geotags join the log's GNSS fixes as constant nodes on rigid bodies at the
     # photo times (when the camera app and the logger read the same receiver their errors are
     # correlated, which the fusion does not know: turn this off for such phones)
@@ -80,32 +98,51 @@ class RunOptions:
     fuse: FuseOptions = field(default_factory=FuseOptions)
 
 
-def _photos(project: Project) -> tuple[list[Path], list[Any], list[str]]:
-    from pipeline.exif import list_photos, read_photo_meta
+def _photos(project: Project, timezone: str = "") -> tuple[list[Path], list[Any], list[str]]:
+    """The photos that read, their metadata, and the warnings: skipped files, unreadable
+    photos, and the photos' notes as one line per kind (count and first file,
+    :func:`pipeline.exif.summarize_notes`); each photo's own notes are in :func:`_photo_notes`.
+    ``timezone`` (``--timezone``, ``[run] timezone``) is the camera clock's zone for photos
+    whose time has no offset."""
+    from pipeline.exif import list_photos, parse_timezone, read_photo_meta, summarize_notes
 
     if not project.images_dir.is_dir():
         raise BadInputError("no images/ folder", path=str(project.root),
                             fix="put the photos in PROJECT/images/")
+    try:
+        tz = parse_timezone(timezone) if timezone else None
+    except ValueError as e:
+        raise BadInputError(f"timezone {timezone!r} {e}", path=str(project.options_path),
+                            fix='set --timezone or [run] timezone to e.g. "Europe/Berlin" or '
+                                '"+02:00"') from None
     paths, non_images = list_photos(project.images_dir)
     warnings = [f"skipped {line}" for line in non_images]
     metas = []
     keep = []
     for p in paths:
         try:
-            m = read_photo_meta(p)
+            m = read_photo_meta(p, tz_offset_h=tz)
         except BadInputError as e:
             warnings.append(str(e))
             continue
         keep.append(p)
         metas.append(m)
-        for w in m.warnings:
-            # a name that is not UTF-8 is shown escaped (printing it would fail)
-            name = os.fsencode(p.name).decode("utf-8", errors="backslashreplace")
-            warnings.append(f"{name}: {w}")
     if not keep:
         raise BadInputError("no usable photos", path=str(project.images_dir),
-                            fix="add JPEG/PNG/TIFF photos of the scene")
+                            fix="add JPEG/PNG/TIFF/HEIC photos of the scene")
+    lines = summarize_notes(_photo_notes(keep, metas))
+    for line in lines:  # once per kind (each photo's notes are logged at DEBUG)
+        log.debug("photos: %s", line)
+    warnings += lines
     return keep, metas, warnings
+
+
+def _photo_notes(paths: list[Path], metas: list[Any]) -> dict[str, list[str]]:
+    """Each photo's notes by file name (report.json's photos.notes; photos without notes are
+    left out)."""
+    # a name that is not UTF-8 is shown escaped (printing it would fail)
+    return {os.fsencode(p.name).decode("utf-8", errors="backslashreplace"): list(m.warnings)
+            for p, m in zip(paths, metas, strict=True) if m.warnings}
 
 
 def run(project: Project, options: RunOptions | None = None, *, sfm_result: Any = None,
@@ -124,12 +161,15 @@ def run(project: Project, options: RunOptions | None = None, *, sfm_result: Any 
     )
 
     options = options or RunOptions()
+    # before any work: an unknown value, a missing geoid grid or LAZ backend fails now
+    export.check_las_options(options.las_heights, options.las_format)
+    las_name = export.las_file_name(options.las_format)
     t_all = time.perf_counter()
     cache = StageCache(project.cache_dir if use_cache else None, force=force)
     cache.clean_temporaries()
     remove_stale_temporaries(project.out_dir)
     log.info("reading the photos' metadata")
-    paths, metas, warnings = _photos(project)
+    paths, metas, warnings = _photos(project, options.timezone)
     by_name = {p.name: m for p, m in zip(paths, metas, strict=True)}
     names = [p.name for p in paths]
     timings: dict[str, Any] = {}
@@ -139,6 +179,13 @@ def run(project: Project, options: RunOptions | None = None, *, sfm_result: Any 
             project.images_dir, names, Path(work), options.sfm, cache=cache,
             geotags=[(m.lat_deg, m.lon_deg) if m.lat_deg is not None and m.lon_deg is not None
                      else None for m in metas])
+        # the focal length against the photos' EXIF, held where the images cannot separate
+        # it from the distance (pipeline.intrinsics)
+        from pipeline.intrinsics import check_focal
+
+        res, sfm_part, focal_warnings = check_focal(res, by_name, options.sfm.refine_focal,
+                                                    options.sfm.threads)
+        warnings += focal_warnings
         timings["sfm"] = round(time.perf_counter() - t0, 3)
         timings["sfm_stages"] = res.timings_s
         t0 = time.perf_counter()
@@ -182,6 +229,9 @@ def run(project: Project, options: RunOptions | None = None, *, sfm_result: Any 
             fused = fuse_cached(project, streams, options.fuse, cache, geotags, sfm_heading,
                                 stage="refusion" if exchange == 1 else f"refusion{exchange}",
                                 inputs=inputs)
+        for w in sim3.warnings:  # the final fit's: an unobservable scale and its rule
+            if w not in warnings:
+                warnings.append(w)
         track = fused
         if (fused is not None and streams is not None and options.sfm_positions_in_trajectory
                 and sim3.cov is not None):
@@ -208,17 +258,20 @@ def run(project: Project, options: RunOptions | None = None, *, sfm_result: Any 
         # outputs
         out = project.out_dir
         out.mkdir(parents=True, exist_ok=True)
-        log.info("writing cloud.ply, cloud.las, cameras.geojson, sparse/")
+        log.info("writing cloud.ply, %s, cameras.geojson, sparse/", las_name)
         export.write_ply(out / "cloud.ply", xyz, res.points_rgb, origin)
-        las_info = export.write_las(out / "cloud.las", xyz, res.points_rgb, origin,
-                                    _capture_date(photo_t))
+        las_info = export.write_las(out / las_name, xyz, res.points_rgb, origin,
+                                    _capture_date(photo_t), heights=options.las_heights)
+        for other in export.LAS_FORMATS:  # an earlier run's cloud in the other format is stale
+            if export.las_file_name(other) != las_name:
+                (out / export.las_file_name(other)).unlink(missing_ok=True)
         sig = np.broadcast_to(np.where(np.isfinite(priors.pos_sigma_m), priors.pos_sigma_m,
                                        np.nan), centres.shape)
         t_cam = np.nan_to_num(photo_t - (sync["time_offset_s"] or 0.0), nan=0.0)
         atomic_write(out / "cameras.geojson",
                      export.cameras_geojson(res.names, t_cam, centres, W_enu, sig, origin))
         _write_sparse(res, out / "sparse")
-        outputs = ["cloud.ply", "cloud.las", "cameras.geojson", "sparse/"]
+        outputs = ["cloud.ply", las_name, "cameras.geojson", "sparse/"]
         if track is not None:
             atomic_write(out / "trajectory.csv", trajectory_csv(track))
             atomic_write(out / "trajectory.geojson", trajectory_geojson(track))
@@ -227,8 +280,12 @@ def run(project: Project, options: RunOptions | None = None, *, sfm_result: Any 
         "enu_origin": origin,
         "photos": {"found": len(paths), "registered": len(res.names),
                    "unregistered": res.unregistered, "other_models": res.other_models,
-                   "matching": res.matching, "mapping": res.mapping},
+                   "matching": res.matching, "mapping": res.mapping,
+                   "heic": sum(m.file_format == "heif" for m in metas),
+                   "timezone": options.timezone or None,
+                   "notes": _photo_notes(paths, metas)},
         "points": int(len(xyz)),
+        "sfm": sfm_part,
         "georeference": {**sim3.report, "priors": how},
         "agreement": _agreement(res, by_name, centres, W_enu, origin, sync),
         "time_offset_s": sync["time_offset_s"],
@@ -257,7 +314,7 @@ def run(project: Project, options: RunOptions | None = None, *, sfm_result: Any 
 
             log.info("rendering view.png")
             with view.quiet_stdout():  # the renderer's C++ start-up lines
-                view.render_png(out, out / "view.png")
+                view.render_png(out, out / "view.png", view="panels")
             outputs.append("view.png")
         except Exception as e:  # noqa: BLE001 - a view is a convenience, never fatal
             report["warnings"].append(f"view.png not rendered: {e}")
@@ -392,7 +449,8 @@ def _fit_similarity(res, priors, how: dict[str, str], warnings: list[str]):
     whole (a phone writing the heading of another device axis) are dropped with a warning."""
     from pipeline.georef import estimate_similarity
 
-    sim3 = estimate_similarity(res.centres, res.world_from_camera, priors)
+    sim3 = estimate_similarity(res.centres, res.world_from_camera, priors,
+                                points=res.points_xyz)
     rms = sim3.report.get("compass_residual_rms_deg")
     if rms is not None and rms > COMPASS_DISAGREE_DEG:
         msg = (f"the photos' compass headings disagree with the cameras' fitted viewing "
@@ -402,9 +460,30 @@ def _fit_similarity(res, priors, how: dict[str, str], warnings: list[str]):
             warnings.append(msg)
         priors.compass_rad = None
         priors.compass_sigma_rad = None
-        how.pop("heading", None)
-        sim3 = estimate_similarity(res.centres, res.world_from_camera, priors)
+        _drop_heading_source(how, "photo compass")
+        sim3 = estimate_similarity(res.centres, res.world_from_camera, priors,
+                                points=res.points_xyz)
+    rms = sim3.report.get("heading_residual_rms_deg")
+    if rms is not None and rms > COMPASS_DISAGREE_DEG:
+        msg = (f"the drone gimbal yaws (XMP) disagree with the cameras' fitted headings by "
+               f"{rms:.0f} deg RMS: not used")
+        if msg not in warnings:
+            warnings.append(msg)
+        priors.heading_rad = None
+        priors.heading_sigma_rad = None
+        _drop_heading_source(how, "drone gimbal yaw")
+        sim3 = estimate_similarity(res.centres, res.world_from_camera, priors,
+                                points=res.points_xyz)
     return sim3
+
+
+def _drop_heading_source(how: dict[str, str], prefix: str) -> None:
+    """Remove one source from the report's "heading" line (the key goes when none is left)."""
+    rest = [x for x in how.get("heading", "").split("; ") if x and not x.startswith(prefix)]
+    if rest:
+        how["heading"] = "; ".join(rest)
+    else:
+        how.pop("heading", None)
 
 
 def _sfm_positions(res, sim3, photo_t, sync, origin, options: RunOptions) -> dict[str, Any]:
@@ -523,8 +602,15 @@ def _priors(res, by_name, fused, sync, origin, photo_t, options: RunOptions):
     missing = ~np.all(np.isfinite(up), axis=1)
     if missing.any():
         used = set()
+        pitched = 0
         for i in np.nonzero(missing)[0]:
             m = by_name[res.names[i]]
+            gimbal = _gimbal_up(m)
+            if gimbal is not None:
+                up[i] = gimbal
+                up_sig[i] = GIMBAL_UP_SIGMA_RAD
+                used.add("drone gimbal attitude (XMP)")
+                continue
             if m.accel_device_g is not None:
                 a = np.asarray(m.accel_device_g, dtype=float)
                 if np.linalg.norm(a) > 0.5:
@@ -535,11 +621,18 @@ def _priors(res, by_name, fused, sync, origin, photo_t, options: RunOptions):
                     up_sig[i] = PHOTO_ACCEL_SIGMA_RAD
                     used.add("photo accelerometer vector (Mapillary)")
                     continue
+            pitch = _photo_pitch_deg(m, sync)
+            if pitch is not None and abs(pitch) > FLAG_MAX_PITCH_DEG:
+                pitched += 1  # not taken level: the flag says nothing of its up
+                continue
             flag = m.orientation if m.orientation in FLAG_UP_CAMERA else 1
             up[i] = FLAG_UP_CAMERA[flag]
             up_sig[i] = ORIENTATION_FLAG_SIGMA_RAD
             used.add("EXIF orientation flag (45 degrees)")
-        how["up"] = (how["up"] + "; " if how["up"] else "") + ", ".join(sorted(used))
+        if pitched:
+            used.add(f"none for {pitched} photos pitched beyond {FLAG_MAX_PITCH_DEG:.0f} "
+                     "degrees (no orientation-flag prior)")
+        how["up"] = "; ".join(x for x in [how["up"], ", ".join(sorted(used))] if x)
     if np.all(~np.isfinite(pos[:, 0])):
         raise FusemapError("no camera has a position prior (no geotags, no log at the photo "
                            "times): cannot georeference")
@@ -553,9 +646,62 @@ def _priors(res, by_name, fused, sync, origin, photo_t, options: RunOptions):
             if "magnetic" in m.compass_source.lower():
                 acc = max(acc, options.compass_default_sigma_deg)  # no declination applied
             compass_sig[k] = np.radians(max(acc, 1.0))
+    heading, heading_sig, heading_axis = _gimbal_headings([by_name[k] for k in res.names])
+    heads = []
     if np.isfinite(compass).any():
-        how["heading"] = f"photo compass ({int(np.isfinite(compass).sum())} photos)"
+        heads.append(f"photo compass ({int(np.isfinite(compass).sum())} photos)")
+    if np.isfinite(heading).any():
+        heads.append(f"drone gimbal yaw (XMP, {int(np.isfinite(heading).sum())} photos)")
+    if heads:
+        how["heading"] = "; ".join(heads)
     return CameraPriors(pos, np.where(np.isfinite(sig), sig, 1e3), up,
                         np.where(np.isfinite(up_sig), up_sig, np.pi), compass,
-                        compass_sig), how
+                        compass_sig, heading_rad=heading, heading_sigma_rad=heading_sig,
+                        heading_axis_cam=heading_axis), how
+
+
+def _dji_attitude(m) -> bool:
+    """Whether a photo's gimbal angles are DJI's (pitch 0 level, -90 nadir; the convention of
+    :mod:`pipeline.simulate_drone`).  Other writers' XMP angles (Camera:Pitch ...) use their
+    own conventions and are not read as priors."""
+    return "dji" in (m.attitude_source or "").lower()
+
+
+def _gimbal_up(m) -> np.ndarray | None:
+    """World up in the camera frame from a DJI photo's gimbal pitch and roll, or None."""
+    from pipeline.simulate_drone import dji_up_camera
+
+    if not _dji_attitude(m) or m.gimbal_pitch_deg is None or m.gimbal_roll_deg is None:
+        return None
+    return dji_up_camera(float(m.gimbal_pitch_deg), float(m.gimbal_roll_deg))
+
+
+def _photo_pitch_deg(m, sync) -> float | None:
+    """Elevation of a photo's optical axis above the horizon, degrees, from its own attitude:
+    the gimbal pitch (DJI XMP) or the accelerometer vector (Mapillary); None when unknown.
+    Drone XMP angles in another convention count as pitched (drone photos are seldom level)."""
+    if m.gimbal_pitch_deg is not None:
+        return float(m.gimbal_pitch_deg) if _dji_attitude(m) else -90.0
+    if m.accel_device_g is not None and np.linalg.norm(m.accel_device_g) > 0.5:
+        a = _camera_from_device_for(m, sync) @ np.asarray(m.accel_device_g, dtype=float)
+        return float(np.degrees(np.arcsin(np.clip(a[2] / np.linalg.norm(a), -1.0, 1.0))))
+    return None
+
+
+def _gimbal_headings(metas: list) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Heading priors from DJI gimbal yaws: azimuth (rad) of the camera-frame axis
+    (0, sin pitch, cos pitch), that axis, and the sigma (the flight's common error spread
+    over the photos)."""
+    from pipeline.simulate_drone import dji_heading_axis_camera
+
+    n = len(metas)
+    az = np.full(n, np.nan)
+    axis = np.full((n, 3), np.nan)
+    for k, m in enumerate(metas):
+        if _dji_attitude(m) and m.gimbal_yaw_deg is not None and m.gimbal_pitch_deg is not None:
+            az[k] = np.radians(float(m.gimbal_yaw_deg))
+            axis[k] = dji_heading_axis_camera(float(m.gimbal_pitch_deg))
+    have = int(np.isfinite(az).sum())
+    sig = np.sqrt(GIMBAL_YAW_PHOTO_SIGMA_DEG**2 + have * GIMBAL_YAW_FLIGHT_SIGMA_DEG**2)
+    return az, np.where(np.isfinite(az), np.radians(sig), np.nan), axis
 

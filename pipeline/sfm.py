@@ -24,6 +24,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from pipeline import sfm_frontend
 from pipeline.cache import StageCache, tree_digest
 from pipeline.cache import key as cache_key
 from pipeline.errors import FusemapError
@@ -35,6 +36,9 @@ log.addHandler(logging.NullHandler())
 
 #: image pairs matched per pycolmap call (progress is reported between calls)
 MATCH_BLOCK = 32
+#: ``[sfm] extractor`` and ``pairing`` values
+EXTRACTORS = ("opencv", "colmap")
+PAIRINGS = ("auto", "exhaustive", "sequential")
 
 
 class SfmFailed(FusemapError):
@@ -47,6 +51,14 @@ class SfmOptions:
 
     max_image_size: int = 1024  # longest image side for feature extraction, px
     max_num_features: int = 4096  # SIFT features per image
+    # the front end: "opencv" (OpenCV SIFT on a reduced JPEG decode, RootSIFT, an exact block
+    # matcher; pipeline.sfm_frontend) or "colmap" (pycolmap's own extraction and matcher); both
+    # write a COLMAP database that pycolmap's geometric verification and mapper use
+    extractor: str = "opencv"
+    # "auto": every pair up to exhaustive_max_images photos, but a geotagged set longer than
+    # 2 x sequential_overlap is matched sequentially plus its spatial neighbours; or
+    # "exhaustive", or "sequential" (plus spatial neighbours when geotagged)
+    pairing: str = "auto"
     exhaustive_max_images: int = 40  # up to this many photos: every pair is matched
     sequential_overlap: int = 10  # longer sets: each photo against its next N
     spatial_neighbours: int = 8  # longer geotagged sets: also each against its N nearest
@@ -60,6 +72,10 @@ class SfmOptions:
     init_max_forward_motion: float = 0.9999  # initial pair may move along the view direction
     init_min_tri_angle_deg: float = 2.0  # initial pair's minimum triangulation angle
     init_min_num_inliers: int = 30  # initial pair's minimum verified matches
+    # bundle adjustment refines the focal length (then pipeline.intrinsics holds it at the
+    # EXIF prior where the images cannot separate it from the distance); false: the focal is
+    # held at the EXIF value throughout (principal point: never refined, as in COLMAP)
+    refine_focal: bool = True
 
 
 @dataclass
@@ -94,19 +110,35 @@ def _silence() -> None:
 def image_pairs(names: list[str], options: SfmOptions,
                 geotags: list[tuple[float, float] | None] | None = None
                 ) -> tuple[str, list[tuple[str, str]]]:
-    """The pairs of photos to match and how they were chosen: every pair for a small set;
-    for a longer (time-ordered) set each photo with its next ``sequential_overlap`` and at
-    quadratic offsets 2^k, plus, when photos are geotagged, each with its
-    ``spatial_neighbours`` nearest by geotag (a walk that comes back past a place)."""
+    """The pairs of photos to match and how they were chosen (``options.pairing``).  The names'
+    order is taken as the capture order (a phone numbers its photos so).
+
+    ``"auto"``: every pair for a small set (up to ``exhaustive_max_images``), except that a
+    geotagged set (at least half the photos tagged) longer than 2 x ``sequential_overlap``
+    takes fewer pairs: each photo with its next ``sequential_overlap`` plus its
+    ``spatial_neighbours`` nearest by geotag (a walk that comes back past a place).  A longer
+    set without geotags adds quadratic offsets 2^k to the sequential pairs instead.
+    ``"exhaustive"`` and ``"sequential"`` force one or the other."""
     n = len(names)
-    if n <= options.exhaustive_max_images:
+    tagged = [i for i, g in enumerate(geotags or []) if g is not None]
+    spatial = options.spatial_neighbours > 0 and len(tagged) > options.spatial_neighbours
+    geotagged = spatial and 2 * len(tagged) >= n
+    mode = options.pairing
+    if mode not in ("exhaustive", "sequential"):
+        if geotagged and n > 2 * options.sequential_overlap:
+            mode = "sequential"
+        else:
+            mode = "exhaustive" if n <= options.exhaustive_max_images else "sequential"
+    if mode == "exhaustive":
         return "exhaustive", [(names[i], names[j]) for i in range(n) for j in range(i + 1, n)]
     offs = set(range(1, options.sequential_overlap + 1))
-    offs |= {1 << k for k in range(options.sequential_overlap)}  # quadratic overlap
+    how = f"sequential (overlap {options.sequential_overlap}"
+    if not geotagged:
+        offs |= {1 << k for k in range(options.sequential_overlap)}  # quadratic overlap
+        how += ", quadratic"
+    how += ")"
     pairs = {(i, i + d) for i in range(n) for d in offs if i + d < n}
-    how = f"sequential (overlap {options.sequential_overlap}, quadratic)"
-    tagged = [i for i, g in enumerate(geotags or []) if g is not None]
-    if options.spatial_neighbours > 0 and len(tagged) > options.spatial_neighbours:
+    if spatial:
         from scipy.spatial import cKDTree
 
         assert geotags is not None
@@ -167,6 +199,59 @@ def _extract(db: Path, images_dir: Path, names: list[str], options: SfmOptions) 
         report_progress("extract features", min(k + block, len(names)), len(names), "photos")
 
 
+def _readable_images(images_dir: Path, names: list[str], digests: list[tuple[str, str]],
+                     work_dir: Path, cache: StageCache) -> Path:
+    """``images_dir`` itself when no photo is a HEIC/HEIF; else a folder in ``work_dir`` that
+    links every photo under its own name, each HEIC/HEIF to a JPEG copy
+    (:func:`pipeline.exif.heif_to_jpeg`: its pixel grid, EXIF and orientation).  The copies are
+    cached (``heic`` stage, keyed by the HEIC files' bytes); a photo that cannot be converted is
+    left out, with a warning, and comes out unregistered."""
+    from pipeline.errors import BadInputError
+    from pipeline.exif import HEIF_COPY_VERSION, HEIF_JPEG_QUALITY, heif_to_jpeg, is_heif
+
+    heif = [n for n in names if is_heif(images_dir / n)]
+    if not heif:
+        return images_dir
+    digest_of = dict(digests)
+    k = cache_key("heic-jpeg", HEIF_COPY_VERSION, HEIF_JPEG_QUALITY,
+                  [(n, digest_of.get(n, "")) for n in heif])
+    copies = cache.get("heic", k)
+    if copies is None:
+        copies = work_dir / "heic-jpeg"
+        if copies.exists():
+            shutil.rmtree(copies)
+        copies.mkdir(parents=True)
+        log.info("SfM: converting %d HEIC photos to JPEG for pycolmap", len(heif))
+        report_progress("convert HEIC photos", 0, len(heif), "photos")
+        failed = 0
+        for i, n in enumerate(heif):
+            try:
+                meta = heif_to_jpeg(images_dir / n, copies / n)
+                for w in meta.warnings:
+                    if w.startswith("EXIF not carried"):
+                        log.warning("%s: %s", n, w)
+            except BadInputError as e:
+                failed += 1
+                log.warning("%s: left out of SfM", e)
+            report_progress("convert HEIC photos", i + 1, len(heif), "photos")
+        if not failed:  # a failed photo is tried (and reported) again next run
+            copies = cache.put("heic", k, copies) or copies
+    staged = work_dir / "images"
+    if staged.exists():
+        shutil.rmtree(staged)
+    staged.mkdir(parents=True)
+    heif_set = set(heif)
+    for n in names:
+        src = (copies / n) if n in heif_set else (images_dir / n).resolve()
+        if not src.exists():
+            continue  # not converted: pycolmap skips a missing image
+        try:
+            (staged / n).symlink_to(src.resolve())
+        except OSError:  # no symlinks here (some file systems): a copy
+            shutil.copyfile(src, staged / n)
+    return staged
+
+
 def run(images_dir: Path, names: list[str], work_dir: Path, options: SfmOptions,
         progress: Callable[[str], None] | None = None,
         cache: StageCache | None = None,
@@ -191,14 +276,19 @@ def run(images_dir: Path, names: list[str], work_dir: Path, options: SfmOptions,
     maps.mkdir()
     if len(names) < options.min_model_size:
         raise SfmFailed(f"{len(names)} photos: SfM needs at least {options.min_model_size}")
+    if options.extractor not in EXTRACTORS or options.pairing not in PAIRINGS:
+        raise ValueError(f"[sfm] extractor {options.extractor!r} / pairing "
+                         f"{options.pairing!r}: expected one of {EXTRACTORS} / {PAIRINGS}")
     matching, pairs = image_pairs(names, options, geotags)
     digests = tree_digest([images_dir / n for n in names], images_dir)
     k_feat = cache_key("features", pycolmap.__version__, list(names), digests,
-                       options.max_image_size, options.max_num_features, options.single_camera)
-    k_match = cache_key(k_feat, pairs)
+                       options.max_image_size, options.max_num_features, options.single_camera,
+                       sfm_frontend.cache_tag(options.extractor))
+    k_match = cache_key(k_feat, pairs, options.seed)  # the seed: RANSAC of the verification
     k_map = cache_key(k_match, options.seed, options.threads, options.min_model_size,
                       options.init_max_forward_motion, options.init_min_tri_angle_deg,
-                      options.init_min_num_inliers, options.mapping_attempts)
+                      options.init_min_num_inliers, options.mapping_attempts,
+                      *(() if options.refine_focal else ("focal held",)))
     hit = cache.get("sfm", k_map)
     if hit is not None:
         meta = json.loads((hit / "meta.json").read_text())
@@ -206,6 +296,9 @@ def run(images_dir: Path, names: list[str], work_dir: Path, options: SfmOptions,
         return _result(rec, names, meta["other_models"], meta["timings_s"], matching,
                        meta["mapping"])
     timings: dict[str, float] = {}
+    # pycolmap cannot read HEIC: from here on the photos are read from a folder where each
+    # HEIC is a JPEG copy under its own name (so the model's image names are the photos')
+    images_dir = _readable_images(images_dir, names, digests, work_dir, cache)
     pycolmap.set_random_seed(options.seed)
     have_matches = cache.get("matches", k_match)
     have_features = None if have_matches is not None else cache.get("features", k_feat)
@@ -213,14 +306,20 @@ def run(images_dir: Path, names: list[str], work_dir: Path, options: SfmOptions,
         shutil.copyfile(have_matches or have_features, db)  # type: ignore[arg-type]
     if have_matches is None and have_features is None:
         t0 = time.perf_counter()
-        say(f"SfM: extracting features from {len(names)} photos")
-        _extract(db, images_dir, names, options)
+        say(f"SfM: extracting features from {len(names)} photos ({options.extractor})")
+        if options.extractor == "opencv":
+            sfm_frontend.extract(db, images_dir, names, options)
+        else:
+            _extract(db, images_dir, names, options)
         timings["extract"] = time.perf_counter() - t0
         cache.put("features", k_feat, db)
     if have_matches is None:
         t0 = time.perf_counter()
         say(f"SfM: matching {len(pairs)} pairs of photos ({matching})")
-        _match(db, pairs, options, work_dir)
+        if options.extractor == "opencv":
+            sfm_frontend.match(db, pairs, options, work_dir)
+        else:
+            _match(db, pairs, options, work_dir)
         timings["match"] = time.perf_counter() - t0
         cache.put("matches", k_match, db)
     t0 = time.perf_counter()
@@ -279,6 +378,11 @@ def _map(db: Path, images_dir: Path, out: Path, options: SfmOptions, seed: int,
     iopt.mapper.init_max_forward_motion = options.init_max_forward_motion
     iopt.mapper.init_min_tri_angle = options.init_min_tri_angle_deg
     iopt.mapper.init_min_num_inliers = options.init_min_num_inliers
+    # intrinsics: the focal as asked, the principal point held (COLMAP's default), the
+    # radial term refined
+    iopt.ba_refine_focal_length = options.refine_focal
+    iopt.ba_refine_principal_point = False
+    iopt.ba_refine_extra_params = True
     registered = [0]
 
     def next_image() -> None:
