@@ -113,7 +113,12 @@ def test_run_threads_1_is_byte_identical_and_cached(photo_project, tmp_path):
     # first run made one, and the trajectory's fusion with their centres)
     second = json.loads(first["report.json"])["log"]["heading"]["source"].startswith(
         "georeferenced SfM")
-    assert reused(a) == ["sfm", "fusion"] + (["refusion"] if second else []) + ["trajectory"]
+    hits = reused(a)
+    # the exchange between the fit and the fusion: one or two more fusions with the SfM
+    # cameras' headings (refusion, refusion2), each from the cache
+    refusions = [h for h in hits if h.startswith("refusion")]
+    assert bool(refusions) == second and refusions == ["refusion", "refusion2"][:len(refusions)]
+    assert hits == ["sfm", "fusion"] + refusions + ["trajectory"]
     assert "cached stages reused" in r.stdout
     cached = snapshot(a, RUN_OUTPUTS)
     assert {n: v for n, v in cached.items() if n not in SAYS_CACHE} == \
