@@ -553,9 +553,13 @@ def _run(args: argparse.Namespace) -> int:
     project, sections = loaded
     sfm_o = apply_section(SfmOptions(), sections.get("sfm"), project.options_path, "sfm")
     fuse_o = apply_section(FuseOptions(), sections.get("fuse"), project.options_path, "fuse")
+    from pipeline.dense import DenseOptions
+
+    dense_o = apply_section(DenseOptions(), sections.get("dense"), project.options_path, "dense")
     if args.threads is not None:
         sfm_o = dataclasses.replace(sfm_o, threads=args.threads)
         fuse_o = dataclasses.replace(fuse_o, threads=args.threads)
+        dense_o = dataclasses.replace(dense_o, threads=args.threads)
     if args.max_image_size is not None:
         sfm_o = dataclasses.replace(sfm_o, max_image_size=args.max_image_size)
     run_o = apply_section(run_stage.RunOptions(), sections.get("run"), project.options_path,
@@ -563,11 +567,20 @@ def _run(args: argparse.Namespace) -> int:
     opts = dataclasses.replace(run_o, render_view=run_o.render_view and not args.no_view,
                                las_format="laz" if args.laz else run_o.las_format,
                                timezone=run_o.timezone if args.timezone is None
-                               else args.timezone, sfm=sfm_o, fuse=fuse_o)
+                               else args.timezone, sfm=sfm_o, fuse=fuse_o, dense=dense_o)
     with _status(args, "fusemap run: starting"):
         rep = run_stage.run(project, opts, force=args.force)
     _print_run_summary(args, rep, project)
     return _strict_exit(args, rep.get("log"))
+
+
+def _points_row(rep: dict) -> str:
+    """The cloud's point count: dense (with its density per m^2 of ground) or sparse."""
+    d = rep.get("dense") or {}
+    if d.get("points"):
+        return (f"{rep['points']} dense, {d['density']['per_m2_occupied']:.0f} per m^2 "
+                f"(sparse: {rep.get('sparse_points', 0)})")
+    return f"{rep['points']} sparse" if "sparse_points" in rep else str(rep["points"])
 
 
 def _print_run_summary(args: argparse.Namespace, rep: dict, project) -> None:
@@ -580,7 +593,7 @@ def _print_run_summary(args: argparse.Namespace, rep: dict, project) -> None:
                               + f" ({ph['matching']} matching)"
                               + (f"; other models: {ph['other_models']}"
                                  if ph["other_models"] else "")),
-        ("points", str(rep["points"])),
+        ("points", _points_row(rep)),
         ("sensors used", "photos only (geotags + orientation)" if lg is None else
          ", ".join(f"{k} {v}" for k, v in lg["sensors"].items())),
         ("rows rejected", "n/a" if lg is None else _rejected_rows(lg)),

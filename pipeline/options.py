@@ -20,7 +20,7 @@ from pipeline.errors import BadInputError
 T = TypeVar("T")
 
 #: the sections a fusemap.toml may have
-KNOWN_SECTIONS = ("fuse", "run", "sfm")
+KNOWN_SECTIONS = ("fuse", "run", "sfm", "dense")
 #: integer options beyond this are refused (thread counts, sizes, seeds all fit in 32 bits)
 MAX_INT = 2**31 - 1
 
@@ -72,6 +72,14 @@ RANGES: dict[str, dict[str, Range]] = {
         "sfm_heading_min_sigma_deg": _POSITIVE, "sfm_heading_photo_sigma_deg": _POSITIVE,
         "sfm_position_sigma_m": _POSITIVE, "compass_default_sigma_deg": _POSITIVE,
     },
+    # pipeline.dense.DenseOptions (0 for max_image_size / source_views: the preset's)
+    "dense": {
+        "max_image_size": Range(0), "source_views": Range(0, hi=32),
+        "min_consistent_views": Range(2, hi=100), "max_reproj_error_px": _POSITIVE,
+        "max_depth_error": Range(0.0, False, 1.0), "max_normal_error_deg": Range(0.0, False, 180.0),
+        "min_triangulation_deg": Range(0.0, True, 90.0, False), "threads": _THREADS,
+        "seed": Range(0),
+    },
 }
 
 #: allowed values of the string options, by section and key (the same as pipeline.export's
@@ -79,7 +87,9 @@ RANGES: dict[str, dict[str, Range]] = {
 CHOICES: dict[str, dict[str, tuple[str, ...]]] = {
     "run": {"las_heights": ("ellipsoidal", "egm2008"), "las_format": ("las", "laz")},
     # pipeline.sfm's EXTRACTORS and PAIRINGS
-    "sfm": {"extractor": ("opencv", "colmap"), "pairing": ("auto", "exhaustive", "sequential")},
+    "sfm": {"extractor": ("opencv", "colmap"), "pairing": ("auto", "exhaustive", "geotagged")},
+    # pipeline.dense's QUALITIES
+    "dense": {"quality": ("fast", "default", "high")},
 }
 
 

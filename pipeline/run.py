@@ -26,6 +26,7 @@ from fusion_core import AngularRate
 from fusion_core.rotation import interpolate_rotations
 from pipeline import report_html
 from pipeline.cache import StageCache
+from pipeline.dense import DenseOptions
 from pipeline.errors import BadInputError, FusemapError
 from pipeline.fuse import (
     HORIZONTAL_ACCURACY_PER_SIGMA,
@@ -96,6 +97,7 @@ class RunOptions:
     sfm_position_sigma_m: float = 0.05  # SfM camera centre noise and the lever arm, one sigma
     sfm: SfmOptions = field(default_factory=SfmOptions)
     fuse: FuseOptions = field(default_factory=FuseOptions)
+    dense: DenseOptions = field(default_factory=DenseOptions)  # [dense]
 
 
 def _photos(project: Project, timezone: str = "") -> tuple[list[Path], list[Any], list[str]]:
@@ -255,12 +257,19 @@ def run(project: Project, options: RunOptions | None = None, *, sfm_result: Any 
         centres = sim3.apply(res.centres)
         W_enu = sim3.R @ res.world_from_camera
         timings["georeference"] = round(time.perf_counter() - t0, 3)
+        # the dense cloud (pipeline.dense), georeferenced by the same similarity; the sparse
+        # points when it is off or fails
+        cloud_xyz, cloud_rgb, dense_part = _dense_cloud(project, res, sim3, options, cache,
+                                                        Path(work), warnings, timings)
+        if cloud_xyz is None:
+            cloud_xyz, cloud_rgb = xyz, res.points_rgb
         # outputs
         out = project.out_dir
         out.mkdir(parents=True, exist_ok=True)
-        log.info("writing cloud.ply, %s, cameras.geojson, sparse/", las_name)
-        export.write_ply(out / "cloud.ply", xyz, res.points_rgb, origin)
-        las_info = export.write_las(out / las_name, xyz, res.points_rgb, origin,
+        log.info("writing cloud.ply, %s, sparse.ply, cameras.geojson, sparse/", las_name)
+        export.write_ply(out / "cloud.ply", cloud_xyz, cloud_rgb, origin)
+        export.write_ply(out / "sparse.ply", xyz, res.points_rgb, origin)
+        las_info = export.write_las(out / las_name, cloud_xyz, cloud_rgb, origin,
                                     _capture_date(photo_t), heights=options.las_heights)
         for other in export.LAS_FORMATS:  # an earlier run's cloud in the other format is stale
             if export.las_file_name(other) != las_name:
@@ -271,7 +280,7 @@ def run(project: Project, options: RunOptions | None = None, *, sfm_result: Any 
         atomic_write(out / "cameras.geojson",
                      export.cameras_geojson(res.names, t_cam, centres, W_enu, sig, origin))
         _write_sparse(res, out / "sparse")
-        outputs = ["cloud.ply", las_name, "cameras.geojson", "sparse/"]
+        outputs = ["cloud.ply", las_name, "sparse.ply", "cameras.geojson", "sparse/"]
         if track is not None:
             atomic_write(out / "trajectory.csv", trajectory_csv(track))
             atomic_write(out / "trajectory.geojson", trajectory_geojson(track))
@@ -284,7 +293,9 @@ def run(project: Project, options: RunOptions | None = None, *, sfm_result: Any 
                    "heic": sum(m.file_format == "heif" for m in metas),
                    "timezone": options.timezone or None,
                    "notes": _photo_notes(paths, metas)},
-        "points": int(len(xyz)),
+        "points": int(len(cloud_xyz)),  # in cloud.ply / cloud.las (dense when made)
+        "sparse_points": int(len(xyz)),  # in sparse.ply and sparse/
+        "dense": dense_part,
         "sfm": sfm_part,
         "georeference": {**sim3.report, "priors": how},
         "agreement": _agreement(res, by_name, centres, W_enu, origin, sync),
@@ -376,6 +387,43 @@ def _capture_date(photo_t) -> datetime.date | None:
     if not ok.any():
         return None
     return datetime.datetime.fromtimestamp(float(np.min(photo_t[ok])), datetime.UTC).date()
+
+
+def _dense_cloud(project: Project, res, sim3, options: RunOptions, cache: StageCache,
+                 work: Path, warnings: list[str], timings: dict[str, Any]
+                 ) -> tuple[Any, Any, dict[str, Any]]:
+    """The dense cloud of the SfM model (:mod:`pipeline.dense`) in ENU by the similarity,
+    its colours, and report.json's ``dense`` part: the point count, the density in points per
+    m^2 of ground (:func:`pipeline.dense.density`: over the occupied 0.5 m cells, and over the
+    horizontal convex hull), the method and its settings.  (None, None, part) when it is off
+    or cannot be made (a warning says why; cloud.ply then holds the sparse points)."""
+    from pipeline import dense
+    from pipeline.cache import tree_digest
+    from pipeline.sfm import _readable_images
+
+    if not options.dense.enabled or res.reconstruction is None:
+        return None, None, {"enabled": False}
+    t0 = time.perf_counter()
+    log.info("dense cloud: depth maps of the %d photos and their fusion", len(res.names))
+    try:
+        # the photos as pycolmap reads them (HEIC photos as their JPEG copies, cached)
+        photos = _readable_images(project.images_dir, res.names,
+                                  tree_digest([project.images_dir / n for n in res.names],
+                                              project.images_dir),
+                                  work / "dense-photos", cache)
+        d = dense.run(res.reconstruction, photos, work / "dense", options.dense, cache=cache)
+    except FusemapError as e:
+        warnings.append(f"no dense cloud ({e}): cloud.ply and cloud.las hold the sparse points")
+        return None, None, {"enabled": True, "points": 0, "error": str(e)}
+    timings["dense"] = round(time.perf_counter() - t0, 3)
+    timings["dense_stages"] = d.timings_s
+    xyz = sim3.apply(d.points_xyz)
+    part = {"enabled": True, **d.summary(), "density": dense.density(xyz)}
+    if not len(xyz):
+        warnings.append("the dense cloud is empty: cloud.ply and cloud.las hold the sparse "
+                        "points")
+        return None, None, part
+    return xyz, d.points_rgb, part
 
 
 def _write_sparse(res, folder: Path) -> None:

@@ -2,9 +2,12 @@
 
 The matching is chosen by the set: exhaustive for small sets (every pair), sequential for a
 longer time-ordered walk (each photo against its next ``overlap`` neighbours, plus quadratic
-overlap), plus spatial neighbours by geotag when the photos have them.  Extraction and
-matching run a block at a time so that progress (counts, ETA) can be shown; every stage is
-cached by a hash of the photos' bytes and its options (:mod:`pipeline.cache`).
+overlap), plus spatial neighbours by geotag when the photos have them.  The features and
+matches come from pycolmap (``[sfm] extractor = "colmap"``) or from the OpenCV front end
+(:mod:`pipeline.sfm_frontend`, ``"opencv"``, which takes fewer pairs on a geotagged walk);
+pycolmap verifies them and maps.  Extraction and matching run a block at a time so that
+progress (counts, ETA) can be shown; every stage is cached by a hash of the photos' bytes and
+its options (:mod:`pipeline.cache`).
 Intrinsics start from the photos' EXIF focal length (COLMAP reads
 ``FocalLengthIn35mmFilm`` itself; one camera per model/size).  The largest model is used and the
 others are reported.  pycolmap's own logging is silenced; progress goes to fusemap's logger.
@@ -38,7 +41,7 @@ log.addHandler(logging.NullHandler())
 MATCH_BLOCK = 32
 #: ``[sfm] extractor`` and ``pairing`` values
 EXTRACTORS = ("opencv", "colmap")
-PAIRINGS = ("auto", "exhaustive", "sequential")
+PAIRINGS = ("auto", "exhaustive", "geotagged")
 
 
 class SfmFailed(FusemapError):
@@ -53,11 +56,15 @@ class SfmOptions:
     max_num_features: int = 4096  # SIFT features per image
     # the front end: "opencv" (OpenCV SIFT on a reduced JPEG decode, RootSIFT, an exact block
     # matcher; pipeline.sfm_frontend) or "colmap" (pycolmap's own extraction and matcher); both
-    # write a COLMAP database that pycolmap's geometric verification and mapper use
-    extractor: str = "opencv"
-    # "auto": every pair up to exhaustive_max_images photos, but a geotagged set longer than
-    # 2 x sequential_overlap is matched sequentially plus its spatial neighbours; or
-    # "exhaustive", or "sequential" (plus spatial neighbours when geotagged)
+    # write a COLMAP database that pycolmap's geometric verification and mapper use.  "colmap"
+    # stays the default: the OpenCV front end is 2-2.5x faster (CPU) but registers fewer real
+    # photos (Lund: 21 of 29 against 28) and its camera RMSE on the sample walk is 12-19 % worse
+    # (benchmarks/bench_frontend.py)
+    extractor: str = "colmap"
+    # the pairs matched (image_pairs): "auto" is "geotagged" for the OpenCV front end (a
+    # geotagged walk longer than 2 x sequential_overlap: its sequential pairs plus spatial
+    # neighbours, whatever its size) and as before for pycolmap's (every pair up to
+    # exhaustive_max_images photos); or "geotagged", or "exhaustive"
     pairing: str = "auto"
     exhaustive_max_images: int = 40  # up to this many photos: every pair is matched
     sequential_overlap: int = 10  # longer sets: each photo against its next N
@@ -113,27 +120,24 @@ def image_pairs(names: list[str], options: SfmOptions,
     """The pairs of photos to match and how they were chosen (``options.pairing``).  The names'
     order is taken as the capture order (a phone numbers its photos so).
 
-    ``"auto"``: every pair for a small set (up to ``exhaustive_max_images``), except that a
-    geotagged set (at least half the photos tagged) longer than 2 x ``sequential_overlap``
-    takes fewer pairs: each photo with its next ``sequential_overlap`` plus its
-    ``spatial_neighbours`` nearest by geotag (a walk that comes back past a place).  A longer
-    set without geotags adds quadratic offsets 2^k to the sequential pairs instead.
-    ``"exhaustive"`` and ``"sequential"`` force one or the other."""
+    Every pair for a small set (up to ``exhaustive_max_images``); a longer set: each photo with
+    its next ``sequential_overlap`` and at quadratic offsets 2^k, plus, when photos are
+    geotagged, each with its ``spatial_neighbours`` nearest by geotag (a walk that comes back
+    past a place).  ``"geotagged"`` (the OpenCV front end's ``"auto"``) takes fewer pairs for a
+    geotagged set (at least half the photos tagged) longer than 2 x ``sequential_overlap``,
+    whatever its size: the sequential pairs without the quadratic offsets plus the spatial
+    neighbours.  ``"exhaustive"``: every pair."""
     n = len(names)
     tagged = [i for i, g in enumerate(geotags or []) if g is not None]
     spatial = options.spatial_neighbours > 0 and len(tagged) > options.spatial_neighbours
-    geotagged = spatial and 2 * len(tagged) >= n
-    mode = options.pairing
-    if mode not in ("exhaustive", "sequential"):
-        if geotagged and n > 2 * options.sequential_overlap:
-            mode = "sequential"
-        else:
-            mode = "exhaustive" if n <= options.exhaustive_max_images else "sequential"
-    if mode == "exhaustive":
+    walk = (options.pairing == "geotagged"
+            or (options.pairing == "auto" and options.extractor == "opencv")) \
+        and spatial and 2 * len(tagged) >= n and n > 2 * options.sequential_overlap
+    if options.pairing == "exhaustive" or (not walk and n <= options.exhaustive_max_images):
         return "exhaustive", [(names[i], names[j]) for i in range(n) for j in range(i + 1, n)]
     offs = set(range(1, options.sequential_overlap + 1))
     how = f"sequential (overlap {options.sequential_overlap}"
-    if not geotagged:
+    if not walk:
         offs |= {1 << k for k in range(options.sequential_overlap)}  # quadratic overlap
         how += ", quadratic"
     how += ")"

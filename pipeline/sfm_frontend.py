@@ -1,0 +1,607 @@
+"""The OpenCV SfM front end: SIFT features and their matches written into a COLMAP database, for
+pycolmap's geometric verification and mapper (``[sfm] extractor = "opencv"``).
+
+Extraction, per photo:
+
+* the cameras, images, frames and pose priors (EXIF GPS, gravity from the orientation flag) are
+  made by ``pycolmap.import_images``, the same reader ``pycolmap.extract_features`` uses, so the
+  intrinsics (EXIF focal length, one camera per model/size) are COLMAP's own;
+* the JPEG is decoded reduced (``cv2.IMREAD_REDUCED_GRAYSCALE_2/4/8``: libjpeg scales the DCT,
+  so a 12 MP photo is never decoded whole) by the largest factor that still gives at least the
+  size COLMAP would extract at (``max_image_size`` on the long side, ``int(side * scale)`` as
+  COLMAP rounds), then area-resized to exactly that size;
+* the EXIF orientation is ignored (``IMREAD_IGNORE_ORIENTATION``), as COLMAP does: its camera is
+  the stored pixel grid (an Orientation 6 photo stored 3024x4032 has a 3024x4032 camera, its
+  keypoints in stored pixels) and the flag only sets the pose prior's gravity direction;
+* ``cv2.SIFT_create`` with COLMAP's thresholds (peak 0.02/3, edge 10), capped at
+  ``max_num_features`` as COLMAP caps its own SIFT (:func:`colmap_selection`: detections, the
+  coarsest DoG levels first, two orientations each; OpenCV's ``nfeatures`` would cap
+  descriptors by response instead, 4,096 where COLMAP keeps ~6,300 on the Lund photos),
+  RootSIFT descriptors (L1-normalised, square root) stored as COLMAP stores its own:
+  ``min(round(512 x), 255)`` as uint8;
+* the first octave doubled as VLFeat doubles it (:data:`SIFT_PRECISE_UPSCALE`), so that the
+  keypoints both detectors find are where COLMAP puts them; positions in COLMAP's convention
+  (pixel centres at +0.5), scaled back to the camera's (the original photo's) pixels as COLMAP
+  scales its own; ordered canonically (level, then position) so that the bytes do not depend
+  on threads.
+
+Matching, in blocks: each photo against its partners at once (one matrix product per block of
+up to :data:`MAX_BLOCK_CELLS` descriptor pairs), exact nearest neighbours on the uint8
+descriptors with COLMAP's SIFT matching rules (angle ``acos(d1 . d2 / 512^2)`` at most 0.7,
+Lowe's ratio 0.8 both ways, mutual check).  The integer dot products are exact in float32 (sums
+below 2^24), so the matches do not depend on the BLAS, its threads or the order.  The pairs come
+from :func:`pipeline.sfm.image_pairs` (for a geotagged walk: sequential plus spatial neighbours).
+
+Verification: every pair's matches go through pycolmap's ``estimate_two_view_geometry`` with
+COLMAP's default ``TwoViewGeometryOptions`` (the routine ``pycolmap.verify_matches`` and the
+pycolmap matcher run; the same two-view geometries, tested) with the RANSAC seeded by
+``[sfm] seed``, so that a pair's result does not depend on threads or on the other pairs; the
+matches and two-view geometries are written to the database for pycolmap's mapper.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import logging
+import threading
+from collections import OrderedDict, deque
+from collections.abc import Iterable, Iterator
+from concurrent.futures import ThreadPoolExecutor
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+from numba import njit
+from numpy.typing import NDArray
+
+from pipeline.progress import progress as report_progress
+
+if TYPE_CHECKING:  # pragma: no cover
+    from pipeline.sfm import SfmOptions
+
+log = logging.getLogger(__name__)
+log.addHandler(logging.NullHandler())
+
+#: COLMAP's SIFT defaults, for OpenCV's SIFT: OpenCV's contrast threshold is COLMAP's peak
+#: threshold times the octave resolution (0.02 / 3 * 3); the same edge threshold and layers
+SIFT_CONTRAST_THRESHOLD = 0.02
+SIFT_EDGE_THRESHOLD = 10.0
+SIFT_OCTAVE_LAYERS = 3
+#: orientations kept per detection (SiftExtractionOptions.max_num_orientations)
+MAX_NUM_ORIENTATIONS = 2
+#: OpenCV's "precise upscale" doubles the first octave mapping pixel x to 2x, as VLFeat (COLMAP's
+#: SIFT) does; its default bilinear doubling puts x at 2x + 0.5 and so every keypoint 0.25 px
+#: high.  With it, the keypoints both find sit where COLMAP's are (median offset 0.000 px, median
+#: absolute deviation 0.001-0.005 px below scale 2.4 on the sample walk; 0.25 px and 0.03 px
+#: without), and OpenCV's position + 0.5 is COLMAP's (pixel centres at +0.5)
+SIFT_PRECISE_UPSCALE = True
+KEYPOINT_OFFSET_PX = 0.5
+#: COLMAP's SIFT matching defaults (SiftMatchingOptions): angle between descriptors, ratio
+MAX_DISTANCE = 0.7
+MAX_RATIO = 0.8
+#: COLMAP's cap on the matches of a pair (FeatureMatchingOptions.max_num_matches)
+MAX_NUM_MATCHES = 32768
+#: "l1_root" (RootSIFT, COLMAP's default normalisation) or "l2".  OpenCV's SIFT descriptors
+#: come out already quantised to integers at norm 512 (even as float32; 30 % of the bins are
+#: 0-2), and the square root of RootSIFT magnifies exactly those small, coarsely quantised bins:
+#: on the real Lund photos the OpenCV front end finds 15-25 % fewer inliers per pair than
+#: pycolmap's SIFT and registers 21 of 29 photos with RootSIFT, 24 with "l2", against 28
+DESCRIPTOR_NORMALIZATION = "l1_root"
+#: COLMAP's uint8 descriptors are round(512 x) of unit vectors: dot products scale by 512^2
+DESCRIPTOR_SCALE = 512.0
+#: descriptor pairs (rows x columns) of one matrix product; 16 M float32 = 64 MB per worker
+MAX_BLOCK_CELLS = 1 << 24
+#: pairs matched and verified between progress reports
+VERIFY_BLOCK = 64
+#: descriptors of this many photos are kept in memory while matching
+DESCRIPTOR_CACHE = 64
+#: (reduction factor, OpenCV flag name), largest first
+_REDUCED = ((8, "IMREAD_REDUCED_GRAYSCALE_8"), (4, "IMREAD_REDUCED_GRAYSCALE_4"),
+            (2, "IMREAD_REDUCED_GRAYSCALE_2"), (1, "IMREAD_GRAYSCALE"))
+
+
+@dataclass
+class Features:
+    """One photo's features in COLMAP's convention."""
+
+    keypoints: NDArray[np.float32]  # (n, 6): x, y, a11, a12, a21, a22 in the camera's pixels
+    descriptors: NDArray[np.uint8]  # (n, 128) RootSIFT, round(512 x) clipped to 255
+    decoded: tuple[int, int]  # (width, height) SIFT ran at
+    factor: int  # the JPEG decode's reduction factor
+
+
+def extraction_size(width: int, height: int, max_image_size: int) -> tuple[int, int]:
+    """The size COLMAP extracts features at: the long side scaled down to ``max_image_size``
+    (never up), each side truncated to an integer as COLMAP's extractor does."""
+    if max_image_size <= 0 or max(width, height) <= max_image_size:
+        return width, height
+    s = max_image_size / max(width, height)
+    return max(1, int(width * s)), max(1, int(height * s))
+
+
+def decode_factor(width: int, height: int, target: tuple[int, int]) -> int:
+    """The largest JPEG reduction (8, 4, 2 or 1) whose decoded size (ceil(side / f), as libjpeg
+    scales) is still at least ``target`` on both sides."""
+    for f, _ in _REDUCED:
+        if -(-width // f) >= target[0] and -(-height // f) >= target[1]:
+            return f
+    return 1
+
+
+def read_gray(path: Path, width: int, height: int, max_image_size: int
+              ) -> tuple[NDArray[np.uint8], int] | None:
+    """The photo as grey levels at the extraction size, its stored pixel grid (EXIF orientation
+    ignored, as COLMAP's camera), and the decode's reduction factor; None if OpenCV cannot
+    decode it or its shape is not the camera's."""
+    import cv2
+
+    target = extraction_size(width, height, max_image_size)
+    f = decode_factor(width, height, target)
+    flag = getattr(cv2, dict(_REDUCED)[f]) | cv2.IMREAD_IGNORE_ORIENTATION
+    try:
+        data = np.fromfile(path, dtype=np.uint8)
+    except OSError:
+        return None
+    img = cv2.imdecode(data, flag) if data.size else None
+    if img is None:
+        return None
+    h, w = img.shape[:2]
+    if abs(w * height - h * width) > 0.01 * width * height:
+        return None  # not the shape of the camera COLMAP made for the photo
+    if (w, h) != target:
+        img = cv2.resize(img, target, interpolation=cv2.INTER_AREA)
+    return np.ascontiguousarray(img), f
+
+
+def root_sift_uint8(desc: NDArray[np.float32]) -> NDArray[np.uint8]:
+    """RootSIFT (L1-normalise, square root: unit L2 norm) as COLMAP stores descriptors:
+    ``min(round(512 x), 255)`` as uint8 (``FeatureDescriptorsToUnsignedByte``)."""
+    d = np.asarray(desc, dtype=np.float32)
+    l1 = np.sum(np.abs(d), axis=1, keepdims=True)
+    d = np.sqrt(d / np.maximum(l1, np.float32(1e-12)))
+    return np.minimum(np.round(DESCRIPTOR_SCALE * d), 255).astype(np.uint8)
+
+
+def colmap_selection(octave: NDArray[np.int64], xy: NDArray[np.float64],
+                     angle: NDArray[np.float64], max_num_features: int) -> NDArray[np.int64]:
+    """Which of OpenCV's keypoints COLMAP's SIFT would keep, as indices in a canonical order.
+
+    COLMAP caps detections, not descriptors: it keeps whole DoG levels from the coarsest down
+    until more than ``max_num_features`` detections are in (the level that crosses the cap kept
+    whole), and each detection with at most ``max_num_orientations`` (2) orientations, the first
+    ones of its histogram (here: the smallest angles).  OpenCV repeats a detection once per
+    orientation (same position and packed octave).  The order: level (coarsest first),
+    position, angle."""
+    o = (octave & 255).astype(np.int8).astype(np.int64)  # OpenCV's packed octave: -1 upsampled
+    layer = (octave >> 8) & 255
+    level = o * 16 + layer  # larger = coarser
+    # one detection per (level, position); orientations sorted by angle within it
+    order = np.lexsort((angle, xy[:, 0], xy[:, 1], -level))
+    lv, x, y = level[order], xy[order, 0], xy[order, 1]
+    new_det = np.ones(len(order), bool)
+    new_det[1:] = (lv[1:] != lv[:-1]) | (x[1:] != x[:-1]) | (y[1:] != y[:-1])
+    det = np.cumsum(new_det) - 1  # detection index of each keypoint
+    rank = np.arange(len(order)) - np.flatnonzero(new_det)[det]  # orientation rank within it
+    keep = rank < MAX_NUM_ORIENTATIONS
+    # levels kept: coarsest first until the detections counted exceed the cap
+    levels, first = np.unique(-lv[new_det], return_index=True)  # coarsest first
+    counts = np.diff(np.append(first, new_det.sum()))
+    over = np.flatnonzero(np.cumsum(counts) > max_num_features)
+    n_levels = int(over[0]) + 1 if len(over) else len(levels)
+    keep &= np.isin(-lv, levels[:n_levels])
+    return order[keep]
+
+
+def sift_features(gray: NDArray[np.uint8], scale_xy: tuple[float, float],
+                  max_num_features: int) -> tuple[NDArray[np.float32], NDArray[np.uint8]]:
+    """OpenCV SIFT on ``gray``, the keypoints COLMAP's SIFT would keep
+    (:func:`colmap_selection`); keypoints (n, 6) in COLMAP's convention scaled by ``scale_xy``
+    (camera pixels per decoded pixel) and RootSIFT uint8 descriptors."""
+    import cv2
+
+    sift = cv2.SIFT_create(  # type: ignore[attr-defined]
+        nfeatures=0, nOctaveLayers=SIFT_OCTAVE_LAYERS,
+        contrastThreshold=SIFT_CONTRAST_THRESHOLD, edgeThreshold=SIFT_EDGE_THRESHOLD,
+        enable_precise_upscale=SIFT_PRECISE_UPSCALE)
+    kps, desc = sift.detectAndCompute(gray, None)
+    if not kps or desc is None:
+        return np.zeros((0, 6), np.float32), np.zeros((0, 128), np.uint8)
+    a = np.array([(k.pt[0], k.pt[1], k.size, k.angle) for k in kps], np.float64)
+    octave = np.array([k.octave for k in kps], np.int64)
+    keep = colmap_selection(octave, a[:, :2], a[:, 3], max_num_features)
+    a, desc = a[keep], desc[keep]
+    sx, sy = scale_xy
+    x = (a[:, 0] + KEYPOINT_OFFSET_PX) * sx  # COLMAP's convention, rescaled as COLMAP does
+    y = (a[:, 1] + KEYPOINT_OFFSET_PX) * sy
+    sigma = a[:, 2] / 2.0  # OpenCV's size is the diameter, 2 sigma
+    th = np.radians(a[:, 3])
+    c, s = np.cos(th), np.sin(th)
+    kp = np.column_stack([x, y, sigma * sx * c, -sigma * sx * s, sigma * sy * s, sigma * sy * c])
+    if DESCRIPTOR_NORMALIZATION == "l2":
+        norm = np.linalg.norm(desc, axis=1, keepdims=True)
+        u8 = np.minimum(np.round(DESCRIPTOR_SCALE * desc / np.maximum(norm, 1e-12)), 255)
+        return kp.astype(np.float32), u8.astype(np.uint8)
+    return kp.astype(np.float32), root_sift_uint8(desc)
+
+
+def photo_features(path: Path, width: int, height: int, options: SfmOptions) -> Features | None:
+    """One photo's features at the extraction size, in the camera's pixels (None if unreadable)."""
+    got = read_gray(path, width, height, options.max_image_size)
+    if got is None:
+        return None
+    gray, f = got
+    h, w = gray.shape
+    kp, desc = sift_features(gray, (width / w, height / h), options.max_num_features)
+    return Features(kp, desc, (w, h), f)
+
+
+def _bounded_map(pool: ThreadPoolExecutor, fn: Any, items: Iterable[Any], ahead: int
+                 ) -> Iterator[Any]:
+    """``pool.map(fn, items)`` in order, taking the next item only when at most ``ahead``
+    results wait (memory stays bounded when the consumer is slower than the workers)."""
+    pending: deque[Any] = deque()
+    for item in items:
+        pending.append(pool.submit(fn, item))
+        if len(pending) > ahead:
+            yield pending.popleft().result()
+    while pending:
+        yield pending.popleft().result()
+
+
+def _image_table(db_path: Path) -> list[tuple[int, str, int, int]]:
+    """(image id, name, camera width, camera height) of every image in the database."""
+    import pycolmap
+
+    db = pycolmap.Database.open(str(db_path))
+    try:
+        cams = {c.camera_id: c for c in db.read_all_cameras()}
+        rows = [(int(im.image_id), im.name, int(cams[im.camera_id].width),
+                 int(cams[im.camera_id].height)) for im in db.read_all_images()]
+    finally:
+        db.close()
+    return sorted(rows)
+
+
+def extract(db_path: Path, images_dir: Path, names: list[str], options: SfmOptions) -> dict:
+    """Cameras, images and pose priors as ``pycolmap.extract_features`` makes them, and OpenCV
+    SIFT features (keypoints, descriptors) for each photo, written into a new database.
+    Returns counts: photos, features, the decode factors used, photos OpenCV could not read."""
+    import cv2
+    import pycolmap
+
+    report_progress("extract features", 0, len(names), "photos")
+    pycolmap.Database.open(str(db_path)).close()  # import_images needs the file to exist
+    reader = pycolmap.ImageReaderOptions()
+    pycolmap.import_images(str(db_path), str(images_dir),
+                           camera_mode=pycolmap.CameraMode.SINGLE if options.single_camera
+                           else pycolmap.CameraMode.PER_IMAGE,
+                           image_names=list(names), options=reader)
+    table = _image_table(db_path)
+    threads_before = cv2.getNumThreads()
+    cv2.setNumThreads(1)  # one photo per thread: OpenCV's own threads only add overhead
+    stats: dict[str, Any] = {"photos": len(table), "features": 0, "decode_factors": {},
+                             "unreadable": []}
+    db = pycolmap.Database.open(str(db_path))
+    try:
+        with ThreadPoolExecutor(max_workers=max(1, options.threads)) as pool:
+            jobs = _bounded_map(pool, lambda r: photo_features(images_dir / r[1], r[2], r[3],
+                                                                options), table,
+                                2 * options.threads + 2)
+            for done, (row, feats) in enumerate(zip(table, jobs, strict=True), start=1):
+                image_id = row[0]
+                if feats is None:
+                    log.warning("SfM: OpenCV cannot decode %s: no features", row[1])
+                    stats["unreadable"].append(row[1])
+                    kp, desc = np.zeros((0, 6), np.float32), np.zeros((0, 128), np.uint8)
+                else:
+                    kp, desc = feats.keypoints, feats.descriptors
+                    key = str(feats.factor)
+                    stats["decode_factors"][key] = stats["decode_factors"].get(key, 0) + 1
+                db.write_keypoints(image_id, kp)
+                db.write_descriptors(image_id, pycolmap.FeatureDescriptors(
+                    pycolmap.FeatureExtractorType.SIFT, desc))
+                stats["features"] += int(len(kp))
+                report_progress("extract features", done, len(names), "photos")
+    finally:
+        db.close()
+        cv2.setNumThreads(threads_before)
+    return stats
+
+
+#: lanes of the row search in :func:`_top2` (one AVX-512 register of float32)
+_LANES = 16
+
+
+@njit(cache=True, nogil=True, fastmath=True)
+def _top2(S, offsets, r_best, r_second, r_idx, c_best, c_second, c_idx):  # pragma: no cover
+    """Per row and partner segment (columns ``offsets[k]:offsets[k+1]``) the best and second
+    best score and the best column (relative to the segment, -1 for an empty one); per column
+    the best and second best score and the best row.  Ties keep the lowest index (as argmax).
+    The row search runs in :data:`_LANES` interleaved lanes and the column update along the
+    row, so that both vectorise."""
+    n1, n2 = S.shape
+    nseg = offsets.shape[0] - 1
+    lb = np.empty(_LANES, np.float32)
+    ls = np.empty(_LANES, np.float32)
+    li = np.empty(_LANES, np.int64)
+    for j in range(n2):
+        c_best[j] = -1.0
+        c_second[j] = -1.0
+        c_idx[j] = -1
+    for i in range(n1):
+        row = S[i]
+        for j in range(n2):
+            v = row[j]
+            cb = c_best[j]
+            c_second[j] = max(c_second[j], min(v, cb))
+            c_idx[j] = i if v > cb else c_idx[j]
+            c_best[j] = max(cb, v)
+        for k in range(nseg):
+            lo = offsets[k]
+            hi = offsets[k + 1]
+            for lane in range(_LANES):
+                lb[lane] = -1.0
+                ls[lane] = -1.0
+                li[lane] = -1
+            end = lo + (hi - lo) // _LANES * _LANES
+            for j0 in range(lo, end, _LANES):
+                for lane in range(_LANES):
+                    v = row[j0 + lane]
+                    b = lb[lane]
+                    ls[lane] = max(ls[lane], min(v, b))
+                    li[lane] = j0 + lane if v > b else li[lane]
+                    lb[lane] = max(b, v)
+            b = np.float32(-1.0)
+            s = np.float32(-1.0)
+            bi = -1
+            for j in range(end, hi):
+                v = row[j]
+                s = max(s, min(v, b))
+                if v > b:
+                    bi = j
+                b = max(b, v)
+            for lane in range(_LANES):  # merge the lanes: the lowest index among equal bests
+                v = lb[lane]
+                if li[lane] >= 0 and (v > b or (v == b and (bi < 0 or li[lane] < bi))):
+                    s = max(s, b)
+                    b = v
+                    bi = li[lane]
+                else:
+                    s = max(s, v)
+                s = max(s, ls[lane])
+            r_best[k, i] = b
+            r_second[k, i] = s
+            r_idx[k, i] = bi - lo if bi >= 0 else -1
+
+
+def _angle(dot: NDArray[np.float32]) -> NDArray[np.float64]:
+    """COLMAP's descriptor distance: the angle between the unit vectors (a missing second best
+    counts as orthogonal)."""
+    x = np.clip(dot.astype(np.float64) / DESCRIPTOR_SCALE**2, 0.0, 1.0)
+    return np.arccos(x)
+
+
+def _passes(best: NDArray[np.float32], second: NDArray[np.float32]) -> NDArray[np.bool_]:
+    """COLMAP's one-way test: best angle within MAX_DISTANCE and below MAX_RATIO x second."""
+    d1, d2 = _angle(best), _angle(second)
+    return (best >= 0) & (d1 <= MAX_DISTANCE) & (d1 < MAX_RATIO * d2)
+
+
+_scratch = threading.local()
+
+
+def match_block(d1: NDArray[np.float32], partners: list[NDArray[np.float32]]
+                ) -> list[NDArray[np.uint32]]:
+    """Matches (k, 2) of ``d1`` against each partner: exact nearest neighbours of the uint8
+    descriptors (as float32), COLMAP's distance and ratio tests both ways, mutual check."""
+    n1 = d1.shape[0]
+    sizes = [p.shape[0] for p in partners]
+    empty = np.zeros((0, 2), np.uint32)
+    if n1 == 0 or sum(sizes) == 0:
+        return [empty for _ in partners]
+    offsets = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
+    total = int(offsets[-1])
+    # one scratch matrix per thread, reused: a fresh 64 MB array costs its page faults anew
+    buf = getattr(_scratch, "buf", None)
+    if buf is None or buf.size < n1 * total:
+        buf = _scratch.buf = np.empty(max(n1 * total, MAX_BLOCK_CELLS), np.float32)
+    S = buf[:n1 * total].reshape(n1, total)
+    np.matmul(d1, np.concatenate(partners).T, out=S)  # integer dot products, exact in float32
+    nseg = len(partners)
+    r_best = np.empty((nseg, n1), np.float32)
+    r_second = np.empty((nseg, n1), np.float32)
+    r_idx = np.empty((nseg, n1), np.int64)
+    c_best = np.empty(S.shape[1], np.float32)
+    c_second = np.empty(S.shape[1], np.float32)
+    c_idx = np.empty(S.shape[1], np.int64)
+    _top2(S, offsets, r_best, r_second, r_idx, c_best, c_second, c_idx)
+    col_ok = _passes(c_best, c_second)
+    out = []
+    for k in range(nseg):
+        if sizes[k] == 0:
+            out.append(empty)
+            continue
+        ok = _passes(r_best[k], r_second[k])
+        rows = np.nonzero(ok)[0]
+        cols = r_idx[k, rows]
+        g = cols + offsets[k]
+        mutual = col_ok[g] & (c_idx[g] == rows)
+        m = np.column_stack([rows[mutual], cols[mutual]]).astype(np.uint32)
+        out.append(m[:MAX_NUM_MATCHES])
+    return out
+
+
+class _PerImage:
+    """Per image arrays read from the database as needed, the most recent ``capacity`` kept:
+    descriptors as float32 (n, 128), keypoint positions as float64 (n, 2)."""
+
+    def __init__(self, db: Any, what: str, capacity: int = DESCRIPTOR_CACHE) -> None:
+        self.db = db
+        self.what = what
+        self.capacity = capacity
+        self.items: OrderedDict[int, NDArray[Any]] = OrderedDict()
+
+    def get(self, image_id: int) -> NDArray[Any]:
+        if image_id in self.items:
+            self.items.move_to_end(image_id)
+            return self.items[image_id]
+        if self.what == "descriptors":
+            d = np.ascontiguousarray(self.db.read_descriptors(image_id).data, dtype=np.float32)
+            if d.ndim != 2 or d.shape[0] == 0 or d.shape[1] != 128:
+                d = np.zeros((0, 128), np.float32)
+        else:
+            k = np.asarray(self.db.read_keypoints(image_id))
+            d = (np.ascontiguousarray(k[:, :2], dtype=np.float64) if k.ndim == 2 and len(k)
+                 else np.zeros((0, 2), np.float64))
+        self.items[image_id] = d
+        while len(self.items) > self.capacity:
+            self.items.popitem(last=False)
+        return d
+
+
+def _tasks(pairs: list[tuple[int, int]], sizes: dict[int, int]
+           ) -> Iterator[tuple[int, list[int]]]:
+    """The pairs grouped by their first photo, in order, each group cut so that one matrix
+    product stays within MAX_BLOCK_CELLS."""
+    i = 0
+    while i < len(pairs):
+        a = pairs[i][0]
+        group: list[int] = []
+        cells = 0
+        while i < len(pairs) and pairs[i][0] == a:
+            b = pairs[i][1]
+            c = sizes[a] * sizes[b]
+            if group and cells + c > MAX_BLOCK_CELLS:
+                break
+            group.append(b)
+            cells += c
+            i += 1
+        yield a, group
+
+
+def verification_options(seed: int) -> Any:
+    """COLMAP's two-view geometry options (its defaults), RANSAC seeded: the verification of a
+    pair does not depend on threads or on the other pairs."""
+    import pycolmap
+
+    opt = pycolmap.TwoViewGeometryOptions()
+    opt.ransac.random_seed = int(seed)
+    return opt
+
+
+@contextmanager
+def _blas_single_threaded() -> Iterator[None]:
+    """numpy's OpenBLAS on one thread while the matcher's own workers run (each a product at a
+    time: two BLAS threads per worker only spin against each other on a loaded machine).  A
+    no-op where the library or its symbol is not found."""
+    import re
+
+    setter = getter = None
+    try:
+        with open("/proc/self/maps") as f:
+            libs = sorted(set(re.findall(r"(/\S*openblas\S*\.so\S*)", f.read())))
+        for lib in libs:
+            h = ctypes.CDLL(lib)
+            for suffix in ("", "64_"):
+                for prefix in ("openblas", "scipy_openblas"):
+                    if hasattr(h, f"{prefix}_set_num_threads{suffix}"):
+                        setter = getattr(h, f"{prefix}_set_num_threads{suffix}")
+                        getter = getattr(h, f"{prefix}_get_num_threads{suffix}")
+    except OSError:
+        setter = None
+    if setter is None or getter is None:
+        yield
+        return
+    before = int(getter())
+    setter(1)
+    try:
+        yield
+    finally:
+        setter(before)
+
+
+def match(db_path: Path, name_pairs: list[tuple[str, str]], options: SfmOptions, work: Path
+          ) -> dict:
+    """Match the pairs and verify them, on ``options.threads`` workers (inline on one): a task
+    is one photo against its partners (:func:`match_block`), then each pair through pycolmap's
+    ``estimate_two_view_geometry`` (the routine ``pycolmap.verify_matches`` runs, with its
+    default options and a seeded RANSAC).  This thread reads the inputs and writes the matches
+    and two-view geometries, in pair order.  Progress every :data:`VERIFY_BLOCK` pairs.
+    ``work`` is unused (the pycolmap matcher's pair lists go there).  Returns counts."""
+    import pycolmap
+
+    del work
+    ids = {name: image_id for image_id, name, _, _ in _image_table(db_path)}
+    pairs = sorted({(min(ids[a], ids[b]), max(ids[a], ids[b]))
+                    for a, b in name_pairs if a in ids and b in ids and a != b})
+    report_progress("match photos", 0, len(pairs), "pairs")
+    vopt = verification_options(options.seed)
+    stats = {"pairs": len(pairs), "raw_matches": 0, "verified_pairs": 0, "inlier_matches": 0}
+    db = pycolmap.Database.open(str(db_path))
+    try:
+        cameras = {c.camera_id: c for c in db.read_all_cameras()}
+        camera_of = {im.image_id: cameras[im.camera_id] for im in db.read_all_images()}
+        sizes = {i: db.num_keypoints_for_image(i) for i in camera_of}
+        descriptors = _PerImage(db, "descriptors")
+        keypoints = _PerImage(db, "keypoints")
+        tasks = list(_tasks(pairs, sizes))
+        workers = max(1, options.threads)
+
+        def task(a: int, bs: list[int]) -> tuple[Any, ...]:
+            """A task's inputs, read here (one thread uses the database)."""
+            return (a, bs, descriptors.get(a), [descriptors.get(b) for b in bs],
+                    keypoints.get(a), [keypoints.get(b) for b in bs],
+                    camera_of[a], [camera_of[b] for b in bs])
+
+        def solve(t: tuple[Any, ...]) -> tuple[int, list[int], list[Any], list[Any]]:
+            """Match one photo against its partners, then verify each pair (pycolmap releases
+            the GIL while it estimates, so the workers verify in parallel)."""
+            a, bs, d_a, d_bs, k_a, k_bs, c_a, c_bs = t
+            found = match_block(d_a, d_bs)
+            tvgs = [pycolmap.estimate_two_view_geometry(c_a, k_a, c_b, k_b, m, vopt)
+                    for m, k_b, c_b in zip(found, k_bs, c_bs, strict=True)]
+            return a, bs, found, tvgs
+
+        def results() -> Iterator[tuple[int, list[int], list[Any], list[Any]]]:
+            if workers == 1:
+                for a, bs in tasks:
+                    yield solve(task(a, bs))
+                return
+            with ThreadPoolExecutor(max_workers=workers) as pool:
+                yield from _bounded_map(pool, solve, (task(a, bs) for a, bs in tasks),
+                                        2 * workers + 2)
+
+        done = 0
+        with _blas_single_threaded():
+            for a, bs, found, tvgs in results():
+                with pycolmap.DatabaseTransaction(db):
+                    for b, m, tvg in zip(bs, found, tvgs, strict=True):
+                        db.write_matches(a, b, m)
+                        db.write_two_view_geometry(a, b, tvg)
+                        n_in = len(tvg.inlier_matches)
+                        stats["raw_matches"] += int(len(m))
+                        stats["inlier_matches"] += n_in
+                        stats["verified_pairs"] += int(n_in >= vopt.min_num_inliers)
+                before, done = done, done + len(bs)
+                if done // VERIFY_BLOCK > before // VERIFY_BLOCK or done == len(pairs):
+                    report_progress("match photos", done, len(pairs), "pairs")
+    finally:
+        db.close()
+    return stats
+
+
+#: bump when the OpenCV front end's features or matches change for the same inputs
+FRONTEND_VERSION = 4
+
+
+def cache_tag(extractor: str) -> list[Any]:
+    """What the features and matches depend on beyond the photos and the [sfm] options."""
+    if extractor != "opencv":
+        return [extractor]
+    import cv2
+
+    return [extractor, FRONTEND_VERSION, cv2.__version__, SIFT_CONTRAST_THRESHOLD,
+            SIFT_EDGE_THRESHOLD, SIFT_PRECISE_UPSCALE, MAX_NUM_ORIENTATIONS,
+            DESCRIPTOR_NORMALIZATION, MAX_DISTANCE, MAX_RATIO]
