@@ -281,23 +281,33 @@ def run_sfm(work: Path):
     return res, time.perf_counter() - t0, time.process_time() - c0
 
 
-def run_dense(res, work: Path, options: dense.DenseOptions, method: str = "patchmatch"):
-    """dense.run, or the same pipeline with another depth-map method (for the comparison)."""
-    t0, c0 = time.perf_counter(), time.process_time()
-    if method == "patchmatch":
-        out = dense.run(res.reconstruction, WALK / "images", work, options)
-    else:
-        original = dense.compute_depth_map
+#: the depth-map methods compared: PatchMatch with its geometric pass (pipeline.dense), the
+#: same without it, and a fronto-parallel plane sweep with the same cost, views and fusion
+METHODS = ("patchmatch", "patchmatch-photometric", "planesweep")
 
+
+def run_dense(res, work: Path, options: dense.DenseOptions, method: str = "patchmatch"):
+    """dense.run, or the same pipeline with another depth-map method (for the comparison);
+    returns the result, wall-clock and process (CPU) seconds."""
+    if method not in METHODS:
+        raise SystemExit(f"unknown method {method!r}: use {', '.join(METHODS)}")
+    original = dense.compute_depth_map
+    presets = {k: dict(v) for k, v in dense.PRESETS.items()}
+    if method != "patchmatch":
+        for p in dense.PRESETS.values():
+            p["geom_iterations"] = 0  # photometric maps only
+    if method == "planesweep":
         def swapped(*a, **k):
-            k["method"] = method
+            k["method"] = "planesweep"
             return original(*a, **k)
 
         dense.compute_depth_map = swapped
-        try:
-            out = dense.run(res.reconstruction, WALK / "images", work, options)
-        finally:
-            dense.compute_depth_map = original
+    t0, c0 = time.perf_counter(), time.process_time()
+    try:
+        out = dense.run(res.reconstruction, WALK / "images", work, options)
+    finally:
+        dense.compute_depth_map = original
+        dense.PRESETS.update(presets)
     return out, time.perf_counter() - t0, time.process_time() - c0
 
 
@@ -329,7 +339,7 @@ def e2e(threads: int = 2) -> dict:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--methods", default="patchmatch",
-                    help="comma-separated: patchmatch, planesweep")
+                    help=f"comma-separated: {', '.join(METHODS)}")
     ap.add_argument("--qualities", default="default", help="comma-separated presets")
     ap.add_argument("--max-range", type=float, default=30.0,
                     help="true surface farther than this from every camera is not counted, m")

@@ -1,45 +1,55 @@
 """Dense point clouds on the CPU: depth maps by PatchMatch stereo in numba, fused by COLMAP.
 
-For every registered photo of a pycolmap ``Reconstruction``:
+For every registered photo of a pycolmap ``Reconstruction`` (the SfM frame):
 
 1. the model is undistorted into a COLMAP dense workspace (``pycolmap.undistort_images``:
    ``images/``, ``sparse/``, ``stereo/``);
-2. its source views are chosen from the sparse model: photos sharing its 3D points, scored per
-   shared point by the triangulation angle (nothing below ``MIN_SOURCE_ANGLE_DEG``, full weight
-   from ``GOOD_SOURCE_ANGLE_DEG``) and the distance ratio (a photo seeing the point from twice
-   as far counts a quarter), picked greedily so that photos on the same side count less (a
-   forward walk needs the photos behind for the near ground and those ahead for the far
-   facades);
-3. a depth and a normal map are computed at ``max_image_size`` by PatchMatch stereo
-   (Bleyer et al. 2011; checkerboard propagation over eight neighbouring regions and random
-   refinement as in Gipuma / ACMH): each pixel holds a plane, scored by 1 - NCC of a window
-   and its homography image in each source view, averaged over the best ``top_k`` views that
-   see the plane from the front at a usable triangulation angle.  The depth range of each
-   photo comes from the sparse points it sees.  Pixels whose best plane stays poor (NCC below
-   ``1 - max_cost``) or whose window has no texture are left empty;
-4. the maps are written into ``stereo/depth_maps`` and ``stereo/normal_maps`` as
-   ``NAME.geometric.bin`` and fused by ``pycolmap.stereo_fusion``: COLMAP's consistency filter
-   keeps a point only where ``min_consistent_views`` pixels of different photos agree in depth,
-   reprojection and normal.  Colours come from the photos.
+2. its source views are chosen from the sparse model (:func:`select_sources`): photos sharing
+   its 3D points, each shared point scored by the triangulation angle (nothing below
+   ``MIN_SOURCE_ANGLE_DEG``, full weight from ``GOOD_SOURCE_ANGLE_DEG``) and the ratio of the
+   distances to it (a photo seeing the point from twice as far counts a quarter), then taken
+   greedily so that a second photo on the same side counts less (a forward walk needs the
+   photos behind it for the near ground and those ahead for the far facades).  They are
+   written to ``stereo/patch-match.cfg`` as COLMAP reads them;
+3. a depth and a normal map at ``max_image_size`` by PatchMatch stereo (Bleyer et al. 2011;
+   red-black checkerboard propagation over eight neighbouring regions and random refinement
+   as in Gipuma / ACMH): each pixel holds a plane, scored per source view by 1 - NCC of a
+   window and its homography image, averaged over the best ``top_k`` views that see the plane
+   from the front (incidence below ``MAX_INCIDENCE_DEG``) at a usable triangulation angle
+   and scale.  The depth range of a photo comes from the sparse points it sees.  The search
+   runs coarse to fine (random planes at half size, then the upsampled planes at full size),
+   then a geometric pass as COLMAP's: PatchMatch again with each view's forward-backward
+   reprojection error through the source's depth map added to its cost, so that the maps agree.
+   Pixels whose plane stays poor (cost above ``max_cost``), whose window has no texture, or
+   that lie within ``TEXTURELESS_MARGIN`` windows of the sky are left empty (``NAME.photometric``
+   and then ``NAME.geometric.bin`` in ``stereo/depth_maps`` and ``stereo/normal_maps``);
+4. the geometric maps are fused by ``pycolmap.stereo_fusion`` (``stereo/fusion.cfg``): COLMAP's
+   consistency filter merges the pixels of different photos that agree in depth
+   (``max_depth_error``), reprojection (``max_reproj_error_px``) and normal
+   (``max_normal_error_deg``); points that fewer than ``min_consistent_views`` photos support,
+   or whose photos' rays meet at less than ``min_triangulation_deg``, are dropped (from
+   ``fused.ply.vis``).  Colours come from the photos.
 
-One photo is processed at a time (its sources are read again, through a small cache of
-prepared images, so peak memory does not grow with the number of photos) and the fusion runs on
-COLMAP's cached workspace, bounded by ``FUSION_CACHE_GB``.  With CUDA (``pycolmap.has_cuda``,
-e.g. ``pycolmap-cuda12``) the depth maps come from ``pycolmap.patch_match_stereo`` instead,
-with the same source views.
+One photo is processed at a time (its sources are read again through a small cache of
+prepared photos; the geometric pass reads the sources' maps back from the workspace), and the
+fusion runs on COLMAP's cached workspace bounded by ``FUSION_CACHE_GB``, so peak memory does not
+grow with the number of photos.  The kernels draw their random numbers from a hash of (seed,
+pass, pixel), so a depth map is the same whatever the number of threads.  With CUDA
+(``pycolmap.has_cuda``, e.g. ``pycolmap-cuda12``) the depth maps come from
+``pycolmap.patch_match_stereo`` instead, with the same source views.
 
-The kernels draw their random numbers from a hash of (seed, pass, pixel), so a depth map is the
-same whatever the number of threads.
-
-Why PatchMatch: measured on the rendered walk (``benchmarks/bench_dense.py``), see
-BENCHMARKS.md.  OpenCV's StereoSGBM needs rectified pairs, and a walk's neighbouring photos look
-along their baseline (the epipole lies inside the image for nearly every pair), where planar
-rectification does not exist; a fronto-parallel plane sweep fails on the ground, which a
-walking camera sees at 50-80 degrees incidence.
+Why PatchMatch (measured on the rendered walk, ``benchmarks/bench_dense.py``, BENCHMARKS.md):
+OpenCV's StereoSGBM needs rectified pairs, and a walk's photos look along their baselines (the
+epipole lies inside the image for every chosen pair of the walk), where planar rectification
+does not exist; a fronto-parallel plane sweep with the same cost, views and fusion took 5x the
+time for half the points and a third of the completeness (the ground, which a walking camera
+sees at 50-80 degrees incidence, is not fronto-parallel).
 
 Pixel convention: pixel (row, col) of a depth map is the point (x, y) = (col, row) of the
-camera scaled to the map's size, which is how COLMAP's fusion reads it; images are resampled to
-that grid before matching.
+camera scaled to the map's size, which is how COLMAP's fusion reads it; photos are resampled
+to that grid before matching.  ``pycolmap.NormalMap.from_array`` is not used: in 4.2.1 it
+copies the (H, W, 3) array's interleaved bytes into COLMAP's planar layout
+(:func:`write_normal_map`).
 """
 
 from __future__ import annotations
@@ -86,6 +96,8 @@ MIN_TEXTURE = 0.01
 MAX_SCALE = 3.0
 #: the photo's depth range: the sparse points' 1st and 99th depth percentiles, widened by these
 DEPTH_RANGE_WIDEN = (0.6, 1.5)
+#: pixels this many window radii from a textureless one (sky, fog) are dropped
+TEXTURELESS_MARGIN = 2.0
 #: a pixel needs at least this many usable source views
 MIN_VALID_VIEWS = 2
 #: the geometric pass: cost weight per pixel of reprojection error, and its cap (COLMAP's
@@ -94,6 +106,8 @@ GEOM_WEIGHT = 0.3
 GEOM_MAX_PX = 3.0
 #: COLMAP's fusion cache, GB: the workspace holds at most this much of the maps and photos
 FUSION_CACHE_GB = 0.5
+#: the undistorted workspace photos' longest side, in depth-map sizes
+UNDISTORT_SIZE_FACTOR = 2
 #: prepared photos (grey, on the map's grid) kept for the next photos' sources
 IMAGE_CACHE = 12
 
@@ -789,21 +803,18 @@ def select_sources(views: dict[int, _View], points: dict[int, NDArray], ref: int
     ids = v0.point_ids
     if not len(ids):
         return []
+    ids = np.unique(ids)
     X = np.array([points[i] for i in ids])
     a = X - v0.centre
     la = np.linalg.norm(a, axis=1)
     score: dict[int, float] = {}
-    own = set(ids.tolist())
     lo = math.radians(MIN_SOURCE_ANGLE_DEG)
     for j, vj in views.items():
         if j == ref:
             continue
-        shared = np.fromiter((k in own for k in vj.point_ids.tolist()), dtype=bool,
-                             count=len(vj.point_ids))
-        if not shared.any():
+        _, m, _ = np.intersect1d(ids, vj.point_ids, assume_unique=False, return_indices=True)
+        if not len(m):
             continue
-        common = set(vj.point_ids[shared].tolist())
-        m = np.fromiter((k in common for k in ids.tolist()), dtype=bool, count=len(ids))
         b = X[m] - vj.centre
         lb = np.linalg.norm(b, axis=1)
         cosang = np.clip(np.sum(a[m] * b, axis=1) / np.maximum(la[m] * lb, 1e-30), -1.0, 1.0)
@@ -998,6 +1009,24 @@ def _upsample(coarse: NDArray, shape: tuple[int, int]) -> NDArray:
     return coarse[rows][:, cols]
 
 
+def _drop_near_textureless(depth: NDArray, std: NDArray, rad: int) -> NDArray:
+    """Depth 0 within ``TEXTURELESS_MARGIN`` window radii of a textureless pixel (sky, fog;
+    the image border, where the window does not fit, does not count): the windows there
+    straddle a silhouette, and the near surface bleeds into the sky beside it."""
+    import cv2
+
+    flat = (std <= 0).astype(np.uint8)
+    flat[:rad + 1] = 0
+    flat[-rad - 1:] = 0
+    flat[:, :rad + 1] = 0
+    flat[:, -rad - 1:] = 0
+    m = int(TEXTURELESS_MARGIN * rad)
+    if m <= 0 or not flat.any():
+        return depth
+    near = cv2.dilate(flat, np.ones((2 * m + 1, 2 * m + 1), np.uint8)) > 0
+    return np.where(near, 0.0, depth)
+
+
 def compute_depth_map(ref: _View, sources: list[_View], images: _ImageCache,
                       drange: tuple[float, float], preset: dict[str, Any], seed: int,
                       method: str = "patchmatch"
@@ -1029,7 +1058,9 @@ def compute_depth_map(ref: _View, sources: list[_View], images: _ImageCache,
         cost = _patch_match(p, depth, normal, preset["fine_iterations"], seed + 1,
                             first_sigma=0.25, random_trials=False)
     keep = (cost <= preset["max_cost"]) & (depth > 0)
-    depth = np.where(keep, depth, 0.0).astype(np.float32)
+    depth = _drop_near_textureless(np.where(keep, depth, 0.0), p.std,
+                                   int(preset["window_radius"])).astype(np.float32)
+    keep &= depth > 0
     if method == "planesweep":
         nrm = normals_from_depth(depth, p.kinv)
         depth[np.all(nrm == 0, axis=-1)] = 0.0
@@ -1051,10 +1082,13 @@ def refine_geometric(ref: _View, sources: list[_View], images: _ImageCache,
                  source_depths=source_depths)
     d = np.asarray(depth, dtype=np.float64).copy()
     n = np.asarray(normal, dtype=np.float64).copy()
+    texture = p.std.copy()
     p.std[d <= 0] = 0.0  # what the photometric pass could not match stays empty
     cost = _patch_match(p, d, n, preset["geom_iterations"], seed + 2, first_sigma=0.25,
                         random_trials=False)
     keep = (cost <= preset["max_cost"] + GEOM_WEIGHT * preset["max_geom_error_px"]) & (d > 0)
+    keep &= _drop_near_textureless(np.where(keep, d, 0.0), texture,
+                                   int(preset["window_radius"])) > 0
     return (np.where(keep, d, 0.0).astype(np.float32),
             np.where(keep[..., None], n, 0.0).astype(np.float32), cost.astype(np.float32))
 
@@ -1173,6 +1207,9 @@ def run(reconstruction, images_dir: Path, work_dir: Path, options: DenseOptions,
     t0 = time.perf_counter()
     say(f"dense: undistorting {len(names)} photos")
     uopt = pycolmap.UndistortCameraOptions()
+    # the workspace's photos at twice the maps' size at most (they are shrunk for matching
+    # anyway; the fusion takes its colours from them)
+    uopt.max_image_size = UNDISTORT_SIZE_FACTOR * int(preset["max_image_size"])
     pycolmap.undistort_images(str(ws), str(model_dir), str(images_dir), image_names=names,
                               undistort_options=uopt, num_threads=options.threads)
     rec = pycolmap.Reconstruction(str(ws / "sparse"))

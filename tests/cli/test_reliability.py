@@ -118,7 +118,7 @@ def test_run_threads_1_is_byte_identical_and_cached(photo_project, tmp_path):
     # cameras' headings (refusion, refusion2), each from the cache
     refusions = [h for h in hits if h.startswith("refusion")]
     assert bool(refusions) == second and refusions == ["refusion", "refusion2"][:len(refusions)]
-    assert hits == ["sfm", "fusion"] + refusions + ["trajectory"]
+    assert hits == ["sfm", "fusion"] + refusions + ["trajectory", "dense"]
     assert "cached stages reused" in r.stdout
     cached = snapshot(a, RUN_OUTPUTS)
     assert {n: v for n, v in cached.items() if n not in SAYS_CACHE} == \

@@ -223,7 +223,8 @@ def test_normal_maps_reach_colmap_in_its_planar_layout(project, tmp_path):
         names.append(im.name)
         total += int(ok.sum())
     (ws / "stereo/fusion.cfg").write_text("".join(f"{n}\n" for n in names))
-    opts = dense.DenseOptions(min_triangulation_deg=0.0)
+    opts = dense.DenseOptions(min_triangulation_deg=0.0, min_consistent_views=3,
+                              max_normal_error_deg=10.0)
     planar = len(dense.fuse(ws, opts)[0])
     for name in names:  # the same normals, interleaved
         path = ws / "stereo/normal_maps" / f"{name}.geometric.bin"
