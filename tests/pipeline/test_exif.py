@@ -745,8 +745,10 @@ def test_heic_photos_through_sfm(tmp_path: Path) -> None:
     focal = {round(f, 6) for f in res.focal_px.values()}
     assert len(focal) == 1  # one camera: the HEIC copies read the same EXIF focal length
     assert sorted(p.name for p in images.iterdir()) == used  # the photos are left alone
-    # a rerun with another mapping seed reuses the copies and the matches
-    sfm.run(images, used, tmp_path / "work2", dataclasses.replace(options, seed=3), cache=cache)
+    # a rerun with another mapper option reuses the copies and the matches (the seed would
+    # not: it seeds the matches' verification too)
+    sfm.run(images, used, tmp_path / "work2",
+            dataclasses.replace(options, init_min_num_inliers=25), cache=cache)
     assert {"heic", "matches"} <= set(cache.hits)
 
 
