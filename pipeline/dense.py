@@ -17,13 +17,15 @@ For every registered photo of a pycolmap ``Reconstruction`` (the SfM frame):
    window and its homography image, averaged over the best ``top_k`` views that see the plane
    from the front (incidence below ``MAX_INCIDENCE_DEG``) at a usable triangulation angle
    and scale.  The depth range of a photo comes from the sparse points it sees.  The search
-   runs coarse to fine (random planes at half size, then the upsampled planes at full size),
-   then a geometric pass as COLMAP's: PatchMatch again with each view's forward-backward
-   reprojection error through the source's depth map added to its cost, so that the maps agree.
+   runs coarse to fine (random planes at half size, then the upsampled planes at full size);
+   the ``high`` preset adds a geometric pass as COLMAP's: PatchMatch again with each view's
+   forward-backward reprojection error through the source's depth map added to its cost, so
+   that the maps agree.
    Pixels whose plane stays poor (cost above ``max_cost``), whose window has no texture, or
-   that lie within ``TEXTURELESS_MARGIN`` windows of the sky are left empty (``NAME.photometric``
-   and then ``NAME.geometric.bin`` in ``stereo/depth_maps`` and ``stereo/normal_maps``);
-4. the geometric maps are fused by ``pycolmap.stereo_fusion`` (``stereo/fusion.cfg``): COLMAP's
+   that lie within ``TEXTURELESS_MARGIN`` windows of the sky are left empty.  The maps go to
+   ``stereo/depth_maps`` and ``stereo/normal_maps`` as ``NAME.geometric.bin`` (with the
+   geometric pass its inputs as ``NAME.photometric.bin``);
+4. the maps are fused by ``pycolmap.stereo_fusion`` (``stereo/fusion.cfg``): COLMAP's
    consistency filter merges the pixels of different photos that agree in depth
    (``max_depth_error``), reprojection (``max_reproj_error_px``) and normal
    (``max_normal_error_deg``); points that fewer than ``min_consistent_views`` photos support,
@@ -31,19 +33,22 @@ For every registered photo of a pycolmap ``Reconstruction`` (the SfM frame):
    ``fused.ply.vis``).  Colours come from the photos.
 
 One photo is processed at a time (its sources are read again through a small cache of
-prepared photos; the geometric pass reads the sources' maps back from the workspace), and the
-fusion runs on COLMAP's cached workspace bounded by ``FUSION_CACHE_GB``, so peak memory does not
-grow with the number of photos.  The kernels draw their random numbers from a hash of (seed,
-pass, pixel), so a depth map is the same whatever the number of threads.  With CUDA
+prepared photos; the geometric pass reads the sources' maps back from the workspace), so the
+depth maps' peak memory does not grow with the number of photos (walk: 289 MB for 10 photos,
+293 MB for 30); the fusion runs on COLMAP's cached workspace, bounded by ``FUSION_CACHE_GB``,
+and grows only with the fused points (about 1 KB each inside pycolmap's fusion).  The
+kernels draw their random numbers from a hash of (seed, pass, pixel), so a depth map is the
+same whatever the number of threads.  With CUDA
 (``pycolmap.has_cuda``, e.g. ``pycolmap-cuda12``) the depth maps come from
 ``pycolmap.patch_match_stereo`` instead, with the same source views.
 
 Why PatchMatch (measured on the rendered walk, ``benchmarks/bench_dense.py``, BENCHMARKS.md):
 OpenCV's StereoSGBM needs rectified pairs, and a walk's photos look along their baselines (the
 epipole lies inside the image for every chosen pair of the walk), where planar rectification
-does not exist; a fronto-parallel plane sweep with the same cost, views and fusion took 5x the
-time for half the points and a third of the completeness (the ground, which a walking camera
-sees at 50-80 degrees incidence, is not fronto-parallel).
+does not exist; a fronto-parallel plane sweep (96 planes) with the same cost, views and fusion
+took 4.7x PatchMatch's time (both without the geometric pass: 182 s against 39 s) for 44 % of
+its points and 36 % of its completeness (the ground, which a walking camera sees at 50-80
+degrees incidence, is not fronto-parallel).
 
 Pixel convention: pixel (row, col) of a depth map is the point (x, y) = (col, row) of the
 camera scaled to the map's size, which is how COLMAP's fusion reads it; photos are resampled
@@ -104,8 +109,11 @@ MIN_VALID_VIEWS = 2
 #: geom_consistency_regularizer and geom_consistency_max_cost)
 GEOM_WEIGHT = 0.3
 GEOM_MAX_PX = 3.0
-#: COLMAP's fusion cache, GB: the workspace holds at most this much of the maps and photos
-FUSION_CACHE_GB = 0.5
+#: COLMAP's fusion: each photo's pixels are checked against its this many most overlapping
+#: photos, and the workspace holds at most this many GB of maps and photos (a working set of
+#: ~25 photos at 480 px; memory then grows only with the fused points)
+FUSION_CHECK_IMAGES = 12
+FUSION_CACHE_GB = 0.1
 #: the undistorted workspace photos' longest side, in depth-map sizes
 UNDISTORT_SIZE_FACTOR = 2
 #: prepared photos (grey, on the map's grid) kept for the next photos' sources
@@ -119,14 +127,16 @@ class DenseFailed(FusemapError):
 # ----------------------------------------------------------------------------------- options
 #: quality presets: the depth maps' longest side (px); source views per photo and how many of
 #: them (the best) a pixel's cost averages; PatchMatch iterations at half that size, at full
-#: size, and in the geometric pass; the window (radius and step, px on the map); the largest
-#: matching cost kept (1 - NCC, plus in the geometric pass the weight of max_geom_error_px)
+#: size, and in the geometric pass (0: none; on the walk it adds ~25 % to the time for a 9 %
+#: lower median error and 1 point more completeness); the window (radius and step, px on the
+#: map); the largest matching cost kept (1 - NCC, plus in the geometric pass the weight of
+#: max_geom_error_px)
 PRESETS: dict[str, dict[str, Any]] = {
     "fast": {"max_image_size": 320, "source_views": 3, "top_k": 2, "coarse_iterations": 2,
-             "fine_iterations": 1, "geom_iterations": 1, "window_radius": 4, "window_step": 2,
+             "fine_iterations": 1, "geom_iterations": 0, "window_radius": 4, "window_step": 2,
              "max_cost": 0.4, "max_geom_error_px": 1.0},
     "default": {"max_image_size": 480, "source_views": 3, "top_k": 2, "coarse_iterations": 2,
-                "fine_iterations": 1, "geom_iterations": 1, "window_radius": 4,
+                "fine_iterations": 1, "geom_iterations": 0, "window_radius": 4,
                 "window_step": 2, "max_cost": 0.4, "max_geom_error_px": 1.0},
     "high": {"max_image_size": 640, "source_views": 5, "top_k": 3, "coarse_iterations": 3,
              "fine_iterations": 2, "geom_iterations": 2, "window_radius": 4, "window_step": 2,
@@ -1155,6 +1165,14 @@ def support(xyz, offsets, idx, centres):
 
 
 # ------------------------------------------------------------------------------ the stage
+def _constants() -> list[float]:
+    """The module constants that change the cloud (part of the stage's cache key)."""
+    return [MIN_SOURCE_ANGLE_DEG, GOOD_SOURCE_ANGLE_DEG, MIN_TRIANGULATION_DEG,
+            MAX_TRIANGULATION_DEG, MAX_INCIDENCE_DEG, MIN_TEXTURE, MAX_SCALE, *DEPTH_RANGE_WIDEN,
+            TEXTURELESS_MARGIN, MIN_VALID_VIEWS, GEOM_WEIGHT, GEOM_MAX_PX, FUSION_CHECK_IMAGES,
+            UNDISTORT_SIZE_FACTOR]
+
+
 def _model_digest(folder: Path) -> list[tuple[str, str]]:
     return tree_digest(sorted(p for p in folder.iterdir() if p.is_file()), folder)
 
@@ -1197,7 +1215,7 @@ def run(reconstruction, images_dir: Path, work_dir: Path, options: DenseOptions,
                 "min_triangulation_deg": options.min_triangulation_deg}
     k = cache_key("dense", DENSE_VERSION, pycolmap.__version__, _model_digest(model_dir),
                   tree_digest([Path(images_dir) / n for n in names], Path(images_dir)),
-                  settings, options.seed, gpu)
+                  settings, options.seed, gpu, _constants())
     hit = cache.get("dense", k)
     if hit is not None:
         return _load(hit)
@@ -1323,6 +1341,7 @@ def fuse(ws: Path, options: DenseOptions) -> tuple[NDArray, NDArray, NDArray]:
     fopt.num_threads = int(options.threads)
     fopt.use_cache = True  # maps and photos are read on demand, at most cache_size GB
     fopt.cache_size = FUSION_CACHE_GB
+    fopt.check_num_images = FUSION_CHECK_IMAGES
     out = Path(ws) / "fused.ply"
     pycolmap.stereo_fusion(str(out), str(ws), input_type="geometric", options=fopt,
                            output_type="ply")

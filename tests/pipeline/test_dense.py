@@ -173,9 +173,10 @@ def test_depth_map_of_rendered_planes_matches_the_true_depth(project):
     assert np.median(n_world[~facade, 2]) > 0.9
 
 
-def test_fused_points_lie_on_the_true_surfaces(project, tmp_path):
+@pytest.mark.parametrize("quality", ["fast", "high"])  # high: with the geometric pass
+def test_fused_points_lie_on_the_true_surfaces(project, tmp_path, quality):
     scene, rec, images, _, _ = project
-    opts = dense.DenseOptions(quality="fast", max_image_size=W)
+    opts = dense.DenseOptions(quality=quality, max_image_size=W)
     out = dense.run(rec, images, tmp_path, opts)
     assert len(out.points_xyz) >= min_fused_points
     d = _distance_to_scene(scene, out.points_xyz[::7])
@@ -191,6 +192,8 @@ def test_fused_points_lie_on_the_true_surfaces(project, tmp_path):
         assert (stereo / name).exists()
     assert len(list((stereo / "depth_maps").glob("*.geometric.bin"))) == len(rec.images)
     assert len(list((stereo / "normal_maps").glob("*.geometric.bin"))) == len(rec.images)
+    geometric = dense.PRESETS[quality]["geom_iterations"] > 0
+    assert bool(list((stereo / "depth_maps").glob("*.photometric.bin"))) == geometric
 
 
 def test_normal_maps_reach_colmap_in_its_planar_layout(project, tmp_path):
