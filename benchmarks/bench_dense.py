@@ -1,8 +1,9 @@
-"""Dense cloud on the CPU (``pipeline/dense.py``) against the rendered walk's true surfaces.
+"""Dense cloud on the CPU (``pipeline/stages/dense.py``) against the rendered walk's true surfaces.
 
 The sample walk (``sample_projects/walk``: 30 rendered photos, 640x480) is rebuilt from its
 recipe (``fusemap simulate walk --photos --duration 66 --seed 3``), so the true scene (the ground
-plane and the facades of ``pipeline/render.py``) is known exactly.  SfM runs once (pycolmap, as
+plane and the facades of ``pipeline/simulate/render.py``) is known exactly.  SfM runs once
+(pycolmap, as
 ``fusemap run`` does), then the dense stage per method / preset asked for.
 
 Frames.  The SfM model is mapped into the truth's ENU frame by a similarity: first from the
@@ -43,9 +44,9 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:  # run as a script from a checkout
     sys.path.insert(0, str(ROOT))
 
-from pipeline import dense, sfm  # noqa: E402
-from pipeline.render import SceneOptions, build_scene  # noqa: E402
-from pipeline.simulate import SimulationOptions, simulate  # noqa: E402
+from pipeline.simulate.render import SceneOptions, build_scene  # noqa: E402
+from pipeline.simulate.walk import SimulationOptions, simulate  # noqa: E402
+from pipeline.stages import dense, sfm  # noqa: E402
 
 WALK = ROOT / "sample_projects" / "walk"
 WALK_TRUTH = ROOT / "sample_projects" / "walk_truth"
@@ -272,7 +273,7 @@ def epipoles_inside(rec, sources: dict[str, list[str]]) -> dict:
 
 # ------------------------------------------------------------------------------ runs
 def run_sfm(work: Path):
-    from pipeline.exif import list_photos
+    from pipeline.photos.exif import list_photos
 
     paths, _ = list_photos(WALK / "images")
     names = [p.name for p in paths]
@@ -281,7 +282,7 @@ def run_sfm(work: Path):
     return res, time.perf_counter() - t0, time.process_time() - c0
 
 
-#: the depth-map methods compared: PatchMatch with its geometric pass (pipeline.dense), the
+#: the depth-map methods compared: PatchMatch with its geometric pass (pipeline.stages.dense), the
 #: same without it, and a fronto-parallel plane sweep with the same cost, views and fusion
 METHODS = ("patchmatch", "patchmatch-photometric", "planesweep")
 

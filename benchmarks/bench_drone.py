@@ -11,7 +11,7 @@ error, a 4 degree common and 2 degree per-photo yaw error), pycolmap SfM once, t
 * ``no_xmp``: the same JPEGs with the XMP removed, so that only EXIF is left: levelled by the
   EXIF orientation flag with the paper's 45 degrees (what fusemap did before issue 11).
 
-Metrics (``pipeline.simulate_drone.score_run``): flying height error (the cameras' height above
+Metrics (``pipeline.simulate.drone.score_run``): flying height error (the cameras' height above
 the cloud's ground against the truth: the focal-length / scale confound), the ground's absolute
 height error and the geotags' mean vertical error (which no photo-only route can remove), up
 error (degrees between the model's up and the truth), heading error, camera RMSE, and the SfM
@@ -40,9 +40,9 @@ if str(ROOT) not in sys.path:  # run as a script from a checkout
     sys.path.insert(0, str(ROOT))
 
 from pipeline import run as run_stage  # noqa: E402
-from pipeline import sfm  # noqa: E402
 from pipeline.project import Project  # noqa: E402
-from pipeline.simulate_drone import DroneOptions, insert_xmp, score_run, write_drone_project  # noqa: E402,E501
+from pipeline.simulate.drone import DroneOptions, insert_xmp, score_run, write_drone_project  # noqa: E402,E501
+from pipeline.stages import sfm  # noqa: E402
 
 #: the issue's bars
 MAX_FLYING_HEIGHT_ERROR_M = 1.0

@@ -26,7 +26,7 @@ import numpy as np
 
 from fusion_core import Engine, GraphOptions, RigidBodyGraph, SolveOptions
 from fusion_core.inertial import ImuSamples, InertialEngine, InertialMeasurements, InertialOptions
-from pipeline.simulate import SimulationOptions, simulate, simulate_stationary
+from pipeline.simulate.walk import SimulationOptions, simulate, simulate_stationary
 
 
 def bench_inertial(durations: list[float], rates: list[float], repeat: int) -> None:

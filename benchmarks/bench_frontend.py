@@ -1,4 +1,5 @@
-"""The SfM front end: OpenCV (``pipeline.sfm_frontend``) against pycolmap's own, side by side in
+"""The SfM front end: OpenCV (``pipeline.stages.sfm_frontend``) against pycolmap's own, side by
+side in
 one run, on the same photos.
 
 Sets (``--sets``):
@@ -12,7 +13,8 @@ Sets (``--sets``):
 * ``sim:SEED``: a fresh walk, ``fusemap simulate walk --photos --duration 66 --seed SEED`` (the
   sample walk is seed 3), with its truth.
 
-Front ends (``--frontends``), each one fresh ``pipeline.sfm.run`` (no cache, 2 threads, mapper
+Front ends (``--frontends``), each one fresh ``pipeline.stages.sfm.run`` (no cache, 2 threads,
+mapper
 seeds 0-2, as ``fusemap run``):
 
 * ``colmap``: pycolmap's ``extract_features`` and ``match_image_pairs`` on its usual pairs
@@ -56,9 +58,9 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:  # run as a script from a checkout
     sys.path.insert(0, str(ROOT))
 
-from pipeline import sfm, sfm_frontend  # noqa: E402
-from pipeline.exif import read_photo_meta  # noqa: E402
-from pipeline.georef import umeyama  # noqa: E402
+from pipeline.photos.exif import read_photo_meta  # noqa: E402
+from pipeline.stages import sfm, sfm_frontend  # noqa: E402
+from pipeline.stages.georef import umeyama  # noqa: E402
 
 FRONTENDS = {
     "colmap": dict(extractor="colmap", pairing="auto"),
@@ -190,7 +192,7 @@ def _db_counts(db: Path, n_photos: int) -> dict[str, Any]:
 
 def run_one(set_name: str, images: Path, truth: Path | None, frontend: str, work: Path,
             threads: int) -> dict[str, Any]:
-    from pipeline.exif import list_photos
+    from pipeline.photos.exif import list_photos
 
     paths, _ = list_photos(images)
     names = [p.name for p in paths]

@@ -29,7 +29,7 @@ times), heading error at the end, seconds.  ``better_gtsam`` = min of the two GT
 
 Plus one row for an independent project folder (``--independent``, default
 ``/work/shared/data/independent/walk_arc_biased``, scored against its ``truth.csv`` the same
-way; fusemap runs ``pipeline.fuse.fuse_streams`` on ``load_log``'s streams).
+way; fusemap runs ``pipeline.stages.fuse.fuse_streams`` on ``load_log``'s streams).
 
     python benchmarks/bench_fusion.py [--quick] [--seeds N] [--scenarios A,B] \
         [--modes default,blocks] [--no-gtsam] [--json-out FILE] [--png DIR]
@@ -55,13 +55,13 @@ if str(ROOT) not in sys.path:  # run as a script from a checkout
 
 from benchmarks import gtsam_baseline  # noqa: E402
 from fusion_core.rotation import heading_of  # noqa: E402
-from pipeline.fuse import FuseOptions, fuse_local  # noqa: E402
-from pipeline.simulate import (  # noqa: E402
+from pipeline.simulate.walk import (  # noqa: E402
     PHONE_ACCEL_BIAS_RW,
     PHONE_GYRO_BIAS_RW,
     SimulationOptions,
     simulate,
 )
+from pipeline.stages.fuse import FuseOptions, fuse_local  # noqa: E402
 
 INDEPENDENT_DEFAULT = Path("/work/shared/data/independent/walk_arc_biased")
 INDEPENDENT_NAME = "independent_walk_arc_biased"
@@ -321,8 +321,8 @@ def run_case(name: str, sopts: SimulationOptions, modes=("default", "blocks"), g
 
 def run_independent(path: Path, modes=("default", "blocks"), gtsam=True) -> dict:
     from benchmarks import independent
-    from pipeline.fuse import fuse_streams, load_log
     from pipeline.project import Project
+    from pipeline.stages.fuse import fuse_streams, load_log
 
     data = independent.load_project(path)
     if data["truth"] is None:

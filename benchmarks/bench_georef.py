@@ -42,16 +42,16 @@ if str(ROOT) not in sys.path:  # run as a script from a checkout
 
 from fusion_core.rotation import log_so3  # noqa: E402
 from pipeline import run as run_stage  # noqa: E402
-from pipeline import sfm  # noqa: E402
-from pipeline.georef import umeyama  # noqa: E402
 from pipeline.project import Project  # noqa: E402
-from pipeline.simulate import (  # noqa: E402
+from pipeline.simulate.walk import (  # noqa: E402
     PHOTO_GEOTAG_SIGMA_M,
     SimulationOptions,
     simulate,
     write_photos,
     write_project,
 )
+from pipeline.stages import sfm  # noqa: E402
+from pipeline.stages.georef import umeyama  # noqa: E402
 
 
 def _true_similarity(res, truth: dict) -> tuple[float, np.ndarray, np.ndarray]:
@@ -107,7 +107,7 @@ def bench_seed(seed: int, duration_s: float = 66.0) -> list[dict]:
         s_true, R_true, _ = _true_similarity(res, truth)
         o = sim.options.origin
         # COLMAP: align to the geotags (the photos' EXIF, in the simulator's ENU)
-        from pipeline.exif import read_photo_meta
+        from pipeline.photos.exif import read_photo_meta
 
         geo = []
         for n in res.names:
@@ -150,7 +150,7 @@ def bench_seed(seed: int, duration_s: float = 66.0) -> list[dict]:
                    **_metrics(s, R, t, res, truth, s_true, R_true),
                    "seconds_after_sfm": round(t_rest, 3), "sfm_seconds": round(t_sfm, 3),
                    # issue 11: the scale's own sigma and whether the positions fix it, and the
-                   # focal-length rule (pipeline.intrinsics)
+                   # focal-length rule (pipeline.photos.intrinsics)
                    "scale_sigma_rel": round(rep["georeference"]["scale_sigma_rel"], 5),
                    "scale_observable": rep["georeference"]["scale_observable"],
                    "focal_held": rep["sfm"].get("focal_held"),

@@ -8,8 +8,9 @@ A project folder holds a Sensor Logger export in ``sensors/`` and, optionally,
 * ``truth.json``: ``enu_origin``, the simulator's noise figures, residual biases and the
   anchors (``anchors_rmse_m``) other solvers reached.
 
-:func:`load_project` reads the folder with fusemap's own reader (``pipeline.fuse.load_log``:
-format detection, calibration) and its GNSS conversion (``pipeline.fuse._gnss_enu``: ENU about the
+:func:`load_project` reads the folder with fusemap's own reader (``pipeline.stages.fuse.load_log``:
+format detection, calibration) and its GNSS conversion (``pipeline.stages.fuse._gnss_enu``: ENU
+about the
 first fix, horizontal accuracy read as a 68 % radius); :func:`gtsam_on_project` runs
 :func:`benchmarks.gtsam_baseline.solve` on it and scores the result against the truth.
 
@@ -39,8 +40,8 @@ if str(ROOT) not in sys.path:  # run as a script from a checkout
     sys.path.insert(0, str(ROOT))
 
 from benchmarks import gtsam_baseline  # noqa: E402
-from pipeline.fuse import FuseOptions, _gnss_enu, load_log  # noqa: E402
 from pipeline.project import Project  # noqa: E402
+from pipeline.stages.fuse import FuseOptions, _gnss_enu, load_log  # noqa: E402
 
 GNSS_SIGMA_CONVENTIONS = ("fusemap", "accuracy")
 
@@ -88,7 +89,7 @@ def load_project(path: str | Path) -> dict[str, Any]:
     * ``accel_t_s`` (n,), ``accel_m_s2`` (n,3): calibrated specific force, device axes;
     * ``gyro_t_s`` (m,), ``gyro_rad_s`` (m,3): calibrated body rates;
     * ``gnss_t_s`` (k,), ``gnss_enu_m`` (k,3), ``gnss_sigma_m`` (k,3): fixes and fusemap's
-      per-axis sigmas (``pipeline.fuse._gnss_enu``); ``gnss_accuracy_m`` (k,2): the reported
+      per-axis sigmas (``pipeline.stages.fuse._gnss_enu``); ``gnss_accuracy_m`` (k,2): the reported
       horizontal and vertical accuracies (NaN where the log has none);
     * ``origin``: ``lat_deg``, ``lon_deg``, ``h_m``;
     * ``truth``: ``None`` or ``t_s``, ``enu_m`` (about ``origin``), ``world_from_device``

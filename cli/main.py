@@ -210,8 +210,8 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _simulate(args: argparse.Namespace) -> int:
-    from pipeline import simulate
     from pipeline.project import Project
+    from pipeline.simulate import walk as simulate
 
     project = Project(args.out)
     if project.sensors_dir.exists() and any(project.sensors_dir.iterdir()):
@@ -259,7 +259,7 @@ def _simulate(args: argparse.Namespace) -> int:
 
 
 def _simulate_drone(args: argparse.Namespace, project) -> int:
-    from pipeline import simulate_drone
+    from pipeline.simulate import drone as simulate_drone
 
     if project.images_dir.exists() and any(project.images_dir.iterdir()):
         print(f"fusemap simulate: {project.images_dir} is not empty; choose a new --out",
@@ -295,8 +295,8 @@ def _project_options(args: argparse.Namespace, command: str):
 def _fuse(args: argparse.Namespace) -> int:
     import dataclasses
 
-    from pipeline import fuse
     from pipeline.options import apply_section
+    from pipeline.stages import fuse
 
     loaded = _project_options(args, "fuse")
     if loaded is None:
@@ -444,7 +444,7 @@ def _configure_logging(args: argparse.Namespace) -> None:
         root.addHandler(h)
     if not args.verbose:
         # per-photo EXIF fallbacks land in report.json's warnings; the summary counts them
-        logging.getLogger("pipeline.exif").setLevel(logging.ERROR)
+        logging.getLogger("pipeline.photos.exif").setLevel(logging.ERROR)
     for noisy in ("numba", "matplotlib", "PIL"):
         logging.getLogger(noisy).setLevel(logging.WARNING)
 
@@ -535,12 +535,12 @@ def _run(args: argparse.Namespace) -> int:
     import dataclasses
 
     from pipeline import run as run_stage
-    from pipeline.fuse import FuseOptions
     from pipeline.options import apply_section
-    from pipeline.sfm import SfmOptions
+    from pipeline.stages.fuse import FuseOptions
+    from pipeline.stages.sfm import SfmOptions
 
     if args.timezone is not None:
-        from pipeline.exif import parse_timezone
+        from pipeline.photos.exif import parse_timezone
 
         try:
             parse_timezone(args.timezone)
@@ -553,7 +553,7 @@ def _run(args: argparse.Namespace) -> int:
     project, sections = loaded
     sfm_o = apply_section(SfmOptions(), sections.get("sfm"), project.options_path, "sfm")
     fuse_o = apply_section(FuseOptions(), sections.get("fuse"), project.options_path, "fuse")
-    from pipeline.dense import DenseOptions
+    from pipeline.stages.dense import DenseOptions
 
     dense_o = apply_section(DenseOptions(), sections.get("dense"), project.options_path, "dense")
     if args.threads is not None:
@@ -621,7 +621,7 @@ def _print_run_summary(args: argparse.Namespace, rep: dict, project) -> None:
 
 
 def _view(args: argparse.Namespace) -> int:
-    from pipeline import view
+    from pipeline.outputs import view
 
     if not (args.out / "cloud.ply").exists():
         print(f"fusemap view: {args.out}/cloud.ply not found; run `fusemap run PROJECT` first",
@@ -638,7 +638,7 @@ def _view(args: argparse.Namespace) -> int:
 
 
 def _calibrate(args: argparse.Namespace) -> int:
-    from pipeline import calibrate
+    from pipeline.stages import calibrate
 
     rep = calibrate.run(args.log, args.out)
     if not args.quiet:
@@ -651,7 +651,7 @@ def _calibrate(args: argparse.Namespace) -> int:
 
 
 def _demo(args: argparse.Namespace) -> int:
-    from pipeline import demo
+    from pipeline.simulate import demo
 
     if not args.duration > 2.0:
         print("fusemap demo: --duration must be more than 2 s", file=sys.stderr)

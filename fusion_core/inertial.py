@@ -1,6 +1,7 @@
 """Joint inertial smoothing of a rigid-body chain: motion, IMU biases and a heading mixture.
 
-This is the default engine of :func:`pipeline.fuse.fuse_local` when the log has an accelerometer
+This is the default engine of :func:`pipeline.stages.fuse.fuse_local` when the log has an
+accelerometer
 and a gyroscope.  Every rigid body k holds the joint state
 
     x_k = (p_k, v_k, R_k, ba_k, bg_k)      position, velocity (ENU), world_from_device,

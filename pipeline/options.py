@@ -72,7 +72,7 @@ RANGES: dict[str, dict[str, Range]] = {
         "sfm_heading_min_sigma_deg": _POSITIVE, "sfm_heading_photo_sigma_deg": _POSITIVE,
         "sfm_position_sigma_m": _POSITIVE, "compass_default_sigma_deg": _POSITIVE,
     },
-    # pipeline.dense.DenseOptions (0 for max_image_size / source_views: the preset's)
+    # pipeline.stages.dense.DenseOptions (0 for max_image_size / source_views: the preset's)
     "dense": {
         "max_image_size": Range(0), "source_views": Range(0, hi=32),
         "min_consistent_views": Range(2, hi=100), "max_reproj_error_px": _POSITIVE,
@@ -82,13 +82,13 @@ RANGES: dict[str, dict[str, Range]] = {
     },
 }
 
-#: allowed values of the string options, by section and key (the same as pipeline.export's
+#: allowed values of the string options, by section and key (the same as pipeline.outputs.export's
 #: LAS_HEIGHTS and LAS_FORMATS)
 CHOICES: dict[str, dict[str, tuple[str, ...]]] = {
     "run": {"las_heights": ("ellipsoidal", "egm2008"), "las_format": ("las", "laz")},
-    # pipeline.sfm's EXTRACTORS and PAIRINGS
+    # pipeline.stages.sfm's EXTRACTORS and PAIRINGS
     "sfm": {"extractor": ("opencv", "colmap"), "pairing": ("auto", "exhaustive", "geotagged")},
-    # pipeline.dense's QUALITIES
+    # pipeline.stages.dense's QUALITIES
     "dense": {"quality": ("fast", "default", "high")},
 }
 
@@ -97,7 +97,7 @@ def _timezone_problem(value: str) -> str | None:
     """Why ``[run] timezone`` cannot be used, None when it can ("" leaves it unset)."""
     if not value:
         return None
-    from pipeline.exif import parse_timezone
+    from pipeline.photos.exif import parse_timezone
 
     try:
         parse_timezone(value)

@@ -1,10 +1,10 @@
 """``fusemap run PROJECT``: photos (+ a phone log) to a georeferenced, levelled point cloud.
 
 Stages: list and read the photos (EXIF), SfM (pycolmap), fuse the log when there is one
-(:mod:`pipeline.fuse`), find the camera clock offset and camera_from_device (SfM rotations vs
-the gyro, :mod:`pipeline.timesync`), build each camera's priors (fused pose at the photo's
+(:mod:`pipeline.stages.fuse`), find the camera clock offset and camera_from_device (SfM rotations vs
+the gyro, :mod:`pipeline.stages.timesync`), build each camera's priors (fused pose at the photo's
 time, or the EXIF geotag and orientation flag), fit the SfM-to-ENU similarity
-(:mod:`pipeline.georef`), and write cloud.ply, cloud.las, cameras.geojson, sparse/,
+(:mod:`pipeline.stages.georef`), and write cloud.ply, cloud.las, cameras.geojson, sparse/,
 report.json and a rendered view.
 """
 
@@ -24,18 +24,18 @@ import pymap3d
 
 from fusion_core import AngularRate
 from fusion_core.rotation import interpolate_rotations
-from pipeline import report_html
 from pipeline.cache import StageCache
-from pipeline.dense import DenseOptions
 from pipeline.errors import BadInputError, FusemapError
-from pipeline.fuse import (
+from pipeline.outputs import report_html
+from pipeline.project import Project, atomic_open, atomic_write, remove_stale_temporaries
+from pipeline.stages.dense import DenseOptions
+from pipeline.stages.fuse import (
     HORIZONTAL_ACCURACY_PER_SIGMA,
     FuseOptions,
     write_html_report,
     write_report,
 )
-from pipeline.project import Project, atomic_open, atomic_write, remove_stale_temporaries
-from pipeline.sfm import SfmOptions
+from pipeline.stages.sfm import SfmOptions
 
 log = logging.getLogger(__name__)
 log.addHandler(logging.NullHandler())
@@ -103,10 +103,11 @@ class RunOptions:
 def _photos(project: Project, timezone: str = "") -> tuple[list[Path], list[Any], list[str]]:
     """The photos that read, their metadata, and the warnings: skipped files, unreadable
     photos, and the photos' notes as one line per kind (count and first file,
-    :func:`pipeline.exif.summarize_notes`); each photo's own notes are in :func:`_photo_notes`.
+    :func:`pipeline.photos.exif.summarize_notes`); each photo's own notes are in
+    :func:`_photo_notes`.
     ``timezone`` (``--timezone``, ``[run] timezone``) is the camera clock's zone for photos
     whose time has no offset."""
-    from pipeline.exif import list_photos, parse_timezone, read_photo_meta, summarize_notes
+    from pipeline.photos.exif import list_photos, parse_timezone, read_photo_meta, summarize_notes
 
     if not project.images_dir.is_dir():
         raise BadInputError("no images/ folder", path=str(project.root),
@@ -153,8 +154,9 @@ def run(project: Project, options: RunOptions | None = None, *, sfm_result: Any 
     timings.json).  ``sfm_result`` reuses an SfM model of the same photos (benchmarks compare
     alignments on one model); ``use_log=False`` ignores ``sensors/`` (the photos-only route).
     Stage results are cached in ``OUT/.cache`` (``use_cache``); ``force`` recomputes them."""
-    from pipeline import export, sfm
-    from pipeline.fuse import (
+    from pipeline.outputs import export
+    from pipeline.stages import sfm
+    from pipeline.stages.fuse import (
         fuse_cached,
         load_log,
         log_digest,
@@ -182,8 +184,8 @@ def run(project: Project, options: RunOptions | None = None, *, sfm_result: Any 
             geotags=[(m.lat_deg, m.lon_deg) if m.lat_deg is not None and m.lon_deg is not None
                      else None for m in metas])
         # the focal length against the photos' EXIF, held where the images cannot separate
-        # it from the distance (pipeline.intrinsics)
-        from pipeline.intrinsics import check_focal
+        # it from the distance (pipeline.photos.intrinsics)
+        from pipeline.photos.intrinsics import check_focal
 
         res, sfm_part, focal_warnings = check_focal(res, by_name, options.sfm.refine_focal,
                                                     options.sfm.threads)
@@ -257,7 +259,7 @@ def run(project: Project, options: RunOptions | None = None, *, sfm_result: Any 
         centres = sim3.apply(res.centres)
         W_enu = sim3.R @ res.world_from_camera
         timings["georeference"] = round(time.perf_counter() - t0, 3)
-        # the dense cloud (pipeline.dense), georeferenced by the same similarity; the sparse
+        # the dense cloud (pipeline.stages.dense), georeferenced by the same similarity; the sparse
         # points when it is off or fails
         cloud_xyz, cloud_rgb, dense_part = _dense_cloud(project, res, sim3, options, cache,
                                                         Path(work), warnings, timings)
@@ -321,7 +323,7 @@ def run(project: Project, options: RunOptions | None = None, *, sfm_result: Any 
                 warnings.append(f"fusion: {w}")
     if options.render_view:
         try:
-            from pipeline import view
+            from pipeline.outputs import view
 
             log.info("rendering view.png")
             with view.quiet_stdout():  # the renderer's C++ start-up lines
@@ -392,14 +394,15 @@ def _capture_date(photo_t) -> datetime.date | None:
 def _dense_cloud(project: Project, res, sim3, options: RunOptions, cache: StageCache,
                  work: Path, warnings: list[str], timings: dict[str, Any]
                  ) -> tuple[Any, Any, dict[str, Any]]:
-    """The dense cloud of the SfM model (:mod:`pipeline.dense`) in ENU by the similarity,
+    """The dense cloud of the SfM model (:mod:`pipeline.stages.dense`) in ENU by the similarity,
     its colours, and report.json's ``dense`` part: the point count, the density in points per
-    m^2 of ground (:func:`pipeline.dense.density`: over the occupied 0.5 m cells, and over the
+    m^2 of ground (:func:`pipeline.stages.dense.density`: over the occupied 0.5 m cells, and over
+    the
     horizontal convex hull), the method and its settings.  (None, None, part) when it is off
     or cannot be made (a warning says why; cloud.ply then holds the sparse points)."""
-    from pipeline import dense
     from pipeline.cache import tree_digest
-    from pipeline.sfm import _readable_images
+    from pipeline.stages import dense
+    from pipeline.stages.sfm import _readable_images
 
     if not options.dense.enabled or res.reconstruction is None:
         return None, None, {"enabled": False}
@@ -495,7 +498,7 @@ def _sfm_headings(res, sim3, sync, photo_t, fused, options: RunOptions
 def _fit_similarity(res, priors, how: dict[str, str], warnings: list[str]):
     """The SfM-to-ENU similarity; photo compasses that disagree with everything else as a
     whole (a phone writing the heading of another device axis) are dropped with a warning."""
-    from pipeline.georef import estimate_similarity
+    from pipeline.stages.georef import estimate_similarity
 
     sim3 = estimate_similarity(res.centres, res.world_from_camera, priors,
                                 points=res.points_xyz)
@@ -578,8 +581,8 @@ def _origin(fused, metas: list) -> dict[str, float]:
 def _sync(res, photo_t, streams, project: Project, options: RunOptions) -> dict[str, Any]:
     """time_offset_s and camera_from_device: estimated from SfM + gyro, else calibration.toml,
     else the phone default."""
-    from pipeline.calibrate import read_calibration
-    from pipeline.timesync import estimate
+    from pipeline.stages.calibrate import read_calibration
+    from pipeline.stages.timesync import estimate
 
     cal = read_calibration(project.calibration_path) if project.calibration_path.exists() \
         else None
@@ -608,7 +611,7 @@ def _sync(res, photo_t, streams, project: Project, options: RunOptions) -> dict[
 
 
 def _priors(res, by_name, fused, sync, origin, photo_t, options: RunOptions):
-    from pipeline.georef import CameraPriors
+    from pipeline.stages.georef import CameraPriors
 
     n = len(res.names)
     pos = np.full((n, 3), np.nan)
@@ -710,14 +713,14 @@ def _priors(res, by_name, fused, sync, origin, photo_t, options: RunOptions):
 
 def _dji_attitude(m) -> bool:
     """Whether a photo's gimbal angles are DJI's (pitch 0 level, -90 nadir; the convention of
-    :mod:`pipeline.simulate_drone`).  Other writers' XMP angles (Camera:Pitch ...) use their
+    :mod:`pipeline.simulate.drone`).  Other writers' XMP angles (Camera:Pitch ...) use their
     own conventions and are not read as priors."""
     return "dji" in (m.attitude_source or "").lower()
 
 
 def _gimbal_up(m) -> np.ndarray | None:
     """World up in the camera frame from a DJI photo's gimbal pitch and roll, or None."""
-    from pipeline.simulate_drone import dji_up_camera
+    from pipeline.simulate.drone import dji_up_camera
 
     if not _dji_attitude(m) or m.gimbal_pitch_deg is None or m.gimbal_roll_deg is None:
         return None
@@ -740,7 +743,7 @@ def _gimbal_headings(metas: list) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Heading priors from DJI gimbal yaws: azimuth (rad) of the camera-frame axis
     (0, sin pitch, cos pitch), that axis, and the sigma (the flight's common error spread
     over the photos)."""
-    from pipeline.simulate_drone import dji_heading_axis_camera
+    from pipeline.simulate.drone import dji_heading_axis_camera
 
     n = len(metas)
     az = np.full(n, np.nan)

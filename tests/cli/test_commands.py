@@ -11,7 +11,7 @@ import pymap3d
 import pytest
 
 from cli.main import EXIT_BAD_INPUT, EXIT_OK, EXIT_USAGE, main
-from pipeline.calibrate import TABLE2, read_calibration
+from pipeline.stages.calibrate import TABLE2, read_calibration
 
 max_geodetic_mismatch_m = 1e-3
 max_fused_rmse_m = 2.5  # 60 s walk, GNSS sigma 3 m per axis
@@ -65,7 +65,7 @@ def test_simulate_then_fuse(tmp_path):
 
 
 def test_simulate_new_scenarios_and_imu_flags(tmp_path):
-    from pipeline.simulate import PHONE_ACCEL_BIAS_RW, PHONE_GYRO_BIAS_RW
+    from pipeline.simulate.walk import PHONE_ACCEL_BIAS_RW, PHONE_GYRO_BIAS_RW
 
     proj = tmp_path / "ellipse"
     assert main(["--quiet", "simulate", "ellipse", "--out", str(proj), "--duration", "20",

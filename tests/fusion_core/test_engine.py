@@ -7,7 +7,7 @@ import pytest
 
 from fusion_core import Engine, GraphOptions, Headings, PositionFixes, RigidBodyGraph, SolveOptions
 from fusion_core.rotation import exp_so3, heading_of
-from pipeline.simulate import simulate_stationary
+from pipeline.simulate.walk import simulate_stationary
 
 #: fused position RMSE must be below this fraction of the raw GNSS RMSE (issue bar: 0.4)
 max_rmse_ratio = 0.4

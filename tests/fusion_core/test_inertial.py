@@ -22,7 +22,7 @@ from fusion_core.inertial import (
     _transition,
 )
 from fusion_core.rotation import heading_of, wrap_angle
-from pipeline.simulate import SimulationOptions, simulate
+from pipeline.simulate.walk import SimulationOptions, simulate
 
 #: the filter + RTS pass must equal the dense solve of the same linear model to this
 oracle_tol = 1e-7
@@ -161,7 +161,7 @@ def test_imu_biases_are_recovered():
     bg = np.radians([0.05, -0.04, 0.03])
     sim = simulate(SimulationOptions(scenario="walk", duration_s=120.0, seed=11,
                                      accel_bias_m_s2=tuple(ba), gyro_bias_rad_s=tuple(bg)))
-    from pipeline.fuse import FuseOptions, fuse_local
+    from pipeline.stages.fuse import FuseOptions, fuse_local
 
     res = fuse_local(sim.gnss, sim.accel, sim.gyro, FuseOptions())
     b = res.report["imu_biases"]
@@ -247,8 +247,8 @@ def test_samples_beyond_the_limits_are_rows_not_failures():
     runs on the rest."""
     import pymap3d
 
-    from pipeline.fuse import FuseOptions, fuse_streams
-    from pipeline.sensorlog import GnssFixes
+    from pipeline.io.sensorlog import GnssFixes
+    from pipeline.stages.fuse import FuseOptions, fuse_streams
 
     sim = simulate(SimulationOptions(scenario="stationary", duration_s=10.0, seed=1))
     t0 = 1.78e9

@@ -27,8 +27,8 @@ from typing import Any
 
 import numpy as np
 
-from pipeline.calibrate import TABLE2, Calibration, write_calibration
-from pipeline.sensorlog import GnssFixes, SensorLog, Vector3Stream, write_sensor_logger
+from pipeline.io.sensorlog import GnssFixes, SensorLog, Vector3Stream, write_sensor_logger
+from pipeline.stages.calibrate import TABLE2, Calibration, write_calibration
 
 REAL = Path(__file__).resolve().parents[1] / "data" / "real"
 LUND_PHOTO = REAL / "mapillary_lund" / "01.jpg"
@@ -400,7 +400,7 @@ PHOTO_EXIF: dict[str, Any] = dict(
 
 def photo(root: Path, name: str = "photo.jpg", **changes: Any) -> Sample:
     """A real Lund photo with the EXIF a phone writes (`PHOTO_EXIF`, with `changes`)."""
-    from pipeline.exif import write_photo_exif
+    from pipeline.photos.exif import write_photo_exif
 
     path = root / name
     write_photo_exif(LUND_PHOTO, path, **{**PHOTO_EXIF, **changes})
@@ -447,9 +447,9 @@ def options_file(root: Path) -> Sample:
 
 def read_options(path: Path) -> dict[str, Any]:
     """fusemap.toml as the commands read it: the sections applied to the stages' options."""
-    from pipeline.fuse import FuseOptions
     from pipeline.options import apply_section, read_options_file
-    from pipeline.sfm import SfmOptions
+    from pipeline.stages.fuse import FuseOptions
+    from pipeline.stages.sfm import SfmOptions
 
     sections = read_options_file(path)
     return {name: apply_section(cls(), sections.get(name), path, name)

@@ -11,7 +11,9 @@ import numpy as np
 import pytest
 
 from fusion_core.rotation import G, exp_so3
-from pipeline.calibrate import (
+from pipeline.errors import BadInputError
+from pipeline.simulate.static import simulate_static_poses
+from pipeline.stages.calibrate import (
     TABLE2,
     Calibration,
     detect_static_segments,
@@ -20,8 +22,6 @@ from pipeline.calibrate import (
     run,
     write_calibration,
 )
-from pipeline.errors import BadInputError
-from pipeline.simulate_static import simulate_static_poses
 
 max_scale_error = 1e-3
 max_accel_offset_error_m_s2 = 0.01
@@ -192,7 +192,7 @@ def test_partial_and_empty_files(tmp_path, caplog) -> None:
     np.testing.assert_array_equal(cal.accel_scale, np.ones(3))
     np.testing.assert_array_equal(cal.gyro_offset_rad_s, [0.001, 0.0, -0.002])
     path.write_text("")
-    with caplog.at_level("WARNING", logger="pipeline.calibrate"):
+    with caplog.at_level("WARNING", logger="pipeline.stages.calibrate"):
         assert read_calibration(path).is_identity()
     assert "empty" in caplog.text
 

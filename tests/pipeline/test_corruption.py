@@ -37,12 +37,12 @@ import piexif
 import pytest
 import reader_inputs as ri
 
-from pipeline.calibrate import read_calibration
 from pipeline.errors import BadInputError, FusemapError
-from pipeline.exif import PhotoMeta, list_photos, read_photo_meta
-from pipeline.fuse import FuseOptions
-from pipeline.sensorlog import SensorLog, read_log
-from pipeline.sfm import SfmOptions
+from pipeline.io.sensorlog import SensorLog, read_log
+from pipeline.photos.exif import PhotoMeta, list_photos, read_photo_meta
+from pipeline.stages.calibrate import read_calibration
+from pipeline.stages.fuse import FuseOptions
+from pipeline.stages.sfm import SfmOptions
 
 #: a reader is quiet on bad input: a numpy RuntimeWarning (overflow, invalid value) fails
 pytestmark = pytest.mark.filterwarnings("error::RuntimeWarning")

@@ -1,4 +1,5 @@
-"""The dense stage (pipeline/dense.py) on a small rendered scene with known geometry: a textured
+"""The dense stage (pipeline/stages/dense.py) on a small rendered scene with known geometry: a
+textured
 facade and the ground, seen by a few 160x120 cameras moving sideways.
 
 The cameras, the sparse points and their observations are the truth (no SfM), so the depth
@@ -17,9 +18,9 @@ import cv2
 import numpy as np
 import pytest
 
-from pipeline import dense
 from pipeline.cache import StageCache
-from pipeline.render import Plane, Scene, SceneOptions, render
+from pipeline.simulate.render import Plane, Scene, SceneOptions, render
+from pipeline.stages import dense
 
 pycolmap = pytest.importorskip("pycolmap")
 

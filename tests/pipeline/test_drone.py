@@ -15,10 +15,9 @@ import pytest
 
 from fusion_core.rotation import exp_so3, log_so3
 from pipeline import run as run_stage
-from pipeline.exif import PhotoMeta, read_photo_meta
-from pipeline.georef import CameraPriors, estimate_similarity
+from pipeline.photos.exif import PhotoMeta, read_photo_meta
 from pipeline.project import Project
-from pipeline.simulate_drone import (
+from pipeline.simulate.drone import (
     DJI_NAMESPACE,
     DroneOptions,
     dji_angles,
@@ -31,6 +30,7 @@ from pipeline.simulate_drone import (
     world_from_camera_dji,
     write_drone_project,
 )
+from pipeline.stages.georef import CameraPriors, estimate_similarity
 
 max_flying_height_error_m = 1.0  # the issue's bar
 max_up_error_deg = 0.5  # the issue's bar, from the gimbal attitude
@@ -122,7 +122,7 @@ def _jpeg(w: int = 64, h: int = 48) -> bytes:
 def test_xmp_packet_is_djis_layout_and_reads_back(tmp_path):
     import datetime as dt
 
-    from pipeline.exif import write_photo_exif
+    from pipeline.photos.exif import write_photo_exif
 
     packet = dji_xmp_packet(gimbal_deg=(-63.1, -89.9, 0.0), flight_deg=(-62.4, -1.0, 1.6),
                             relative_altitude_m=39.8, absolute_altitude_m=291.8,
@@ -328,7 +328,7 @@ def test_rendered_flight_is_levelled_by_the_gimbal_to_the_bars(tmp_path):
     """12 nadir photos (3 lines of 4), pycolmap SfM, fusemap's georeference: the cameras'
     height above the cloud's ground within 1 m of the truth, up within 0.5 degrees."""
     pytest.importorskip("pycolmap")
-    from pipeline import sfm
+    from pipeline.stages import sfm
 
     proj = Project(tmp_path / "drone")
     write_drone_project(proj, _small(seed=1))

@@ -24,7 +24,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from pipeline.errors import BadInputError, FusemapError
-from pipeline.exif import (
+from pipeline.photos.exif import (
     PhotoMeta,
     heif_to_jpeg,
     is_heif,
@@ -717,8 +717,8 @@ def test_damaged_heic(tmp_path: Path, rng: np.random.Generator, cut: float) -> N
 def test_heic_photos_through_sfm(tmp_path: Path) -> None:
     """A mixed folder through pycolmap: the HEIC photos are read from JPEG copies (cached) and
     come out under their own names."""
-    from pipeline import sfm
     from pipeline.cache import StageCache
+    from pipeline.stages import sfm
 
     names = sorted(p.name for p in WALK.glob("IMG_*.jpg"))[:8] if WALK.exists() else []
     if len(names) < 8:

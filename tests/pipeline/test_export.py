@@ -1,4 +1,4 @@
-"""pipeline.export: PLY / LAS / cameras.geojson written, read back and checked against
+"""pipeline.outputs.export: PLY / LAS / cameras.geojson written, read back and checked against
 independent oracles (open3d's PLY reader, laspy + pyproj for LAS, a quaternion product)."""
 
 from __future__ import annotations
@@ -21,8 +21,8 @@ from pyproj.aoi import AreaOfInterest
 from pyproj.database import query_utm_crs_info
 
 from fusion_core.rotation import exp_so3
-from pipeline import export
 from pipeline.errors import BadInputError
+from pipeline.outputs import export
 
 ply_max_error_m = 1e-9
 las_max_error_m = 2e-3

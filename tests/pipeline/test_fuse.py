@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 from fusion_core.rotation import heading_of
-from pipeline.fuse import FuseOptions, fuse_local
-from pipeline.simulate import SimulationOptions, simulate
+from pipeline.simulate.walk import SimulationOptions, simulate
+from pipeline.stages.fuse import FuseOptions, fuse_local
 
 stationary_max_ratio_to_raw = 0.4
 walk_max_ratio_to_raw = 0.35
@@ -80,8 +80,8 @@ def test_given_headings_replace_the_motion_fit_and_hold_the_track():
 
 
 def test_geotags_join_the_gnss_fixes_in_time_order():
-    from pipeline.fuse import with_geotags
-    from pipeline.sensorlog import GnssFixes
+    from pipeline.io.sensorlog import GnssFixes
+    from pipeline.stages.fuse import with_geotags
 
     n = 5
     g = GnssFixes(np.arange(n, dtype=float), np.full(n, 55.7), np.full(n, 13.19),

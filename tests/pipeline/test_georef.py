@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from fusion_core.rotation import exp_so3
-from pipeline.georef import (
+from pipeline.stages.georef import (
     SCALE_UNOBSERVABLE_SIGMA_REL,
     CameraPriors,
     estimate_similarity,
@@ -109,7 +109,7 @@ def test_compass_fixes_the_yaw_of_a_short_track_and_outliers_are_outvoted():
 
 
 def test_a_singular_fit_predicts_an_unknown_position_not_nan():
-    from pipeline.georef import Similarity
+    from pipeline.stages.georef import Similarity
 
     sim = Similarity(1.0, np.eye(3), np.zeros(3))  # no covariance
     cov = sim.predicted_cov(np.array([[1.0, 2.0, 3.0], [0.0, 0.0, 0.0]]))
@@ -245,15 +245,15 @@ HANDHELD_GEOTAG_SIGMA_M = (5.0, 5.0, 8.0)
 
 @pytest.fixture(scope="module")
 def handheld_set(tmp_path_factory):
-    """12 photos (320x240) rendered by pipeline.render of a street a person side-steps
+    """12 photos (320x240) rendered by pipeline.simulate.render of a street a person side-steps
     2.2 m along, 1.4 m above the ground, facing the facades across and pitched ~15 degrees
     down; pycolmap SfM once (one thread: repeatable).  Returns the JPEG bytes, the true
     centres and the SfM result."""
     pycolmap = pytest.importorskip("pycolmap")
     import cv2
 
-    from pipeline import sfm
-    from pipeline.render import SceneOptions, build_scene, render
+    from pipeline.simulate.render import SceneOptions, build_scene, render
+    from pipeline.stages import sfm
 
     pycolmap.logging.minloglevel = 2
     rng = np.random.default_rng(0)
@@ -291,8 +291,8 @@ def _write_handheld(root, jpegs, centres, geotag_error, accuracy_m=None):
 
     import pymap3d
 
-    from pipeline.exif import write_photo_exif
-    from pipeline.fuse import HORIZONTAL_ACCURACY_PER_SIGMA
+    from pipeline.photos.exif import write_photo_exif
+    from pipeline.stages.fuse import HORIZONTAL_ACCURACY_PER_SIGMA
 
     (root / "images").mkdir(parents=True, exist_ok=True)
     w, h = HANDHELD_SIZE
@@ -388,8 +388,8 @@ def test_sample_walk_scale_is_observable_and_unchanged():
 
     from pipeline import run as run_stage
     from pipeline.cache import StageCache
-    from pipeline.fuse import fuse_cached, load_log
     from pipeline.project import Project
+    from pipeline.stages.fuse import fuse_cached, load_log
 
     if not WALK.exists():
         pytest.skip("sample_projects/walk missing")
@@ -432,7 +432,7 @@ def test_sample_walk_scale_is_observable_and_unchanged():
 def test_focal_prior_from_the_camera_table_then_the_35mm_tag():
     from types import SimpleNamespace
 
-    from pipeline.intrinsics import focal_prior, sensor_width_mm
+    from pipeline.photos.intrinsics import focal_prior, sensor_width_mm
 
     assert sensor_width_mm("DJI", "FC300S") == 6.17 == sensor_width_mm(" dji ", "fc300s")
     assert sensor_width_mm("DJI", "DJI FC300S") == 6.17
@@ -456,10 +456,11 @@ def test_flat_nadir_flight_holds_the_focal_at_the_exif_prior(tmp_path):
     0-3: -57 %, -15 %, +56 %, -23 %, the flying height 6-23 m off).  The focal is held at
     FocalLength / the table's sensor width, and the flying height comes out within 1 m."""
     pytest.importorskip("pycolmap")
-    from pipeline import intrinsics, sfm
     from pipeline import run as run_stage
+    from pipeline.photos import intrinsics
     from pipeline.project import Project
-    from pipeline.simulate_drone import DroneOptions, score_run, write_drone_project
+    from pipeline.simulate.drone import DroneOptions, score_run, write_drone_project
+    from pipeline.stages import sfm
 
     proj = Project(tmp_path / "flat")
     truth = write_drone_project(proj, DroneOptions(seed=0, width=320, height=240, lines=3,
@@ -493,7 +494,7 @@ def test_a_street_keeps_its_refined_focal_and_warns_when_exif_disagrees(handheld
     about; the true EXIF gives no warning."""
     from types import SimpleNamespace
 
-    from pipeline.intrinsics import check_focal
+    from pipeline.photos.intrinsics import check_focal
 
     res = handheld_set[2]
     f_true = 250.0
@@ -512,8 +513,8 @@ def test_a_street_keeps_its_refined_focal_and_warns_when_exif_disagrees(handheld
 
 
 def test_refine_focal_false_holds_the_focal_in_the_mapper(tmp_path, monkeypatch):
-    from pipeline import sfm
     from pipeline.options import apply_section
+    from pipeline.stages import sfm
 
     o = apply_section(sfm.SfmOptions(), {"refine_focal": False}, tmp_path / "fusemap.toml",
                       "sfm")

@@ -13,9 +13,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from pipeline import gpmf
 from pipeline.errors import BadInputError
-from pipeline.sensorlog import read_log, read_logs
+from pipeline.io import gpmf
+from pipeline.io.sensorlog import read_log, read_logs
 
 REAL = Path(__file__).resolve().parents[1] / "data" / "real" / "gopro_max_walk"
 MP4 = REAL / "max-heromode.mp4"

@@ -13,14 +13,14 @@ import pymap3d
 import pytest
 
 from fusion_core.rotation import G, exp_so3, heading_of, quat_from_matrix, rz
-from pipeline.headings import (
+from pipeline.io.sensorlog import read_logs
+from pipeline.stages.headings import (
     DISTURBED_SIGMA_RAD,
     declination_deg,
     magnetometer_headings,
     matrix_from_quat,
     orientation_headings,
 )
-from pipeline.sensorlog import read_logs
 
 REAL = Path(__file__).resolve().parents[1] / "data" / "real"
 
@@ -105,7 +105,7 @@ def test_declination_known_cities(lat, lon, expected_deg):
 
 
 def test_declination_outside_wmm_years_extrapolates(caplog):
-    with caplog.at_level(logging.WARNING, logger="pipeline.headings"):
+    with caplog.at_level(logging.WARNING, logger="pipeline.stages.headings"):
         d = declination_deg(47.6205, -122.3493, 0.0, unix_s(2031, 6, 1))
     assert math.isfinite(d)
     assert "extrapolating" in caplog.text

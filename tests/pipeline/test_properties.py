@@ -30,11 +30,18 @@ import reader_inputs as ri
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from pipeline.calibrate import Calibration, read_calibration
 from pipeline.errors import BadInputError, FusemapError
-from pipeline.exif import MAX_GRAVITY_G, PhotoMeta, read_photo_meta
+from pipeline.io.sensorlog import (
+    HEIGHT_RANGE_M,
+    MAX_NORM,
+    MAX_UNIX_S,
+    MIN_UNIX_S,
+    SensorLog,
+    read_log,
+)
 from pipeline.options import RANGES
-from pipeline.sensorlog import HEIGHT_RANGE_M, MAX_NORM, MAX_UNIX_S, MIN_UNIX_S, SensorLog, read_log
+from pipeline.photos.exif import MAX_GRAVITY_G, PhotoMeta, read_photo_meta
+from pipeline.stages.calibrate import Calibration, read_calibration
 
 #: a reader is quiet on bad input: a numpy RuntimeWarning (overflow, invalid value) fails
 pytestmark = pytest.mark.filterwarnings("error::RuntimeWarning")

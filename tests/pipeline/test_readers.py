@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from pipeline.errors import BadInputError, FusemapError
-from pipeline.sensorlog import (
+from pipeline.io.sensorlog import (
     GnssFixes,
     SensorLog,
     Vector3Stream,

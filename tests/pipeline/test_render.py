@@ -8,8 +8,7 @@ import cv2
 import numpy as np
 import pytest
 
-from pipeline.georef import umeyama
-from pipeline.render import (
+from pipeline.simulate.render import (
     CAMERA_FROM_DEVICE,
     Marker,
     SceneOptions,
@@ -18,7 +17,8 @@ from pipeline.render import (
     render,
     render_photos,
 )
-from pipeline.simulate import SimulationOptions, simulate
+from pipeline.simulate.walk import SimulationOptions, simulate
+from pipeline.stages.georef import umeyama
 
 min_image_std_dn = 20.0  # a textured frame, not a blank one
 max_marker_error_px = 1.5  # marker centroid vs the pinhole projection of its centre

@@ -1,4 +1,5 @@
-"""pipeline.report_html: the self-contained report.html, built from synthetic inputs, checked as
+"""pipeline.outputs.report_html: the self-contained report.html, built from synthetic inputs,
+checked as
 text (sections, every report number, escaping, no network, equal bytes) and in headless
 Chromium (loads without console errors, the screenshot shows the plots and the cloud views)."""
 
@@ -18,9 +19,9 @@ import pytest
 from matplotlib.image import imread
 
 from fusion_core.rotation import G, exp_so3
-from pipeline import export, report_html, view
-from pipeline.fuse import FuseResult, trajectory_csv
-from pipeline.sensorlog import GnssFixes
+from pipeline.io.sensorlog import GnssFixes
+from pipeline.outputs import export, report_html, view
+from pipeline.stages.fuse import FuseResult, trajectory_csv
 
 ORIGIN = {"lat_deg": -32.0, "lon_deg": 115.9, "h_m": 20.0}
 EVIL = "<script>alert(1)</script>.jpg"

@@ -1,4 +1,5 @@
-"""The OpenCV SfM front end (pipeline.sfm_frontend): features in a COLMAP database that pycolmap
+"""The OpenCV SfM front end (pipeline.stages.sfm_frontend): features in a COLMAP database that
+pycolmap
 reads back, keypoints where pycolmap's own SIFT puts them (EXIF orientation included), the block
 matcher against a brute-force reference, the right pairs verified on a rendered sequence, and
 the whole SfM registering the sample walk's photos."""
@@ -13,9 +14,9 @@ import cv2
 import numpy as np
 import pytest
 
-from pipeline import sfm, sfm_frontend
-from pipeline.exif import read_photo_meta, write_photo_exif
 from pipeline.options import apply_section
+from pipeline.photos.exif import read_photo_meta, write_photo_exif
+from pipeline.stages import sfm, sfm_frontend
 
 pycolmap = pytest.importorskip("pycolmap")
 
@@ -337,7 +338,7 @@ def test_sfm_with_the_opencv_front_end_registers_the_walk(tmp_path):
     (after a similarity), the same model twice on one thread.  (The walk's first ten photos are
     not used: there the mapper's focal length collapses to ~330 px with either front end, the
     cameras 3.6 m off, so they test the mapper rather than the front end.)"""
-    from pipeline.georef import umeyama
+    from pipeline.stages.georef import umeyama
 
     names = NAMES[10:20]
     metas = [read_photo_meta(WALK / n) for n in names]

@@ -7,7 +7,7 @@ import pytest
 
 from fusion_core.rotation import G, exp_so3, log_so3
 from pipeline.project import Project
-from pipeline.simulate import (
+from pipeline.simulate.walk import (
     TABLE1_ACCEL_SIGMA_M_S2,
     TABLE1_GYRO_SIGMA_RAD_S,
     SimulationOptions,
@@ -219,7 +219,7 @@ def test_bias_random_walk_has_the_set_intensity(tmp_path):
 
 
 def test_imu_at_59_hz(tmp_path):
-    from pipeline.sensorlog import read_logs
+    from pipeline.io.sensorlog import read_logs
 
     sim = simulate(SimulationOptions(scenario="ellipse", duration_s=30.0, seed=10,
                                      accel_hz=59.0, gyro_hz=59.0))

@@ -6,7 +6,7 @@ import numpy as np
 
 from fusion_core.rotation import G
 from fusion_core.summarise import node_times, preintegrate, zero_velocity
-from pipeline.simulate import SimulationOptions, simulate
+from pipeline.simulate.walk import SimulationOptions, simulate
 
 #: per-interval velocity-increment error allowed, in units of its predicted sigma
 max_dv_error_sigmas = 4.0

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 
 from fusion_core.rotation import exp_so3, log_so3
-from pipeline.simulate import SimulationOptions, simulate
-from pipeline.timesync import estimate
+from pipeline.simulate.walk import SimulationOptions, simulate
+from pipeline.stages.timesync import estimate
 
 max_offset_error_s = 0.02
 max_camera_from_device_error_deg = 1.0

@@ -1,4 +1,5 @@
-"""pipeline.view: headless PNG renders of synthetic out/ folders written by pipeline.export: one
+"""pipeline.outputs.view: headless PNG renders of synthetic out/ folders written by
+pipeline.outputs.export: one
 view, and view.png's three panels; frusta sized to the scene from a 5 cm object to an 800 m
 survey."""
 
@@ -10,8 +11,8 @@ import numpy as np
 import pytest
 from matplotlib.image import imread
 
-from pipeline import export, view
 from pipeline.errors import BadInputError, FusemapError
+from pipeline.outputs import export, view
 
 min_pixel_std = 5.0
 min_fraction_not_background = 0.01
@@ -109,7 +110,7 @@ def test_render_png_falls_back(out_dir, tmp_path, monkeypatch, caplog):
 
     monkeypatch.setattr(view, "_render_open3d", no_vulkan)
     png = tmp_path / "fallback.png"
-    with caplog.at_level(logging.WARNING, logger="pipeline.view"):
+    with caplog.at_level(logging.WARNING, logger="pipeline.outputs.view"):
         assert view.render_png(out_dir, png, width=320, height=240, view="side") == "matplotlib"
     assert "falling back" in caplog.text
     _check_image(png, 320, 240)
@@ -313,7 +314,7 @@ def test_view_png_matplotlib_panels(out_dir, tmp_path, monkeypatch, caplog):
         raise FusemapError("open3d's OffscreenRenderer is unavailable (simulated)")
 
     monkeypatch.setattr(view, "_render_open3d", no_vulkan)
-    with caplog.at_level(logging.WARNING, logger="pipeline.view"):
+    with caplog.at_level(logging.WARNING, logger="pipeline.outputs.view"):
         assert view.render_png(out_dir, png, width=900, height=600) == "matplotlib"
     assert caplog.text.count("falling back") == 1  # once, not once a panel
     _check_image(png, 900, 600)

@@ -4,7 +4,7 @@ The matching is chosen by the set: exhaustive for small sets (every pair), seque
 longer time-ordered walk (each photo against its next ``overlap`` neighbours, plus quadratic
 overlap), plus spatial neighbours by geotag when the photos have them.  The features and
 matches come from pycolmap (``[sfm] extractor = "colmap"``) or from the OpenCV front end
-(:mod:`pipeline.sfm_frontend`, ``"opencv"``, which takes fewer pairs on a geotagged walk);
+(:mod:`pipeline.stages.sfm_frontend`, ``"opencv"``, which takes fewer pairs on a geotagged walk);
 pycolmap verifies them and maps.  Extraction and matching run a block at a time so that
 progress (counts, ETA) can be shown; every stage is cached by a hash of the photos' bytes and
 its options (:mod:`pipeline.cache`).
@@ -27,11 +27,11 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from pipeline import sfm_frontend
 from pipeline.cache import StageCache, tree_digest
 from pipeline.cache import key as cache_key
 from pipeline.errors import FusemapError
 from pipeline.progress import progress as report_progress
+from pipeline.stages import sfm_frontend
 
 log = logging.getLogger(__name__)
 log.addHandler(logging.NullHandler())
@@ -55,7 +55,8 @@ class SfmOptions:
     max_image_size: int = 1024  # longest image side for feature extraction, px
     max_num_features: int = 4096  # SIFT features per image
     # the front end: "opencv" (OpenCV SIFT on a reduced JPEG decode, RootSIFT, an exact block
-    # matcher; pipeline.sfm_frontend) or "colmap" (pycolmap's own extraction and matcher); both
+    # matcher; pipeline.stages.sfm_frontend) or "colmap" (pycolmap's own extraction and matcher);
+    # both
     # write a COLMAP database that pycolmap's geometric verification and mapper use.  "colmap"
     # stays the default: the OpenCV front end is 2-2.5x faster (CPU) but registers fewer real
     # photos (Lund: 21 of 29 against 28) and its camera RMSE on the sample walk is 12-19 % worse
@@ -79,7 +80,7 @@ class SfmOptions:
     init_max_forward_motion: float = 0.9999  # initial pair may move along the view direction
     init_min_tri_angle_deg: float = 2.0  # initial pair's minimum triangulation angle
     init_min_num_inliers: int = 30  # initial pair's minimum verified matches
-    # bundle adjustment refines the focal length (then pipeline.intrinsics holds it at the
+    # bundle adjustment refines the focal length (then pipeline.photos.intrinsics holds it at the
     # EXIF prior where the images cannot separate it from the distance); false: the focal is
     # held at the EXIF value throughout (principal point: never refined, as in COLMAP)
     refine_focal: bool = True
@@ -207,11 +208,12 @@ def _readable_images(images_dir: Path, names: list[str], digests: list[tuple[str
                      work_dir: Path, cache: StageCache) -> Path:
     """``images_dir`` itself when no photo is a HEIC/HEIF; else a folder in ``work_dir`` that
     links every photo under its own name, each HEIC/HEIF to a JPEG copy
-    (:func:`pipeline.exif.heif_to_jpeg`: its pixel grid, EXIF and orientation).  The copies are
+    (:func:`pipeline.photos.exif.heif_to_jpeg`: its pixel grid, EXIF and orientation).  The copies
+    are
     cached (``heic`` stage, keyed by the HEIC files' bytes); a photo that cannot be converted is
     left out, with a warning, and comes out unregistered."""
     from pipeline.errors import BadInputError
-    from pipeline.exif import HEIF_COPY_VERSION, HEIF_JPEG_QUALITY, heif_to_jpeg, is_heif
+    from pipeline.photos.exif import HEIF_COPY_VERSION, HEIF_JPEG_QUALITY, heif_to_jpeg, is_heif
 
     heif = [n for n in names if is_heif(images_dir / n)]
     if not heif:

@@ -3,7 +3,8 @@
 A multirotor flies a lawnmower pattern (parallel lines, alternate lines flown the other way) at
 ``altitude_m`` above flat, textured ground with a few box buildings, and takes a photo every
 ``photo_spacing_m`` with its gimbal camera pitched straight down.  The photos are rendered by
-:mod:`pipeline.render` (same textures, same pinhole) and written as JPEGs with the EXIF and XMP
+:mod:`pipeline.simulate.render` (same textures, same pinhole) and written as JPEGs with the EXIF
+and XMP
 of a DJI Phantom 3 (camera FC300S): Make/Model, FocalLength 3.61 mm and
 FocalLengthIn35mmFilm 20, DateTimeOriginal (local time, no offset, as DJI writes it), a GPS
 geotag with noise, and DJI's XMP packet (``drone-dji:`` attributes of one ``rdf:Description``:
@@ -69,7 +70,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from pipeline.project import Project, atomic_write
-from pipeline.render import Plane, Scene, SceneOptions, render
+from pipeline.simulate.render import Plane, Scene, SceneOptions, render
 
 #: the DJI Phantom 3 Advanced / Professional camera (FC300S): 1/2.3" sensor, 3.61 mm lens
 DJI_MAKE = "DJI"
@@ -404,7 +405,7 @@ def write_drone_project(project: Project, opts: DroneOptions | None = None) -> d
     import cv2
     import pymap3d
 
-    from pipeline.exif import write_photo_exif
+    from pipeline.photos.exif import write_photo_exif
 
     opts = opts or DroneOptions()
     rng = np.random.default_rng([opts.seed, 77])
@@ -474,7 +475,7 @@ def write_drone_project(project: Project, opts: DroneOptions | None = None) -> d
             "gimbal": "DJI degrees: yaw clockwise from true north of the camera's forward "
                       "direction, pitch -90 nadir, roll about the forward axis; "
                       "ENU_FROM_NED Rz(yaw) Rx(roll) Ry(pitch) GIMBAL_FROM_CAMERA "
-                      "(pipeline/simulate_drone.py)"},
+                      "(pipeline/simulate/drone.py)"},
         "cameras": cameras,
     }
     atomic_write(tdir / "cameras.json", (json.dumps(summary, indent=1) + "\n").encode())
@@ -511,7 +512,7 @@ def score_run(out_dir: Path, truth_dir: Path) -> dict[str, Any]:
     """
     import pymap3d
 
-    from pipeline.export import read_cameras_geojson, read_ply
+    from pipeline.outputs.export import read_cameras_geojson, read_ply
 
     truth = json.loads((Path(truth_dir) / "cameras.json").read_text())
     info = json.loads((Path(truth_dir) / "truth.json").read_text())

@@ -75,7 +75,7 @@ logger.addHandler(logging.NullHandler())
 
 #: diagonal of a 36 x 24 mm frame, mm (the "35 mm equivalent" diagonal convention)
 FULL_FRAME_DIAGONAL_MM = math.hypot(36.0, 24.0)
-#: capture times outside [1980-01-01, 2100-01-01) UTC are rejected (as in pipeline.sensorlog)
+#: capture times outside [1980-01-01, 2100-01-01) UTC are rejected (as in pipeline.io.sensorlog)
 MIN_UNIX_S = 315_532_800.0
 MAX_UNIX_S = 4_102_444_800.0
 #: a time-zone offset inferred from DateTimeOriginal - GPS time must round to a quarter hour
@@ -84,7 +84,7 @@ TZ_INFER_TOLERANCE_S = 120.0
 #: TrueHeading and MagneticHeading further apart than this cannot differ by declination alone
 HEADING_DISAGREEMENT_DEG = 30.0
 #: a Mapillary gravity vector longer than this (g) is refused, as accelerometer rows beyond
-#: 1000 g are in pipeline.sensorlog
+#: 1000 g are in pipeline.io.sensorlog
 MAX_GRAVITY_G = 1000.0
 #: bytes read before looking for the JPEG frame header (APP segments are at most 64 KiB each)
 _HEAD_BYTES = 1 << 20

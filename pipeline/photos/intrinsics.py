@@ -6,7 +6,7 @@ constrains it (a street seen at many depths) that works; where it does not, the 
 and the distance to the scene trade off along a valley of nearly equal reprojection error and
 the model drifts along it.  Measured here (pycolmap 4.2.1, SIMPLE_RADIAL):
 
-* rendered DJI FC300S nadir flights over flat ground (``pipeline.simulate_drone``, 12 photos,
+* rendered DJI FC300S nadir flights over flat ground (``pipeline.simulate.drone``, 12 photos,
   320x240, 40 m up, seeds 0-3, one thread): the refined focal came out -57 %, -15 %, +56 % and
   -23 % off the truth (other runs: +19 %, +2 %, -6 %) and the flying height -22.7, -6.4,
   +22.9 and -9.1 m off; held at FocalLength / sensor width the RMS reprojection error rose by
@@ -198,7 +198,7 @@ def check_focal(res, metas_by_name: dict[str, Any], refine_focal: bool = True,
     """The focal-length rule of the module docstring on an SfM result: returns the result
     (a new one, from a held copy of the model, when a focal is held; ``res`` is never
     changed), report.json's ``sfm`` part and the warnings."""
-    from pipeline.sfm import _result
+    from pipeline.stages.sfm import _result
 
     rec = res.reconstruction
     if rec is None:

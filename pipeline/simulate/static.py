@@ -20,7 +20,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from fusion_core.rotation import G, exp_so3, log_so3, rz, tilt_from_up
-from pipeline.calibrate import TABLE2, Calibration
+from pipeline.stages.calibrate import TABLE2, Calibration
 
 #: Table 1 of the paper: one-sigma white noise of the simulated sensors
 TABLE1_ACCEL_SIGMA_M_S2 = 0.030

@@ -15,7 +15,7 @@ import numpy as np
 from fusion_core import Engine, GraphOptions, RigidBodyGraph, SolveOptions
 from fusion_core.rotation import quat_from_matrix
 from pipeline.project import atomic_write
-from pipeline.simulate import simulate_stationary
+from pipeline.simulate.walk import simulate_stationary
 
 
 @dataclass

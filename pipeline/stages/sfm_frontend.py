@@ -30,7 +30,8 @@ up to :data:`MAX_BLOCK_CELLS` descriptor pairs), exact nearest neighbours on the
 descriptors with COLMAP's SIFT matching rules (angle ``acos(d1 . d2 / 512^2)`` at most 0.7,
 Lowe's ratio 0.8 both ways, mutual check).  The integer dot products are exact in float32 (sums
 below 2^24), so the matches do not depend on the BLAS, its threads or the order.  The pairs come
-from :func:`pipeline.sfm.image_pairs` (for a geotagged walk: sequential plus spatial neighbours).
+from :func:`pipeline.stages.sfm.image_pairs` (for a geotagged walk: sequential plus spatial
+neighbours).
 
 Verification: every pair's matches go through pycolmap's ``estimate_two_view_geometry`` with
 COLMAP's default ``TwoViewGeometryOptions`` (the routine ``pycolmap.verify_matches`` and the
@@ -59,7 +60,7 @@ from numpy.typing import NDArray
 from pipeline.progress import progress as report_progress
 
 if TYPE_CHECKING:  # pragma: no cover
-    from pipeline.sfm import SfmOptions
+    from pipeline.stages.sfm import SfmOptions
 
 log = logging.getLogger(__name__)
 log.addHandler(logging.NullHandler())

@@ -115,7 +115,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from pipeline.errors import BadInputError
-from pipeline.sensorlog import (
+from pipeline.io.sensorlog import (
     G0_M_S2,
     HDOP_TO_ACCURACY_M,
     GnssFixes,

@@ -1,7 +1,7 @@
 """Low-level input for the sensor-log readers: file sets (folder, zip, one file), safe zips,
 strict text decoding, CSV tables read by header name, number parsing.
 
-Nothing here knows a log format; `pipeline.sensorlog` builds on it.  Every failure is a
+Nothing here knows a log format; `pipeline.io.sensorlog` builds on it.  Every failure is a
 `BadInputError` naming the file and the fix; no csv/zip/Unicode exception escapes.
 """
 

@@ -55,10 +55,10 @@ from fusion_core.summarise import (
     summarise_gyro,
     zero_velocity,
 )
-from pipeline import report_html
 from pipeline.cache import StageCache, file_digest, tree_digest
 from pipeline.cache import key as cache_key
 from pipeline.errors import BadInputError
+from pipeline.outputs import report_html
 from pipeline.progress import progress
 from pipeline.project import Project, atomic_write, remove_stale_temporaries
 
@@ -145,8 +145,8 @@ def _pick(logs: list, attr: str):
 
 def load_log(project: Project) -> tuple[dict[str, Any], dict[str, Any]]:
     """Read and calibrate the project's logs: the streams (UTC seconds) and a report part."""
-    from pipeline.calibrate import Calibration, read_calibration
-    from pipeline.sensorlog import read_logs
+    from pipeline.io.sensorlog import read_logs
+    from pipeline.stages.calibrate import Calibration, read_calibration
 
     if not project.sensors_dir.is_dir():
         raise BadInputError("no sensors/ folder", path=str(project.root),
@@ -214,7 +214,7 @@ def with_geotags(gnss, geotags: dict[str, Any] | None):
     """The log's GNSS fixes with the photos' geotags added as more fixes at the photos'
     capture times (log clock): each photo then has a rigid body of its own, and its geotag is a
     constant node on it.  ``geotags``: ``t_s, lat_deg, lon_deg, h_m, accuracy_m`` arrays."""
-    from pipeline.sensorlog import GnssFixes
+    from pipeline.io.sensorlog import GnssFixes
 
     if not geotags or not len(geotags["t_s"]) or gnss is None:
         return gnss
@@ -559,7 +559,11 @@ def _compass_headings(streams: dict[str, Any], origin: dict[str, float], t0: flo
     """Heading constant nodes from the phone's own orientation stream (Android rotation
     vector) or else its magnetometer (tilt-compensated with the accelerometer), magnetic
     north turned to true north with the World Magnetic Model's declination."""
-    from pipeline.headings import declination_deg, magnetometer_headings, orientation_headings
+    from pipeline.stages.headings import (
+        declination_deg,
+        magnetometer_headings,
+        orientation_headings,
+    )
 
     ori, mag, acc = streams.get("orientation"), streams.get("magnetometer"), streams.get("accel")
     if ori is None and (mag is None or acc is None):

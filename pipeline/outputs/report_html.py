@@ -14,7 +14,7 @@ left out unless asked for, as they differ between identical runs.
 Inputs are plain dicts of arrays (ENU metres about ``report["enu_origin"]``, UTC unix seconds);
 the functions :func:`track_from_fused`, :func:`gnss_from_streams`, :func:`residuals_from_fused`,
 :func:`geotags_from_photos` and :func:`fusion_inputs` make them from what
-:mod:`pipeline.fuse` returns and reads.
+:mod:`pipeline.stages.fuse` returns and reads.
 """
 
 from __future__ import annotations
@@ -93,14 +93,16 @@ _RC = {
 # --- inputs from the pipeline's objects ----------------------------------------------------------
 
 def track_from_fused(fused: Any) -> dict[str, NDArray[np.float64]]:
-    """The fused trajectory of a :class:`pipeline.fuse.FuseResult`: ``{"t", "enu", "sigma"}``."""
+    """The fused trajectory of a :class:`pipeline.stages.fuse.FuseResult`: ``{"t", "enu",
+    "sigma"}``."""
     return {"t": np.asarray(fused.t_unix_s, dtype=float),
             "enu": np.asarray(fused.enu_m, dtype=float).reshape(-1, 3),
             "sigma": np.asarray(fused.sigma_enu_m, dtype=float).reshape(-1, 3)}
 
 
 def read_trajectory_csv(path: Path | str) -> dict[str, NDArray[np.float64]]:
-    """``{"t", "enu", "sigma"}`` from a ``trajectory.csv`` (as :func:`pipeline.fuse.trajectory_csv`
+    """``{"t", "enu", "sigma"}`` from a ``trajectory.csv`` (as
+    :func:`pipeline.stages.fuse.trajectory_csv`
     writes it)."""
     path = Path(path)
     with open(path, encoding="utf-8") as f:
@@ -117,15 +119,15 @@ def read_trajectory_csv(path: Path | str) -> dict[str, NDArray[np.float64]]:
 
 def gnss_from_streams(streams: Mapping[str, Any] | Any, origin: Mapping[str, float], *,
                       fused: Any = None, options: Any = None) -> dict[str, Any] | None:
-    """The GNSS fixes of :func:`pipeline.fuse.load_log`'s streams (or a
-    :class:`pipeline.sensorlog.GnssFixes`) in ENU about ``origin``, as the fusion saw them.
+    """The GNSS fixes of :func:`pipeline.stages.fuse.load_log`'s streams (or a
+    :class:`pipeline.io.sensorlog.GnssFixes`) in ENU about ``origin``, as the fusion saw them.
 
     ``sigma`` is the one-sigma per axis the fusion gave each fix (from the reported accuracy,
-    :class:`pipeline.fuse.FuseOptions` ``options`` for the defaults).  With ``fused``,
+    :class:`pipeline.stages.fuse.FuseOptions` ``options`` for the defaults).  With ``fused``,
     ``rejected`` marks the fixes the fusion rejected: its own mask
-    (:attr:`pipeline.fuse.FuseResult.fix_rejected`, the one source of every rejected-fix
+    (:attr:`pipeline.stages.fuse.FuseResult.fix_rejected`, the one source of every rejected-fix
     count), matched by time."""
-    from pipeline.fuse import FuseOptions, _gnss_enu
+    from pipeline.stages.fuse import FuseOptions, _gnss_enu
 
     g = streams.get("gnss") if isinstance(streams, Mapping) else streams
     if g is None or g.t_s.size == 0:
@@ -158,7 +160,7 @@ def gnss_from_streams(streams: Mapping[str, Any] | Any, origin: Mapping[str, flo
 
 def residuals_from_fused(fused: Any, streams: Mapping[str, Any],
                          gnss: Mapping[str, Any] | None = None) -> dict[str, dict[str, Any]]:
-    """Per-sensor residuals against a :class:`pipeline.fuse.FuseResult`.
+    """Per-sensor residuals against a :class:`pipeline.stages.fuse.FuseResult`.
 
     - ``"GNSS position"`` (m, east/north/up): fix minus the fused track at the fix's time
       (``gnss`` as from :func:`gnss_from_streams`; its ``rejected`` marks are kept);
@@ -218,7 +220,7 @@ def residuals_from_fused(fused: Any, streams: Mapping[str, Any],
 def geotags_from_photos(photos: Mapping[str, Any], origin: Mapping[str, float],
                         time_offset_s: float | None = None) -> dict[str, Any] | None:
     """Photo geotags in ENU about ``origin``: ``{"names", "enu", "t"}`` from a mapping of image
-    name to :class:`pipeline.exif.PhotoMeta` (photos without a geotag are left out; a missing
+    name to :class:`pipeline.photos.exif.PhotoMeta` (photos without a geotag are left out; a missing
     altitude is NaN up; ``t`` is the capture time minus ``time_offset_s``, on the log's clock)."""
     names, llh, t = [], [], []
     for name, m in photos.items():
@@ -294,7 +296,7 @@ def _interval_means(t_nodes: NDArray[np.float64], t: NDArray[np.float64],
 # --- reading the output folder -------------------------------------------------------------------
 
 def _cameras(out_dir: Path, origin: Mapping[str, float] | None) -> dict[str, Any] | None:
-    from pipeline.export import read_cameras_geojson
+    from pipeline.outputs.export import read_cameras_geojson
 
     path = out_dir / "cameras.geojson"
     if not path.exists():
@@ -642,7 +644,7 @@ def _residual_stats(residuals: Mapping[str, Mapping[str, Any]]) -> list[list[str
 
 def _view_images(out_dir: Path) -> tuple[list[tuple[str, str]], list[str]]:
     """[(view, html)] of the top and side views of cloud.ply, and the warnings."""
-    from pipeline import view
+    from pipeline.outputs import view
 
     images: list[tuple[str, str]] = []
     notes: list[str] = []
@@ -673,8 +675,8 @@ def _view_images(out_dir: Path) -> tuple[list[tuple[str, str]], list[str]]:
 
 def _view_extent(scene: Any, name: str, w: int, h: int) -> tuple[float, float, float, float]:
     """(left, right, bottom, top) in metres of an orthographic open3d view, as
-    :func:`pipeline.view._render_open3d` places its camera."""
-    from pipeline import view
+    :func:`pipeline.outputs.view._render_open3d` places its camera."""
+    from pipeline.outputs import view
 
     lo, hi = scene.bounds()
     shift = (lo + hi) / 2

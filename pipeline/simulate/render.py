@@ -571,7 +571,7 @@ def render_photos(sim: Any, scene: Scene, options: SceneOptions, every_s: float 
 
     Parameters
     ----------
-    sim : a :class:`pipeline.simulate.SimulatedLog` (its ``truth_*`` fields are used).
+    sim : a :class:`pipeline.simulate.walk.SimulatedLog` (its ``truth_*`` fields are used).
     scene, options : what to render and how (see :func:`render`).
     every_s : time between photos, s.
     time_offset_s : time of the first photo after the start of the truth, s.

@@ -36,7 +36,7 @@ import pymap3d
 from numpy.typing import NDArray
 
 from pipeline.errors import BadInputError, FusemapError
-from pipeline.export import read_cameras_geojson, read_ply
+from pipeline.outputs.export import read_cameras_geojson, read_ply
 from pipeline.project import atomic_write
 
 logger = logging.getLogger(__name__)
@@ -215,7 +215,7 @@ def load_scene(source: Path | str | Sequence[Path | str]) -> Scene:
             if cloud is not None:
                 raise BadInputError("the cloud has no enu_origin comment, so the cameras cannot "
                                     "be placed in its frame", path=str(cloud),
-                                    fix="write the cloud with pipeline.export.write_ply")
+                                    fix="write the cloud with pipeline.outputs.export.write_ply")
             origin = g["enu_origin"]
         if origin is None and len(g["names"]):
             origin = {"lat_deg": float(g["lat_deg"][0]), "lon_deg": float(g["lon_deg"][0]),

@@ -665,7 +665,7 @@ def write_project(sim: SimulatedLog, project: Project, sensors: bool = True) -> 
 
     import pymap3d
 
-    from pipeline.sensorlog import GnssFixes, SensorLog, Vector3Stream, write_sensor_logger
+    from pipeline.io.sensorlog import GnssFixes, SensorLog, Vector3Stream, write_sensor_logger
 
     o = sim.options
     t0 = o.start_unix_s
@@ -738,8 +738,8 @@ def write_project(sim: SimulatedLog, project: Project, sensors: bool = True) -> 
 
 def write_calibration_project(project: Project, seed: int = 0) -> dict:
     """A static 8-pose recording with the paper's Table 2 errors, for ``fusemap calibrate``."""
-    from pipeline.sensorlog import SensorLog, Vector3Stream, write_sensor_logger
-    from pipeline.simulate_static import simulate_static_poses
+    from pipeline.io.sensorlog import SensorLog, Vector3Stream, write_sensor_logger
+    from pipeline.simulate.static import simulate_static_poses
 
     t0 = SimulationOptions().start_unix_s
     ta, fa, tw, fw, truth = simulate_static_poses(np.random.default_rng(seed), t0_s=t0)
@@ -783,8 +783,8 @@ def write_photos(sim: SimulatedLog, project: Project, every_s: float = PHOTO_EVE
     import cv2
     import pymap3d
 
-    from pipeline.exif import write_photo_exif
-    from pipeline.render import SceneOptions, build_scene, render_photos
+    from pipeline.photos.exif import write_photo_exif
+    from pipeline.simulate.render import SceneOptions, build_scene, render_photos
 
     o = sim.options
     rng = np.random.default_rng(o.seed + 1000)
@@ -817,7 +817,7 @@ def write_photos(sim: SimulatedLog, project: Project, every_s: float = PHOTO_EVE
         truth.append({"image": name, "time_unix_s": t_log, "camera_time_unix_s": t_cam,
                       "centre_enu_m": np.asarray(ph["centre_enu_m"]).tolist(),
                       "world_from_camera": np.asarray(ph["world_from_camera"]).tolist()})
-    from pipeline.render import CAMERA_FROM_DEVICE
+    from pipeline.simulate.render import CAMERA_FROM_DEVICE
 
     summary = {"photos": len(truth), "every_s": every_s, "time_offset_s": clock_offset_s,
                "camera_from_device": np.asarray(CAMERA_FROM_DEVICE).tolist(),

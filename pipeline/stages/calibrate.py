@@ -603,13 +603,13 @@ class _Stream(Protocol):
 def run(log: Any, out_path: str | os.PathLike[str]) -> CalibrationReport:
     """Estimate a calibration from a static-pose log and write it to ``out_path`` (TOML).
 
-    ``log`` is a path (read with ``pipeline.sensorlog.read_log``) or an object with
+    ``log`` is a path (read with ``pipeline.io.sensorlog.read_log``) or an object with
     ``.accelerometer`` and ``.gyroscope`` streams, each None or having ``.t_s`` (s) and ``.xyz``
     (n, 3) in m/s^2 / rad/s.  Nothing is written when estimation fails.
     """
     where: str | None = None
     if isinstance(log, str | os.PathLike):
-        from pipeline.sensorlog import read_log  # lazy: the reader is optional for array users
+        from pipeline.io.sensorlog import read_log  # lazy: the reader is optional for array users
 
         where = str(log)
         log = read_log(Path(log))

@@ -7,7 +7,7 @@ Formats (DESIGN.md, "A project folder"):
 - phyphox: a folder or zip of CSVs, optional ``meta/time.csv`` (``"phyphox"``);
 - Android GnssLogger ``.txt`` (``"gnsslogger"``), GPX 1.1 tracks (``"gpx"``), NMEA 0183 GGA + RMC
   (``"nmea"``);
-- GoPro GPMF telemetry in an MP4 (``"gopro-gpmf"``, `pipeline.gpmf`).
+- GoPro GPMF telemetry in an MP4 (``"gopro-gpmf"``, `pipeline.io.gpmf`).
 
 Every reader reads columns by header name, returns time-sorted streams in UTC seconds in the
 Android device frame (x right, y up the screen, z out of the screen) and in SI units (m/s^2, rad/s,
@@ -36,7 +36,8 @@ from xml.etree import ElementTree
 import numpy as np
 from numpy.typing import NDArray
 
-from pipeline._logio import (
+from pipeline.errors import BadInputError
+from pipeline.io.files import (
     DEFAULT_ZIP_LIMITS,
     FileSet,
     Table,
@@ -53,7 +54,6 @@ from pipeline._logio import (
     sniff_text,
     zip_fileset,
 )
-from pipeline.errors import BadInputError
 
 __all__ = [
     "GnssFixes",
@@ -1074,7 +1074,7 @@ def read_log(path: str | Path, *, zip_limits: ZipLimits = DEFAULT_ZIP_LIMITS) ->
     ----------
     path : a folder of Sensor Logger / phyphox CSVs, a .zip of one, or a single file (Sensor
         Logger JSON, GnssLogger .txt, GPX, NMEA, one Sensor Logger / phyphox CSV, or a GoPro
-        .MP4 with GPMF telemetry: `pipeline.gpmf`)
+        .MP4 with GPMF telemetry: `pipeline.io.gpmf`)
     zip_limits : bounds that refuse zip bombs (total uncompressed bytes, compression ratio)
 
     Raises
@@ -1085,7 +1085,7 @@ def read_log(path: str | Path, *, zip_limits: ZipLimits = DEFAULT_ZIP_LIMITS) ->
     label = str(path)
     if p.is_dir():
         return _read_fileset(folder_fileset(p, label))
-    from pipeline import gpmf  # imports this module: imported here, not at the top
+    from pipeline.io import gpmf  # imports this module: imported here, not at the top
 
     if gpmf.is_mp4(p):  # GoPro GPMF telemetry; read by seeks, never loaded whole
         return gpmf.read_gpmf_log(p, label)
