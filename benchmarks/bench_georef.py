@@ -107,7 +107,7 @@ def bench_seed(seed: int, duration_s: float = 66.0) -> list[dict]:
         s_true, R_true, _ = _true_similarity(res, truth)
         o = sim.options.origin
         # COLMAP: align to the geotags (the photos' EXIF, in the simulator's ENU)
-        from pipeline.photos.exif import read_photo_meta
+        from pipeline.photos import read_photo_meta
 
         geo = []
         for n in res.names:

@@ -444,7 +444,7 @@ def _configure_logging(args: argparse.Namespace) -> None:
         root.addHandler(h)
     if not args.verbose:
         # per-photo EXIF fallbacks land in report.json's warnings; the summary counts them
-        logging.getLogger("pipeline.photos.exif").setLevel(logging.ERROR)
+        logging.getLogger("pipeline.photos").setLevel(logging.ERROR)
     for noisy in ("numba", "matplotlib", "PIL"):
         logging.getLogger(noisy).setLevel(logging.WARNING)
 
@@ -540,7 +540,7 @@ def _run(args: argparse.Namespace) -> int:
     from pipeline.stages.sfm import SfmOptions
 
     if args.timezone is not None:
-        from pipeline.photos.exif import parse_timezone
+        from pipeline.photos import parse_timezone
 
         try:
             parse_timezone(args.timezone)

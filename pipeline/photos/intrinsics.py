@@ -24,9 +24,9 @@ the model drifts along it.  Measured here (pycolmap 4.2.1, SIMPLE_RADIAL):
 So the rule, per camera of the model (``check_focal``):
 
 * the **prior** (``focal_prior``): FocalLength (mm) over the sensor width of a known camera
-  (``SENSOR_WIDTH_MM``) times the long side in pixels; else fusemap's EXIF focal
-  (``PhotoMeta.focal_px``: FocalLengthIn35mmFilm by the diagonal rule, else
-  FocalPlaneXResolution).  The table comes first: FocalLength is a precise rational while the
+  (:data:`pipeline.photos.cameras.SENSOR_WIDTH_MM`) times the long side in pixels; else
+  fusemap's EXIF focal (``PhotoMeta.focal_px``: FocalLengthIn35mmFilm by the diagonal rule,
+  else FocalPlaneXResolution).  The table comes first: FocalLength is a precise rational while the
   35 mm equivalent is an integer makers round or define their own way (the FC300S writes 20
   for 20.4, the iPhone 4S 35 for 32.7).  No focal tag: no prior (COLMAP guesses
   1.2 x the long side and refines it freely).  The prior is *trusted* when every photo of the
@@ -52,46 +52,13 @@ from typing import Any
 
 import numpy as np
 
+from pipeline.photos.cameras import sensor_width_mm
+
+__all__ = ["FOCAL_HOLD_MAX_RMS_INCREASE", "FOCAL_WARN_CHANGE", "NEAR_PLANAR_RELIEF",
+           "PRIOR_AGREE", "FocalPrior", "check_focal", "focal_prior", "scene_relief"]
+
 log = logging.getLogger(__name__)
 log.addHandler(logging.NullHandler())
-
-#: sensor width (long side, mm) by (make, model) as the photos' EXIF Make/Model write them,
-#: lower case.  Drones: the maker's stated optical format (DJI spec sheets: 1/2.3" = 6.17 x
-#: 4.55 mm, 1" = 13.2 x 8.8 mm, 1/2" = 6.4 x 4.8 mm, 4/3" = 17.3 x 13 mm).  Phones: openMVG's
-#: sensor_width_camera_database.txt (iPhone 4/4S/5: 4.54, 5s-X: 4.89, XR/XS: 5.6); phones
-#: normally write FocalLengthIn35mmFilm as well.  Keep entries sourced; add aliases (Mapillary
-#: writes the iPhone 4S as "iPhone4,1").
-SENSOR_WIDTH_MM: dict[tuple[str, str], float] = {
-    ("dji", "fc300s"): 6.17,  # Phantom 3 Advanced / Professional, 1/2.3"
-    ("dji", "fc300x"): 6.17,  # Phantom 3 4K, 1/2.3"
-    ("dji", "fc300c"): 6.17,  # Phantom 3 Standard, 1/2.3"
-    ("dji", "fc330"): 6.17,  # Phantom 4, 1/2.3"
-    ("dji", "fc220"): 6.17,  # Mavic Pro, 1/2.3"
-    ("dji", "fc2103"): 6.17,  # Mavic Air, 1/2.3"
-    ("dji", "fc7203"): 6.17,  # Mavic Mini, 1/2.3"
-    ("dji", "fc3170"): 6.4,  # Mavic Air 2, 1/2"
-    ("dji", "fc6310"): 13.2,  # Phantom 4 Pro / Advanced, 1"
-    ("dji", "fc6310s"): 13.2,  # Phantom 4 Pro V2, 1"
-    ("dji", "fc6310r"): 13.2,  # Phantom 4 RTK, 1"
-    ("dji", "fc3411"): 13.2,  # Air 2S, 1"
-    ("hasselblad", "l1d-20c"): 13.2,  # Mavic 2 Pro, 1"
-    ("dji", "l1d-20c"): 13.2,
-    ("hasselblad", "l2d-20c"): 17.3,  # Mavic 3, 4/3"
-    ("dji", "l2d-20c"): 17.3,
-    ("apple", "iphone 4"): 4.54,
-    ("apple", "iphone 4s"): 4.54,
-    ("apple", "iphone4,1"): 4.54,  # the iPhone 4S's model identifier (Mapillary)
-    ("apple", "iphone 5"): 4.54,
-    ("apple", "iphone 5s"): 4.89,
-    ("apple", "iphone 6"): 4.89,
-    ("apple", "iphone 6s"): 4.89,
-    ("apple", "iphone 7"): 4.89,
-    ("apple", "iphone 8"): 4.89,
-    ("apple", "iphone se"): 4.89,
-    ("apple", "iphone x"): 4.89,
-    ("apple", "iphone xr"): 5.6,
-    ("apple", "iphone xs"): 5.6,
-}
 
 #: a refined focal further than this from the prior is warned about
 FOCAL_WARN_CHANGE = 0.05
@@ -108,17 +75,6 @@ PRIOR_AGREE = 0.01
 class FocalPrior:
     focal_px: float  # in the pixels of the photo's stored grid
     source: str
-
-
-def sensor_width_mm(make: str | None, model: str | None) -> float | None:
-    """The table's sensor width for a photo's Make/Model (case and spaces ignored), or None."""
-    if not make or not model:
-        return None
-    mk, md = make.strip().lower(), " ".join(model.strip().lower().split())
-    w = SENSOR_WIDTH_MM.get((mk, md))
-    if w is None and md.startswith(mk + " "):  # "DJI FC300S" written whole in Model
-        w = SENSOR_WIDTH_MM.get((mk, md[len(mk) + 1:]))
-    return w
 
 
 def focal_prior(meta: Any) -> FocalPrior | None:
@@ -169,7 +125,7 @@ def _rms_error(rec) -> float:
 def _held(rec, focal: dict[int, float], threads: int):
     """A copy of ``rec`` with these cameras' focal lengths set and held through a global bundle
     adjustment (points, poses and the other intrinsics refined; principal point constant)."""
-    import pycolmap
+    import pycolmap  # heavy (COLMAP): only when a focal length is held
 
     out = pycolmap.Reconstruction(rec)
     for cid, f in focal.items():
@@ -193,16 +149,15 @@ def _held(rec, focal: dict[int, float], threads: int):
     return out
 
 
-def check_focal(res, metas_by_name: dict[str, Any], refine_focal: bool = True,
+def check_focal(rec, metas_by_name: dict[str, Any], refine_focal: bool = True,
                 threads: int = 1) -> tuple[Any, dict[str, Any], list[str]]:
-    """The focal-length rule of the module docstring on an SfM result: returns the result
-    (a new one, from a held copy of the model, when a focal is held; ``res`` is never
-    changed), report.json's ``sfm`` part and the warnings."""
-    from pipeline.stages.sfm import _result
-
-    rec = res.reconstruction
+    """The focal-length rule of the module docstring on an SfM model (a
+    ``pycolmap.Reconstruction``, or None): returns the held model (a copy of ``rec`` with the
+    held focal lengths, bundle-adjusted; None when no focal is held: ``rec`` is never
+    changed), report.json's ``sfm`` part and the warnings.  The caller makes its SfM result
+    from the held model (:func:`pipeline.stages.sfm.result_from_reconstruction`)."""
     if rec is None:
-        return res, {}, []
+        return None, {}, []
     warnings: list[str] = []
     rows: list[dict[str, Any]] = []
     hold: dict[int, float] = {}  # camera id -> the focal it is held at
@@ -257,7 +212,7 @@ def check_focal(res, metas_by_name: dict[str, Any], refine_focal: bool = True,
         else:
             why[cid] = f"refined: within {FOCAL_WARN_CHANGE:.0%} of the EXIF prior"
     if not rows:
-        return res, {}, []
+        return None, {}, []
     # a focal already at its prior (refine_focal = false with COLMAP's own EXIF value) needs
     # no adjustment
     move = {c: f for c, f in hold.items() if abs(_focal_of(rec.cameras[c]) / f - 1.0) > 1e-4}
@@ -280,9 +235,6 @@ def check_focal(res, metas_by_name: dict[str, Any], refine_focal: bool = True,
             held = _held(rec, move, threads) if move else None
         if held is not None:
             errors["held"] = round(_rms_error(held), 4)
-    new = res if held is None else _result(held, list(res.names) + list(res.unregistered),
-                                           res.other_models, res.timings_s, res.matching,
-                                           res.mapping)
     for r in rows:
         cid = r["camera_id"]
         r["focal_held"] = cid in hold
@@ -307,4 +259,4 @@ def check_focal(res, metas_by_name: dict[str, Any], refine_focal: bool = True,
         part["rms_reprojection_error_px"] = errors
     if len(rows) > 1:
         part["cameras"] = rows
-    return new, part, warnings
+    return held, part, warnings
