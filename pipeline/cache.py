@@ -12,12 +12,10 @@ import dataclasses
 import hashlib
 import json
 import logging
-import os
-import shutil
 from pathlib import Path
 from typing import Any
 
-from pipeline.project import remove_stale_temporaries
+from pipeline.outputs.atomic import atomic_copy, remove_path, remove_stale_temporaries
 
 log = logging.getLogger(__name__)
 log.addHandler(logging.NullHandler())
@@ -96,17 +94,10 @@ class StageCache:
             return None
         self.folder.mkdir(parents=True, exist_ok=True)
         dst = self._entry(stage, k)
-        tmp = self.folder / f".{dst.name}.{os.getpid()}.tmp"
-        _remove(tmp)
-        if src.is_dir():
-            shutil.copytree(src, tmp)
-        else:
-            shutil.copy2(src, tmp)
-        _remove(dst)
-        os.replace(tmp, dst)
+        atomic_copy(src, dst)
         for old in self.folder.glob(f"{stage}-*"):
             if old != dst:
-                _remove(old)
+                remove_path(old)
         return dst
 
     def clean_temporaries(self) -> None:
@@ -114,9 +105,3 @@ class StageCache:
         if self.folder is not None:
             remove_stale_temporaries(self.folder)
 
-
-def _remove(p: Path) -> None:
-    if p.is_dir() and not p.is_symlink():
-        shutil.rmtree(p, ignore_errors=True)
-    elif p.exists() or p.is_symlink():
-        p.unlink(missing_ok=True)

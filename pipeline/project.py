@@ -5,71 +5,35 @@
       sensors/           phone logs (format detected from content)
       calibration.toml   optional sensor calibration
       fusemap.toml       optional options
-      out/               outputs (or --out)
+      out/               outputs (or --out): pipeline.outputs.registry.OUTPUTS
+
+Every output is written through ``save_*`` (read back through ``load_*``), each atomically
+(:func:`atomic_open`: a temporary file beside the target, flushed to disk, renamed into place).
 """
 
 from __future__ import annotations
 
-import contextlib
-import os
-import shutil
-import tempfile
-from collections.abc import Iterator
+import datetime
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import IO
+from typing import Any
 
+from numpy.typing import ArrayLike
 
-@contextlib.contextmanager
-def atomic_open(path: Path) -> Iterator[IO[bytes]]:
-    """A binary file that becomes ``path`` only if the ``with`` block finishes: written as a
-    temporary file beside it, flushed to disk and renamed into place on success, deleted on
-    any failure.  A run killed at any moment leaves either the old file or the new one, never
-    half of one.  The file gets the usual permissions (0666 less the umask)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            yield f
-            f.flush()
-            os.fsync(f.fileno())
-        os.chmod(tmp, 0o666 & ~_UMASK)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+from pipeline.outputs import geojson, las, ply, report, trajectory
+from pipeline.outputs.atomic import (
+    atomic_copy,
+    atomic_open,
+    atomic_write,
+    remove_path,
+    remove_stale_temporaries,
+)
+from pipeline.outputs.registry import OUTPUT_NAMES, listed
 
-
-def atomic_write(path: Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` atomically (:func:`atomic_open`)."""
-    with atomic_open(path) as f:
-        f.write(data)
-
-
-def remove_stale_temporaries(folder: Path) -> int:
-    """Delete the temporary files and folders a killed run left in ``folder``
-    (``.NAME.XXXX.tmp``)."""
-    n = 0
-    if folder.is_dir():
-        for p in folder.glob(".*.tmp"):
-            if p.is_dir():
-                shutil.rmtree(p, ignore_errors=True)
-            else:
-                p.unlink(missing_ok=True)
-            n += 1
-    return n
-
-
-def _umask() -> int:
-    old = os.umask(0)
-    os.umask(old)
-    return old
-
-
-#: read once at import: os.umask can only be read by setting it, which would race with
-#: files another thread creates meanwhile
-_UMASK = _umask()
+#: the one atomic writer lives in pipeline.outputs.atomic; these names stay importable here
+__all__ = ["Project", "atomic_copy", "atomic_open", "atomic_write", "remove_path",
+           "remove_stale_temporaries"]
 
 
 @dataclass
@@ -106,8 +70,80 @@ class Project:
         return self.out_dir / ".cache"
 
     def output(self, name: str) -> Path:
-        """Path of an output file (``trajectory.csv``, ``report.json``, ...)."""
+        """Path of an output file (``trajectory.csv``, ``report.json``, ...: a name of
+        :data:`pipeline.outputs.registry.OUTPUTS`)."""
+        if name not in OUTPUT_NAMES:
+            raise ValueError(f"{name!r} is not an output (pipeline.outputs.registry.OUTPUTS)")
         return self.out_dir / name
+
+    @staticmethod
+    def outputs_listed(written: Sequence[str]) -> list[str]:
+        """The outputs written, in the registry's order (report.json's ``"outputs"``)."""
+        return listed(list(written))
+
+    # --- save_* / load_*: every output, each written atomically ---------------------------------
+
+    def save_trajectory(self, track: Any) -> list[str]:
+        """trajectory.csv and trajectory.geojson of a fused track (a
+        :class:`pipeline.stages.fuse.FuseResult`); returns their names."""
+        atomic_write(self.output("trajectory.csv"), trajectory.trajectory_csv(track))
+        atomic_write(self.output("trajectory.geojson"), geojson.trajectory_geojson(track))
+        return ["trajectory.csv", "trajectory.geojson"]
+
+    def load_trajectory(self) -> dict[str, Any]:
+        """trajectory.csv read back: ``{"t", "enu", "sigma"}``."""
+        return trajectory.read_trajectory_csv(self.output("trajectory.csv"))
+
+    def save_report(self, content: dict[str, Any]) -> None:
+        """report.json (without the wall-clock times) and timings.json (the times)."""
+        plain, times = report.report_files(content)
+        atomic_write(self.output("timings.json"), times)
+        atomic_write(self.output("report.json"), plain)
+
+    def load_report(self) -> dict[str, Any]:
+        """report.json read back."""
+        return report.read_json(self.output("report.json"))
+
+    def load_timings(self) -> dict[str, Any]:
+        """timings.json read back."""
+        return report.read_json(self.output("timings.json"))
+
+    def save_cloud(self, xyz_enu_m: ArrayLike, rgb: ArrayLike | None, origin: dict[str, float],
+                   creation_date: datetime.date | None = None, *, heights: str = "ellipsoidal",
+                   las_format: str = "las") -> dict[str, Any]:
+        """cloud.ply and cloud.las (or cloud.laz) of the same points
+        (:func:`pipeline.outputs.ply.write_ply`, :func:`pipeline.outputs.las.write_las`); an
+        earlier run's cloud in the other LAS format is removed, being stale.  Returns
+        write_las's description of the LAS file."""
+        name = las.las_file_name(las_format)
+        ply.write_ply(self.output("cloud.ply"), xyz_enu_m, rgb, origin)
+        info = las.write_las(self.output(name), xyz_enu_m, rgb, origin, creation_date,
+                             heights=heights)
+        for other in las.LAS_FORMATS:
+            if las.las_file_name(other) != name:
+                self.output(las.las_file_name(other)).unlink(missing_ok=True)
+        return info
+
+    def load_cloud(self) -> tuple[Any, Any, dict[str, float] | None]:
+        """cloud.ply read back: ``(xyz (n, 3), rgb (n, 3) or None, origin or None)``."""
+        return ply.read_ply(self.output("cloud.ply"))
+
+    def save_sparse_ply(self, xyz_enu_m: ArrayLike, rgb: ArrayLike | None,
+                        origin: dict[str, float]) -> None:
+        """sparse.ply: SfM's sparse points, as cloud.ply."""
+        ply.write_ply(self.output("sparse.ply"), xyz_enu_m, rgb, origin)
+
+    def save_cameras(self, names: Sequence[str], t_unix_s: ArrayLike, enu_m: ArrayLike,
+                     world_from_camera: ArrayLike, sigma_enu_m: ArrayLike,
+                     origin: dict[str, float]) -> None:
+        """cameras.geojson (:func:`pipeline.outputs.geojson.cameras_geojson`)."""
+        atomic_write(self.output("cameras.geojson"),
+                     geojson.cameras_geojson(names, t_unix_s, enu_m, world_from_camera,
+                                             sigma_enu_m, origin))
+
+    def load_cameras(self) -> dict[str, Any]:
+        """cameras.geojson read back (:func:`pipeline.outputs.geojson.read_cameras_geojson`)."""
+        return geojson.read_cameras_geojson(self.output("cameras.geojson"))
 
     def truth_dir(self) -> Path:
         """Where the simulator puts the ground truth: beside the project, not inside it."""

@@ -27,17 +27,22 @@ import math
 import os
 import sys
 from collections.abc import Iterator, Sequence
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-import pymap3d
 from numpy.typing import NDArray
 
-from pipeline.errors import BadInputError, FusemapError
-from pipeline.outputs.export import read_cameras_geojson, read_ply
-from pipeline.project import atomic_write
+from pipeline.errors import FusemapError
+from pipeline.outputs.atomic import atomic_write
+from pipeline.outputs.view_scene import (
+    VIEW_MARGIN,
+    Scene,
+    frustum_lines,
+    load_scene,
+    point_colours,
+    view_setup,
+)
 
 logger = logging.getLogger(__name__)
 logger.addHandler(logging.NullHandler())
@@ -59,34 +64,8 @@ LABEL_RGB = (0.2, 0.2, 0.2)
 PANEL_LABELS = {"perspective": "perspective (from the south-west)", "top": "top (north up)",
                 "side": "side (looking north)"}
 BACKENDS = ("auto", "open3d", "matplotlib")
-#: vertical field of view of the perspective view, degrees
-PERSPECTIVE_FOV_DEG = 50.0
-#: the perspective view looks from the south-west, from above (east, north, up)
-PERSPECTIVE_FROM = (-0.55, -1.0, 0.75)
 #: width of the frustum and track lines, pixels
 LINE_WIDTH_PX = 2.0
-#: margin around the scene's bounds, as a fraction of them
-VIEW_MARGIN = 0.08
-#: per-axis percentile of the cloud left out of the view's bounds at each end (outliers: a
-#: sparse SfM cloud has stray points tens of metres out), for clouds of BOUNDS_MIN_POINTS+
-BOUNDS_PERCENTILE = 2.0
-BOUNDS_MIN_POINTS = 200
-#: the view is fitted to at most this many cloud points
-MAX_FIT_POINTS = 100_000
-#: camera frustum depth (`Scene.frustum_depth_m`): at most these fractions of the cloud's
-#: robust extent (the diagonal of its FRUSTUM_CLOUD_PERCENTILE..100-FRUSTUM_CLOUD_PERCENTILE
-#: box) and of the cameras' spread (the diagonal of their centres' box) ...
-FRUSTUM_CLOUD_FRACTION = 0.05
-FRUSTUM_SPREAD_FRACTION = 0.1
-FRUSTUM_CLOUD_PERCENTILE = 2.0
-#: ... and of the median distance between neighbouring cameras, so that neighbouring frusta
-#: (base width 1.07 x the depth) do not overlap ...
-FRUSTUM_SPACING_FRACTION = 0.35
-#: ... but at least this fraction of the larger of the two extents, so that they stay visible
-FRUSTUM_MIN_FRACTION = 0.004
-#: frustum aspect (width / height) and half-angle tangent of its height
-FRUSTUM_ASPECT = 4.0 / 3.0
-FRUSTUM_TAN_HALF_HEIGHT = 0.4
 #: the matplotlib fallback draws at most this many points (a seeded subsample)
 MAX_FALLBACK_POINTS = 200_000
 CAMERA_RGB = (0.85, 0.1, 0.1)
@@ -96,245 +75,18 @@ VULKAN_FIX = ("install Debian's libvulkan1 and mesa-vulkan-drivers "
               "(apt-get install libvulkan1 mesa-vulkan-drivers) for open3d's CPU renderer")
 
 
-@dataclass
-class Scene:
-    """What to draw, in ENU metres about ``origin``."""
-
-    xyz_enu_m: NDArray[np.float64]  # (n, 3) cloud points
-    rgb: NDArray[np.uint8] | None  # (n, 3) or None
-    camera_enu_m: NDArray[np.float64]  # (m, 3) camera centres, in time order
-    world_from_camera: NDArray[np.float64]  # (m, 3, 3), COLMAP camera axes
-    origin: dict[str, float] | None
-
-    def bounds(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-        """(min, max) corners of the camera centres and of the cloud without its outliers (the
-        ``BOUNDS_PERCENTILE`` tails on each axis are left out of clouds of ``BOUNDS_MIN_POINTS``
-        or more)."""
-        parts = [self.camera_enu_m]
-        if len(self.xyz_enu_m) >= BOUNDS_MIN_POINTS:
-            parts.append(np.percentile(self.xyz_enu_m, [BOUNDS_PERCENTILE,
-                                                        100 - BOUNDS_PERCENTILE], axis=0))
-        else:
-            parts.append(self.xyz_enu_m)
-        pts = np.vstack(parts)
-        if pts.shape[0] == 0:
-            return np.zeros(3), np.zeros(3)
-        return pts.min(axis=0), pts.max(axis=0)
-
-    def cloud_extent_m(self) -> float:
-        """The cloud's robust extent: the diagonal of its box without the
-        ``FRUSTUM_CLOUD_PERCENTILE`` tails on each axis (clouds of 50+ points; at most
-        ``MAX_FIT_POINTS``, evenly strided, are looked at); 0 without a cloud."""
-        xyz = self.xyz_enu_m[::max(1, len(self.xyz_enu_m) // MAX_FIT_POINTS)]
-        if len(xyz) == 0:
-            return 0.0
-        if len(xyz) >= 50:
-            lo, hi = np.percentile(xyz, [FRUSTUM_CLOUD_PERCENTILE,
-                                         100 - FRUSTUM_CLOUD_PERCENTILE], axis=0)
-        else:
-            lo, hi = xyz.min(axis=0), xyz.max(axis=0)
-        return float(np.linalg.norm(hi - lo))
-
-    def camera_spread_m(self) -> float:
-        """The diagonal of the camera centres' box (0 for fewer than two cameras)."""
-        cam = self.camera_enu_m
-        return float(np.linalg.norm(np.ptp(cam, axis=0))) if len(cam) > 1 else 0.0
-
-    def camera_spacing_m(self) -> float:
-        """The median distance from a camera to its nearest neighbour, cameras at the same
-        place left out (0 when no two cameras are apart)."""
-        cam = self.camera_enu_m
-        if len(cam) < 2:
-            return 0.0
-        from scipy.spatial import cKDTree
-
-        dist, _ = cKDTree(cam).query(cam, k=2)
-        d = dist[:, 1]
-        d = d[d > 1e-9 * self.camera_spread_m()]
-        return float(np.median(d)) if len(d) else 0.0
-
-    def frustum_depth_m(self) -> float:
-        """How deep the camera frusta are drawn, sized to the scene so that they never swamp
-        the cloud: the least of ``FRUSTUM_CLOUD_FRACTION`` of the cloud's robust extent,
-        ``FRUSTUM_SPREAD_FRACTION`` of the cameras' spread and ``FRUSTUM_SPACING_FRACTION`` of
-        their spacing (the terms that are not 0), but at least ``FRUSTUM_MIN_FRACTION`` of the
-        larger extent.  Scales with the scene: the same scene in millimetres or kilometres
-        looks the same."""
-        cloud, spread = self.cloud_extent_m(), self.camera_spread_m()
-        terms = [f * x for f, x in ((FRUSTUM_CLOUD_FRACTION, cloud),
-                                    (FRUSTUM_SPREAD_FRACTION, spread),
-                                    (FRUSTUM_SPACING_FRACTION, self.camera_spacing_m()))
-                 if x > 0]
-        if not terms:  # one camera and no cloud: nothing to compare it with
-            return 1.0
-        return max(min(terms), FRUSTUM_MIN_FRACTION * max(cloud, spread))
-
-    def fit_points(self) -> NDArray[np.float64]:
-        """What the view must show: cloud points within ``bounds()`` (at most ``MAX_FIT_POINTS``,
-        evenly strided) and every frustum vertex."""
-        lo, hi = self.bounds()
-        xyz = self.xyz_enu_m[::max(1, len(self.xyz_enu_m) // MAX_FIT_POINTS)]
-        xyz = xyz[np.all((xyz >= lo) & (xyz <= hi), axis=1)]
-        verts, _ = _frustum_lines(self.camera_enu_m, self.world_from_camera,
-                                  self.frustum_depth_m())
-        pts = np.vstack([xyz, verts])
-        return pts if len(pts) else np.zeros((1, 3))
-
-
-def _sources(source: Path | str | Sequence[Path | str]) -> tuple[Path | None, Path | None]:
-    """(cloud.ply, cameras.geojson) from an output folder or a list of files."""
-    items = [source] if isinstance(source, str | Path) else list(source)
-    cloud = cameras = None
-    for item in map(Path, items):
-        if item.is_dir():
-            c, g = item / "cloud.ply", item / "cameras.geojson"
-            cloud = c if c.exists() else cloud
-            cameras = g if g.exists() else cameras
-        elif item.suffix.lower() == ".ply":
-            cloud = item
-        elif item.suffix.lower() in (".geojson", ".json"):
-            cameras = item
-        else:
-            raise BadInputError("not a cloud (.ply) or cameras (.geojson) file or a folder",
-                                path=str(item), fix="pass the out/ folder or its cloud.ply")
-    if cloud is None and cameras is None:
-        raise BadInputError("nothing to show: no cloud.ply or cameras.geojson", path=str(items[0]),
-                            fix="run the pipeline first, or pass the files themselves")
-    return cloud, cameras
-
-
-def load_scene(source: Path | str | Sequence[Path | str]) -> Scene:
-    """Read the cloud and the cameras of an output folder (or of the files given)."""
-    cloud, cameras = _sources(source)
-    xyz, rgb, origin = (np.zeros((0, 3)), None, None) if cloud is None else read_ply(cloud)
-    cam = np.zeros((0, 3))
-    R = np.zeros((0, 3, 3))
-    if cameras is not None:
-        g = read_cameras_geojson(cameras)
-        if origin is None:
-            if cloud is not None:
-                raise BadInputError("the cloud has no enu_origin comment, so the cameras cannot "
-                                    "be placed in its frame", path=str(cloud),
-                                    fix="write the cloud with pipeline.outputs.export.write_ply")
-            origin = g["enu_origin"]
-        if origin is None and len(g["names"]):
-            origin = {"lat_deg": float(g["lat_deg"][0]), "lon_deg": float(g["lon_deg"][0]),
-                      "h_m": float(g["h_m"][0])}
-        if len(g["names"]):
-            e, n, u = pymap3d.geodetic2enu(g["lat_deg"], g["lon_deg"], g["h_m"],
-                                           origin["lat_deg"], origin["lon_deg"], origin["h_m"])
-            order = np.argsort(g["t_unix_s"], kind="stable")
-            cam = np.column_stack([e, n, u])[order]
-            R = g["world_from_camera"][order]
-    return Scene(xyz, rgb, cam, R, origin)
-
-
-# --- geometry ------------------------------------------------------------------------------------
-
-def _frustum_lines(centres: NDArray[np.float64], world_from_camera: NDArray[np.float64],
-                   depth_m: float) -> tuple[NDArray[np.float64], NDArray[np.int32]]:
-    """Vertices and index pairs of one pyramid per camera: apex at the centre, base ``depth_m``
-    along the camera's +z (COLMAP: x right, y down, z forward), with a tick on the base's top
-    edge (camera -y) so that up is visible."""
-    h = depth_m * FRUSTUM_TAN_HALF_HEIGHT
-    w = h * FRUSTUM_ASPECT
-    corners_cam = np.array([[0.0, 0.0, 0.0], [-w, -h, depth_m], [w, -h, depth_m],
-                            [w, h, depth_m], [-w, h, depth_m], [0.0, -1.5 * h, depth_m]])
-    edges = np.array([[0, 1], [0, 2], [0, 3], [0, 4], [1, 2], [2, 3], [3, 4], [4, 1],
-                      [1, 5], [5, 2]], dtype=np.int32)
-    # p_world = C + R_world_from_camera p_camera
-    verts = centres[:, None, :] + np.einsum("mij,kj->mki", world_from_camera, corners_cam)
-    idx = edges[None, :, :] + (np.arange(len(centres)) * len(corners_cam))[:, None, None]
-    return verts.reshape(-1, 3), idx.reshape(-1, 2).astype(np.int32)
-
-
-def _colours(scene: Scene) -> NDArray[np.float64]:
-    """Point colours 0..1: the cloud's own, or height-coloured (viridis) when it has none."""
-    if scene.rgb is not None:
-        return scene.rgb.astype(np.float64) / 255.0
-    from matplotlib import colormaps
-
-    z = scene.xyz_enu_m[:, 2]
-    span = float(np.ptp(z)) if z.size else 0.0
-    t = (z - z.min()) / span if span > 0 else np.full(z.shape, 0.5)
-    return colormaps["viridis"](t)[:, :3]
-
-
-@dataclass
-class _ViewSetup:
-    """A camera for the scene: ``eye`` looks at ``centre`` with ``up``; perspective with
-    ``fov_v_deg``, or orthographic (``fov_v_deg`` 0) showing ``half_h`` metres either side."""
-
-    centre: NDArray[np.float64]
-    eye: NDArray[np.float64]
-    up: NDArray[np.float64]
-    fov_v_deg: float
-    half_h: float
-    near: float
-    far: float
-
-    def line_width(self, px: float) -> float:
-        """open3d 0.20's ``unlitLine`` draws ``line_width * P[1][1] / 2`` pixels wide (P the
-        projection; measured), not ``line_width``: the value that gives ``px`` pixels."""
-        if self.fov_v_deg > 0:
-            return px * 2.0 * math.tan(math.radians(self.fov_v_deg) / 2)  # P11 = 1/tan(fov/2)
-        return px * 2.0 * self.half_h  # P11 = 1 / half_h
-
-
-def _view_setup(points: NDArray[np.float64], view: str, aspect: float) -> _ViewSetup:
-    """Camera placement for ``points`` (k, 3) (the scene, already shifted near the origin).
-
-    "perspective" looks at the centre of their box from ``PERSPECTIVE_FROM`` and comes as close
-    as it can with every point in the frame; "top" and "side" are orthographic and fit the box's
-    footprint. ``VIEW_MARGIN`` is left free around it."""
-    lo, hi = points.min(axis=0), points.max(axis=0)
-    centre = (lo + hi) / 2
-    half = np.maximum((hi - lo) / 2, 1e-3) * (1 + VIEW_MARGIN)
-    if view == "perspective":
-        tan_v = math.tan(math.radians(PERSPECTIVE_FOV_DEG) / 2)
-        tan_h = tan_v * aspect
-        d = np.asarray(PERSPECTIVE_FROM) / np.linalg.norm(PERSPECTIVE_FROM)  # toward the eye
-        right = np.cross(-d, [0.0, 0.0, 1.0])
-        right /= np.linalg.norm(right)
-        up = np.cross(right, -d)
-        m = 1 + VIEW_MARGIN
-        for step in range(3):  # fit; slide the view across to centre the points; fit again
-            p = points - centre
-            x, y, z = p @ right, p @ up, p @ d
-            # a point (x, y) across and z toward the eye fits once dist - z >= |x| / tan_h, ...
-            dist = float(np.max(z + np.maximum(np.abs(x) * m / tan_h, np.abs(y) * m / tan_v)))
-            depth = dist - z
-            if step == 2:
-                break
-            u, v = x / depth, y / depth  # image-plane coordinates (tangents of view angles)
-            centre = centre + dist * ((u.max() + u.min()) / 2 * right
-                                      + (v.max() + v.min()) / 2 * up)
-        return _ViewSetup(centre, centre + dist * d, np.array([0.0, 0.0, 1.0]),
-                          PERSPECTIVE_FOV_DEG, 0.0, max(float(depth.min()) * 0.5, 1e-3),
-                          float(depth.max()) * 1.5 + 1.0)
-    if view == "top":  # looking down, north up the image
-        across, along, depth = half[0], half[1], half[2]
-        toward_eye, up = np.array([0.0, 0.0, 1.0]), np.array([0.0, 1.0, 0.0])
-    else:  # "side": looking north from the south, up up the image
-        across, along, depth = half[0], half[2], half[1]
-        toward_eye, up = np.array([0.0, -1.0, 0.0]), np.array([0.0, 0.0, 1.0])
-    dist = 2 * depth + 1.0
-    return _ViewSetup(centre, centre + dist * toward_eye, up, 0.0, max(along, across / aspect),
-                      dist - depth - 0.5, dist + depth + 0.5)
-
-
 # --- open3d --------------------------------------------------------------------------------------
 
 def _open3d_geometries(scene: Scene, shift: NDArray[np.float64]) -> list[tuple[str, Any]]:
-    import open3d as o3d
+    import open3d as o3d  # heavy: only when open3d draws
 
     out: list[tuple[str, Any]] = []
     pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(scene.xyz_enu_m - shift))
     if len(scene.xyz_enu_m):
-        pcd.colors = o3d.utility.Vector3dVector(_colours(scene))
+        pcd.colors = o3d.utility.Vector3dVector(point_colours(scene))
         out.append(("cloud", pcd))
     if len(scene.camera_enu_m):
-        verts, idx = _frustum_lines(scene.camera_enu_m - shift, scene.world_from_camera,
+        verts, idx = frustum_lines(scene.camera_enu_m - shift, scene.world_from_camera,
                                     scene.frustum_depth_m())
         frusta = o3d.geometry.LineSet(o3d.utility.Vector3dVector(verts),
                                       o3d.utility.Vector2iVector(idx))
@@ -352,12 +104,12 @@ def _open3d_geometries(scene: Scene, shift: NDArray[np.float64]) -> list[tuple[s
 
 def _render_open3d(scene: Scene, width: int, height: int, view: str,
                    point_size_px: float) -> NDArray[np.uint8]:
-    import open3d as o3d
-    from open3d.visualization import rendering
+    import open3d as o3d  # heavy: only when open3d draws
+    from open3d.visualization import rendering  # heavy: as open3d
 
     lo, hi = scene.bounds()
     shift = (lo + hi) / 2
-    setup = _view_setup(scene.fit_points() - shift, view, width / height)
+    setup = view_setup(scene.fit_points() - shift, view, width / height)
 
     previous = o3d.utility.get_verbosity_level()
     o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
@@ -399,14 +151,15 @@ def _render_open3d(scene: Scene, width: int, height: int, view: str,
 
 def _render_matplotlib(scene: Scene, width: int, height: int, view: str,
                        point_size_px: float) -> NDArray[np.uint8]:
+    # heavy: only for the matplotlib fallback
     from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
+    from matplotlib.figure import Figure  # heavy: as above
 
     dpi = 100.0
     fig = Figure(figsize=(width / dpi, height / dpi), dpi=dpi, facecolor=BACKGROUND_RGB)
     canvas = FigureCanvasAgg(fig)
     xyz = scene.xyz_enu_m
-    colours = _colours(scene) if len(xyz) else np.zeros((0, 3))
+    colours = point_colours(scene) if len(xyz) else np.zeros((0, 3))
     if len(xyz) > MAX_FALLBACK_POINTS:
         keep = np.random.default_rng(0).choice(len(xyz), MAX_FALLBACK_POINTS, replace=False)
         xyz, colours = xyz[keep], colours[keep]
@@ -487,7 +240,7 @@ def _length_text(m: float) -> str:
 
 
 def _font(size: int) -> Any:
-    from PIL import ImageFont
+    from PIL import ImageFont  # heavy: only when a panel is labelled
 
     try:
         return ImageFont.load_default(size=size)
@@ -497,7 +250,7 @@ def _font(size: int) -> Any:
 
 def _annotate(image: NDArray[np.uint8], view: str, scene: Scene) -> NDArray[np.uint8]:
     """The panel's label (top left) and, on an orthographic view, a scale bar (bottom left)."""
-    from PIL import Image, ImageDraw
+    from PIL import Image, ImageDraw  # heavy: only when a panel is labelled
 
     h, w = image.shape[:2]
     pil = Image.fromarray(image)
@@ -516,7 +269,7 @@ def _annotate(image: NDArray[np.uint8], view: str, scene: Scene) -> NDArray[np.u
     text((pad, pad), PANEL_LABELS[view])
     if view != "perspective":
         lo, hi = scene.bounds()
-        setup = _view_setup(scene.fit_points() - (lo + hi) / 2, view, w / h)
+        setup = view_setup(scene.fit_points() - (lo + hi) / 2, view, w / h)
         m_per_px = 2.0 * setup.half_h / h
         length = _nice_length(0.2 * w * m_per_px)
         bar = length / m_per_px
@@ -602,7 +355,7 @@ def render_png(source: Path | str | Sequence[Path | str], png_path: Path | str, 
     if image.shape[:2] != (height, width):
         raise FusemapError(f"{used} drew {image.shape[1]}x{image.shape[0]} pixels, not "
                            f"{width}x{height}")
-    from matplotlib.image import imsave
+    from matplotlib.image import imsave  # heavy: only when a PNG is written
 
     buf = io.BytesIO()
     imsave(buf, image, format="png")
@@ -612,7 +365,7 @@ def render_png(source: Path | str | Sequence[Path | str], png_path: Path | str, 
 
 def show(out_dir: Path | str | Sequence[Path | str]) -> None:
     """Open an interactive open3d window on the cloud and cameras (needs a display)."""
-    import open3d as o3d
+    import open3d as o3d  # heavy: only when open3d draws
 
     scene = load_scene(out_dir)
     lo, hi = scene.bounds()

@@ -19,9 +19,10 @@ import pytest
 from matplotlib.image import imread
 
 from fusion_core.rotation import G, exp_so3
-from pipeline.io.sensorlog import GnssFixes
-from pipeline.outputs import export, report_html, view
-from pipeline.stages.fuse import FuseResult, trajectory_csv
+from pipeline.io import GnssFixes
+from pipeline.outputs import geojson, ply, report_figures, report_html, report_inputs, view
+from pipeline.outputs.trajectory import read_trajectory_csv, trajectory_csv
+from pipeline.stages.fuse import FuseResult
 
 ORIGIN = {"lat_deg": -32.0, "lon_deg": 115.9, "h_m": 20.0}
 EVIL = "<script>alert(1)</script>.jpg"
@@ -112,14 +113,14 @@ def _write_outputs(out: Path, cams: np.ndarray, tc: np.ndarray, names: list[str]
     ground = rng.uniform([-30.0, -25.0, -1.5], [30.0, 25.0, -1.0], size=(2500, 3))
     wall = rng.uniform([-28.0, 20.0, -1.0], [28.0, 21.0, 4.0], size=(1500, 3))
     xyz = np.vstack([ground, wall])
-    export.write_ply(out / "cloud.ply", xyz, np.tile(np.array(CLOUD_RGB, np.uint8),
+    ply.write_ply(out / "cloud.ply", xyz, np.tile(np.array(CLOUD_RGB, np.uint8),
                                                      (len(xyz), 1)), ORIGIN)
     R = []
     for c in cams:  # COLMAP axes, looking outward, level
         z = np.array([c[0], c[1], 0.0]) / max(np.hypot(c[0], c[1]), 1e-6)
         x = np.cross(z, [0.0, 0.0, 1.0])
         R.append(np.column_stack([x, np.cross(z, x), z]))
-    (out / "cameras.geojson").write_bytes(export.cameras_geojson(
+    (out / "cameras.geojson").write_bytes(geojson.cameras_geojson(
         names, tc, cams, np.array(R), np.full((len(names), 3), 0.3), ORIGIN))
 
 
@@ -235,7 +236,7 @@ def test_reads_trajectory_csv_and_cameras(tmp_path):
     res = FuseResult(tr["t"], tr["enu"], tr["sigma"], np.zeros((n, 3)),
                      np.tile(np.eye(3), (n, 1, 1)), np.zeros(n), ORIGIN)
     (tmp_path / "trajectory.csv").write_bytes(trajectory_csv(res))
-    back = report_html.read_trajectory_csv(tmp_path / "trajectory.csv")
+    back = read_trajectory_csv(tmp_path / "trajectory.csv")
     assert np.allclose(back["t"], tr["t"], atol=1e-6)
     assert np.allclose(back["enu"], tr["enu"], atol=1e-4)
     page = report_html.write_report_html(tmp_path, {"enu_origin": ORIGIN}).read_text("utf-8")
@@ -246,8 +247,9 @@ def test_reads_trajectory_csv_and_cameras(tmp_path):
 # --- the functions that turn a fusion into the page's inputs -------------------------------------
 
 def test_fusion_inputs_of_a_consistent_fusion():
-    """A fused state whose IMU streams agree with it exactly: the IMU residuals vanish; a GNSS
-    fix moved 40 m is marked rejected, the others are not."""
+    """A fused state whose IMU streams agree with it exactly: the IMU residuals vanish; the GNSS
+    fix moved 40 m, which the fusion rejected, is marked rejected, the others are not (the
+    marks are the fusion's own, FuseResult.fix_rejected, never a second screening)."""
     w = np.array([0.02, -0.01, 0.3])  # device-frame rate, rad/s
     a_w = np.array([0.4, -0.2, 0.05])  # world acceleration, m/s^2
     t_n = T0 + np.arange(0.0, 20.0, 0.05)
@@ -269,8 +271,12 @@ def test_fusion_inputs_of_a_consistent_fusion():
     fixes = GnssFixes(tg, lat, lon, h, np.full(tg.size, 2.0), np.full(tg.size, 3.0), nan, nan,
                       "synthetic")
     streams = {"accel": (ta, f), "gyro": (tgy, np.tile(w, (tgy.size, 1))), "gnss": fixes}
+    # without the fusion's mask nothing is marked: the page never screens the fixes itself
+    assert report_inputs.fusion_inputs(fused, streams)["gnss"]["rejected"] is None
+    fused.fix_t_unix_s = tg.copy()
+    fused.fix_rejected = np.arange(tg.size) == 5
 
-    inputs = report_html.fusion_inputs(fused, streams)
+    inputs = report_inputs.fusion_inputs(fused, streams)
     assert np.allclose(inputs["track"]["enu"], fused.enu_m)
     g = inputs["gnss"]
     assert np.allclose(g["enu"], enu, atol=1e-6)
@@ -285,7 +291,7 @@ def test_fusion_inputs_of_a_consistent_fusion():
     assert np.abs(np.delete(r_gnss, 5, axis=0)).max() < 1e-6
 
     meta = SimpleNamespace(lat_deg=lat[3], lon_deg=lon[3], alt_m=None, time_unix_s=tg[3] + 0.5)
-    tags = report_html.geotags_from_photos({EVIL: meta, "none.jpg": SimpleNamespace(
+    tags = report_inputs.geotags_from_photos({EVIL: meta, "none.jpg": SimpleNamespace(
         lat_deg=None, lon_deg=None, alt_m=None, time_unix_s=None)}, ORIGIN, time_offset_s=0.5)
     assert tags["names"] == [EVIL]
     assert np.allclose(tags["enu"][0, :2], enu[3, :2], atol=1e-6) and np.isnan(tags["enu"][0, 2])
@@ -355,8 +361,8 @@ def test_chromium_renders_the_page(chromium, case, tmp_path):
     assert np.any(rgb < 245, axis=2).mean() > min_fraction_not_white
     colours = np.unique(rgb.reshape(-1, 3) // 4, axis=0)
     assert len(colours) > min_distinct_colours, len(colours)
-    assert _near(rgb, _hex(report_html.TRACK_COLOUR)) > min_track_pixels  # the fused track
-    assert _near(rgb, _hex(report_html.REJECTED_COLOUR), 25) > min_rejected_pixels  # × marks
+    assert _near(rgb, _hex(report_figures.TRACK_COLOUR)) > min_track_pixels  # the fused track
+    assert _near(rgb, _hex(report_figures.REJECTED_COLOUR), 25) > min_rejected_pixels  # × marks
 
     # the whole page: the cloud views (their points are CLOUD_RGB) decoded and drawn
     full = tmp_path / "full.png"

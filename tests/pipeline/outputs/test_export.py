@@ -1,5 +1,6 @@
-"""pipeline.outputs.export: PLY / LAS / cameras.geojson written, read back and checked against
-independent oracles (open3d's PLY reader, laspy + pyproj for LAS, a quaternion product)."""
+"""pipeline.outputs.ply, .las, .geojson: PLY / LAS / cameras.geojson written, read back and
+checked against independent oracles (open3d's PLY reader, laspy + pyproj for LAS, a quaternion
+product)."""
 
 from __future__ import annotations
 
@@ -20,9 +21,10 @@ import pytest
 from pyproj.aoi import AreaOfInterest
 from pyproj.database import query_utm_crs_info
 
-from fusion_core.rotation import exp_so3
+from fusion_core.rotation import exp_so3, quat_from_matrix
 from pipeline.errors import BadInputError
-from pipeline.outputs import export
+from pipeline.outputs import geojson, ply
+from pipeline.outputs import las as las_out
 
 ply_max_error_m = 1e-9
 las_max_error_m = 2e-3
@@ -46,8 +48,8 @@ def _cloud(rng: np.random.Generator, n: int = 2000):
 def test_ply_round_trip_own_reader(tmp_path, rng):
     xyz, rgb = _cloud(rng)
     path = tmp_path / "cloud.ply"
-    export.write_ply(path, xyz, rgb, LUND)
-    xyz2, rgb2, origin2 = export.read_ply(path)
+    ply.write_ply(path, xyz, rgb, LUND)
+    xyz2, rgb2, origin2 = ply.read_ply(path)
     assert xyz2.dtype == np.float64
     assert np.abs(xyz2 - xyz).max() <= ply_max_error_m
     np.testing.assert_array_equal(rgb2, rgb)
@@ -60,7 +62,7 @@ def test_ply_round_trip_own_reader(tmp_path, rng):
 def test_ply_round_trip_open3d(tmp_path, rng):
     xyz, rgb = _cloud(rng)
     path = tmp_path / "cloud.ply"
-    export.write_ply(path, xyz, rgb, PERTH)
+    ply.write_ply(path, xyz, rgb, PERTH)
     pcd = o3d.io.read_point_cloud(str(path))
     assert np.abs(np.asarray(pcd.points) - xyz).max() <= ply_max_error_m
     np.testing.assert_array_equal(np.round(np.asarray(pcd.colors) * 255).astype(np.uint8), rgb)
@@ -69,8 +71,8 @@ def test_ply_round_trip_open3d(tmp_path, rng):
 def test_ply_without_colour(tmp_path, rng):
     xyz, _ = _cloud(rng, 10)
     path = tmp_path / "cloud.ply"
-    export.write_ply(path, xyz, None, PERTH)
-    xyz2, rgb2, origin2 = export.read_ply(path)
+    ply.write_ply(path, xyz, None, PERTH)
+    xyz2, rgb2, origin2 = ply.read_ply(path)
     assert rgb2 is None and origin2 == PERTH
     assert np.abs(xyz2 - xyz).max() <= ply_max_error_m
     assert len(o3d.io.read_point_cloud(str(path)).points) == 10
@@ -80,29 +82,29 @@ def test_ply_bad_input(tmp_path, rng):
     not_ply = tmp_path / "notes.ply"
     not_ply.write_bytes(b"hello\n")
     with pytest.raises(BadInputError, match="not a PLY"):
-        export.read_ply(not_ply)
+        ply.read_ply(not_ply)
     xyz, rgb = _cloud(rng, 100)
     good = tmp_path / "cloud.ply"
-    export.write_ply(good, xyz, rgb, PERTH)
+    ply.write_ply(good, xyz, rgb, PERTH)
     cut = tmp_path / "cut.ply"
     cut.write_bytes(good.read_bytes()[:-50])
     with pytest.raises(BadInputError, match="truncated"):
-        export.read_ply(cut)
+        ply.read_ply(cut)
     with pytest.raises(ValueError, match="shape"):
-        export.write_ply(good, xyz[:, :2], None, PERTH)
+        ply.write_ply(good, xyz[:, :2], None, PERTH)
     with pytest.raises(ValueError, match="-90 <= lat_deg <= 90"):
-        export.write_ply(good, xyz, rgb, {**PERTH, "lat_deg": 91.0})
+        ply.write_ply(good, xyz, rgb, {**PERTH, "lat_deg": 91.0})
 
 
 # --- UTM zone ------------------------------------------------------------------------------------
 
 def test_utm_epsg_known_places():
-    assert export.utm_epsg(PERTH["lat_deg"], PERTH["lon_deg"]) == 32750
-    assert export.utm_epsg(LUND["lat_deg"], LUND["lon_deg"]) == 32633
-    assert export.utm_epsg(0.0, 180.0) == 32660
-    assert export.utm_epsg(-0.1, -180.0) == 32701
+    assert las_out.utm_epsg(PERTH["lat_deg"], PERTH["lon_deg"]) == 32750
+    assert las_out.utm_epsg(LUND["lat_deg"], LUND["lon_deg"]) == 32633
+    assert las_out.utm_epsg(0.0, 180.0) == 32660
+    assert las_out.utm_epsg(-0.1, -180.0) == 32701
     with pytest.raises(ValueError, match="-80 <= lat_deg <= 84"):
-        export.utm_epsg(85.0, 0.0)
+        las_out.utm_epsg(85.0, 0.0)
 
 
 def test_utm_epsg_matches_pyproj_database():
@@ -113,7 +115,7 @@ def test_utm_epsg_matches_pyproj_database():
         a = info.area_of_use
         for lat in (a.south + 0.5, (a.south + a.north) / 2, a.north - 0.5):
             for lon in (a.west + 0.5, (a.west + a.east) / 2, a.east - 0.5):
-                assert export.utm_epsg(lat, lon) == int(info.code), (info.name, lat, lon)
+                assert las_out.utm_epsg(lat, lon) == int(info.code), (info.name, lat, lon)
     for o, epsg in ((PERTH, 32750), (LUND, 32633)):
         aoi = AreaOfInterest(o["lon_deg"], o["lat_deg"], o["lon_deg"], o["lat_deg"])
         codes = [int(i.code) for i in query_utm_crs_info(datum_name="WGS 84",
@@ -160,7 +162,7 @@ def _check_wkt_header(path, las):
 def test_las_round_trip(tmp_path, rng, origin, epsg):
     xyz, rgb = _cloud(rng)
     path = tmp_path / "cloud.las"
-    info = export.write_las(path, xyz, rgb, origin)
+    info = las_out.write_las(path, xyz, rgb, origin)
     assert info["epsg"] == epsg and info["scale"] == [0.001] * 3 and info["count"] == len(xyz)
     assert info["file"] == "cloud.las" and info["format"] == "las"
     assert info["heights"] == "ellipsoidal"
@@ -200,7 +202,7 @@ def test_las_round_trip(tmp_path, rng, origin, epsg):
 def test_las_crs_is_wkt1_with_ellipsoidal_heights(tmp_path, rng, origin, epsg):
     xyz, rgb = _cloud(rng, 100)
     path = tmp_path / "cloud.las"
-    export.write_las(path, xyz, rgb, origin)
+    las_out.write_las(path, xyz, rgb, origin)
     crs, wkt = _check_wkt_header(path, laspy.read(path))
     # WKT1 has no 3-D projected CRS: GDAL's and PDAL's form, a COMPD_CS with an ellipsoidal
     # VERT_CS (datum type 2002), which PROJ reads back as the UTM zone made 3-D
@@ -219,15 +221,15 @@ def test_las_crs_is_wkt1_with_ellipsoidal_heights(tmp_path, rng, origin, epsg):
     assert crs == pyproj.CRS.from_epsg(epsg).to_3d()
     # what PROJ writes for the CRS it read is what the file holds
     assert crs.to_wkt(pyproj.enums.WktVersion.WKT1_GDAL) == wkt
-    assert export.las_crs(epsg) == crs
+    assert las_out.las_crs(epsg) == crs
 
 
 def test_laz_round_trip(tmp_path, rng):
     xyz, rgb = _cloud(rng, 5000)
     las_path, laz_path = tmp_path / "cloud.las", tmp_path / "cloud.laz"
     day = datetime.date(2024, 5, 17)
-    info_las = export.write_las(las_path, xyz, rgb, LUND, day)
-    info_laz = export.write_las(laz_path, xyz, rgb, LUND, day)
+    info_las = las_out.write_las(las_path, xyz, rgb, LUND, day)
+    info_laz = las_out.write_las(laz_path, xyz, rgb, LUND, day)
     assert info_laz["file"] == "cloud.laz" and info_laz["format"] == "laz"
     assert {k: v for k, v in info_laz.items() if k not in ("file", "format")} \
         == {k: v for k, v in info_las.items() if k not in ("file", "format")}
@@ -243,20 +245,20 @@ def test_laz_round_trip(tmp_path, rng):
     assert wkt_b == wkt_a and crs_b == crs_a
     assert b.header.system_identifier == a.header.system_identifier
     # the same bytes for the same cloud
-    export.write_las(tmp_path / "again.laz", xyz, rgb, LUND, day)
+    las_out.write_las(tmp_path / "again.laz", xyz, rgb, LUND, day)
     assert (tmp_path / "again.laz").read_bytes() == laz_path.read_bytes()
 
 
 def test_las_options_checked(tmp_path, rng):
     xyz, rgb = _cloud(rng, 10)
     with pytest.raises(ValueError, match="ellipsoidal, egm2008"):
-        export.write_las(tmp_path / "cloud.las", xyz, rgb, LUND, heights="geoid")
+        las_out.write_las(tmp_path / "cloud.las", xyz, rgb, LUND, heights="geoid")
     with pytest.raises(ValueError, match=r"\.las or \.laz"):
-        export.write_las(tmp_path / "cloud.xyz", xyz, rgb, LUND)
+        las_out.write_las(tmp_path / "cloud.xyz", xyz, rgb, LUND)
     with pytest.raises(ValueError, match="las, laz"):
-        export.check_las_options("ellipsoidal", "copc")
-    assert export.las_file_name("laz") == "cloud.laz" and export.las_file_name() == "cloud.las"
-    export.check_las_options("ellipsoidal", "laz")
+        las_out.check_las_options("ellipsoidal", "copc")
+    assert las_out.las_file_name("laz") == "cloud.laz" and las_out.las_file_name() == "cloud.las"
+    las_out.check_las_options("ellipsoidal", "laz")
     assert list(tmp_path.iterdir()) == []
 
 
@@ -281,16 +283,16 @@ def test_egm2008_missing_grid(tmp_path, rng, proj_data_dir):
     out.mkdir()
     xyz, rgb = _cloud(rng, 10)
     with pytest.raises(BadInputError) as err:
-        export.write_las(out / "cloud.las", xyz, rgb, LUND, heights="egm2008")
+        las_out.write_las(out / "cloud.las", xyz, rgb, LUND, heights="egm2008")
     text = str(err.value)
     if "needs PROJ's EGM2008" not in text:  # pragma: no cover - a grid in PROJ's user folder
         pytest.skip(f"the EGM2008 grid is installed outside PROJ_DATA here: {text}")
     assert "\n" not in text
-    assert export.EGM2008_GRID in text and "pyproj sync" in text and "PROJ_DATA" in text
+    assert las_out.EGM2008_GRID in text and "pyproj sync" in text and "PROJ_DATA" in text
     assert 'las_heights = "egm2008"' in text and 'las_heights = "ellipsoidal"' in text
     assert pyproj.network.is_network_enabled()  # restored
-    with pytest.raises(BadInputError, match=export.EGM2008_GRID):
-        export.check_las_options("egm2008", "las")
+    with pytest.raises(BadInputError, match=las_out.EGM2008_GRID):
+        las_out.check_las_options("egm2008", "las")
     assert list(out.iterdir()) == []  # nothing half-written
 
 
@@ -309,8 +311,8 @@ def test_egm2008_heights_with_a_grid(tmp_path, rng, proj_data_dir):
     pyproj.datadir.append_data_dir(str(grids))
     xyz, rgb = _cloud(rng, 500)
     e_path, o_path = tmp_path / "ellipsoidal.las", tmp_path / "egm2008.laz"
-    export.write_las(e_path, xyz, rgb, LUND)
-    info = export.write_las(o_path, xyz, rgb, LUND, heights="egm2008")
+    las_out.write_las(e_path, xyz, rgb, LUND)
+    info = las_out.write_las(o_path, xyz, rgb, LUND, heights="egm2008")
     assert info["heights"] == "egm2008" and "3855" in info["crs"]
     e, o = laspy.read(e_path), laspy.read(o_path)
     np.testing.assert_array_equal(o.x, e.x)
@@ -354,7 +356,7 @@ def _cameras(rng: np.random.Generator, n: int = 12):
 
 def test_cameras_geojson(tmp_path, rng):
     names, t, enu, R, sig = _cameras(rng)
-    data = export.cameras_geojson(names, t, enu, R, sig, PERTH)
+    data = geojson.cameras_geojson(names, t, enu, R, sig, PERTH)
     fc = json.loads(data)
     assert fc["type"] == "FeatureCollection" and len(fc["features"]) == len(names)
     lat0, lon0, h0 = PERTH["lat_deg"], PERTH["lon_deg"], PERTH["h_m"]
@@ -374,7 +376,7 @@ def test_cameras_geojson(tmp_path, rng):
 
     path = tmp_path / "cameras.geojson"
     path.write_bytes(data)
-    back = export.read_cameras_geojson(path)
+    back = geojson.read_cameras_geojson(path)
     assert back["names"] == names and back["enu_origin"] == PERTH
     assert np.abs(back["world_from_camera"] - R).max() <= rotation_max_error
     np.testing.assert_array_equal(back["sigma_enu_m"], sig)
@@ -386,10 +388,10 @@ def test_quat_from_matrix_round_trip(rng):
     angles = rng.uniform(0.0, np.pi, size=(2000, 1))
     angles[:200] = np.pi  # half turns, where the quaternion's sign pattern is easiest to lose
     R = exp_so3(axes * angles)
-    q = export.quat_from_matrix(R)
+    q = quat_from_matrix(R)
     assert np.all(q[:, 0] >= 0.0)
     assert np.abs(np.linalg.norm(q, axis=1) - 1.0).max() <= quaternion_max_norm_error
-    assert np.abs(export.matrix_from_quat(q) - R).max() <= 1e-12
+    assert np.abs(geojson.matrix_from_quat(q) - R).max() <= 1e-12
     for i in (0, 1, 250):
         for axis in np.eye(3):
             assert np.abs(_rotate_by_quaternion(q[i], axis) - R[i] @ axis).max() \
@@ -399,9 +401,9 @@ def test_quat_from_matrix_round_trip(rng):
 def test_cameras_geojson_bad_input(rng):
     names, t, enu, R, sig = _cameras(rng, 3)
     with pytest.raises(ValueError, match="rotations"):
-        export.cameras_geojson(names, t, enu, R * 1.1, sig, PERTH)
+        geojson.cameras_geojson(names, t, enu, R * 1.1, sig, PERTH)
     with pytest.raises(ValueError, match="shape"):
-        export.cameras_geojson(names, t[:2], enu, R, sig, PERTH)
+        geojson.cameras_geojson(names, t[:2], enu, R, sig, PERTH)
 
 
 # --- atomic writes -------------------------------------------------------------------------------
@@ -413,12 +415,12 @@ def _boom(*args, **kwargs):
 def test_ply_failed_write_keeps_previous_file(tmp_path, rng, monkeypatch):
     xyz, rgb = _cloud(rng, 50)
     path = tmp_path / "cloud.ply"
-    export.write_ply(path, xyz, rgb, PERTH)
+    ply.write_ply(path, xyz, rgb, PERTH)
     before = path.read_bytes()
     # the header is already in the temporary file when the vertices fail
-    monkeypatch.setattr(export, "_vertex_records", _boom)
+    monkeypatch.setattr(ply, "_vertex_records", _boom)
     with pytest.raises(OSError, match="simulated"):
-        export.write_ply(path, xyz + 1.0, rgb, PERTH)
+        ply.write_ply(path, xyz + 1.0, rgb, PERTH)
     assert path.read_bytes() == before
     assert [p.name for p in tmp_path.iterdir()] == ["cloud.ply"]
 
@@ -426,7 +428,7 @@ def test_ply_failed_write_keeps_previous_file(tmp_path, rng, monkeypatch):
 def test_las_failed_write_keeps_previous_file(tmp_path, rng, monkeypatch):
     xyz, rgb = _cloud(rng, 50)
     path = tmp_path / "cloud.las"
-    export.write_las(path, xyz, rgb, LUND)
+    las_out.write_las(path, xyz, rgb, LUND)
     before = path.read_bytes()
 
     def half_write(self, destination, *args, **kwargs):
@@ -435,16 +437,16 @@ def test_las_failed_write_keeps_previous_file(tmp_path, rng, monkeypatch):
 
     monkeypatch.setattr(laspy.LasData, "write", half_write)
     with pytest.raises(OSError, match="simulated"):
-        export.write_las(path, xyz + 1.0, rgb, LUND)
+        las_out.write_las(path, xyz + 1.0, rgb, LUND)
     assert path.read_bytes() == before
     assert [p.name for p in tmp_path.iterdir()] == ["cloud.las"]
 
 
 def test_failed_first_write_leaves_nothing(tmp_path, rng, monkeypatch):
     xyz, rgb = _cloud(rng, 5)
-    monkeypatch.setattr(export, "_vertex_records", _boom)
+    monkeypatch.setattr(ply, "_vertex_records", _boom)
     with pytest.raises(OSError):
-        export.write_ply(tmp_path / "cloud.ply", xyz, rgb, PERTH)
+        ply.write_ply(tmp_path / "cloud.ply", xyz, rgb, PERTH)
     assert list(tmp_path.iterdir()) == []
 
 
@@ -455,8 +457,8 @@ def test_las_options_in_fusemap_toml_and_cli(tmp_path):
     from pipeline.options import CHOICES, apply_section
     from pipeline.run import RunOptions
 
-    assert CHOICES["run"]["las_heights"] == export.LAS_HEIGHTS
-    assert CHOICES["run"]["las_format"] == export.LAS_FORMATS
+    assert CHOICES["run"]["las_heights"] == las_out.LAS_HEIGHTS
+    assert CHOICES["run"]["las_format"] == las_out.LAS_FORMATS
     toml = tmp_path / "fusemap.toml"
     o = apply_section(RunOptions(), {"las_heights": "egm2008", "las_format": "laz"}, toml, "run")
     assert (o.las_heights, o.las_format) == ("egm2008", "laz")

@@ -1,5 +1,5 @@
 """pipeline.outputs.view: headless PNG renders of synthetic out/ folders written by
-pipeline.outputs.export: one
+pipeline.outputs.ply and .geojson: one
 view, and view.png's three panels; frusta sized to the scene from a 5 cm object to an 800 m
 survey."""
 
@@ -12,7 +12,7 @@ import pytest
 from matplotlib.image import imread
 
 from pipeline.errors import BadInputError, FusemapError
-from pipeline.outputs import export, view
+from pipeline.outputs import geojson, ply, view, view_scene
 
 min_pixel_std = 5.0
 min_fraction_not_background = 0.01
@@ -38,7 +38,7 @@ def out_dir(tmp_path, rng):
     rgb = np.vstack([np.full((len(ground), 3), 110),
                      np.column_stack([np.full(len(box), 20), 60 + 90 * box[:, 0] ** 2,
                                       100 + 70 * box[:, 2]])]).astype(np.uint8)
-    export.write_ply(tmp_path / "cloud.ply", xyz, rgb, ORIGIN)
+    ply.write_ply(tmp_path / "cloud.ply", xyz, rgb, ORIGIN)
 
     n = 8
     a = np.linspace(0.0, 2 * np.pi, n, endpoint=False)
@@ -50,7 +50,7 @@ def out_dir(tmp_path, rng):
         x = np.cross(z, [0.0, 0.0, 1.0])
         x /= np.linalg.norm(x)
         R.append(np.column_stack([x, np.cross(z, x), z]))
-    data = export.cameras_geojson([f"IMG_{i}.jpg" for i in range(n)], 1.7e9 + np.arange(n),
+    data = geojson.cameras_geojson([f"IMG_{i}.jpg" for i in range(n)], 1.7e9 + np.arange(n),
                                   centres, np.array(R), np.full((n, 3), 0.5), ORIGIN)
     (tmp_path / "cameras.geojson").write_bytes(data)
     return tmp_path
@@ -68,7 +68,7 @@ def _check_image(path, width, height):
 
 def _open3d_or_skip():
     try:
-        view._render_open3d(view.Scene(np.zeros((1, 3)), None, np.zeros((0, 3)),
+        view._render_open3d(view_scene.Scene(np.zeros((1, 3)), None, np.zeros((0, 3)),
                                        np.zeros((0, 3, 3)), None), 32, 32, "top", 1.0)
     except FusemapError as e:
         pytest.skip(f"no headless open3d renderer here: {e}")
@@ -147,9 +147,9 @@ def _look_at(centres, target):
 
 def _write_scene(folder, xyz, rgb, centres, R):
     folder.mkdir(parents=True, exist_ok=True)
-    export.write_ply(folder / "cloud.ply", xyz, rgb, ORIGIN)
+    ply.write_ply(folder / "cloud.ply", xyz, rgb, ORIGIN)
     n = len(centres)
-    data = export.cameras_geojson([f"IMG_{i:04d}.jpg" for i in range(n)],
+    data = geojson.cameras_geojson([f"IMG_{i:04d}.jpg" for i in range(n)],
                                   1.7e9 + np.arange(n), centres, R, np.full((n, 3), 0.5), ORIGIN)
     (folder / "cameras.geojson").write_bytes(data)
     return folder
@@ -271,7 +271,7 @@ def test_frusta_sized_to_the_scene(tmp_path, rng, scene):
 
 def _scene(rng, which, scale=1.0):
     xyz, rgb, centres, R = SCENES[which](rng)
-    return view.Scene(xyz * scale, rgb, centres * scale, R, ORIGIN)
+    return view_scene.Scene(xyz * scale, rgb, centres * scale, R, ORIGIN)
 
 
 def test_frustum_depth_follows_the_scene():
@@ -283,24 +283,25 @@ def test_frustum_depth_follows_the_scene():
             scaled = _scene(np.random.default_rng(3), which, scale)
             assert scaled.frustum_depth_m() == pytest.approx(depth * scale, rel=1e-9)
         # never more than the shares of the cloud, of the cameras' spread and spacing
-        assert depth <= view.FRUSTUM_CLOUD_FRACTION * base.cloud_extent_m() * (1 + 1e-12)
-        assert depth <= view.FRUSTUM_SPREAD_FRACTION * base.camera_spread_m() * (1 + 1e-12)
-        assert depth <= view.FRUSTUM_SPACING_FRACTION * base.camera_spacing_m() * (1 + 1e-12)
+        assert depth <= view_scene.FRUSTUM_CLOUD_FRACTION * base.cloud_extent_m() * (1 + 1e-12)
+        assert depth <= view_scene.FRUSTUM_SPREAD_FRACTION * base.camera_spread_m() * (1 + 1e-12)
+        assert depth <= view_scene.FRUSTUM_SPACING_FRACTION * base.camera_spacing_m() * (1 + 1e-12)
         # and so neighbouring frusta (base 2 x depth x tan x aspect wide) do not touch
-        width = 2 * depth * view.FRUSTUM_TAN_HALF_HEIGHT * view.FRUSTUM_ASPECT
+        width = 2 * depth * view_scene.FRUSTUM_TAN_HALF_HEIGHT * view_scene.FRUSTUM_ASPECT
         assert width < base.camera_spacing_m()
     survey = _scene(np.random.default_rng(3), "large")
     assert survey.camera_spacing_m() == pytest.approx(800 * 0.84 / 11)
     # no cameras to compare with: a share of the cloud; one camera, no cloud: 1 m
-    lone = view.Scene(survey.xyz_enu_m, None, survey.camera_enu_m[:1],
+    lone = view_scene.Scene(survey.xyz_enu_m, None, survey.camera_enu_m[:1],
                       survey.world_from_camera[:1], ORIGIN)
     assert lone.frustum_depth_m() == pytest.approx(
-        view.FRUSTUM_CLOUD_FRACTION * survey.cloud_extent_m())
-    alone = view.Scene(np.zeros((0, 3)), None, np.zeros((1, 3)), np.eye(3)[None], ORIGIN)
+        view_scene.FRUSTUM_CLOUD_FRACTION * survey.cloud_extent_m())
+    alone = view_scene.Scene(np.zeros((0, 3)), None, np.zeros((1, 3)), np.eye(3)[None], ORIGIN)
     assert alone.frustum_depth_m() == 1.0
     # cameras at the same place (a tripod) are no spacing
-    tripod = view.Scene(survey.xyz_enu_m, None, np.zeros((5, 3)), np.tile(np.eye(3), (5, 1, 1)),
-                        ORIGIN)
+    tripod = view_scene.Scene(survey.xyz_enu_m, None, np.zeros((5, 3)),
+                              np.tile(np.eye(3), (5, 1, 1)),
+                              ORIGIN)
     assert tripod.camera_spacing_m() == 0.0 and tripod.frustum_depth_m() > 0
 
 

@@ -1,0 +1,57 @@
+"""``report.json`` and ``timings.json``: what a run did, as JSON.  report.json leaves out the
+wall-clock times (every ``timings_s``), so that equal inputs give equal bytes; they go to
+timings.json, keyed by where they were (``"timings_s"``, ``"log.timings_s"``, ...).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+
+def split_timings(report: dict[str, Any]) -> tuple[dict[str, Any], dict[str, Any]]:
+    """report.json's content without wall-clock times (so that equal inputs give equal bytes)
+    and the times, which go to timings.json."""
+    def strip(d: Any, path: str, out: dict[str, Any]) -> Any:
+        if not isinstance(d, dict):
+            return d
+        keep = {}
+        for k, v in d.items():
+            where = f"{path}.{k}" if path else k
+            if k == "timings_s":
+                out[where] = v
+            else:
+                keep[k] = strip(v, where, out)
+        return keep
+
+    times: dict[str, Any] = {}
+    return strip(report, "", times), times
+
+
+def json_default(x: Any) -> Any:
+    """``json.dumps``'s ``default`` for numpy scalars and arrays (as Python numbers, lists)."""
+    if isinstance(x, np.generic):
+        return x.item()
+    if isinstance(x, np.ndarray):
+        return x.tolist()
+    raise TypeError(type(x))
+
+
+def json_bytes(content: Any) -> bytes:
+    """The bytes of a fusemap JSON output: indented by 2, numpy values as plain numbers, a
+    final newline."""
+    return (json.dumps(content, indent=2, default=json_default) + "\n").encode()
+
+
+def report_files(report: dict[str, Any]) -> tuple[bytes, bytes]:
+    """(report.json, timings.json) bytes of a report (:func:`split_timings`)."""
+    plain, times = split_timings(report)
+    return json_bytes(plain), json_bytes(times)
+
+
+def read_json(path: Path | str) -> Any:
+    """A JSON output read back."""
+    return json.loads(Path(path).read_text(encoding="utf-8"))
