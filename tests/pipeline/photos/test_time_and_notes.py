@@ -118,7 +118,11 @@ def naive_photos(folder: Path, rng: np.random.Generator, n: int) -> None:
 
 def test_run_reports_each_kind_of_note_once(tmp_path: Path, rng: np.random.Generator) -> None:
     from pipeline.project import Project
-    from pipeline.run import _photo_notes, _photos
+    from pipeline.stages.photo_set import photo_notes, read_photos
+
+    def _photos(project: Project, timezone: str = "") -> tuple:
+        photos = read_photos(project, timezone)
+        return photos.paths, photos.metas, photos.warnings
 
     n = 23
     project = Project(tmp_path / "proj")
@@ -131,7 +135,7 @@ def test_run_reports_each_kind_of_note_once(tmp_path: Path, rng: np.random.Gener
                         f"{n} photos: {note} (first: IMG_0001.jpg)"]
     assert all(m.time_source == "DateTimeOriginal+offset from GPS time" for m in metas)
     # report.json keeps each photo's notes
-    notes = _photo_notes(paths, metas)
+    notes = photo_notes(paths, metas)
     assert sorted(notes) == [f"IMG_{i + 1:04d}.jpg" for i in range(n)]
     assert all(v == [note] for v in notes.values())
 
