@@ -13,7 +13,7 @@ import pymap3d
 import pytest
 
 from fusion_core.rotation import G, exp_so3, heading_of, quat_from_matrix, rz
-from pipeline.io.sensorlog import read_logs
+from pipeline.io import read_logs
 from pipeline.stages.headings import (
     DISTURBED_SIGMA_RAD,
     declination_deg,
@@ -22,7 +22,7 @@ from pipeline.stages.headings import (
     orientation_headings,
 )
 
-REAL = Path(__file__).resolve().parents[1] / "data" / "real"
+REAL = Path(__file__).resolve().parents[2] / "data" / "real"
 
 #: the synthetic Earth field of the brief: 50 uT, dip 60 deg, declination 10 deg east
 FIELD_UT = 50.0

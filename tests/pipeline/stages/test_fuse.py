@@ -80,7 +80,7 @@ def test_given_headings_replace_the_motion_fit_and_hold_the_track():
 
 
 def test_geotags_join_the_gnss_fixes_in_time_order():
-    from pipeline.io.sensorlog import GnssFixes
+    from pipeline.io import GnssFixes
     from pipeline.stages.fuse import with_geotags
 
     n = 5
@@ -114,3 +114,84 @@ def test_good_log_has_no_warnings_and_a_jump_is_reported():
     assert any("GNSS fixes" in w for w in bad.report["warnings"])
     # the counts come from the mask the result carries
     assert bad.report["gnss_fixes_rejected_3d"] == int(bad.fix_rejected.sum())
+
+
+#: residuals the result carries are the fix minus the track interpolated at the fix's time:
+#: equal to float rounding
+residual_atol_m = 1e-9
+
+
+def _inputs(duration_s: float = 10.0, seed: int = 1):
+    import pymap3d
+
+    from pipeline.io import GnssFixes
+    from pipeline.stages.fuse import FusionInputs
+
+    sim = simulate(SimulationOptions(scenario="stationary", duration_s=duration_s, seed=seed))
+    t0 = 1.78e9
+    lat, lon, h = pymap3d.enu2geodetic(*sim.gnss.enu_m.T, -32.0, 115.9, 20.0)
+    n = sim.gnss.t_s.size
+    gnss = GnssFixes(sim.gnss.t_s + t0, lat, lon, h, np.full(n, 2.0), np.full(n, 3.0),
+                     np.full(n, np.nan), np.full(n, np.nan), "test")
+    return FusionInputs(accel=(sim.accel.t_s + t0, sim.accel.f_m_s2),
+                        gyro=(sim.gyro.t_s + t0, sim.gyro.w_rad_s), gnss=gnss)
+
+
+def test_fusion_inputs_are_a_dataclass_with_a_read_only_mapping_view():
+    streams = _inputs()
+    assert streams["gnss"] is streams.gnss and streams.get("accel") is streams.accel
+    assert streams.get("magnetometer") is None and "orientation" in streams
+    with pytest.raises(KeyError):
+        streams["nope"]
+    tags = {"t_s": [], "lat_deg": [], "lon_deg": [], "h_m": [], "accuracy_m": []}
+    more = streams.with_extras(geotags=tags)
+    assert more.geotags is tags and more.gyro is streams.gyro and streams.geotags is None
+
+
+def test_engine_and_status_are_enums_with_the_report_strings():
+    from pipeline.stages.fuse import (
+        FUSE_MODES,
+        FusionEngine,
+        FusionMode,
+        FusionStatus,
+        fuse_streams,
+    )
+
+    assert FUSE_MODES == ("default", "blocks", "paper") == tuple(FusionMode)
+    streams = _inputs()
+    inertial = fuse_streams(streams, FuseOptions())
+    assert inertial.engine is FusionEngine.INERTIAL
+    assert inertial.report["engine"] == FusionEngine.INERTIAL
+    assert inertial.status is FusionStatus(inertial.report["status"])
+    blocks = fuse_streams(streams, FuseOptions(mode=FusionMode.BLOCKS.value))
+    assert blocks.engine is FusionEngine.BLOCKS
+    assert blocks.report["engine"].startswith(FusionEngine.BLOCKS)
+    assert "status" not in blocks.report  # report.json as before: the blocks report none
+    assert blocks.status is (FusionStatus.OK if blocks.report["converged"]
+                             else FusionStatus.NOT_CONVERGED)
+    for res in (inertial, blocks):
+        n = res.fix_t_unix_s.size
+        assert res.fix_enu_m.shape == res.fix_sigma_m.shape == res.fix_residual_m.shape == (n, 3)
+        track = np.column_stack([np.interp(res.fix_t_unix_s, res.t_unix_s, res.enu_m[:, k])
+                                 for k in range(3)])
+        inside = np.isfinite(res.fix_residual_m[:, 0])
+        assert inside.any()
+        np.testing.assert_allclose(res.fix_residual_m[inside], (res.fix_enu_m - track)[inside],
+                                   atol=residual_atol_m)
+
+
+def test_a_cached_fusion_is_the_fusion(tmp_path):
+    from pipeline.cache import StageCache
+    from pipeline.project import Project
+    from pipeline.stages.fuse import fuse_cached
+
+    streams = _inputs()
+    cache = StageCache(tmp_path / "cache")
+    first = fuse_cached(Project(tmp_path), streams, FuseOptions(), cache, digest=["log"])
+    again = fuse_cached(Project(tmp_path), streams, FuseOptions(), cache, digest=["log"])
+    assert cache.hits == ["fusion"]
+    for a in ("t_unix_s", "enu_m", "fix_rejected", "fix_enu_m", "fix_sigma_m",
+              "fix_residual_m"):
+        np.testing.assert_array_equal(getattr(again, a), getattr(first, a))
+    assert (again.engine, again.status) == (first.engine, first.status)
+    assert again.report == first.report

@@ -1,0 +1,170 @@
+"""What the fuse stage is told and what it returns: :class:`FuseOptions` (``[fuse]``),
+:class:`FuseResult`, the engine and outcome enums, and the rule that picks the engine.
+
+The enums are :class:`enum.StrEnum` whose values are the strings report.json has always
+carried, so a report is unchanged whether it is written from the enum or the string.
+"""
+
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from fusion_core import AngularRate, PositionFixes, SpecificForce
+from fusion_core.inertial import InertialStatus
+
+__all__ = [
+    "FUSE_MODES",
+    "MAX_INERTIAL_GNSS_SIGMA_M",
+    "MIN_IMU_COVER",
+    "MIN_IMU_RATE_HZ",
+    "FuseOptions",
+    "FuseResult",
+    "FusionEngine",
+    "FusionMode",
+    "FusionStatus",
+    "imu_covers",
+    "inertial_applies",
+]
+
+
+class FusionMode(enum.StrEnum):
+    """``[fuse] mode``: the engine asked for (``FuseOptions.mode`` holds the value)."""
+
+    DEFAULT = "default"  # the joint inertial chain when the log allows it, else the blocks
+    BLOCKS = "blocks"  # per-axis mixture blocks, the IMU summarised
+    PAPER = "paper"  # per-axis blocks, a rigid body per sample (Hollick et al. 2016)
+
+
+#: the fusion modes (FuseOptions.mode)
+FUSE_MODES = tuple(m.value for m in FusionMode)
+
+
+class FusionEngine(enum.StrEnum):
+    """The engine that fused (report.json's ``engine`` starts with the value)."""
+
+    INERTIAL = "inertial chain (motion, IMU biases, heading mixture)"
+    BLOCKS = "per-axis mixture blocks"
+
+
+class FusionStatus(enum.StrEnum):
+    """How a fusion ended, an expected outcome and not an error.  The inertial engine's values
+    are :class:`fusion_core.inertial.InertialStatus`'s (report.json's ``status``); the blocks
+    report no status of their own, only ``converged``."""
+
+    OK = InertialStatus.OK.value
+    RECOVERED = InertialStatus.RECOVERED.value
+    DIVERGED = InertialStatus.DIVERGED.value
+    NOT_CONVERGED = "not converged"  # the blocks: a solve ran out of sweeps
+
+    @classmethod
+    def of_report(cls, report: dict[str, Any]) -> FusionStatus:
+        """The status a fusion's report.json part records (a cached fusion's)."""
+        if "status" in report:
+            return cls(report["status"])
+        return cls.OK if report.get("converged", True) else cls.NOT_CONVERGED
+
+
+@dataclass
+class FuseOptions:
+    """``[fuse]`` in fusemap.toml."""
+
+    mode: str = FusionMode.DEFAULT.value  # a FusionMode value: "default" (joint inertial
+    #                        chain: motion, IMU biases, heading mixture), "blocks" (per-axis
+    #                        mixture blocks, IMU summarised) or "paper" (per-axis blocks, a
+    #                        rigid body per sample)
+    rate_hz: float = 10.0  # default / blocks mode: rigid bodies per second (plus every fix)
+    jerk_psd: float = 0.0  # white jerk PSD of the motion model, (m/s^3)^2/Hz; 0 = from data
+    accel_sigma_m_s2: float = 0.03  # accelerometer white noise, one sigma (paper Table 1)
+    gyro_sigma_rad_s: float = float(np.deg2rad(0.055))  # gyroscope white noise (Table 1)
+    gnss_outlier_prob: float = 0.05  # prior share of wrong GNSS fixes (the uniform part)
+    reject_fix_chi2: float = 16.27  # a fix whose 3-D residual exceeds this (chi2, 3 dof,
+    #                                 p = 0.999) after the first solve is dropped whole; 0: keep
+    default_gnss_accuracy_m: float = 10.0  # when a fix reports no accuracy
+    preintegrate: bool = True  # default mode: IMU-driven motion model (else point summaries)
+    max_imu_gap_s: float = 0.5  # IMU gaps longer than this are not bridged by preintegration
+    zero_velocity: bool = True  # default mode: v = 0 where the IMU shows the phone at rest
+    heading_from_motion: bool = True  # resolve the heading from accelerometer + GNSS
+    refine_heading: bool = True  # default mode: profile the heading over the whole log
+    refine_rate_hz: float = 5.0  # rigid bodies per second of the profiling graph
+    motion_window_s: float = 30.0  # window of the heading-from-motion fit
+    max_iterations: int = 20  # engine sweeps
+    threads: int = 2  # engine threads
+    kernels: int = 5  # Gaussian kernels per message (K)
+    accel_bias_sigma_m_s2: float = 0.1  # default mode: prior one-sigma of the residual
+    #                                     accelerometer bias (calibration.toml is its mean)
+    gyro_bias_sigma_deg_s: float = 0.1  # default mode: prior one-sigma, gyroscope bias
+    accel_bias_rw: float = 0.002  # default mode: accelerometer bias drift, m/s^2 per sqrt(s)
+    gyro_bias_rw_deg_s: float = 0.001  # default mode: gyro bias drift, deg/s per sqrt(s)
+    heading_kernels: int = 12  # default mode: kernels of the initial heading mixture
+    gnss_velocity: bool = True  # default mode: the fixes' speed and bearing as velocity
+    compass: bool = True  # default mode: headings from the phone's orientation stream or
+    #                       magnetometer (WMM declination) as constant nodes
+
+
+def _no_fixes() -> NDArray[np.float64]:
+    return np.zeros((0, 3))
+
+
+@dataclass
+class FuseResult:
+    """What the fusion produced (times are UTC unix seconds, positions ENU metres about
+    ``origin``)."""
+
+    t_unix_s: NDArray[np.float64]
+    enu_m: NDArray[np.float64]
+    sigma_enu_m: NDArray[np.float64]
+    velocity_m_s: NDArray[np.float64]
+    world_from_device: NDArray[np.float64]
+    heading_sigma_rad: NDArray[np.float64]
+    origin: dict[str, float]
+    report: dict[str, Any] = field(default_factory=dict)
+    #: every position fix the fusion saw (log fixes, geotags, SfM centres; UTC) and whether
+    #: it was rejected: the one source of the rejected-fix counts and marks
+    fix_t_unix_s: NDArray[np.float64] = field(default_factory=lambda: np.zeros(0))
+    fix_rejected: NDArray[np.bool_] = field(default_factory=lambda: np.zeros(0, dtype=bool))
+    #: those fixes in ENU about ``origin``, the one-sigma per axis the fusion gave them, and
+    #: their residual (fix minus the fused track at the fix's time, NaN outside the track),
+    #: as :func:`pipeline.stages.fix_check.fix_agreement` judged them
+    fix_enu_m: NDArray[np.float64] = field(default_factory=_no_fixes)
+    fix_sigma_m: NDArray[np.float64] = field(default_factory=_no_fixes)
+    fix_residual_m: NDArray[np.float64] = field(default_factory=_no_fixes)
+    engine: FusionEngine = FusionEngine.BLOCKS
+    status: FusionStatus = FusionStatus.OK
+
+
+#: the inertial chain needs both IMU streams at this rate at least, over this share of the
+#: fixes' time span (else the per-axis blocks fuse what there is)
+MIN_IMU_RATE_HZ = 5.0
+MIN_IMU_COVER = 0.5
+
+
+#: fixes worse than this (median horizontal sigma, e.g. indoors) cannot bound an inertial
+#: chain's drift (a phone's bias integrates to hundreds of metres in a minute): such logs are
+#: fused by the per-axis blocks, whose motion prior keeps the track smooth
+MAX_INERTIAL_GNSS_SIGMA_M = 10.0
+
+
+def imu_covers(accel: SpecificForce, gyro: AngularRate, fixes: PositionFixes) -> bool:
+    """Whether the log has an IMU the inertial chain can run on: both streams at
+    ``MIN_IMU_RATE_HZ`` at least over ``MIN_IMU_COVER`` of the fixes' time span."""
+    if min(accel.t_s.size, gyro.t_s.size) < 10:
+        return False
+    lo, hi = max(accel.t_s[0], gyro.t_s[0]), min(accel.t_s[-1], gyro.t_s[-1])
+    rate = min(accel.t_s.size, gyro.t_s.size) / max(hi - lo, 1e-9)
+    span = max(float(np.ptp(fixes.t_s)), 1e-9)
+    cover = (min(hi, fixes.t_s[-1]) - max(lo, fixes.t_s[0])) / span
+    return bool(rate >= MIN_IMU_RATE_HZ and cover >= MIN_IMU_COVER)
+
+
+def inertial_applies(fixes: PositionFixes, accel: SpecificForce | None,
+                     gyro: AngularRate | None, options: FuseOptions) -> bool:
+    """The engine choice: the inertial chain in ``default`` mode when the log has an IMU it
+    can run on (:func:`imu_covers`) and fixes good enough to bound its drift."""
+    return (options.mode == FusionMode.DEFAULT and accel is not None and gyro is not None
+            and imu_covers(accel, gyro, fixes)
+            and float(np.median(fixes.sigma_m[:, :2])) <= MAX_INERTIAL_GNSS_SIGMA_M)
