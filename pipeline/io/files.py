@@ -1,7 +1,8 @@
 """Low-level input for the sensor-log readers: file sets (folder, zip, one file), safe zips,
-strict text decoding, CSV tables read by header name, number parsing.
+strict text decoding, CSV tables read by header name, number parsing, and the `Probe` and
+`Source` that `pipeline.io.registry` hands to each format's ``sniff`` and ``read``.
 
-Nothing here knows a log format; `pipeline.io.sensorlog` builds on it.  Every failure is a
+Nothing here knows a log format; the format modules build on it.  Every failure is a
 `BadInputError` naming the file and the fix; no csv/zip/Unicode exception escapes.
 """
 
@@ -198,6 +199,38 @@ def zip_fileset(data: bytes, label: str, limits: ZipLimits = DEFAULT_ZIP_LIMITS)
     return FileSet(label, readers, labels)
 
 
+@dataclass(frozen=True)
+class Probe:
+    """What format detection shows a format's ``sniff``: exactly one field is set.
+
+    path: one file on disk, before anything is read (formats read by seeks: a GoPro MP4);
+    text: a text file, whole (`read_log` of a file) or its first `SNIFF_BYTES` (a file of a
+        folder or zip);
+    header: the first non-blank line of a file of a folder, zip or sensors/ folder, split at
+        its delimiter and `norm`-alised (`csv_header`): how the files of a CSV export are known.
+    """
+
+    path: Path | None = None
+    text: str | None = None
+    header: tuple[str, ...] | None = None
+
+
+@dataclass(frozen=True)
+class Source:
+    """What a format's ``read`` gets: the input its ``sniff`` recognised.
+
+    label: how messages name the input; then the one of path (a `Probe.path` file), text (the
+    whole decoded text of a `Probe.text` file) or files + names (the files of one CSV export:
+    those with its header and those named like its files, `LogFormat.OWNS`).
+    """
+
+    label: str
+    path: Path | None = None
+    text: str | None = None
+    files: FileSet | None = None
+    names: tuple[str, ...] = ()
+
+
 def decode_text(data: bytes, label: str) -> str:
     """Strict UTF-8 (a BOM is dropped); BadInputError for empty, binary or non-UTF-8 content."""
     if not data.strip():
@@ -226,6 +259,19 @@ def sniff_text(head: bytes) -> str | None:
         if e.start < len(head) - 4:
             return None
         return head[:e.start].decode("utf-8-sig")
+
+
+def csv_header(head: bytes) -> tuple[str, ...] | None:
+    """The first non-blank line of `head` split at its delimiter (',', ';' or tab) and
+    `norm`-alised, or None if that line is not text (only that line is decoded: a bad byte
+    further down is reported with its row when the file is read)."""
+    first_bytes = next((ln for ln in head.splitlines() if ln.strip()), b"")
+    text = sniff_text(first_bytes)
+    if text is None:
+        return None
+    first = text.strip("\r\n")
+    delim = max((",", ";", "\t"), key=first.count)
+    return tuple(norm(c) for c in first.split(delim))
 
 
 def norm(name: str) -> str:

@@ -27,10 +27,10 @@ from typing import Any
 
 import numpy as np
 
-from pipeline.io.sensorlog import GnssFixes, SensorLog, Vector3Stream, write_sensor_logger
+from pipeline.io import GnssFixes, SensorLog, Vector3Stream, write_sensor_logger
 from pipeline.stages.calibrate import TABLE2, Calibration, write_calibration
 
-REAL = Path(__file__).resolve().parents[1] / "data" / "real"
+REAL = Path(__file__).resolve().parents[2] / "data" / "real"
 LUND_PHOTO = REAL / "mapillary_lund" / "01.jpg"
 PHYPHOX = REAL / "phyphox_indoor_walk"
 GNSSLOGGER = REAL / "gnsslogger_pixel_sample" / "gnss_log_pixel7.txt"
@@ -400,7 +400,7 @@ PHOTO_EXIF: dict[str, Any] = dict(
 
 def photo(root: Path, name: str = "photo.jpg", **changes: Any) -> Sample:
     """A real Lund photo with the EXIF a phone writes (`PHOTO_EXIF`, with `changes`)."""
-    from pipeline.photos.exif import write_photo_exif
+    from pipeline.photos import write_photo_exif
 
     path = root / name
     write_photo_exif(LUND_PHOTO, path, **{**PHOTO_EXIF, **changes})
@@ -449,7 +449,7 @@ def read_options(path: Path) -> dict[str, Any]:
     """fusemap.toml as the commands read it: the sections applied to the stages' options."""
     from pipeline.options import apply_section, read_options_file
     from pipeline.stages.fuse import FuseOptions
-    from pipeline.stages.sfm import SfmOptions
+    from pipeline.stages.sfm_options import SfmOptions
 
     sections = read_options_file(path)
     return {name: apply_section(cls(), sections.get(name), path, name)

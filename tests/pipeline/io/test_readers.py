@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from pipeline.errors import BadInputError, FusemapError
-from pipeline.io.sensorlog import (
+from pipeline.io import (
     GnssFixes,
     SensorLog,
     Vector3Stream,
@@ -22,8 +22,8 @@ from pipeline.io.sensorlog import (
     write_sensor_logger,
 )
 
-REPO_REAL = Path(__file__).resolve().parents[1] / "data" / "real"
-SHARED_REAL = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "real"
+REPO_REAL = Path(__file__).resolve().parents[2] / "data" / "real"
+SHARED_REAL = Path(__file__).resolve().parents[3].parent / "shared" / "data" / "real"
 
 time_atol_s = 1e-9  # Sensor Logger stores ns; float64 seconds must come back unchanged
 value_atol = 1e-9

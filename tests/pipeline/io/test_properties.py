@@ -31,16 +31,11 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from pipeline.errors import BadInputError, FusemapError
-from pipeline.io.sensorlog import (
-    HEIGHT_RANGE_M,
-    MAX_NORM,
-    MAX_UNIX_S,
-    MIN_UNIX_S,
-    SensorLog,
-    read_log,
-)
+from pipeline.io import SensorLog, read_log
+from pipeline.io.screening import HEIGHT_RANGE_M, MAX_NORM, MAX_UNIX_S, MIN_UNIX_S
 from pipeline.options import RANGES
-from pipeline.photos.exif import MAX_GRAVITY_G, PhotoMeta, read_photo_meta
+from pipeline.photos import PhotoMeta, read_photo_meta
+from pipeline.photos.exif import MAX_GRAVITY_G
 from pipeline.stages.calibrate import Calibration, read_calibration
 
 #: a reader is quiet on bad input: a numpy RuntimeWarning (overflow, invalid value) fails

@@ -38,11 +38,11 @@ import pytest
 import reader_inputs as ri
 
 from pipeline.errors import BadInputError, FusemapError
-from pipeline.io.sensorlog import SensorLog, read_log
-from pipeline.photos.exif import PhotoMeta, list_photos, read_photo_meta
+from pipeline.io import SensorLog, read_log
+from pipeline.photos import PhotoMeta, list_photos, read_photo_meta
 from pipeline.stages.calibrate import read_calibration
 from pipeline.stages.fuse import FuseOptions
-from pipeline.stages.sfm import SfmOptions
+from pipeline.stages.sfm_options import SfmOptions
 
 #: a reader is quiet on bad input: a numpy RuntimeWarning (overflow, invalid value) fails
 pytestmark = pytest.mark.filterwarnings("error::RuntimeWarning")

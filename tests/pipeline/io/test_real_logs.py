@@ -11,7 +11,7 @@ import pytest
 
 from cli.main import EXIT_OK, main
 
-DATA = Path(__file__).resolve().parents[1] / "data" / "real"
+DATA = Path(__file__).resolve().parents[2] / "data" / "real"
 #: the phyphox walk is a 116 m indoor loop with 22-669 m GNSS accuracy: the fused track must
 #: stay within the fixes' own spread of its start
 max_loop_gap_m = 60.0

@@ -14,10 +14,9 @@ import numpy as np
 import pytest
 
 from pipeline.errors import BadInputError
-from pipeline.io import gpmf
-from pipeline.io.sensorlog import read_log, read_logs
+from pipeline.io import gpmf, read_log, read_logs
 
-REAL = Path(__file__).resolve().parents[1] / "data" / "real" / "gopro_max_walk"
+REAL = Path(__file__).resolve().parents[2] / "data" / "real" / "gopro_max_walk"
 MP4 = REAL / "max-heromode.mp4"
 REF = REAL / "reference_decoding"
 needs_real = pytest.mark.skipif(not MP4.exists(), reason=f"{MP4} not available")
