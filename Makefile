@@ -42,7 +42,7 @@ bench: setup
 	$(BIN)/pip install -q -e '.[bench]'
 	$(BIN)/python benchmarks/bench_engine.py
 	$(BIN)/python benchmarks/bench_reduce.py
-	$(BIN)/python benchmarks/bench_fusion.py --png out/bench
+	$(BIN)/python -m benchmarks.bench_fusion --png out/bench
 
 clean:
 	rm -rf $(VENV) out

@@ -28,21 +28,17 @@ from __future__ import annotations
 import argparse
 import json
 import shutil
-import sys
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-if str(ROOT) not in sys.path:  # run as a script from a checkout
-    sys.path.insert(0, str(ROOT))
-
-from pipeline import run as run_stage  # noqa: E402
-from pipeline.project import Project  # noqa: E402
-from pipeline.simulate.drone import DroneOptions, insert_xmp, score_run, write_drone_project  # noqa: E402,E501
-from pipeline.stages import sfm  # noqa: E402
+from pipeline import run as run_stage
+from pipeline.project import Project
+from pipeline.simulate.dji_xmp import insert_xmp
+from pipeline.simulate.drone import DroneOptions, score_run, write_drone_project
+from pipeline.stages import sfm
 
 #: the issue's bars
 MAX_FLYING_HEIGHT_ERROR_M = 1.0

@@ -31,10 +31,12 @@ Plus one row for an independent project folder (``--independent``, default
 ``/work/shared/data/independent/walk_arc_biased``, scored against its ``truth.csv`` the same
 way; fusemap runs ``pipeline.stages.fuse.fuse_streams`` on ``load_log``'s streams).
 
-    python benchmarks/bench_fusion.py [--quick] [--seeds N] [--scenarios A,B] \
+From the repository root (it imports ``benchmarks.gtsam_baseline`` and ``benchmarks.independent``):
+
+    python -m benchmarks.bench_fusion [--quick] [--seeds N] [--scenarios A,B] \
         [--modes default,blocks] [--no-gtsam] [--json-out FILE] [--png DIR]
 
-``benchmarks/fusion_table.py FILE`` renders the rows as a markdown table and checks the bars.
+``python benchmarks/fusion_table.py FILE`` renders the rows as a markdown table and checks the bars.
 """
 
 from __future__ import annotations
@@ -49,19 +51,16 @@ from typing import Any
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-if str(ROOT) not in sys.path:  # run as a script from a checkout
-    sys.path.insert(0, str(ROOT))
-
-from benchmarks import gtsam_baseline  # noqa: E402
-from fusion_core.rotation import heading_of  # noqa: E402
-from pipeline.simulate.walk import (  # noqa: E402
+from benchmarks import gtsam_baseline, independent
+from fusion_core.rotation import heading_of
+from pipeline.project import Project
+from pipeline.simulate.walk import (
     PHONE_ACCEL_BIAS_RW,
     PHONE_GYRO_BIAS_RW,
     SimulationOptions,
     simulate,
 )
-from pipeline.stages.fuse import FuseOptions, fuse_local  # noqa: E402
+from pipeline.stages.fuse import FuseOptions, fuse_local, fuse_streams, load_log
 
 INDEPENDENT_DEFAULT = Path("/work/shared/data/independent/walk_arc_biased")
 INDEPENDENT_NAME = "independent_walk_arc_biased"
@@ -320,10 +319,6 @@ def run_case(name: str, sopts: SimulationOptions, modes=("default", "blocks"), g
 
 
 def run_independent(path: Path, modes=("default", "blocks"), gtsam=True) -> dict:
-    from benchmarks import independent
-    from pipeline.project import Project
-    from pipeline.stages.fuse import fuse_streams, load_log
-
     data = independent.load_project(path)
     if data["truth"] is None:
         raise ValueError(f"{path}: no truth.csv")
@@ -367,10 +362,10 @@ def run_independent(path: Path, modes=("default", "blocks"), gtsam=True) -> dict
 
 
 def _scatter(path: Path, gnss, fused, truth, title: str) -> None:
-    import matplotlib
+    import matplotlib  # heavy: loaded only with --png
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # after choosing the headless backend
 
     path.parent.mkdir(parents=True, exist_ok=True)
     fig, axs = plt.subplots(1, 2, figsize=(11, 5), dpi=100)

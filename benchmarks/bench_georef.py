@@ -29,29 +29,22 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
+import pymap3d
 
-ROOT = Path(__file__).resolve().parents[1]
-if str(ROOT) not in sys.path:  # run as a script from a checkout
-    sys.path.insert(0, str(ROOT))
-
-from fusion_core.rotation import log_so3  # noqa: E402
-from pipeline import run as run_stage  # noqa: E402
-from pipeline.project import Project  # noqa: E402
-from pipeline.simulate.walk import (  # noqa: E402
-    PHOTO_GEOTAG_SIGMA_M,
-    SimulationOptions,
-    simulate,
-    write_photos,
-    write_project,
-)
-from pipeline.stages import sfm  # noqa: E402
-from pipeline.stages.georef import umeyama  # noqa: E402
+from fusion_core.rotation import log_so3
+from pipeline import run as run_stage
+from pipeline.photos import read_photo_meta
+from pipeline.project import Project
+from pipeline.simulate.options import SimulationOptions
+from pipeline.simulate.walk import simulate
+from pipeline.simulate.write import PHOTO_GEOTAG_SIGMA_M, write_photos, write_project
+from pipeline.stages import sfm
+from pipeline.stages.georef import umeyama
 
 
 def _true_similarity(res, truth: dict) -> tuple[float, np.ndarray, np.ndarray]:
@@ -88,8 +81,7 @@ def _metrics(s, R, t, res, truth, s_true, R_true) -> dict:
 
 
 def bench_seed(seed: int, duration_s: float = 66.0) -> list[dict]:
-    import pycolmap
-    import pymap3d
+    import pycolmap  # heavy: loaded only for the COLMAP baseline
 
     out = []
     with tempfile.TemporaryDirectory(prefix="fusemap-bench-") as tmp:
@@ -107,8 +99,6 @@ def bench_seed(seed: int, duration_s: float = 66.0) -> list[dict]:
         s_true, R_true, _ = _true_similarity(res, truth)
         o = sim.options.origin
         # COLMAP: align to the geotags (the photos' EXIF, in the simulator's ENU)
-        from pipeline.photos import read_photo_meta
-
         geo = []
         for n in res.names:
             m = read_photo_meta(proj.images_dir / n)

@@ -9,7 +9,7 @@ A project folder holds a Sensor Logger export in ``sensors/`` and, optionally,
   anchors (``anchors_rmse_m``) other solvers reached.
 
 :func:`load_project` reads the folder with fusemap's own reader (``pipeline.stages.fuse.load_log``:
-format detection, calibration) and its GNSS conversion (``pipeline.stages.fuse._gnss_enu``: ENU
+format detection, calibration) and its GNSS conversion (``pipeline.stages.fuse.gnss_enu``: ENU
 about the
 first fix, horizontal accuracy read as a 68 % radius); :func:`gtsam_on_project` runs
 :func:`benchmarks.gtsam_baseline.solve` on it and scores the result against the truth.
@@ -19,14 +19,15 @@ GNSS sigma convention (``gnss_sigma``): ``"fusemap"`` takes fusemap's per-axis s
 ``verticalAccuracy``); ``"accuracy"`` takes the reported accuracies as per-axis sigmas
 (horizontal = ``horizontalAccuracy``), which is what some simulators write.
 
-    python benchmarks/independent.py /work/shared/data/independent/walk_arc_biased
+From the repository root (it imports ``benchmarks.gtsam_baseline``):
+
+    python -m benchmarks.independent /work/shared/data/independent/walk_arc_biased
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -35,13 +36,9 @@ import numpy as np
 import pymap3d
 from scipy.spatial.transform import Rotation
 
-ROOT = Path(__file__).resolve().parents[1]
-if str(ROOT) not in sys.path:  # run as a script from a checkout
-    sys.path.insert(0, str(ROOT))
-
-from benchmarks import gtsam_baseline  # noqa: E402
-from pipeline.project import Project  # noqa: E402
-from pipeline.stages.fuse import FuseOptions, _gnss_enu, load_log  # noqa: E402
+from benchmarks import gtsam_baseline
+from pipeline.project import Project
+from pipeline.stages.fuse import FuseOptions, gnss_enu, load_log
 
 GNSS_SIGMA_CONVENTIONS = ("fusemap", "accuracy")
 
@@ -89,7 +86,7 @@ def load_project(path: str | Path) -> dict[str, Any]:
     * ``accel_t_s`` (n,), ``accel_m_s2`` (n,3): calibrated specific force, device axes;
     * ``gyro_t_s`` (m,), ``gyro_rad_s`` (m,3): calibrated body rates;
     * ``gnss_t_s`` (k,), ``gnss_enu_m`` (k,3), ``gnss_sigma_m`` (k,3): fixes and fusemap's
-      per-axis sigmas (``pipeline.stages.fuse._gnss_enu``); ``gnss_accuracy_m`` (k,2): the reported
+      per-axis sigmas (``pipeline.stages.fuse.gnss_enu``); ``gnss_accuracy_m`` (k,2): the reported
       horizontal and vertical accuracies (NaN where the log has none);
     * ``origin``: ``lat_deg``, ``lon_deg``, ``h_m``;
     * ``truth``: ``None`` or ``t_s``, ``enu_m`` (about ``origin``), ``world_from_device``
@@ -99,18 +96,18 @@ def load_project(path: str | Path) -> dict[str, Any]:
     """
     project = Project(Path(path))
     streams, part = load_log(project)
-    if streams["accel"] is None or streams["gyro"] is None or streams["gnss"] is None:
-        missing = [k for k in ("accel", "gyro", "gnss") if streams[k] is None]
+    acc, gyr, gnss = streams.accel, streams.gyro, streams.gnss
+    if acc is None or gyr is None or gnss is None:
+        missing = [k for k, s in (("accel", acc), ("gyro", gyr), ("gnss", gnss)) if s is None]
         raise ValueError(f"{project.root}: the log has no {', '.join(missing)} stream")
-    gnss = streams["gnss"]
-    origin, enu, sigma = _gnss_enu(gnss, FuseOptions())
+    origin, enu, sigma = gnss_enu(gnss, FuseOptions())
     truth, meta = _read_truth(project.root, origin)
     return {
         "path": str(project.root),
-        "accel_t_s": np.asarray(streams["accel"][0], float),
-        "accel_m_s2": np.asarray(streams["accel"][1], float),
-        "gyro_t_s": np.asarray(streams["gyro"][0], float),
-        "gyro_rad_s": np.asarray(streams["gyro"][1], float),
+        "accel_t_s": np.asarray(acc[0], float),
+        "accel_m_s2": np.asarray(acc[1], float),
+        "gyro_t_s": np.asarray(gyr[0], float),
+        "gyro_rad_s": np.asarray(gyr[1], float),
         "gnss_t_s": np.asarray(gnss.t_s, float),
         "gnss_enu_m": enu,
         "gnss_sigma_m": sigma,

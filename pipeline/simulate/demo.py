@@ -1,11 +1,15 @@
 """The demo: the paper's Section 4.3 case (a simulated stationary phone) through the NBP engine.
 
-Writes ``trajectory.csv`` (fused rigid bodies), ``scatter.png`` (the paper's Fig. 4: X-Y and X-Z
-of the fused positions against the raw GNSS) and ``report.json`` into the output folder.
+Writes ``trajectory.csv`` (the fused rigid bodies in the fused track's layout,
+:mod:`pipeline.outputs.trajectory`: UTC times and geodetic positions from the simulated log's
+start time and ENU origin; the heading sigma is inf, as this log resolves no heading),
+``scatter.png`` (the paper's Fig. 4: X-Y and X-Z of the fused positions against the raw GNSS)
+and ``report.json`` into the output folder.
 """
 
 from __future__ import annotations
 
+import io
 import json
 from dataclasses import dataclass
 from pathlib import Path
@@ -13,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from fusion_core import Engine, GraphOptions, RigidBodyGraph, SolveOptions
-from fusion_core.rotation import quat_from_matrix
+from pipeline.outputs.trajectory import trajectory_csv_rows
 from pipeline.project import atomic_write
 from pipeline.simulate.walk import simulate_stationary
 
@@ -35,12 +39,11 @@ def run(out_dir: Path, options: DemoOptions) -> dict:
     rep = engine.solve()
     x, s = engine.position()
     v, _ = engine.velocity()
-    q = quat_from_matrix(engine.world_from_device())
-    rows = ["time_s,e_m,n_m,u_m,sigma_e_m,sigma_n_m,sigma_u_m,qw,qx,qy,qz,ve_m_s,vn_m_s,vu_m_s"]
-    for i in range(graph.n_nodes):
-        vals = [graph.t_s[i], *x[i], *s[i], *q[i], *v[i]]
-        rows.append(",".join(f"{val:.6f}" for val in vals))
-    atomic_write(out_dir / "trajectory.csv", ("\n".join(rows) + "\n").encode())
+    o = sim.options
+    atomic_write(out_dir / "trajectory.csv", trajectory_csv_rows(
+        graph.t_s + o.start_unix_s, x, dict(zip(("lat_deg", "lon_deg", "h_m"), o.origin,
+                                                strict=True)),
+        s, engine.world_from_device(), v, engine.heading_sigma()))
     raw_rmse = float(np.sqrt(np.mean(np.sum(sim.gnss.enu_m**2, axis=1))))
     fused_rmse = float(np.sqrt(np.mean(np.sum((x - sim.truth_enu_m) ** 2, axis=1))))
     up_true = sim.truth_world_from_device[:, 2, :]
@@ -66,12 +69,10 @@ def run(out_dir: Path, options: DemoOptions) -> dict:
 
 
 def _scatter(path: Path, gnss, fused) -> None:
-    import io
-
-    import matplotlib
+    import matplotlib  # heavy: loaded only to draw the figure
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # after choosing the headless backend
 
     fig, ax = plt.subplots(figsize=(6, 6), dpi=100)
     ax.scatter(gnss[:, 0], gnss[:, 1], marker="x", c="0.6", s=18, label="GNSS X-Y")

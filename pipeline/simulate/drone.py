@@ -4,12 +4,11 @@ A multirotor flies a lawnmower pattern (parallel lines, alternate lines flown th
 ``altitude_m`` above flat, textured ground with a few box buildings, and takes a photo every
 ``photo_spacing_m`` with its gimbal camera pitched straight down.  The photos are rendered by
 :mod:`pipeline.simulate.render` (same textures, same pinhole) and written as JPEGs with the EXIF
-and XMP
-of a DJI Phantom 3 (camera FC300S): Make/Model, FocalLength 3.61 mm and
-FocalLengthIn35mmFilm 20, DateTimeOriginal (local time, no offset, as DJI writes it), a GPS
-geotag with noise, and DJI's XMP packet (``drone-dji:`` attributes of one ``rdf:Description``:
-Gimbal/Flight Yaw/Pitch/Roll degrees, RelativeAltitude, AbsoluteAltitude).  The truth goes
-beside the project (``PROJECT_truth/cameras.json``, ``truth.json``).
+and XMP (:mod:`pipeline.simulate.dji_xmp`) of a DJI Phantom 3 (camera FC300S): Make/Model,
+FocalLength 3.61 mm and FocalLengthIn35mmFilm 20, DateTimeOriginal (local time, no offset, as
+DJI writes it), a GPS geotag with noise, and DJI's XMP packet (``drone-dji:`` attributes of one
+``rdf:Description``: Gimbal/Flight Yaw/Pitch/Roll degrees, RelativeAltitude, AbsoluteAltitude).
+The truth goes beside the project (``PROJECT_truth/cameras.json``, ``truth.json``).
 
 DJI attitude convention (what :func:`world_from_camera_dji` implements)
 ----------------------------------------------------------------------
@@ -62,24 +61,27 @@ from __future__ import annotations
 import datetime as dt
 import json
 import math
+import tempfile
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+import pymap3d
 from numpy.typing import ArrayLike, NDArray
 
+from fusion_core.rotation import exp_so3
+from pipeline.outputs.geojson import read_cameras_geojson
+from pipeline.outputs.ply import read_ply
+from pipeline.photos.write import write_photo_exif
 from pipeline.project import Project, atomic_write
+from pipeline.simulate.dji_xmp import DJI_MAKE, DJI_MODEL, dji_xmp_packet, insert_xmp
 from pipeline.simulate.render import Plane, Scene, SceneOptions, render
 
 #: the DJI Phantom 3 Advanced / Professional camera (FC300S): 1/2.3" sensor, 3.61 mm lens
-DJI_MAKE = "DJI"
-DJI_MODEL = "FC300S"
 DJI_FOCAL_MM = 3.61
 DJI_FOCAL_35MM = 20.0
 DJI_SENSOR_WIDTH_MM = 6.17  # long side; 4000 px photos: focal 3.61 / 6.17 * 4000 = 2340 px
-DJI_NAMESPACE = "http://www.dji.com/drone-dji/1.0/"
-XMP_APP1_HEADER = b"http://ns.adobe.com/xap/1.0/\x00"
 
 #: rows: ENU axes in NED coordinates (and back: the matrix is its own inverse)
 ENU_FROM_NED = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
@@ -287,8 +289,6 @@ def attitudes(opts: DroneOptions, line_yaw_deg: NDArray[np.float64],
                                                  list[tuple[float, float, float]]]:
     """The true gimbal angles (yaw, pitch, roll) of each photo and those its XMP reports
     (the noise model of the module docstring)."""
-    from fusion_core.rotation import exp_so3
-
     n = len(line_yaw_deg)
     true: list[tuple[float, float, float]] = []
     for k in range(n):
@@ -314,85 +314,6 @@ def _wrap180(deg: float) -> float:
     return (deg + 180.0) % 360.0 - 180.0
 
 
-# ------------------------------------------------------------------------------------ XMP
-def _signed(value: float, decimals: int = 2) -> str:
-    """DJI's number format: an explicit sign and fixed decimals ("+39.80", "-89.90")."""
-    text = f"{value:+.{decimals}f}"
-    return "+0." + "0" * decimals if text == "-0." + "0" * decimals else text
-
-
-def dji_xmp_packet(*, gimbal_deg: tuple[float, float, float],
-                   flight_deg: tuple[float, float, float], relative_altitude_m: float,
-                   absolute_altitude_m: float, date: dt.date, make: str = DJI_MAKE,
-                   model: str = DJI_MODEL) -> bytes:
-    """The XMP packet of a DJI photo, laid out as the FC300S writes it: one
-    ``rdf:Description rdf:about="DJI Meta Data"`` whose attributes carry the values, the
-    ``drone-dji`` namespace ``http://www.dji.com/drone-dji/1.0/``, numbers with an explicit
-    sign and two decimals, whitespace padding and a writable packet trailer.  Angles are
-    (yaw, pitch, roll) in degrees."""
-    gy, gp, gr = gimbal_deg
-    fy, fp, fr = flight_deg
-    day = date.isoformat()
-    lines = [
-        '<?xpacket begin="\ufeff" id="W5M0MpCehiHzreSzNTczkc9d"?>',
-        '<x:xmpmeta xmlns:x="adobe:ns:meta/">',
-        ' <rdf:RDF xmlns:rdf="http://www.w3.org/1999/02/22-rdf-syntax-ns#">',
-        '  <rdf:Description rdf:about="DJI Meta Data"',
-        '    xmlns:tiff="http://ns.adobe.com/tiff/1.0/"',
-        '    xmlns:exif="http://ns.adobe.com/exif/1.0/"',
-        '    xmlns:xmp="http://ns.adobe.com/xap/1.0/"',
-        '    xmlns:xmpMM="http://ns.adobe.com/xap/1.0/mm/"',
-        '    xmlns:dc="http://purl.org/dc/elements/1.1/"',
-        '    xmlns:crs="http://ns.adobe.com/camera-raw-settings/1.0/"',
-        f'    xmlns:drone-dji="{DJI_NAMESPACE}"',
-        f'   xmp:ModifyDate="{day}"',
-        f'   xmp:CreateDate="{day}"',
-        f'   tiff:Make="{make}"',
-        f'   tiff:Model="{model}"',
-        '   dc:format="image/jpeg"',
-        f'   drone-dji:AbsoluteAltitude="{_signed(absolute_altitude_m)}"',
-        f'   drone-dji:RelativeAltitude="{_signed(relative_altitude_m)}"',
-        f'   drone-dji:GimbalRollDegree="{_signed(gr)}"',
-        f'   drone-dji:GimbalYawDegree="{_signed(gy)}"',
-        f'   drone-dji:GimbalPitchDegree="{_signed(gp)}"',
-        f'   drone-dji:FlightRollDegree="{_signed(fr)}"',
-        f'   drone-dji:FlightYawDegree="{_signed(fy)}"',
-        f'   drone-dji:FlightPitchDegree="{_signed(fp)}"',
-        '   crs:Version="7.0"',
-        '   crs:HasSettings="False"',
-        '   crs:HasCrop="False"',
-        '   crs:AlreadyApplied="False">',
-        '  </rdf:Description>',
-        ' </rdf:RDF>',
-        '</x:xmpmeta>',
-    ]
-    padding = [" " * 99] * 20  # room for an editor to grow the packet in place
-    return ("\n".join(lines + padding) + '\n<?xpacket end="w"?>').encode("utf-8")
-
-
-def insert_xmp(jpeg: bytes, packet: bytes | None) -> bytes:
-    """``jpeg`` with an XMP APP1 segment (``http://ns.adobe.com/xap/1.0/\\0`` + packet) put
-    after its leading APP segments (after the EXIF APP1, where DJI puts it); an XMP segment
-    it already has is replaced.  ``packet=None`` removes the XMP."""
-    if not jpeg.startswith(b"\xff\xd8"):
-        raise ValueError("not a JPEG (no SOI marker)")
-    payload = XMP_APP1_HEADER + (packet or b"")
-    if len(payload) + 2 > 0xFFFF:
-        raise ValueError(f"XMP packet of {len(payload)} bytes does not fit one APP1 segment")
-    pos = 2
-    head = [jpeg[:2]]
-    while pos + 4 <= len(jpeg) and jpeg[pos] == 0xFF and 0xE0 <= jpeg[pos + 1] <= 0xEF:
-        size = int.from_bytes(jpeg[pos + 2:pos + 4], "big")
-        seg = jpeg[pos:pos + 2 + size]
-        if not (jpeg[pos + 1] == 0xE1 and seg[4:4 + len(XMP_APP1_HEADER)] == XMP_APP1_HEADER):
-            head.append(seg)
-        pos += 2 + size
-    segment = b"\xff\xe1" + (len(payload) + 2).to_bytes(2, "big") + payload
-    if packet is None:
-        segment = b""
-    return b"".join(head) + segment + jpeg[pos:]
-
-
 # ------------------------------------------------------------------------------ the project
 def write_drone_project(project: Project, opts: DroneOptions | None = None) -> dict[str, Any]:
     """Render the flight's photos into ``PROJECT/images/`` (DJI JPEGs: EXIF + XMP) and write
@@ -400,12 +321,7 @@ def write_drone_project(project: Project, opts: DroneOptions | None = None) -> d
     ``world_from_camera``, the true and the reported gimbal angles; ``focal_px``; the ground
     plane and the buildings) and ``truth.json`` (the scenario summary).  Returns the
     cameras.json content."""
-    import tempfile
-
-    import cv2
-    import pymap3d
-
-    from pipeline.photos.exif import write_photo_exif
+    import cv2  # heavy (OpenCV): loaded only to encode the photos
 
     opts = opts or DroneOptions()
     rng = np.random.default_rng([opts.seed, 77])
@@ -510,10 +426,6 @@ def score_run(out_dir: Path, truth_dir: Path) -> dict[str, Any]:
     * ``camera_rmse_m``, ``scale_error_pct`` (spread of the centres about their mean);
     * ``focal_px``, ``focal_error_pct``: the SfM model's focal length against the truth.
     """
-    import pymap3d
-
-    from pipeline.outputs.export import read_cameras_geojson, read_ply
-
     truth = json.loads((Path(truth_dir) / "cameras.json").read_text())
     info = json.loads((Path(truth_dir) / "truth.json").read_text())
     o = info["enu_origin"]
@@ -574,7 +486,7 @@ def score_run(out_dir: Path, truth_dir: Path) -> dict[str, Any]:
 
 def _model_focal_px(sparse: Path) -> float | None:
     """The (first) camera's focal length in the COLMAP model, px (the mean of fx, fy)."""
-    import pycolmap
+    import pycolmap  # heavy: loaded only to read the model
 
     if not sparse.is_dir():
         return None

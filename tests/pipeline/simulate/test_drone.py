@@ -5,32 +5,41 @@ version of benchmarks/bench_drone.py)."""
 
 from __future__ import annotations
 
+import datetime as dt
 import json
 import xml.etree.ElementTree as ET
-from types import SimpleNamespace
 
 import cv2
 import numpy as np
+import pymap3d
 import pytest
 
+from cli.main import EXIT_OK, EXIT_USAGE, main
 from fusion_core.rotation import exp_so3, log_so3
 from pipeline import run as run_stage
-from pipeline.photos.exif import PhotoMeta, read_photo_meta
+from pipeline.photos import PhotoMeta, read_photo_meta, write_photo_exif
 from pipeline.project import Project
+from pipeline.simulate.dji_xmp import DJI_NAMESPACE, dji_xmp_packet, insert_xmp
 from pipeline.simulate.drone import (
-    DJI_NAMESPACE,
     DroneOptions,
     dji_angles,
     dji_heading_axis_camera,
     dji_up_camera,
-    dji_xmp_packet,
     flight_plan,
-    insert_xmp,
     score_run,
     world_from_camera_dji,
     write_drone_project,
 )
+from pipeline.stages import sfm
+from pipeline.stages.alignment import fit
 from pipeline.stages.georef import CameraPriors, estimate_similarity
+from pipeline.stages.priors import PriorSources, UpSource, camera_priors
+from pipeline.stages.timesync import (
+    PHONE_CAMERA_FROM_DEVICE,
+    CameraFromDeviceSource,
+    OffsetSource,
+    TimeSync,
+)
 
 max_flying_height_error_m = 1.0  # the issue's bar
 max_up_error_deg = 0.5  # the issue's bar, from the gimbal attitude
@@ -120,10 +129,6 @@ def _jpeg(w: int = 64, h: int = 48) -> bytes:
 
 
 def test_xmp_packet_is_djis_layout_and_reads_back(tmp_path):
-    import datetime as dt
-
-    from pipeline.photos.exif import write_photo_exif
-
     packet = dji_xmp_packet(gimbal_deg=(-63.1, -89.9, 0.0), flight_deg=(-62.4, -1.0, 1.6),
                             relative_altitude_m=39.8, absolute_altitude_m=291.8,
                             date=dt.date(2016, 8, 22))
@@ -182,8 +187,6 @@ def test_simulated_photos_carry_dji_metadata_and_the_truth(tmp_path):
     assert truth == json.loads(json.dumps(summary))
     assert truth["focal_px"] == pytest.approx(3.61 / 6.17 * 320)
     info = json.loads((proj.truth_dir() / "truth.json").read_text())
-    import pymap3d
-
     for cam in truth["cameras"]:
         m = read_photo_meta(proj.images_dir / cam["image"])
         assert (m.make, m.model, m.orientation) == ("DJI", "FC300S", 1)
@@ -216,12 +219,15 @@ def _meta(**kw) -> PhotoMeta:
 
 def _priors(metas: list[PhotoMeta]):
     names = [f"P{k}.JPG" for k in range(len(metas))]
-    res = SimpleNamespace(names=names)
-    sync = {"camera_from_device": run_stage.PHONE_CAMERA_FROM_DEVICE,
-            "cfd_method": "phone default", "time_offset_s": None}
+    sync = TimeSync(None, OffsetSource.NOT_NEEDED, PHONE_CAMERA_FROM_DEVICE,
+                    CameraFromDeviceSource.PHONE_DEFAULT)
     origin = {"lat_deg": -32.0, "lon_deg": 115.9, "h_m": 20.0}
-    return run_stage._priors(res, dict(zip(names, metas, strict=True)), None, sync, origin,
-                             np.full(len(metas), np.nan), run_stage.RunOptions())
+    opts = run_stage.RunOptions()
+    priors, sources = camera_priors(
+        names, dict(zip(names, metas, strict=True)), None, sync, origin,
+        np.full(len(metas), np.nan), default_geotag_accuracy_m=opts.default_geotag_accuracy_m,
+        compass_default_sigma_deg=opts.compass_default_sigma_deg)
+    return priors, sources.report()
 
 
 def test_gimbal_attitude_levels_and_heads_instead_of_the_flag():
@@ -314,11 +320,10 @@ def test_disagreeing_gimbal_yaws_are_dropped_with_a_warning():
     priors = CameraPriors(c.copy(), np.full((n, 3), 0.5), np.einsum("nji,j->ni", W, up),
                           np.full(n, np.radians(2.0)),
                           **_heading_priors(W, offset_deg=120.0, sigma_deg=30.0))
-    how = {"up": "drone gimbal attitude (XMP)", "heading": "drone gimbal yaw (XMP, 10 photos)"}
-    warnings: list[str] = []
-    res = SimpleNamespace(centres=c_sfm, world_from_camera=W_sfm, points_xyz=np.zeros((0, 3)))
-    sim3 = run_stage._fit_similarity(res, priors, how, warnings)
-    assert "heading" not in how and len(warnings) == 1 and "gimbal yaws" in warnings[0]
+    how = PriorSources(up=[UpSource.GIMBAL], gimbal_yaw_photos=10)
+    geo = fit(c_sfm, W_sfm, np.zeros((0, 3)), priors, how)
+    sim3, warnings = geo.similarity, geo.warnings
+    assert "heading" not in how.report() and len(warnings) == 1 and "gimbal yaws" in warnings[0]
     assert priors.heading_rad is None
     assert np.degrees(np.linalg.norm(log_so3(sim3.R @ R_sfm))) < 0.1
 
@@ -328,8 +333,6 @@ def test_rendered_flight_is_levelled_by_the_gimbal_to_the_bars(tmp_path):
     """12 nadir photos (3 lines of 4), pycolmap SfM, fusemap's georeference: the cameras'
     height above the cloud's ground within 1 m of the truth, up within 0.5 degrees."""
     pytest.importorskip("pycolmap")
-    from pipeline.stages import sfm
-
     proj = Project(tmp_path / "drone")
     write_drone_project(proj, _small(seed=1))
     names = sorted(p.name for p in proj.images_dir.iterdir())
@@ -348,8 +351,6 @@ def test_rendered_flight_is_levelled_by_the_gimbal_to_the_bars(tmp_path):
 
 
 def test_simulate_drone_command(tmp_path):
-    from cli.main import EXIT_OK, EXIT_USAGE, main
-
     out = tmp_path / "drone"
     assert main(["--quiet", "simulate", "drone", "--out", str(out), "--seed", "2",
                  "--gnss-sigma", "1", "1", "2"]) == EXIT_OK

@@ -1,20 +1,24 @@
-"""The simulator's physics: truth consistent with itself and with the sensors it emits."""
+"""The simulator's physics: truth consistent with itself and with the sensors it emits; the
+truth and the demo written in the fused track's trajectory.csv layout."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from fusion_core.rotation import G, exp_so3, log_so3
+from fusion_core.rotation import G, exp_so3, log_so3, quat_from_matrix
+from pipeline.io import read_logs
+from pipeline.outputs.trajectory import TRAJECTORY_COLUMNS, read_trajectory_csv
 from pipeline.project import Project
-from pipeline.simulate.walk import (
+from pipeline.simulate import demo
+from pipeline.simulate.motion import scenario_motion
+from pipeline.simulate.options import (
     TABLE1_ACCEL_SIGMA_M_S2,
     TABLE1_GYRO_SIGMA_RAD_S,
     SimulationOptions,
-    _motion,
-    simulate,
-    write_project,
 )
+from pipeline.simulate.walk import simulate
+from pipeline.simulate.write import write_project
 
 max_rate_error_rad = 2e-3  # gyro-integrated orientation after 20 s vs the analytic one
 max_vel_error_m_s = 1e-3
@@ -28,6 +32,8 @@ max_ellipse_error_m = 1e-5
 #: gait's 3 cm bob at <= 2 Hz has a jerk A w^3 <= 0.03 * (4 pi)^3 = 60 m/s^3: 1e-3 m/s.  A wrong
 #: gravity sign or frame would be off by metres per second after 5 s.
 max_velocity_from_accel_error_m_s = 2e-3
+#: trajectory.csv writes ENU metres and velocities to 0.1 mm (mm/s): half a unit of rounding
+truth_csv_enu_atol_m = 5e-5 + 1e-9
 #: a constant bias is the mean of measured - noise-free to 5 standard errors sigma / sqrt(n)
 bias_sigmas = 5.0
 #: sample standard deviations (random-walk steps, white noise) of >= 36000 draws: their relative
@@ -39,7 +45,7 @@ ellipse_a_m, ellipse_b_m, ellipse_speed_m_s = 30.0, 17.5, 1.5
 @pytest.mark.parametrize("scenario", ["walk", "drive", "ellipse", "cruise"])
 def test_truth_derivatives_agree(scenario):
     opts = SimulationOptions(scenario=scenario, duration_s=40.0)
-    m = _motion(opts, np.random.default_rng(1))
+    m = scenario_motion(opts, np.random.default_rng(1))
     t = np.arange(0.0, 40.0, 0.001)
     tr = m.truth(t)
     v_num = np.gradient(tr.enu_m, t, axis=0)
@@ -52,7 +58,7 @@ def test_truth_derivatives_agree(scenario):
 @pytest.mark.parametrize("scenario", ["walk", "drive", "ellipse", "cruise"])
 def test_body_rates_integrate_to_the_orientation(scenario):
     opts = SimulationOptions(scenario=scenario, duration_s=30.0)
-    m = _motion(opts, np.random.default_rng(2))
+    m = scenario_motion(opts, np.random.default_rng(2))
     dt = 0.0005
     t = np.arange(0.0, 20.0, dt)
     w = m.body_rates(t + dt / 2)  # midpoint rule
@@ -106,7 +112,7 @@ def _ellipse_radial_error_m(lap_xy, xy):
 def test_ellipse_walks_a_closed_60_by_35_m_loop_at_1_5_m_s(start_still_s):
     opts = SimulationOptions(scenario="ellipse", seed=5, start_still_s=start_still_s)
     assert opts.resolved_duration() == 120.0
-    m = _motion(opts, np.random.default_rng(opts.seed))
+    m = scenario_motion(opts, np.random.default_rng(opts.seed))
     lap_s = _ellipse_perimeter(ellipse_a_m, ellipse_b_m) / ellipse_speed_m_s
     t_go = 0.0 if start_still_s is None else start_still_s + 3.0  # at full speed from here
     t_lap = t_go + np.arange(4000) * (lap_s / 4000)
@@ -219,8 +225,6 @@ def test_bias_random_walk_has_the_set_intensity(tmp_path):
 
 
 def test_imu_at_59_hz(tmp_path):
-    from pipeline.io.sensorlog import read_logs
-
     sim = simulate(SimulationOptions(scenario="ellipse", duration_s=30.0, seed=10,
                                      accel_hz=59.0, gyro_hz=59.0))
     assert sim.accel.t_s.size == sim.gyro.t_s.size == 30 * 59
@@ -233,3 +237,35 @@ def test_imu_at_59_hz(tmp_path):
     for stream in (log.accelerometer, log.gyroscope):
         assert stream.t_s.size == 30 * 59
         np.testing.assert_allclose(np.diff(stream.t_s), 1 / 59.0, atol=1e-6)
+
+
+def test_truth_trajectory_has_the_fused_tracks_layout(tmp_path):
+    sim = simulate(SimulationOptions(scenario="walk", duration_s=10.0, seed=3))
+    project = Project(tmp_path / "walk")
+    summary = write_project(sim, project)
+    path = project.truth_dir() / "trajectory.csv"
+    assert path.read_text().split("\n", 1)[0] == TRAJECTORY_COLUMNS
+    back = read_trajectory_csv(path)
+    # 100 Hz rows of the truth, at the truth's own sample times
+    t_log = back["t"] - summary["start_unix_s"]
+    k = np.abs(sim.truth_t_s[None, :] - t_log[:, None]).argmin(axis=1)
+    np.testing.assert_allclose(back["t"], sim.truth_t_s[k] + summary["start_unix_s"],
+                               atol=1e-6)
+    np.testing.assert_allclose(back["enu"], sim.truth_enu_m[k], atol=truth_csv_enu_atol_m)
+    assert np.all(back["sigma"] == 0.0)  # the truth is exact
+    rows = np.loadtxt(path, delimiter=",", skiprows=1)
+    col = {c: i for i, c in enumerate(TRAJECTORY_COLUMNS.split(","))}
+    q = rows[:, [col[c] for c in ("qw", "qx", "qy", "qz")]]
+    np.testing.assert_allclose(q, quat_from_matrix(sim.truth_world_from_device[k]), atol=1e-8)
+    v = rows[:, [col[c] for c in ("ve_m_s", "vn_m_s", "vu_m_s")]]
+    np.testing.assert_allclose(v, sim.truth_velocity_m_s[k], atol=truth_csv_enu_atol_m)
+
+
+def test_demo_writes_the_fused_tracks_layout(tmp_path):
+    summary = demo.run(tmp_path, demo.DemoOptions(duration_s=4.0, threads=1))
+    path = tmp_path / "trajectory.csv"
+    assert path.read_text().split("\n", 1)[0] == TRAJECTORY_COLUMNS
+    back = read_trajectory_csv(path)
+    assert back["t"].size == summary["rigid_bodies"]
+    assert back["t"][0] >= SimulationOptions().start_unix_s  # UTC, not seconds from the start
+    assert np.all(np.isfinite(back["enu"])) and np.all(back["sigma"] > 0)
