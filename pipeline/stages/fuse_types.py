@@ -127,9 +127,10 @@ class FuseResult:
     #: it was rejected: the one source of the rejected-fix counts and marks
     fix_t_unix_s: NDArray[np.float64] = field(default_factory=lambda: np.zeros(0))
     fix_rejected: NDArray[np.bool_] = field(default_factory=lambda: np.zeros(0, dtype=bool))
-    #: those fixes in ENU about ``origin``, the one-sigma per axis the fusion gave them, and
-    #: their residual (fix minus the fused track at the fix's time, NaN outside the track),
-    #: as :func:`pipeline.stages.fix_check.fix_agreement` judged them
+    #: those fixes in ENU about ``origin``, the one-sigma per axis the fusion gave them (as
+    #: stated, before the inertial engine's ``gnss_sigma_scale``), and their residual (fix
+    #: minus the fused track at the fix's time, NaN outside the track's span), as
+    #: :func:`pipeline.stages.fix_check.fix_agreement` judged them
     fix_enu_m: NDArray[np.float64] = field(default_factory=_no_fixes)
     fix_sigma_m: NDArray[np.float64] = field(default_factory=_no_fixes)
     fix_residual_m: NDArray[np.float64] = field(default_factory=_no_fixes)
