@@ -1,9 +1,15 @@
 """``fusemap.toml``: options per stage, an unknown section or key is an error naming it.
 
 A value must have its option's type (an integer option takes an integer; a float option an integer
-or a float), be finite, and lie in the option's range (`RANGES`, e.g. ``0 < rate_hz``): a NaN,
-a zero thread count or a negative rate is refused here, naming the file and the key, instead of
+or a float), be finite, and lie in the option's range (e.g. ``0 < rate_hz``): a NaN, a zero
+thread count or a negative rate is refused here, naming the file and the key, instead of
 failing deep inside a stage.
+
+One source per option: a field made with :func:`option` carries its help, range, choices or
+check in its metadata (``[run]``, :class:`pipeline.run.RunOptions`); the stages' own dataclasses
+(``[fuse]``, ``[sfm]``, ``[dense]``) have theirs in the tables `HELP`, `RANGES` and `CHOICES`
+here, by section and key (:func:`option_spec` reads either).  :func:`load_options` is the one
+loader: fusemap.toml, then the command-line flags, for every command.
 """
 
 from __future__ import annotations
@@ -44,72 +50,155 @@ class Range(NamedTuple):
         return f"{lo}{key}{hi}"
 
 
-_POSITIVE = Range(0.0, False)
-_NON_NEGATIVE = Range(0.0)
-_COUNT = Range(1)
-_THREADS = Range(1, hi=256)
+#: positive, non-negative, counts and thread counts (the common ranges)
+POSITIVE = Range(0.0, False)
+NON_NEGATIVE = Range(0.0)
+COUNT = Range(1)
+THREADS = Range(1, hi=256)
 
-#: allowed values of the numeric options, by section and key (keys not listed here are checked
-#: for type and finiteness only)
+
+def option(default: Any, help: str, *, range: Range | None = None,  # noqa: A002
+           choices: tuple[str, ...] | None = None,
+           check: tuple[Callable[[str], str | None], str] | None = None) -> Any:
+    """A dataclass field carrying its own help text, range, choices or check (a function that
+    returns why a string is refused, and an example)."""
+    meta: dict[str, Any] = {"help": help}
+    if range is not None:
+        meta["range"] = range
+    if choices is not None:
+        meta["choices"] = choices
+    if check is not None:
+        meta["check"] = check
+    return dataclasses.field(default=default, metadata=meta)
+
+
+#: allowed values of the numeric options of the stages' dataclasses whose fields do not carry
+#: them (:func:`option`), by section and key (keys not listed here are checked for type and
+#: finiteness only)
 RANGES: dict[str, dict[str, Range]] = {
     "fuse": {
-        "rate_hz": _POSITIVE, "jerk_psd": _NON_NEGATIVE, "accel_sigma_m_s2": _POSITIVE,
-        "gyro_sigma_rad_s": _POSITIVE, "gnss_outlier_prob": Range(0.0, True, 1.0, False),
-        "reject_fix_chi2": _NON_NEGATIVE, "default_gnss_accuracy_m": _POSITIVE,
-        "max_imu_gap_s": _POSITIVE, "refine_rate_hz": _POSITIVE, "motion_window_s": _POSITIVE,
-        "max_iterations": _COUNT, "threads": _THREADS, "kernels": Range(1, hi=100),
+        "rate_hz": POSITIVE, "jerk_psd": NON_NEGATIVE, "accel_sigma_m_s2": POSITIVE,
+        "gyro_sigma_rad_s": POSITIVE, "gnss_outlier_prob": Range(0.0, True, 1.0, False),
+        "reject_fix_chi2": NON_NEGATIVE, "default_gnss_accuracy_m": POSITIVE,
+        "max_imu_gap_s": POSITIVE, "refine_rate_hz": POSITIVE, "motion_window_s": POSITIVE,
+        "max_iterations": COUNT, "threads": THREADS, "kernels": Range(1, hi=100),
     },
     "sfm": {
-        "max_image_size": _COUNT, "max_num_features": _COUNT,
-        "exhaustive_max_images": Range(0), "sequential_overlap": _COUNT, "threads": _THREADS,
+        "max_image_size": COUNT, "max_num_features": COUNT,
+        "exhaustive_max_images": Range(0), "sequential_overlap": COUNT, "threads": THREADS,
         "seed": Range(0), "min_model_size": Range(2), "init_max_forward_motion":
             Range(0.0, False, 1.0), "init_min_tri_angle_deg": Range(0.0, False, 90.0),
-        "init_min_num_inliers": _COUNT, "spatial_neighbours": Range(0),
+        "init_min_num_inliers": COUNT, "spatial_neighbours": Range(0),
         "mapping_attempts": Range(1, hi=20),
-    },
-    "run": {
-        "default_geotag_accuracy_m": _POSITIVE, "time_offset_search_s": _NON_NEGATIVE,
-        "sfm_heading_min_sigma_deg": _POSITIVE, "sfm_heading_photo_sigma_deg": _POSITIVE,
-        "sfm_position_sigma_m": _POSITIVE, "compass_default_sigma_deg": _POSITIVE,
     },
     # pipeline.stages.dense.DenseOptions (0 for max_image_size / source_views: the preset's)
     "dense": {
         "max_image_size": Range(0), "source_views": Range(0, hi=32),
-        "min_consistent_views": Range(2, hi=100), "max_reproj_error_px": _POSITIVE,
+        "min_consistent_views": Range(2, hi=100), "max_reproj_error_px": POSITIVE,
         "max_depth_error": Range(0.0, False, 1.0), "max_normal_error_deg": Range(0.0, False, 180.0),
-        "min_triangulation_deg": Range(0.0, True, 90.0, False), "threads": _THREADS,
+        "min_triangulation_deg": Range(0.0, True, 90.0, False), "threads": THREADS,
         "seed": Range(0),
     },
 }
 
-#: allowed values of the string options, by section and key (the same as pipeline.outputs.export's
-#: LAS_HEIGHTS and LAS_FORMATS)
+#: allowed values of those dataclasses' string options, by section and key
 CHOICES: dict[str, dict[str, tuple[str, ...]]] = {
-    "run": {"las_heights": ("ellipsoidal", "egm2008"), "las_format": ("las", "laz")},
     # pipeline.stages.sfm's EXTRACTORS and PAIRINGS
     "sfm": {"extractor": ("opencv", "colmap"), "pairing": ("auto", "exhaustive", "geotagged")},
     # pipeline.stages.dense's QUALITIES
     "dense": {"quality": ("fast", "default", "high")},
 }
 
-
-def _timezone_problem(value: str) -> str | None:
-    """Why ``[run] timezone`` cannot be used, None when it can ("" leaves it unset)."""
-    if not value:
-        return None
-    from pipeline.photos.exif import parse_timezone
-
-    try:
-        parse_timezone(value)
-    except ValueError as e:
-        return str(e)
-    return None
-
-
-#: string options checked by a function (the reason it is refused, or None), by section and key
-CHECKS: dict[str, dict[str, tuple[Callable[[str], str | None], str]]] = {
-    "run": {"timezone": (_timezone_problem, 'e.g. timezone = "Europe/Berlin" or "+02:00"')},
+#: the help text of those dataclasses' options, by section and key
+#: (tests/pipeline/test_options.py checks that every field of every section has one)
+HELP: dict[str, dict[str, str]] = {
+    "fuse": {
+        "mode": 'the engine: "default" (joint inertial chain: motion, IMU biases, heading '
+                'mixture), "blocks" (per-axis mixture blocks, IMU summarised) or "paper" '
+                "(per-axis blocks, a rigid body per sample)",
+        "rate_hz": "default / blocks mode: rigid bodies per second (plus every fix)",
+        "jerk_psd": "white jerk PSD of the motion model, (m/s^3)^2/Hz; 0 = from the data",
+        "accel_sigma_m_s2": "accelerometer white noise, one sigma, m/s^2 (paper Table 1)",
+        "gyro_sigma_rad_s": "gyroscope white noise, one sigma, rad/s (paper Table 1)",
+        "gnss_outlier_prob": "prior share of wrong GNSS fixes (the uniform part)",
+        "reject_fix_chi2": "a fix whose 3-D residual exceeds this (chi2, 3 dof) after the first "
+                           "solve is dropped whole; 0: keep every fix",
+        "default_gnss_accuracy_m": "a fix's accuracy when it reports none, m",
+        "preintegrate": "default mode: IMU-driven motion model (else point summaries)",
+        "max_imu_gap_s": "IMU gaps longer than this (s) are not bridged by preintegration",
+        "zero_velocity": "default mode: v = 0 where the IMU shows the phone at rest",
+        "heading_from_motion": "resolve the heading from accelerometer + GNSS",
+        "refine_heading": "default mode: profile the heading over the whole log",
+        "refine_rate_hz": "rigid bodies per second of the heading-profiling graph",
+        "motion_window_s": "window of the heading-from-motion fit, s",
+        "max_iterations": "engine sweeps",
+        "threads": "engine threads",
+        "kernels": "Gaussian kernels per message (K)",
+        "accel_bias_sigma_m_s2": "default mode: prior one sigma of the residual accelerometer "
+                                 "bias, m/s^2",
+        "gyro_bias_sigma_deg_s": "default mode: prior one sigma of the gyroscope bias, deg/s",
+        "accel_bias_rw": "default mode: accelerometer bias drift, m/s^2 per sqrt(s)",
+        "gyro_bias_rw_deg_s": "default mode: gyroscope bias drift, deg/s per sqrt(s)",
+        "heading_kernels": "default mode: kernels of the initial heading mixture",
+        "gnss_velocity": "default mode: the fixes' speed and bearing as velocity constraints",
+        "compass": "default mode: headings from the phone's orientation stream or compass",
+    },
+    "sfm": {
+        "max_image_size": "longest image side for feature extraction, px",
+        "max_num_features": "SIFT features per image",
+        "extractor": 'feature extractor: "colmap" (pycolmap SIFT) or "opencv"',
+        "pairing": 'which photos are matched: "auto", "exhaustive" or "geotagged"',
+        "exhaustive_max_images": "up to this many photos every pair is matched",
+        "sequential_overlap": "longer sets: each photo against its next N",
+        "spatial_neighbours": "longer geotagged sets: also each against its N nearest",
+        "threads": "pycolmap threads",
+        "seed": "mapper random seed",
+        "mapping_attempts": "mapper seeds tried (seed, seed + 1, ...); the best model is kept",
+        "min_model_size": "smaller models are dropped",
+        "single_camera": "one camera for all photos (one phone); false: one per photo",
+        "init_max_forward_motion": "the initial pair may move this much along the view "
+                                   "direction",
+        "init_min_tri_angle_deg": "the initial pair's least triangulation angle, degrees",
+        "init_min_num_inliers": "the initial pair's least verified matches",
+        "refine_focal": "refine the focal length where the images can tell it from the "
+                        "distance (else held at the EXIF value)",
+    },
+    "dense": {
+        "enabled": "compute the dense cloud (cloud.ply/.las); false: the sparse points",
+        "quality": 'preset: "fast", "default" or "high"',
+        "max_image_size": "longest side of the depth maps, px; 0: the preset's",
+        "source_views": "source photos per photo; 0: the preset's",
+        "min_consistent_views": "photos whose pixels must agree on a point",
+        "max_reproj_error_px": "fusion: reprojection error between agreeing pixels, px",
+        "max_depth_error": "fusion: relative depth difference between agreeing pixels",
+        "max_normal_error_deg": "fusion: normal difference between agreeing pixels, degrees",
+        "min_triangulation_deg": "fused points whose photos' rays meet at less than this "
+                                 "(degrees) are dropped",
+        "threads": "numba threads (and COLMAP's)",
+        "seed": "PatchMatch random seed",
+        "gpu": "with CUDA: pycolmap's patch_match_stereo instead of the CPU kernels",
+    },
 }
+
+
+class OptionSpec(NamedTuple):
+    """What is known of one option: its help, and the values it may take."""
+
+    help: str
+    range: Range | None = None
+    choices: tuple[str, ...] | None = None
+    check: tuple[Callable[[str], str | None], str] | None = None
+
+
+def option_spec(f: dataclasses.Field[Any], section: str) -> OptionSpec:
+    """An option's spec: from its field's metadata (:func:`option`), else from the tables
+    `HELP`, `RANGES` and `CHOICES` of ``section``."""
+    m = f.metadata
+    if "help" in m:
+        return OptionSpec(m["help"], m.get("range"), m.get("choices"), m.get("check"))
+    return OptionSpec(HELP.get(section, {}).get(f.name, ""), RANGES.get(section, {}).get(f.name),
+                      CHOICES.get(section, {}).get(f.name))
+
 
 _FIX_SYNTAX = "fix the syntax (see https://toml.io) or delete the file"
 
@@ -178,13 +267,13 @@ def apply_section(options: T, section: dict[str, Any] | None, path: Path, name: 
     if not section:
         return options
     fields = {f.name: f for f in dataclasses.fields(options)}  # type: ignore[arg-type]
-    ranges = RANGES.get(name, {})
     changes = {}
     for k, v in section.items():
         if k not in fields:
             raise BadInputError(f"unknown key {k!r} in [{name}]", path=str(path),
                                 fix=f"valid keys: {', '.join(sorted(fields))}")
         cur = getattr(options, k)
+        spec = option_spec(fields[k], name)
 
         def bad(what: str, fix: str, k: str = k, v: Any = v) -> BadInputError:
             return BadInputError(f"[{name}] {k} = {_short(v)} {what}", path=str(path), fix=fix)
@@ -202,11 +291,11 @@ def apply_section(options: T, section: dict[str, Any] | None, path: Path, name: 
         if not ok:
             raise bad(f"has the wrong type (expected {type(cur).__name__})",
                       f"e.g. {k} = {_toml(cur)}")
-        choices = CHOICES.get(name, {}).get(k)
+        choices = spec.choices
         if choices is not None and v not in choices:
             raise bad(f"is not one of {', '.join(_toml(c) for c in choices)}",
                       f"e.g. {k} = {_toml(cur)}")
-        check = CHECKS.get(name, {}).get(k)
+        check = spec.check
         problem = check[0](v) if check is not None else None
         if check is not None and problem:
             raise bad(problem, check[1])
@@ -221,8 +310,27 @@ def apply_section(options: T, section: dict[str, Any] | None, path: Path, name: 
             x = math.inf
         if not math.isfinite(x):
             raise bad("is not a finite number", f"e.g. {k} = {_toml(cur)}")
-        rng = ranges.get(k)
+        rng = spec.range
         if rng is not None and not rng.holds(x):
             raise bad(f"is out of range: {rng.text(k)}", f"e.g. {k} = {_toml(cur)}")
         changes[k] = x if isinstance(cur, float) else v
     return dataclasses.replace(options, **changes)  # type: ignore[type-var]
+
+
+def load_options(defaults: T, path: Path, section: str,
+                 flags: dict[str, dict[str, Any]] | None = None) -> T:
+    """The one loader of every command's options: ``defaults`` with fusemap.toml's
+    ``[section]`` (``path``; each field of ``defaults`` that is itself the dataclass of a
+    section, RunOptions.sfm for ``[sfm]``, gets its section), then the command-line ``flags``
+    by section and key (a None value is a flag not given)."""
+    return _load(defaults, read_options_file(path), path, section, flags or {})
+
+
+def _load(defaults: T, sections: dict[str, dict[str, Any]], path: Path, section: str,
+          flags: dict[str, dict[str, Any]]) -> T:
+    out = apply_section(defaults, sections.get(section), path, section)
+    nested = {f.name: _load(getattr(out, f.name), sections, path, f.name, flags)
+              for f in dataclasses.fields(out)  # type: ignore[arg-type]
+              if f.name in KNOWN_SECTIONS and dataclasses.is_dataclass(getattr(out, f.name))}
+    given = {k: v for k, v in flags.get(section, {}).items() if v is not None}
+    return dataclasses.replace(out, **nested, **given)  # type: ignore[type-var]

@@ -87,6 +87,7 @@ photos' relative positions), photos taken further apart (an RMS spread about the
 
 from __future__ import annotations
 
+import enum
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -109,6 +110,16 @@ HANDHELD_CAMERA_HEIGHT_SIGMA_M = 0.25
 GROUND_MAX_TILT_DEG = 40.0
 #: E[chi^2_1] median: a robust variance factor is median(r^2) / this
 _CHI2_1_MEDIAN = 0.4549364231195724
+
+
+class ScaleRule(enum.StrEnum):
+    """What set the similarity's scale (report.json's ``scale_method`` starts with the value;
+    the ground plane and RANSAC rules add their details)."""
+
+    FIT = "fit to the camera positions"
+    GROUND_HEIGHT = "the cameras' height above the SfM ground plane"
+    RANSAC_SIM3 = "the RANSAC Sim3 of the cameras to their position priors"
+    NONE = "none applies (no ground plane, no RANSAC Sim3): the fit's scale is kept"
 
 
 @dataclass
@@ -138,6 +149,7 @@ class Similarity:
     cov: NDArray[np.float64] | None = None
     #: what the caller should tell the user (an unobservable scale and the rule that set it)
     warnings: list[str] = field(default_factory=list)
+    scale_rule: ScaleRule = ScaleRule.FIT  # what set the scale
 
     def apply(self, x: NDArray[np.float64]) -> NDArray[np.float64]:
         return self.scale * x @ self.R.T + self.t
@@ -266,6 +278,7 @@ def _ransac_scale(c: NDArray[np.float64], p: NDArray[np.float64],
     """The scale of pycolmap's LO-RANSAC Sim3 of the centres to the positions (None if it
     finds none)."""
     try:
+        # heavy (the COLMAP library, ~0.3 s): loaded only when a scale rule needs it
         import pycolmap
     except ImportError:  # pragma: no cover - pycolmap is a dependency
         return None
@@ -377,16 +390,18 @@ def estimate_similarity(centres: NDArray[np.float64], world_from_camera: NDArray
     observable = bool(sigma_rel_fit <= SCALE_UNOBSERVABLE_SIGMA_REL
                       and evidence >= SCALE_MIN_EVIDENCE_CHI2)
     scale_report: dict = {
-        "scale_observable": observable, "scale_method": "fit to the camera positions",
+        "scale_observable": observable, "scale_method": ScaleRule.FIT.value,
         "scale_fit": float(s), "scale_fit_sigma_rel": sigma_rel_fit,
         "scale_evidence_chi2": round(evidence, 3), "position_variance_factor": round(vf, 4),
     }
     warnings: list[str] = []
     sigma_rel = sigma_rel_fit
+    scale_rule = ScaleRule.FIT
     if not observable:
         # level from the up priors alone (the collapsed fit: positions pull on no rotation)
         R_level = unpack(np.r_[u_collapse, sol0.x])[1] if have_u.any() else R
-        rule: tuple[float, float | None, str] | None = None
+        rule: tuple[float, float | None, str, ScaleRule] | None = None
+        scale_rule = ScaleRule.NONE
         if points is not None and len(points):
             g = ground_plane(np.asarray(points, dtype=float), c, R_level.T[:, 2])
             if g is not None:
@@ -396,17 +411,19 @@ def estimate_similarity(centres: NDArray[np.float64], world_from_camera: NDArray
                 if h_med > 0 and np.mean(h > 0) >= 0.9:
                     s_rule = HANDHELD_CAMERA_HEIGHT_M / h_med
                     rule = (s_rule, HANDHELD_CAMERA_HEIGHT_SIGMA_M / HANDHELD_CAMERA_HEIGHT_M,
-                            f"the cameras' height above the SfM ground plane ({count} points) "
-                            f"taken as a hand-held {HANDHELD_CAMERA_HEIGHT_M:g} m")
+                            f"{ScaleRule.GROUND_HEIGHT.value} ({count} points) "
+                            f"taken as a hand-held {HANDHELD_CAMERA_HEIGHT_M:g} m",
+                            ScaleRule.GROUND_HEIGHT)
                     scale_report["ground_plane_points"] = count
         if rule is None:
             sh = float(np.median(sig_p[:, :2]))
             s_ransac = _ransac_scale(c, p, 2.0 * sh)
             if s_ransac is not None:
-                rule = (s_ransac, None, f"the RANSAC Sim3 of the cameras to their position "
-                                        f"priors (pycolmap, max error {2.0 * sh:.1f} m)")
+                rule = (s_ransac, None, f"{ScaleRule.RANSAC_SIM3.value} "
+                                        f"(pycolmap, max error {2.0 * sh:.1f} m)",
+                        ScaleRule.RANSAC_SIM3)
         if rule is not None:
-            s_rule, sig_rule, why = rule
+            s_rule, sig_rule, why, scale_rule = rule
             u_rule = float(np.log(s_rule / s0))
             # a Bayesian fit: the rule as a log-normal prior on s (held fixed for RANSAC)
             sig_fit = sig_rule if sig_rule is not None else 1e-6
@@ -426,7 +443,7 @@ def estimate_similarity(centres: NDArray[np.float64], world_from_camera: NDArray
             sigma_rel = float(np.sqrt(cov[0, 0])) if cov is not None else sig_q
             scale_report.update(scale_method=why, scale_rule=float(s_rule))
         else:
-            why = "none applies (no ground plane, no RANSAC Sim3): the fit's scale is kept"
+            why = ScaleRule.NONE.value
             scale_report["scale_method"] = why
         c_enu = s * c @ R.T
         span = float(np.max(np.linalg.norm(c_enu[:, None] - c_enu[None], axis=2)))
@@ -468,7 +485,7 @@ def estimate_similarity(centres: NDArray[np.float64], world_from_camera: NDArray
         "collinear_track": bool(collinear),
         "loss": loss,
     }
-    return Similarity(float(s), R, t, report, cov, warnings)
+    return Similarity(float(s), R, t, report, cov, warnings, scale_rule)
 
 
 def _covariance(m: NDArray[np.float64], information: bool = False) -> NDArray[np.float64] | None:

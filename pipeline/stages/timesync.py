@@ -13,11 +13,18 @@ The offset is searched on a grid over +-``search_s`` and refined by golden-secti
 Pairs of nearby photos carry the information (the phone's sway and turns between them); the fit
 is trimmed (the worst quarter of the pairs left out) so a badly registered photo does not spoil
 it.
+
+:func:`synchronise` is the stage of ``fusemap run``: the estimate when the log's gyro and the
+photos allow it, else calibration.toml, else the phone default; its :class:`TimeSync` says
+which (:class:`OffsetSource`, :class:`CameraFromDeviceSource`).
 """
 
 from __future__ import annotations
 
+import enum
 from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -25,9 +32,38 @@ from numpy.typing import NDArray
 from fusion_core.graph import AngularRate
 from fusion_core.rotation import log_so3
 from fusion_core.summarise import GyroTrack
+from pipeline.stages.calibration import read_calibration
 
 #: share of the photo pairs kept by the trimmed fit
 TRIM_KEEP = 0.75
+#: an estimate whose relative rotations misfit by more than this (RMS, degrees) is not used
+MAX_RESIDUAL_DEG = 2.0
+#: the fewest photos with a time for an estimate
+MIN_PHOTOS = 4
+#: the phone's rear camera: camera x = device x, y = -device y, z = -device z
+PHONE_CAMERA_FROM_DEVICE = np.diag([1.0, -1.0, -1.0])
+#: a phone whose stored pixels are landscape with the device's +x up (the sensor's native
+#: orientation on iPhones, EXIF Orientation 1): camera x = -device y, y = -device x, z = -device z
+LANDSCAPE_CAMERA_FROM_DEVICE = np.array([[0.0, -1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
+
+
+class OffsetSource(enum.StrEnum):
+    """Where the camera clock offset came from (report.json's ``time_offset_method`` is the
+    value, or the estimate's own description)."""
+
+    NOT_NEEDED = "no log: not needed"
+    CALIBRATION = "calibration.toml"
+    ASSUMED_ZERO = "assumed 0 (no estimate)"
+    ESTIMATED = "SfM relative rotations matched to the gyro"
+
+
+class CameraFromDeviceSource(enum.StrEnum):
+    """Where camera_from_device came from (report.json's ``camera_from_device_method`` is the
+    value, with the pair count and residual for the estimate)."""
+
+    PHONE_DEFAULT = "phone default"
+    CALIBRATION = "calibration.toml"
+    HAND_EYE = "hand-eye with the gyro"
 
 
 @dataclass
@@ -116,5 +152,70 @@ def estimate(photo_t_s: NDArray[np.float64], world_from_camera: NDArray[np.float
     best = (lo + hi) / 2
     c, C, npairs = cost(best)
     return TimeSyncResult(float(best), C, float(np.degrees(np.sqrt(c))), npairs,
-                          "SfM relative rotations matched to the gyro (hand-eye, grid "
+                          f"{OffsetSource.ESTIMATED.value} (hand-eye, grid "
                           f"+-{search_s:g} s then golden section)")
+
+
+@dataclass
+class TimeSync:
+    """The camera clock offset (camera clock minus log clock; None without a log) and
+    camera_from_device, with where each came from."""
+
+    time_offset_s: float | None
+    offset_source: OffsetSource
+    camera_from_device: NDArray[np.float64]
+    cfd_source: CameraFromDeviceSource
+    estimate: TimeSyncResult | None = None  # the hand-eye fit, when it was used
+
+    @property
+    def method(self) -> str:
+        """report.json's ``time_offset_method``."""
+        if self.offset_source is OffsetSource.ESTIMATED and self.estimate is not None:
+            return self.estimate.method
+        return self.offset_source.value
+
+    @property
+    def cfd_method(self) -> str:
+        """report.json's ``camera_from_device_method``."""
+        if self.cfd_source is CameraFromDeviceSource.HAND_EYE and self.estimate is not None:
+            return (f"{self.cfd_source.value} ({self.estimate.pairs} photo pairs, "
+                    f"residual {self.estimate.residual_deg:.3f} deg)")
+        return self.cfd_source.value
+
+    def log_times(self, photo_t: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Photo times (camera clock) on the log's clock (unchanged without an offset)."""
+        return photo_t - (self.time_offset_s or 0.0)
+
+    def camera_from_device_for(self, meta: Any) -> NDArray[np.float64]:
+        """The camera_from_device that reads a photo's own accelerometer vector: the estimated
+        or calibrated one, else the phone default for the pixels' aspect."""
+        if self.cfd_source is not CameraFromDeviceSource.PHONE_DEFAULT:
+            return np.asarray(self.camera_from_device, dtype=float)
+        return LANDSCAPE_CAMERA_FROM_DEVICE if (meta.width or 0) > (meta.height or 0) \
+            else PHONE_CAMERA_FROM_DEVICE
+
+
+def synchronise(photo_t: NDArray[np.float64], world_from_camera: NDArray[np.float64],
+                gyro: AngularRate | None, *, has_log: bool, calibration_path: Path,
+                search_s: float) -> TimeSync:
+    """time_offset_s and camera_from_device: estimated from SfM + gyro (:func:`estimate`),
+    else calibration.toml, else the phone default (no offset without a log)."""
+    cal = read_calibration(calibration_path) if calibration_path.exists() else None
+    out = TimeSync(None, OffsetSource.NOT_NEEDED, PHONE_CAMERA_FROM_DEVICE,
+                   CameraFromDeviceSource.PHONE_DEFAULT)
+    if cal is not None and cal.camera_from_device is not None:
+        out.camera_from_device = cal.camera_from_device
+        out.cfd_source = CameraFromDeviceSource.CALIBRATION
+    if not has_log:
+        return out
+    if cal is not None and cal.time_offset_s is not None:
+        out.time_offset_s, out.offset_source = cal.time_offset_s, OffsetSource.CALIBRATION
+    else:
+        out.time_offset_s, out.offset_source = 0.0, OffsetSource.ASSUMED_ZERO
+    ok = np.isfinite(photo_t)
+    if gyro is not None and ok.sum() >= MIN_PHOTOS:
+        est = estimate(photo_t[ok], world_from_camera[ok], gyro, search_s=search_s)
+        if est is not None and est.residual_deg < MAX_RESIDUAL_DEG:
+            out = TimeSync(est.time_offset_s, OffsetSource.ESTIMATED, est.camera_from_device,
+                           CameraFromDeviceSource.HAND_EYE, est)
+    return out

@@ -3,15 +3,18 @@ covariance against Monte Carlo (the message the shared SfM node sends to the pho
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+from fusion_core import AngularRate
 from fusion_core.rotation import exp_so3
 from pipeline.stages.georef import (
     SCALE_UNOBSERVABLE_SIGMA_REL,
     CameraPriors,
+    ScaleRule,
     estimate_similarity,
     ground_plane,
     umeyama,
@@ -196,6 +199,7 @@ def test_an_unobservable_scale_is_flagged_and_set_by_the_ground_not_the_collapse
         rep = sim.report
         assert rep["scale_observable"] is False
         assert rep["scale_method"].startswith("the cameras' height above the SfM ground")
+        assert sim.scale_rule is ScaleRule.GROUND_HEIGHT
         assert len(sim.warnings) == 1 and "not observable" in sim.warnings[0]
         assert "sensor log" in sim.warnings[0] and "further apart" in sim.warnings[0]
         assert rep["scale_fit_sigma_rel"] > SCALE_UNOBSERVABLE_SIGMA_REL or \
@@ -218,6 +222,7 @@ def test_without_a_ground_the_ransac_baseline_sets_it():
     sim = estimate_similarity(sfm, W_sfm, _flag_priors(p), points=pts[800:])  # facade only
     assert sim.report["scale_observable"] is False
     assert sim.report["scale_method"].startswith("the RANSAC Sim3")
+    assert sim.scale_rule is ScaleRule.RANSAC_SIM3
     assert sim.report["scale_rule"] == pytest.approx(sim.scale, rel=1e-3)  # held fixed
     assert sim.report["scale_sigma_rel"] >= SCALE_UNOBSERVABLE_SIGMA_REL
     assert len(sim.warnings) == 1
@@ -291,7 +296,7 @@ def _write_handheld(root, jpegs, centres, geotag_error, accuracy_m=None):
 
     import pymap3d
 
-    from pipeline.photos.exif import write_photo_exif
+    from pipeline.photos import write_photo_exif
     from pipeline.stages.fuse import HORIZONTAL_ACCURACY_PER_SIGMA
 
     (root / "images").mkdir(parents=True, exist_ok=True)
@@ -376,7 +381,7 @@ def test_rendered_handheld_set_with_good_geotags_keeps_its_fit(handheld_set):
 
 
 # ------------------------------------------------------------------------- the sample walk
-WALK = Path(__file__).resolve().parents[2] / "sample_projects" / "walk"
+WALK = Path(__file__).resolve().parents[3] / "sample_projects" / "walk"
 
 
 def test_sample_walk_scale_is_observable_and_unchanged():
@@ -390,13 +395,16 @@ def test_sample_walk_scale_is_observable_and_unchanged():
     from pipeline.cache import StageCache
     from pipeline.project import Project
     from pipeline.stages.fuse import fuse_cached, load_log
+    from pipeline.stages.photo_set import read_photos
+    from pipeline.stages.priors import camera_priors, enu_origin, geotag_fixes
+    from pipeline.stages.timesync import synchronise
 
     if not WALK.exists():
         pytest.skip("sample_projects/walk missing")
     project = Project(WALK, Path("/nonexistent-out"))
     truth = json.loads((WALK.parent / "walk_truth" / "cameras.json").read_text())
     by = {c["image"]: c for c in truth["cameras"]}
-    _, metas, _ = run_stage._photos(project)
+    metas = read_photos(project).metas
     by_name = {Path(m.path).name: m for m in metas}
     names = sorted(by_name)
     rng = np.random.default_rng(8)
@@ -410,20 +418,27 @@ def test_sample_walk_scale_is_observable_and_unchanged():
     opts = run_stage.RunOptions()
     photo_t = np.array([by_name[n].time_unix_s for n in names])
     streams, _ = load_log(project)
-    sync = run_stage._sync(res, photo_t, streams, project, opts)
-    geotags = run_stage._geotag_fixes(names, by_name, photo_t - sync["time_offset_s"], opts)
-    fused = fuse_cached(project, streams, opts.fuse, StageCache(None), geotags)
+    sync = synchronise(photo_t, res.world_from_camera, AngularRate(*streams.gyro[:2]),
+                       has_log=True, calibration_path=project.calibration_path,
+                       search_s=opts.time_offset_search_s)
+    geotags = geotag_fixes(names, by_name, sync.log_times(photo_t),
+                           opts.default_geotag_accuracy_m)
+    fused = fuse_cached(project, streams.with_extras(geotags=geotags.as_dict()), opts.fuse,
+                        StageCache(None))
     for route in ("log", "photos"):
         f = fused if route == "log" else None
-        origin = run_stage._origin(f, metas)
-        priors, how = run_stage._priors(res, by_name, f, sync if f is not None else
-                                        {**sync, "time_offset_s": None}, origin, photo_t, opts)
+        origin = enu_origin(f, metas)
+        priors, how = camera_priors(
+            names, by_name, f, sync if f is not None else replace(sync, time_offset_s=None),
+            origin, photo_t, default_geotag_accuracy_m=opts.default_geotag_accuracy_m,
+            compass_default_sigma_deg=opts.compass_default_sigma_deg)
         sim = estimate_similarity(res.centres, res.world_from_camera, priors)
         g = sim.report
         print(f"walk {route}: scale / truth {sim.scale / s_true:.4f}, sigma "
               f"{g['scale_sigma_rel']:.4f}, evidence {g['scale_evidence_chi2']:.0f}")
         assert g["scale_observable"] is True and not sim.warnings, (route, how)
         assert g["scale_method"] == "fit to the camera positions"
+        assert sim.scale_rule is ScaleRule.FIT
         assert g["scale_sigma_rel"] < 0.05
         assert abs(sim.scale / s_true - 1) < 4 * g["scale_sigma_rel"] + 0.01
 
@@ -432,7 +447,7 @@ def test_sample_walk_scale_is_observable_and_unchanged():
 def test_focal_prior_from_the_camera_table_then_the_35mm_tag():
     from types import SimpleNamespace
 
-    from pipeline.photos.intrinsics import focal_prior, sensor_width_mm
+    from pipeline.photos import focal_prior, sensor_width_mm
 
     assert sensor_width_mm("DJI", "FC300S") == 6.17 == sensor_width_mm(" dji ", "fc300s")
     assert sensor_width_mm("DJI", "DJI FC300S") == 6.17
@@ -494,7 +509,7 @@ def test_a_street_keeps_its_refined_focal_and_warns_when_exif_disagrees(handheld
     about; the true EXIF gives no warning."""
     from types import SimpleNamespace
 
-    from pipeline.photos.intrinsics import check_focal
+    from pipeline.photos import check_focal
 
     res = handheld_set[2]
     f_true = 250.0
@@ -502,8 +517,8 @@ def test_a_street_keeps_its_refined_focal_and_warns_when_exif_disagrees(handheld
         metas = {n: SimpleNamespace(width=320, height=240, focal_length_mm=None, make=None,
                                     model=None, focal_px=f_true * factor,
                                     focal_length_35mm=27.0) for n in res.names}
-        new, part, warnings = check_focal(res, metas)
-        assert new is res and part["focal_held"] is False
+        held, part, warnings = check_focal(res.reconstruction, metas)
+        assert held is None and part["focal_held"] is False
         assert abs(part["focal_px"] / f_true - 1) < 0.01
         assert part["scene_relief"] > 0.5
         assert len(warnings) == warned

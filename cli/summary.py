@@ -1,0 +1,121 @@
+"""The commands' closing summaries on the terminal: every count is report.json's (the report
+the command returned), never a second computation."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from typing import Any
+
+from rich.console import Console
+from rich.table import Table
+
+
+def print_fuse_summary(args: argparse.Namespace, report: dict, project: Any) -> None:
+    o = report["enu_origin"]
+    h = report["heading"]
+    sig = report.get("sigma_median_m")
+    rows = [
+        ("rigid bodies", f"{report['rigid_bodies']} ({report['mode']} mode), converged: "
+                         f"{report['converged']}"),
+        ("sensors used", ", ".join(f"{k} {v}" for k, v in report["sensors"].items())),
+        ("rows rejected", rejected_rows(report)),
+        ("GNSS fixes rejected", str(report.get("gnss_fixes_rejected_3d", 0))),
+        ("status", str(report.get("status", "ok" if report["converged"] else "not converged"))),
+        ("accuracy (median 1 sigma)", "n/a" if sig is None else
+         f"E {sig[0]:.2f} m, N {sig[1]:.2f} m, U {sig[2]:.2f} m"),
+        ("heading", h["source"] + (f" (sigma {h['sigma_deg']:.1f} deg)"
+                                   if h.get("sigma_deg") else "")),
+        ("ENU origin", f"{o['lat_deg']:.7f}, {o['lon_deg']:.7f}, h {o['h_m']:.2f} m "
+                       "(ellipsoidal)"),
+        ("cached stages reused", ", ".join(report.get("cache", {}).get("reused", [])) or "none"),
+        ("time", f"{report['timings_s']['total']:.2f} s"),
+    ]
+    if report.get("imu_biases"):
+        b = report["imu_biases"]
+        rows.insert(4, ("IMU biases (end)", "accel " + " ".join(
+            f"{x:+.3f}" for x in b["accelerometer"]["end_m_s2"]) + " m/s^2, gyro " + " ".join(
+            f"{x:+.3f}" for x in b["gyroscope"]["end_deg_s"]) + " deg/s"))
+    rows.insert(0, ("warnings", str(len(report.get("warnings", [])))))
+    if not args.quiet and not args.log_json:
+        for w in report.get("warnings", []):
+            print(f"warning: {w}")
+    print_table(args, "fusemap fuse", rows, [str(project.output(n)) for n in report["outputs"]])
+
+
+def print_table(args: argparse.Namespace, title: str, rows: list[tuple[str, str]],
+             outputs: list[str]) -> None:
+    """The closing summary: a table (one JSON line with --log-json), then where the outputs
+    are (full paths, one per line)."""
+    if args.quiet:
+        return
+    if args.log_json:
+        print(json.dumps({"summary": title, **dict(rows), "outputs": outputs}))
+        return
+    table = Table(title=title, show_header=False, title_justify="left", box=None,
+                  padding=(0, 2))
+    table.add_column(style="bold")
+    table.add_column()
+    for k, v in rows:
+        table.add_row(k, v)
+    console = Console(width=max(100, Console().width), highlight=False)
+    with console.capture() as cap:
+        console.print(table)
+    print("\n".join(line.rstrip() for line in cap.get().splitlines()))
+    print("wrote:")
+    for o in outputs:
+        print(f"  {o}")
+
+
+def rejected_rows(part: dict) -> str:
+    rej = part.get("rows_rejected", {}) or {}
+    n = sum(int(v) for v in rej.values())
+    if not n:
+        return "0"
+    return f"{n} (" + ", ".join(f"{k} {v}" for k, v in sorted(rej.items()) if v) + ")"
+
+
+def points_row(rep: dict) -> str:
+    """The cloud's point count: dense (with its density per m^2 of ground) or sparse."""
+    d = rep.get("dense") or {}
+    if d.get("points"):
+        return (f"{rep['points']} dense, {d['density']['per_m2_occupied']:.0f} per m^2 "
+                f"(sparse: {rep.get('sparse_points', 0)})")
+    return f"{rep['points']} sparse" if "sparse_points" in rep else str(rep["points"])
+
+
+def print_run_summary(args: argparse.Namespace, rep: dict, project: Any) -> None:
+    g = rep["georeference"]
+    ph = rep["photos"]
+    lg = rep.get("log")
+    rows = [
+        ("images registered", f"{ph['registered']} of {ph['found']}"
+                              + (f" ({ph['heic']} HEIC)" if ph.get("heic") else "")
+                              + f" ({ph['matching']} matching)"
+                              + (f"; other models: {ph['other_models']}"
+                                 if ph["other_models"] else "")),
+        ("points", points_row(rep)),
+        ("sensors used", "photos only (geotags + orientation)" if lg is None else
+         ", ".join(f"{k} {v}" for k, v in lg["sensors"].items())),
+        ("rows rejected", "n/a" if lg is None else rejected_rows(lg)),
+        ("georeferenced with", g["priors"]["positions"]),
+        ("levelled with", g["priors"]["up"]),
+        ("heading from", g["priors"].get("heading", "positions (and the log)")),
+        ("camera residual", f"{g['position_residual_rms_m']:.2f} m RMS"),
+    ]
+    if rep["time_offset_s"] is not None:
+        rows.append(("camera clock - log clock", f"{rep['time_offset_s']:+.3f} s "
+                                                 f"({rep['time_offset_method']})"))
+    rows += [
+        ("camera_from_device", rep["camera_from_device_method"]),
+        ("warnings", str(len(rep["warnings"]))),
+        ("cached stages reused", ", ".join(rep.get("cache", {}).get("reused", [])) or "none"),
+        ("time", f"SfM {rep['timings_s']['sfm']:.1f} s, total "
+                 f"{rep['timings_s']['total']:.1f} s"),
+    ]
+    if not args.quiet and not args.log_json:
+        for w in rep["warnings"][:10]:
+            print(f"warning: {w}")
+        if len(rep["warnings"]) > 10:
+            print(f"... {len(rep['warnings']) - 10} more warnings in report.json")
+    print_table(args, "fusemap run", rows, [str(project.output(n)) for n in rep["outputs"]])

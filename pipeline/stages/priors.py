@@ -1,0 +1,304 @@
+"""Each SfM camera's priors in ENU for the georeferencing fit (:mod:`pipeline.stages.georef`).
+
+Positions: the fused trajectory at the photo's time (log clock), else the photo's EXIF geotag.
+Up: the fused device orientation times camera_from_device, else the photo's own attitude (a
+DJI gimbal's pitch and roll, a Mapillary accelerometer vector), else its EXIF orientation flag
+(the paper's 45 degrees; none for a photo pitched beyond ``FLAG_MAX_PITCH_DEG``).  Headings: the
+photo's compass, a DJI gimbal's yaw.  :class:`PriorSources` records which were used (the
+report's ``georeference.priors``).
+"""
+
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import pymap3d
+from numpy.typing import NDArray
+
+from fusion_core.rotation import interpolate_rotations
+from pipeline.errors import BadInputError, FusemapError
+from pipeline.simulate.drone import dji_heading_axis_camera, dji_up_camera
+from pipeline.stages.fusion_inputs import HORIZONTAL_ACCURACY_PER_SIGMA
+from pipeline.stages.georef import CameraPriors
+from pipeline.stages.timesync import TimeSync
+
+#: the paper's sigma of an orientation flag's up vector
+ORIENTATION_FLAG_SIGMA_RAD = float(np.radians(45.0))
+#: a Mapillary accelerometer vector (gravity at the shot, hand-held): one sigma
+PHOTO_ACCEL_SIGMA_RAD = float(np.radians(3.0))
+#: a drone gimbal's attitude (DJI XMP): one sigma of the up vector from its pitch and roll
+GIMBAL_UP_SIGMA_RAD = float(np.radians(2.0))
+#: ... and of its yaw: a photo's own error, and the flight's common one (a drone compass errs
+#: and drifts alike for every photo of a flight: spread over the n photos so that together
+#: they count once, sqrt(photo^2 + n flight^2) each)
+GIMBAL_YAW_PHOTO_SIGMA_DEG = 3.0
+GIMBAL_YAW_FLIGHT_SIGMA_DEG = 7.0
+#: the orientation-flag prior is for photos taken roughly level: none for a photo whose
+#: attitude (gimbal pitch) or accelerometer vector puts its optical axis further than this
+#: from the horizon
+FLAG_MAX_PITCH_DEG = 45.0
+#: up in COLMAP camera axes for EXIF orientation flags (COLMAP's gravity prior, negated)
+FLAG_UP_CAMERA = {1: (0.0, -1.0, 0.0), 3: (0.0, 1.0, 0.0), 6: (-1.0, 0.0, 0.0),
+                  8: (1.0, 0.0, 0.0)}
+#: the lever arm phone centre -> camera, unmodelled: a floor on a fused position's sigma, m
+LEVER_ARM_SIGMA_M = 0.05
+#: a fused up vector's one sigma
+FUSED_UP_SIGMA_RAD = float(np.radians(0.1))
+#: an accelerometer vector shorter than this (g) says nothing of the up
+MIN_ACCEL_G = 0.5
+#: the sigma of a prior that is not there (a NaN in the fit's arrays)
+UNKNOWN_POSITION_SIGMA_M = 1e3
+
+
+class PositionSource(enum.StrEnum):
+    """Where the cameras' position priors came from."""
+
+    FUSED = "fused trajectory at the photo times"
+    GEOTAGS = "EXIF geotags"
+
+
+class UpSource(enum.StrEnum):
+    """Where the cameras' up priors (the levelling) came from."""
+
+    FUSED = "fused device orientation x camera_from_device"
+    GIMBAL = "drone gimbal attitude (XMP)"
+    ACCELEROMETER = "photo accelerometer vector (Mapillary)"
+    FLAG = "EXIF orientation flag (45 degrees)"
+
+
+class HeadingSource(enum.StrEnum):
+    """Where the cameras' heading priors came from."""
+
+    COMPASS = "photo compass"
+    GIMBAL_YAW = "drone gimbal yaw"
+
+
+@dataclass
+class PriorSources:
+    """How each kind of prior was chosen; :meth:`report` is report.json's
+    ``georeference.priors``."""
+
+    positions: list[PositionSource] = field(default_factory=list)
+    up: list[UpSource] = field(default_factory=list)
+    pitched: int = 0  # photos without an up prior: pitched beyond FLAG_MAX_PITCH_DEG
+    compass_photos: int = 0
+    gimbal_yaw_photos: int = 0
+
+    def drop(self, source: HeadingSource) -> None:
+        """A heading source the fit found wrong (it is left out of the report)."""
+        if source is HeadingSource.COMPASS:
+            self.compass_photos = 0
+        else:
+            self.gimbal_yaw_photos = 0
+
+    def report(self) -> dict[str, str]:
+        up = [UpSource.FUSED.value] if UpSource.FUSED in self.up else []
+        own = [s.value for s in self.up if s is not UpSource.FUSED]
+        if self.pitched:
+            own.append(f"none for {self.pitched} photos pitched beyond {FLAG_MAX_PITCH_DEG:.0f} "
+                       "degrees (no orientation-flag prior)")
+        if own:
+            up.append(", ".join(sorted(own)))
+        out = {"positions": "; ".join(s.value for s in self.positions), "up": "; ".join(up)}
+        heads = []
+        if self.compass_photos:
+            heads.append(f"{HeadingSource.COMPASS.value} ({self.compass_photos} photos)")
+        if self.gimbal_yaw_photos:
+            heads.append(f"{HeadingSource.GIMBAL_YAW.value} (XMP, {self.gimbal_yaw_photos} "
+                         "photos)")
+        if heads:
+            out["heading"] = "; ".join(heads)
+        return out
+
+
+@dataclass
+class GeotagFixes:
+    """The registered photos' geotags as fixes at their capture times on the log's clock
+    (constant nodes of the fusion)."""
+
+    t_s: list[float] = field(default_factory=list)
+    lat_deg: list[float] = field(default_factory=list)
+    lon_deg: list[float] = field(default_factory=list)
+    h_m: list[float] = field(default_factory=list)
+    accuracy_m: list[float] = field(default_factory=list)
+
+    def as_dict(self) -> dict[str, list[float]]:
+        """The fusion's ``geotags`` argument (and its cache key)."""
+        return {"t_s": self.t_s, "lat_deg": self.lat_deg, "lon_deg": self.lon_deg,
+                "h_m": self.h_m, "accuracy_m": self.accuracy_m}
+
+
+def geotag_fixes(names: list[str], by_name: dict[str, Any], t_log: NDArray[np.float64],
+                 default_accuracy_m: float) -> GeotagFixes:
+    """The registered photos' geotags at their capture times ``t_log`` (log clock)."""
+    out = GeotagFixes()
+    for name, t in zip(names, t_log, strict=True):
+        m = by_name[name]
+        if m.lat_deg is None or m.lon_deg is None or not np.isfinite(t):
+            continue
+        out.t_s.append(float(t))
+        out.lat_deg.append(float(m.lat_deg))
+        out.lon_deg.append(float(m.lon_deg))
+        out.h_m.append(float(m.alt_m) if m.alt_m is not None else float("nan"))
+        out.accuracy_m.append(float(m.gps_accuracy_m or default_accuracy_m))
+    return out
+
+
+def enu_origin(fused: Any, metas: list[Any]) -> dict[str, float]:
+    """The ENU origin: the fusion's, else the first geotagged photo's."""
+    if fused is not None:
+        return dict(fused.origin)
+    for m in metas:
+        if m.lat_deg is not None and m.lon_deg is not None:
+            return {"lat_deg": float(m.lat_deg), "lon_deg": float(m.lon_deg),
+                    "h_m": float(m.alt_m or 0.0)}
+    raise BadInputError("no geotagged photo and no sensor log: nothing to georeference with",
+                        fix="turn on location for the camera app, or record a log in sensors/")
+
+
+def dji_attitude(m: Any) -> bool:
+    """Whether a photo's gimbal angles are DJI's (pitch 0 level, -90 nadir; the convention of
+    :mod:`pipeline.simulate.drone`).  Other writers' XMP angles (Camera:Pitch ...) use their
+    own conventions and are not read as priors."""
+    return "dji" in (m.attitude_source or "").lower()
+
+
+def gimbal_up(m: Any) -> NDArray[np.float64] | None:
+    """World up in the camera frame from a DJI photo's gimbal pitch and roll, or None."""
+    if not dji_attitude(m) or m.gimbal_pitch_deg is None or m.gimbal_roll_deg is None:
+        return None
+    return dji_up_camera(float(m.gimbal_pitch_deg), float(m.gimbal_roll_deg))
+
+
+def photo_pitch_deg(m: Any, sync: TimeSync) -> float | None:
+    """Elevation of a photo's optical axis above the horizon, degrees, from its own attitude:
+    the gimbal pitch (DJI XMP) or the accelerometer vector (Mapillary); None when unknown.
+    Drone XMP angles in another convention count as pitched (drone photos are seldom level)."""
+    if m.gimbal_pitch_deg is not None:
+        return float(m.gimbal_pitch_deg) if dji_attitude(m) else -90.0
+    if m.accel_device_g is not None and np.linalg.norm(m.accel_device_g) > MIN_ACCEL_G:
+        a = sync.camera_from_device_for(m) @ np.asarray(m.accel_device_g, dtype=float)
+        return float(np.degrees(np.arcsin(np.clip(a[2] / np.linalg.norm(a), -1.0, 1.0))))
+    return None
+
+
+def gimbal_headings(metas: list[Any]
+                    ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+    """Heading priors from DJI gimbal yaws: azimuth (rad) of the camera-frame axis
+    (0, sin pitch, cos pitch), that axis, and the sigma (the flight's common error spread
+    over the photos)."""
+    n = len(metas)
+    az = np.full(n, np.nan)
+    axis = np.full((n, 3), np.nan)
+    for k, m in enumerate(metas):
+        if dji_attitude(m) and m.gimbal_yaw_deg is not None and m.gimbal_pitch_deg is not None:
+            az[k] = np.radians(float(m.gimbal_yaw_deg))
+            axis[k] = dji_heading_axis_camera(float(m.gimbal_pitch_deg))
+    have = int(np.isfinite(az).sum())
+    sig = np.sqrt(GIMBAL_YAW_PHOTO_SIGMA_DEG**2 + have * GIMBAL_YAW_FLIGHT_SIGMA_DEG**2)
+    return az, np.where(np.isfinite(az), np.radians(sig), np.nan), axis
+
+
+def _fused_priors(fused: Any, sync: TimeSync, photo_t: NDArray[np.float64],
+                  pos: NDArray[np.float64], sig: NDArray[np.float64], up: NDArray[np.float64],
+                  up_sig: NDArray[np.float64], sources: PriorSources) -> NDArray[np.float64]:
+    """Fill the photos inside the fused track's span from it; the position sigmas back."""
+    if fused is None or sync.time_offset_s is None:
+        return sig
+    t_log = photo_t - sync.time_offset_s
+    inside = np.isfinite(t_log) & (t_log >= fused.t_unix_s[0]) & (t_log <= fused.t_unix_s[-1])
+    if inside.sum() < 2:
+        return sig
+    tl = t_log[inside]
+    for ax in range(3):
+        pos[inside, ax] = np.interp(tl, fused.t_unix_s, fused.enu_m[:, ax])
+        sig[inside, ax] = np.interp(tl, fused.t_unix_s, fused.sigma_enu_m[:, ax])
+    sig = np.maximum(sig, LEVER_ARM_SIGMA_M)
+    Rwd = interpolate_rotations(fused.t_unix_s, fused.world_from_device, tl)
+    up_dev = Rwd[:, 2, :]  # R^T e_z
+    up[inside] = up_dev @ np.asarray(sync.camera_from_device, dtype=float).T
+    up_sig[inside] = FUSED_UP_SIGMA_RAD
+    sources.positions.append(PositionSource.FUSED)
+    sources.up.append(UpSource.FUSED)
+    return sig
+
+
+def _own_up(m: Any, sync: TimeSync) -> tuple[NDArray[np.float64] | None, float, UpSource | None]:
+    """A photo's up prior from its own metadata: (up, sigma, source); (None, nan, None) for a
+    photo pitched beyond FLAG_MAX_PITCH_DEG."""
+    gimbal = gimbal_up(m)
+    if gimbal is not None:
+        return gimbal, GIMBAL_UP_SIGMA_RAD, UpSource.GIMBAL
+    if m.accel_device_g is not None:
+        a = np.asarray(m.accel_device_g, dtype=float)
+        if np.linalg.norm(a) > MIN_ACCEL_G:
+            # the vector points up in the device frame (a level landscape iPhone shot,
+            # Orientation 1, reads (+1, 0, 0)); which way the pixels lie follows from
+            # their aspect unless the log gave camera_from_device
+            return (sync.camera_from_device_for(m) @ (a / np.linalg.norm(a)),
+                    PHOTO_ACCEL_SIGMA_RAD, UpSource.ACCELEROMETER)
+    pitch = photo_pitch_deg(m, sync)
+    if pitch is not None and abs(pitch) > FLAG_MAX_PITCH_DEG:
+        return None, float("nan"), None  # not taken level: the flag says nothing of its up
+    flag = m.orientation if m.orientation in FLAG_UP_CAMERA else 1
+    return np.asarray(FLAG_UP_CAMERA[flag]), ORIENTATION_FLAG_SIGMA_RAD, UpSource.FLAG
+
+
+def camera_priors(names: list[str], by_name: dict[str, Any], fused: Any, sync: TimeSync,
+                  origin: dict[str, float], photo_t: NDArray[np.float64], *,
+                  default_geotag_accuracy_m: float, compass_default_sigma_deg: float
+                  ) -> tuple[CameraPriors, PriorSources]:
+    """Each registered camera's priors (see the module docstring) and how they were chosen.
+    Raises FusemapError when no camera has a position prior."""
+    n = len(names)
+    pos = np.full((n, 3), np.nan)
+    sig = np.full((n, 3), np.nan)
+    up = np.full((n, 3), np.nan)
+    up_sig = np.full(n, np.nan)
+    sources = PriorSources()
+    sig = _fused_priors(fused, sync, photo_t, pos, sig, up, up_sig, sources)
+    missing = ~np.all(np.isfinite(pos), axis=1)
+    for i in np.nonzero(missing)[0]:
+        m = by_name[names[i]]
+        if m.lat_deg is None or m.lon_deg is None:
+            continue
+        e, nn, u = pymap3d.geodetic2enu(m.lat_deg, m.lon_deg, m.alt_m or origin["h_m"],
+                                        origin["lat_deg"], origin["lon_deg"], origin["h_m"])
+        acc = m.gps_accuracy_m or default_geotag_accuracy_m
+        pos[i] = (e, nn, u)
+        sh = acc / HORIZONTAL_ACCURACY_PER_SIGMA
+        sig[i] = (sh, sh, 1.5 * acc if m.alt_m is not None else UNKNOWN_POSITION_SIGMA_M)
+    if missing.any():
+        sources.positions.append(PositionSource.GEOTAGS)
+    own: set[UpSource] = set()
+    for i in np.nonzero(~np.all(np.isfinite(up), axis=1))[0]:
+        vec, s, src = _own_up(by_name[names[i]], sync)
+        if src is None:
+            sources.pitched += 1
+            continue
+        up[i], up_sig[i] = vec, s
+        own.add(src)
+    sources.up += sorted(own)
+    if np.all(~np.isfinite(pos[:, 0])):
+        raise FusemapError("no camera has a position prior (no geotags, no log at the photo "
+                           "times): cannot georeference")
+    compass = np.full(n, np.nan)
+    compass_sig = np.full(n, np.nan)
+    for k, name in enumerate(names):
+        m = by_name[name]
+        if m.compass_deg is not None:
+            compass[k] = np.radians(m.compass_deg)
+            acc = m.compass_accuracy_deg or compass_default_sigma_deg
+            if "magnetic" in m.compass_source.lower():
+                acc = max(acc, compass_default_sigma_deg)  # no declination applied
+            compass_sig[k] = np.radians(max(acc, 1.0))
+    heading, heading_sig, heading_axis = gimbal_headings([by_name[k] for k in names])
+    sources.compass_photos = int(np.isfinite(compass).sum())
+    sources.gimbal_yaw_photos = int(np.isfinite(heading).sum())
+    return CameraPriors(pos, np.where(np.isfinite(sig), sig, UNKNOWN_POSITION_SIGMA_M), up,
+                        np.where(np.isfinite(up_sig), up_sig, np.pi), compass,
+                        compass_sig, heading_rad=heading, heading_sigma_rad=heading_sig,
+                        heading_axis_cam=heading_axis), sources

@@ -1,0 +1,113 @@
+"""The cameras' priors for the georeferencing fit (pipeline.stages.priors), unit by unit."""
+
+from __future__ import annotations
+
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from pipeline.errors import BadInputError, FusemapError
+from pipeline.photos import PhotoMeta
+from pipeline.stages.priors import (
+    FUSED_UP_SIGMA_RAD,
+    LEVER_ARM_SIGMA_M,
+    ORIENTATION_FLAG_SIGMA_RAD,
+    GeotagFixes,
+    HeadingSource,
+    PositionSource,
+    PriorSources,
+    UpSource,
+    camera_priors,
+    enu_origin,
+    geotag_fixes,
+)
+from pipeline.stages.timesync import (
+    PHONE_CAMERA_FROM_DEVICE,
+    CameraFromDeviceSource,
+    OffsetSource,
+    TimeSync,
+)
+
+ORIGIN = {"lat_deg": -32.0, "lon_deg": 115.9, "h_m": 20.0}
+#: float agreement of interpolated positions, m
+POSITION_ATOL_M = 1e-9
+
+
+def _sync(offset: float | None) -> TimeSync:
+    return TimeSync(offset, OffsetSource.CALIBRATION if offset is not None
+                    else OffsetSource.NOT_NEEDED, PHONE_CAMERA_FROM_DEVICE,
+                    CameraFromDeviceSource.PHONE_DEFAULT)
+
+
+def _meta(**kw) -> PhotoMeta:
+    base = dict(path="x.jpg", width=640, height=480, orientation=1, lat_deg=-32.0,
+                lon_deg=115.9, alt_m=60.0)
+    return PhotoMeta(**{**base, **kw})
+
+
+def _priors(metas, fused=None, photo_t=None, offset=None):
+    names = [f"P{k}.JPG" for k in range(len(metas))]
+    t = np.full(len(metas), np.nan) if photo_t is None else photo_t
+    return camera_priors(names, dict(zip(names, metas, strict=True)), fused, _sync(offset),
+                         ORIGIN, t, default_geotag_accuracy_m=10.0,
+                         compass_default_sigma_deg=15.0)
+
+
+def test_prior_sources_report_is_the_former_strings() -> None:
+    s = PriorSources([PositionSource.FUSED, PositionSource.GEOTAGS],
+                     [UpSource.FUSED, UpSource.GIMBAL, UpSource.FLAG], pitched=2,
+                     compass_photos=3, gimbal_yaw_photos=4)
+    assert s.report() == {
+        "positions": "fused trajectory at the photo times; EXIF geotags",
+        "up": "fused device orientation x camera_from_device; EXIF orientation flag "
+              "(45 degrees), drone gimbal attitude (XMP), none for 2 photos pitched beyond 45 "
+              "degrees (no orientation-flag prior)",
+        "heading": "photo compass (3 photos); drone gimbal yaw (XMP, 4 photos)"}
+    s.drop(HeadingSource.COMPASS)
+    assert s.report()["heading"] == "drone gimbal yaw (XMP, 4 photos)"
+    s.drop(HeadingSource.GIMBAL_YAW)
+    assert "heading" not in s.report()
+
+
+def test_geotags_alone_give_positions_and_flags() -> None:
+    priors, sources = _priors([_meta(), _meta(lat_deg=-32.0001, gps_accuracy_m=4.0)])
+    assert sources.report() == {"positions": "EXIF geotags",
+                                "up": "EXIF orientation flag (45 degrees)"}
+    assert np.all(np.isfinite(priors.pos_enu_m))
+    assert priors.pos_sigma_m[1, 0] < priors.pos_sigma_m[0, 0]  # 4 m against the default 10
+    np.testing.assert_allclose(priors.up_sigma_rad, ORIENTATION_FLAG_SIGMA_RAD)
+
+
+def test_no_position_prior_is_an_error() -> None:
+    with pytest.raises(FusemapError, match="no camera has a position prior"):
+        _priors([_meta(lat_deg=None, lon_deg=None)])
+
+
+def test_a_fused_track_gives_positions_and_up() -> None:
+    t = np.linspace(0.0, 10.0, 11)
+    fused = SimpleNamespace(t_unix_s=t, enu_m=np.c_[t, 2 * t, 0 * t],
+                            sigma_enu_m=np.full((11, 3), 0.01),
+                            world_from_device=np.tile(np.eye(3), (11, 1, 1)))
+    photo_t = np.array([3.5, 5.5])  # camera clock, 1 s ahead of the log
+    priors, sources = _priors([_meta(), _meta()], fused, photo_t, offset=1.0)
+    assert sources.positions == [PositionSource.FUSED] and sources.up == [UpSource.FUSED]
+    np.testing.assert_allclose(priors.pos_enu_m, [[2.5, 5.0, 0.0], [4.5, 9.0, 0.0]],
+                               atol=POSITION_ATOL_M)
+    np.testing.assert_allclose(priors.pos_sigma_m, LEVER_ARM_SIGMA_M)  # the floor
+    # a level phone: the device's z is up, the rear camera's -z
+    np.testing.assert_allclose(priors.up_cam, [[0.0, 0.0, -1.0]] * 2, atol=POSITION_ATOL_M)
+    np.testing.assert_allclose(priors.up_sigma_rad, FUSED_UP_SIGMA_RAD)
+
+
+def test_geotag_fixes_and_origin() -> None:
+    metas = {"a": _meta(gps_accuracy_m=3.0), "b": _meta(lat_deg=None, lon_deg=None),
+             "c": _meta(alt_m=None)}
+    fixes = geotag_fixes(["a", "b", "c"], metas, np.array([1.0, 2.0, np.nan]), 10.0)
+    assert fixes == GeotagFixes([1.0], [-32.0], [115.9], [60.0], [3.0])
+    assert list(fixes.as_dict()) == ["t_s", "lat_deg", "lon_deg", "h_m", "accuracy_m"]
+    assert enu_origin(None, [metas["b"], metas["c"]]) == {"lat_deg": -32.0, "lon_deg": 115.9,
+                                                          "h_m": 0.0}
+    assert enu_origin(SimpleNamespace(origin=ORIGIN), []) == ORIGIN
+    with pytest.raises(BadInputError, match="nothing to georeference with"):
+        enu_origin(None, [metas["b"]])
