@@ -40,14 +40,12 @@ from pathlib import Path
 
 import numpy as np
 
+from pipeline.simulate.render import SceneOptions, build_scene
+from pipeline.simulate.walk import SimulationOptions, simulate
+from pipeline.stages import dense, sfm
+
+#: the checkout (its sample projects); the package itself is imported as installed
 ROOT = Path(__file__).resolve().parents[1]
-if str(ROOT) not in sys.path:  # run as a script from a checkout
-    sys.path.insert(0, str(ROOT))
-
-from pipeline.simulate.render import SceneOptions, build_scene  # noqa: E402
-from pipeline.simulate.walk import SimulationOptions, simulate  # noqa: E402
-from pipeline.stages import dense, sfm  # noqa: E402
-
 WALK = ROOT / "sample_projects" / "walk"
 WALK_TRUTH = ROOT / "sample_projects" / "walk_truth"
 
@@ -273,7 +271,7 @@ def epipoles_inside(rec, sources: dict[str, list[str]]) -> dict:
 
 # ------------------------------------------------------------------------------ runs
 def run_sfm(work: Path):
-    from pipeline.photos.exif import list_photos
+    from pipeline.photos import list_photos
 
     paths, _ = list_photos(WALK / "images")
     names = [p.name for p in paths]

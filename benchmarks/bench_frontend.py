@@ -54,13 +54,12 @@ from typing import Any
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-if str(ROOT) not in sys.path:  # run as a script from a checkout
-    sys.path.insert(0, str(ROOT))
+from pipeline.photos import read_photo_meta
+from pipeline.stages import sfm, sfm_frontend
+from pipeline.stages.georef import umeyama
 
-from pipeline.photos.exif import read_photo_meta  # noqa: E402
-from pipeline.stages import sfm, sfm_frontend  # noqa: E402
-from pipeline.stages.georef import umeyama  # noqa: E402
+#: the checkout (its sample projects); the package itself is imported as installed
+ROOT = Path(__file__).resolve().parents[1]
 
 FRONTENDS = {
     "colmap": dict(extractor="colmap", pairing="auto"),
@@ -192,7 +191,7 @@ def _db_counts(db: Path, n_photos: int) -> dict[str, Any]:
 
 def run_one(set_name: str, images: Path, truth: Path | None, frontend: str, work: Path,
             threads: int) -> dict[str, Any]:
-    from pipeline.photos.exif import list_photos
+    from pipeline.photos import list_photos
 
     paths, _ = list_photos(images)
     names = [p.name for p in paths]

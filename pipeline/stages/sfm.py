@@ -29,9 +29,13 @@ from numpy.typing import NDArray
 
 from pipeline.cache import StageCache, tree_digest
 from pipeline.cache import key as cache_key
-from pipeline.errors import FusemapError
+from pipeline.errors import BadInputError, FusemapError
+from pipeline.photos import HEIF_COPY_VERSION, HEIF_JPEG_QUALITY, heif_to_jpeg, is_heif
 from pipeline.progress import progress as report_progress
 from pipeline.stages import sfm_frontend
+
+# the options and the pairs are shared with the OpenCV front end; callers name them from here
+from pipeline.stages.sfm_options import EXTRACTORS, PAIRINGS, SfmOptions, image_pairs
 
 log = logging.getLogger(__name__)
 log.addHandler(logging.NullHandler())
@@ -39,51 +43,10 @@ log.addHandler(logging.NullHandler())
 
 #: image pairs matched per pycolmap call (progress is reported between calls)
 MATCH_BLOCK = 32
-#: ``[sfm] extractor`` and ``pairing`` values
-EXTRACTORS = ("opencv", "colmap")
-PAIRINGS = ("auto", "exhaustive", "geotagged")
 
 
 class SfmFailed(FusemapError):
     """SfM could not build a model (too few photos, too little overlap)."""
-
-
-@dataclass
-class SfmOptions:
-    """``[sfm]`` in fusemap.toml."""
-
-    max_image_size: int = 1024  # longest image side for feature extraction, px
-    max_num_features: int = 4096  # SIFT features per image
-    # the front end: "opencv" (OpenCV SIFT on a reduced JPEG decode, RootSIFT, an exact block
-    # matcher; pipeline.stages.sfm_frontend) or "colmap" (pycolmap's own extraction and matcher);
-    # both
-    # write a COLMAP database that pycolmap's geometric verification and mapper use.  "colmap"
-    # stays the default: the OpenCV front end is 2-2.5x faster (CPU) but registers fewer real
-    # photos (Lund: 21 of 29 against 28) and its camera RMSE on the sample walk is 12-19 % worse
-    # (benchmarks/bench_frontend.py)
-    extractor: str = "colmap"
-    # the pairs matched (image_pairs): "auto" is "geotagged" for the OpenCV front end (a
-    # geotagged walk longer than 2 x sequential_overlap: its sequential pairs plus spatial
-    # neighbours, whatever its size) and as before for pycolmap's (every pair up to
-    # exhaustive_max_images photos); or "geotagged", or "exhaustive"
-    pairing: str = "auto"
-    exhaustive_max_images: int = 40  # up to this many photos: every pair is matched
-    sequential_overlap: int = 10  # longer sets: each photo against its next N
-    spatial_neighbours: int = 8  # longer geotagged sets: also each against its N nearest
-    threads: int = 2  # pycolmap threads
-    seed: int = 0  # mapper random seed
-    mapping_attempts: int = 3  # mapper seeds tried (seed, seed + 1, ...); the best model kept
-    min_model_size: int = 3  # smaller models are dropped
-    single_camera: bool = True  # one camera for all photos (one phone); False: one per photo
-    # a walk is forward motion: COLMAP's defaults (0.95, 16 deg, 100) find no initial pair in
-    # street sequences such as the Lund set; these register all 29 of its photos
-    init_max_forward_motion: float = 0.9999  # initial pair may move along the view direction
-    init_min_tri_angle_deg: float = 2.0  # initial pair's minimum triangulation angle
-    init_min_num_inliers: int = 30  # initial pair's minimum verified matches
-    # bundle adjustment refines the focal length (then pipeline.photos.intrinsics holds it at the
-    # EXIF prior where the images cannot separate it from the distance); false: the focal is
-    # held at the EXIF value throughout (principal point: never refined, as in COLMAP)
-    refine_focal: bool = True
 
 
 @dataclass
@@ -107,7 +70,7 @@ class SfmResult:
 
 
 def _silence() -> None:
-    import pycolmap
+    import pycolmap  # heavy: imported where it is used
 
     try:
         pycolmap.logging.minloglevel = 2
@@ -115,58 +78,9 @@ def _silence() -> None:
         pass
 
 
-def image_pairs(names: list[str], options: SfmOptions,
-                geotags: list[tuple[float, float] | None] | None = None
-                ) -> tuple[str, list[tuple[str, str]]]:
-    """The pairs of photos to match and how they were chosen (``options.pairing``).  The names'
-    order is taken as the capture order (a phone numbers its photos so).
-
-    Every pair for a small set (up to ``exhaustive_max_images``); a longer set: each photo with
-    its next ``sequential_overlap`` and at quadratic offsets 2^k, plus, when photos are
-    geotagged, each with its ``spatial_neighbours`` nearest by geotag (a walk that comes back
-    past a place).  ``"geotagged"`` (the OpenCV front end's ``"auto"``) takes fewer pairs for a
-    geotagged set (at least half the photos tagged) longer than 2 x ``sequential_overlap``,
-    whatever its size: the sequential pairs without the quadratic offsets plus the spatial
-    neighbours.  ``"exhaustive"``: every pair."""
-    n = len(names)
-    tagged = [i for i, g in enumerate(geotags or []) if g is not None]
-    spatial = options.spatial_neighbours > 0 and len(tagged) > options.spatial_neighbours
-    walk = (options.pairing == "geotagged"
-            or (options.pairing == "auto" and options.extractor == "opencv")) \
-        and spatial and 2 * len(tagged) >= n and n > 2 * options.sequential_overlap
-    if options.pairing == "exhaustive" or (not walk and n <= options.exhaustive_max_images):
-        return "exhaustive", [(names[i], names[j]) for i in range(n) for j in range(i + 1, n)]
-    offs = set(range(1, options.sequential_overlap + 1))
-    how = f"sequential (overlap {options.sequential_overlap}"
-    if not walk:
-        offs |= {1 << k for k in range(options.sequential_overlap)}  # quadratic overlap
-        how += ", quadratic"
-    how += ")"
-    pairs = {(i, i + d) for i in range(n) for d in offs if i + d < n}
-    if spatial:
-        from scipy.spatial import cKDTree
-
-        assert geotags is not None
-        ll = np.array([geotags[i] for i in tagged], dtype=np.float64)
-        lat0 = np.radians(np.mean(ll[:, 0]))
-        xy = np.column_stack([np.radians(ll[:, 1]) * np.cos(lat0), np.radians(ll[:, 0])])
-        xy *= 6.371e6
-        k = options.spatial_neighbours + 1
-        _, nb = cKDTree(xy).query(xy, k=k)
-        before = len(pairs)
-        for a_i, row in enumerate(nb):
-            for b_i in row[1:]:
-                i, j = sorted((tagged[a_i], tagged[int(b_i)]))
-                if i != j:
-                    pairs.add((i, j))
-        how += f" + spatial ({options.spatial_neighbours} nearest geotags, " \
-               f"{len(pairs) - before} more pairs)"
-    return how, [(names[i], names[j]) for i, j in sorted(pairs)]
-
-
 def _match(db: Path, pairs: list[tuple[str, str]], options: SfmOptions, work: Path) -> None:
     """Match and verify the pairs, a block at a time (progress between blocks)."""
-    import pycolmap
+    import pycolmap  # heavy: imported where it is used
 
     mopt = pycolmap.FeatureMatchingOptions()
     mopt.num_threads = options.threads
@@ -184,7 +98,7 @@ def _match(db: Path, pairs: list[tuple[str, str]], options: SfmOptions, work: Pa
 
 def _extract(db: Path, images_dir: Path, names: list[str], options: SfmOptions) -> None:
     """SIFT features, a few photos at a time (progress between blocks; one shared camera)."""
-    import pycolmap
+    import pycolmap  # heavy: imported where it is used
 
     ext = pycolmap.FeatureExtractionOptions()
     ext.max_image_size = options.max_image_size
@@ -204,17 +118,16 @@ def _extract(db: Path, images_dir: Path, names: list[str], options: SfmOptions) 
         report_progress("extract features", min(k + block, len(names)), len(names), "photos")
 
 
-def _readable_images(images_dir: Path, names: list[str], digests: list[tuple[str, str]],
+def readable_images(images_dir: Path, names: list[str], digests: list[tuple[str, str]],
                      work_dir: Path, cache: StageCache) -> Path:
-    """``images_dir`` itself when no photo is a HEIC/HEIF; else a folder in ``work_dir`` that
-    links every photo under its own name, each HEIC/HEIF to a JPEG copy
-    (:func:`pipeline.photos.exif.heif_to_jpeg`: its pixel grid, EXIF and orientation).  The copies
-    are
-    cached (``heic`` stage, keyed by the HEIC files' bytes); a photo that cannot be converted is
-    left out, with a warning, and comes out unregistered."""
-    from pipeline.errors import BadInputError
-    from pipeline.photos.exif import HEIF_COPY_VERSION, HEIF_JPEG_QUALITY, heif_to_jpeg, is_heif
-
+    """The folder pycolmap reads the photos from: ``images_dir`` itself when no photo is a
+    HEIC/HEIF; else a folder in ``work_dir`` that links every photo under its own name, each
+    HEIC/HEIF to a JPEG copy (:func:`pipeline.photos.write.heif_to_jpeg`: its pixel grid, EXIF
+    and orientation).  ``digests`` are the photos' (name, digest) pairs
+    (:func:`pipeline.cache.tree_digest`).  The copies are cached (``heic`` stage, keyed by the
+    HEIC files' bytes); a photo that cannot be converted is left out, with a warning, and
+    comes out unregistered.  The SfM stage and the dense stage (``pipeline.run``) read the
+    photos through it."""
     heif = [n for n in names if is_heif(images_dir / n)]
     if not heif:
         return images_dir
@@ -267,7 +180,7 @@ def run(images_dir: Path, names: list[str], work_dir: Path, options: SfmOptions,
     photos' bytes and the stage's options are unchanged.  ``geotags`` ((lat, lon) or None per
     photo) add spatial neighbours to the pairs of a longer set.  Raises :class:`SfmFailed` when no
     model of ``min_model_size`` images forms."""
-    import pycolmap
+    import pycolmap  # heavy: imported where it is used
 
     _silence()
     say = progress or (lambda msg: log.info(msg))
@@ -299,12 +212,12 @@ def run(images_dir: Path, names: list[str], work_dir: Path, options: SfmOptions,
     if hit is not None:
         meta = json.loads((hit / "meta.json").read_text())
         rec = pycolmap.Reconstruction(str(hit / "model"))
-        return _result(rec, names, meta["other_models"], meta["timings_s"], matching,
-                       meta["mapping"])
+        return result_from_reconstruction(rec, names, meta["other_models"], meta["timings_s"],
+                                          matching, meta["mapping"])
     timings: dict[str, float] = {}
     # pycolmap cannot read HEIC: from here on the photos are read from a folder where each
     # HEIC is a JPEG copy under its own name (so the model's image names are the photos')
-    images_dir = _readable_images(images_dir, names, digests, work_dir, cache)
+    images_dir = readable_images(images_dir, names, digests, work_dir, cache)
     pycolmap.set_random_seed(options.seed)
     have_matches = cache.get("matches", k_match)
     have_features = None if have_matches is not None else cache.get("features", k_feat)
@@ -367,13 +280,13 @@ def run(images_dir: Path, names: list[str], work_dir: Path, options: SfmOptions,
     (entry / "meta.json").write_text(json.dumps({"other_models": others, "mapping": mapping,
                                                  "timings_s": timings}))
     cache.put("sfm", k_map, entry)
-    return _result(rec, names, others, timings, matching, mapping)
+    return result_from_reconstruction(rec, names, others, timings, matching, mapping)
 
 
 def _map(db: Path, images_dir: Path, out: Path, options: SfmOptions, seed: int,
          n: int) -> dict:
     """One incremental mapping run with the mapper seeded by ``seed``."""
-    import pycolmap
+    import pycolmap  # heavy: imported where it is used
 
     out.mkdir(parents=True, exist_ok=True)
     pycolmap.set_random_seed(seed)
@@ -400,8 +313,15 @@ def _map(db: Path, images_dir: Path, out: Path, options: SfmOptions, seed: int,
                                         next_image_callback=next_image)
 
 
-def _result(rec, names: list[str], others: list[int], timings: dict[str, float],
-            matching: str, mapping: str) -> SfmResult:
+def result_from_reconstruction(rec, names: list[str], others: list[int],
+                               timings: dict[str, float], matching: str, mapping: str
+                               ) -> SfmResult:
+    """The :class:`SfmResult` of a pycolmap ``Reconstruction`` ``rec`` made from the photos
+    ``names``: the registered images' poses (sorted by name), the focal lengths, the sparse
+    points in id order; ``others`` (image counts of the models not used), ``timings`` (s),
+    ``matching`` and ``mapping`` are carried into it.  The stage builds its result so, and
+    :func:`pipeline.run` does after :func:`pipeline.photos.intrinsics.check_focal` held a
+    focal length."""
     by_name = {}
     focal: dict[str, float] = {}
     for img in rec.images.values():

@@ -25,13 +25,13 @@ Extraction, per photo:
   scales its own; ordered canonically (level, then position) so that the bytes do not depend
   on threads.
 
-Matching, in blocks: each photo against its partners at once (one matrix product per block of
-up to :data:`MAX_BLOCK_CELLS` descriptor pairs), exact nearest neighbours on the uint8
-descriptors with COLMAP's SIFT matching rules (angle ``acos(d1 . d2 / 512^2)`` at most 0.7,
-Lowe's ratio 0.8 both ways, mutual check).  The integer dot products are exact in float32 (sums
-below 2^24), so the matches do not depend on the BLAS, its threads or the order.  The pairs come
-from :func:`pipeline.stages.sfm.image_pairs` (for a geotagged walk: sequential plus spatial
-neighbours).
+Matching, in blocks (:mod:`pipeline.stages.sfm_matching`): each photo against its partners at
+once (one matrix product per block of up to ``MAX_BLOCK_CELLS`` descriptor pairs), exact
+nearest neighbours on the uint8 descriptors with COLMAP's SIFT matching rules (angle
+``acos(d1 . d2 / 512^2)`` at most 0.7, Lowe's ratio 0.8 both ways, mutual check).  The integer
+dot products are exact in float32 (sums below 2^24), so the matches do not depend on the BLAS,
+its threads or the order.  The pairs come from :func:`pipeline.stages.sfm_options.image_pairs`
+(for a geotagged walk: sequential plus spatial neighbours).
 
 Verification: every pair's matches go through pycolmap's ``estimate_two_view_geometry`` with
 COLMAP's default ``TwoViewGeometryOptions`` (the routine ``pycolmap.verify_matches`` and the
@@ -44,23 +44,27 @@ from __future__ import annotations
 
 import ctypes
 import logging
-import threading
+import re
 from collections import OrderedDict, deque
 from collections.abc import Iterable, Iterator
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
-from numba import njit
 from numpy.typing import NDArray
 
 from pipeline.progress import progress as report_progress
-
-if TYPE_CHECKING:  # pragma: no cover
-    from pipeline.stages.sfm import SfmOptions
+from pipeline.stages.sfm_matching import (
+    DESCRIPTOR_SCALE,
+    MAX_BLOCK_CELLS,
+    MAX_DISTANCE,
+    MAX_RATIO,
+    match_block,
+)
+from pipeline.stages.sfm_options import SfmOptions
 
 log = logging.getLogger(__name__)
 log.addHandler(logging.NullHandler())
@@ -79,21 +83,12 @@ MAX_NUM_ORIENTATIONS = 2
 #: without), and OpenCV's position + 0.5 is COLMAP's (pixel centres at +0.5)
 SIFT_PRECISE_UPSCALE = True
 KEYPOINT_OFFSET_PX = 0.5
-#: COLMAP's SIFT matching defaults (SiftMatchingOptions): angle between descriptors, ratio
-MAX_DISTANCE = 0.7
-MAX_RATIO = 0.8
-#: COLMAP's cap on the matches of a pair (FeatureMatchingOptions.max_num_matches)
-MAX_NUM_MATCHES = 32768
 #: "l1_root" (RootSIFT, COLMAP's default normalisation) or "l2".  OpenCV's SIFT descriptors
 #: come out already quantised to integers at norm 512 (even as float32; 30 % of the bins are
 #: 0-2), and the square root of RootSIFT magnifies exactly those small, coarsely quantised bins:
 #: on the real Lund photos the OpenCV front end finds 15-25 % fewer inliers per pair than
 #: pycolmap's SIFT and registers 21 of 29 photos with RootSIFT, 24 with "l2", against 28
 DESCRIPTOR_NORMALIZATION = "l1_root"
-#: COLMAP's uint8 descriptors are round(512 x) of unit vectors: dot products scale by 512^2
-DESCRIPTOR_SCALE = 512.0
-#: descriptor pairs (rows x columns) of one matrix product; 16 M float32 = 64 MB per worker
-MAX_BLOCK_CELLS = 1 << 24
 #: pairs matched and verified between progress reports
 VERIFY_BLOCK = 64
 #: descriptors of this many photos are kept in memory while matching
@@ -136,7 +131,7 @@ def read_gray(path: Path, width: int, height: int, max_image_size: int
     """The photo as grey levels at the extraction size, its stored pixel grid (EXIF orientation
     ignored, as COLMAP's camera), and the decode's reduction factor; None if OpenCV cannot
     decode it or its shape is not the camera's."""
-    import cv2
+    import cv2  # heavy: imported where it is used
 
     target = extraction_size(width, height, max_image_size)
     f = decode_factor(width, height, target)
@@ -200,7 +195,7 @@ def sift_features(gray: NDArray[np.uint8], scale_xy: tuple[float, float],
     """OpenCV SIFT on ``gray``, the keypoints COLMAP's SIFT would keep
     (:func:`colmap_selection`); keypoints (n, 6) in COLMAP's convention scaled by ``scale_xy``
     (camera pixels per decoded pixel) and RootSIFT uint8 descriptors."""
-    import cv2
+    import cv2  # heavy: imported where it is used
 
     sift = cv2.SIFT_create(  # type: ignore[attr-defined]
         nfeatures=0, nOctaveLayers=SIFT_OCTAVE_LAYERS,
@@ -253,7 +248,7 @@ def _bounded_map(pool: ThreadPoolExecutor, fn: Any, items: Iterable[Any], ahead:
 
 def _image_table(db_path: Path) -> list[tuple[int, str, int, int]]:
     """(image id, name, camera width, camera height) of every image in the database."""
-    import pycolmap
+    import pycolmap  # heavy: imported where it is used
 
     db = pycolmap.Database.open(str(db_path))
     try:
@@ -269,7 +264,7 @@ def extract(db_path: Path, images_dir: Path, names: list[str], options: SfmOptio
     """Cameras, images and pose priors as ``pycolmap.extract_features`` makes them, and OpenCV
     SIFT features (keypoints, descriptors) for each photo, written into a new database.
     Returns counts: photos, features, the decode factors used, photos OpenCV could not read."""
-    import cv2
+    import cv2  # heavy: imported where they are used
     import pycolmap
 
     report_progress("extract features", 0, len(names), "photos")
@@ -309,129 +304,6 @@ def extract(db_path: Path, images_dir: Path, names: list[str], options: SfmOptio
         db.close()
         cv2.setNumThreads(threads_before)
     return stats
-
-
-#: lanes of the row search in :func:`_top2` (one AVX-512 register of float32)
-_LANES = 16
-
-
-@njit(cache=True, nogil=True, fastmath=True)
-def _top2(S, offsets, r_best, r_second, r_idx, c_best, c_second, c_idx):  # pragma: no cover
-    """Per row and partner segment (columns ``offsets[k]:offsets[k+1]``) the best and second
-    best score and the best column (relative to the segment, -1 for an empty one); per column
-    the best and second best score and the best row.  Ties keep the lowest index (as argmax).
-    The row search runs in :data:`_LANES` interleaved lanes and the column update along the
-    row, so that both vectorise."""
-    n1, n2 = S.shape
-    nseg = offsets.shape[0] - 1
-    lb = np.empty(_LANES, np.float32)
-    ls = np.empty(_LANES, np.float32)
-    li = np.empty(_LANES, np.int64)
-    for j in range(n2):
-        c_best[j] = -1.0
-        c_second[j] = -1.0
-        c_idx[j] = -1
-    for i in range(n1):
-        row = S[i]
-        for j in range(n2):
-            v = row[j]
-            cb = c_best[j]
-            c_second[j] = max(c_second[j], min(v, cb))
-            c_idx[j] = i if v > cb else c_idx[j]
-            c_best[j] = max(cb, v)
-        for k in range(nseg):
-            lo = offsets[k]
-            hi = offsets[k + 1]
-            for lane in range(_LANES):
-                lb[lane] = -1.0
-                ls[lane] = -1.0
-                li[lane] = -1
-            end = lo + (hi - lo) // _LANES * _LANES
-            for j0 in range(lo, end, _LANES):
-                for lane in range(_LANES):
-                    v = row[j0 + lane]
-                    b = lb[lane]
-                    ls[lane] = max(ls[lane], min(v, b))
-                    li[lane] = j0 + lane if v > b else li[lane]
-                    lb[lane] = max(b, v)
-            b = np.float32(-1.0)
-            s = np.float32(-1.0)
-            bi = -1
-            for j in range(end, hi):
-                v = row[j]
-                s = max(s, min(v, b))
-                if v > b:
-                    bi = j
-                b = max(b, v)
-            for lane in range(_LANES):  # merge the lanes: the lowest index among equal bests
-                v = lb[lane]
-                if li[lane] >= 0 and (v > b or (v == b and (bi < 0 or li[lane] < bi))):
-                    s = max(s, b)
-                    b = v
-                    bi = li[lane]
-                else:
-                    s = max(s, v)
-                s = max(s, ls[lane])
-            r_best[k, i] = b
-            r_second[k, i] = s
-            r_idx[k, i] = bi - lo if bi >= 0 else -1
-
-
-def _angle(dot: NDArray[np.float32]) -> NDArray[np.float64]:
-    """COLMAP's descriptor distance: the angle between the unit vectors (a missing second best
-    counts as orthogonal)."""
-    x = np.clip(dot.astype(np.float64) / DESCRIPTOR_SCALE**2, 0.0, 1.0)
-    return np.arccos(x)
-
-
-def _passes(best: NDArray[np.float32], second: NDArray[np.float32]) -> NDArray[np.bool_]:
-    """COLMAP's one-way test: best angle within MAX_DISTANCE and below MAX_RATIO x second."""
-    d1, d2 = _angle(best), _angle(second)
-    return (best >= 0) & (d1 <= MAX_DISTANCE) & (d1 < MAX_RATIO * d2)
-
-
-_scratch = threading.local()
-
-
-def match_block(d1: NDArray[np.float32], partners: list[NDArray[np.float32]]
-                ) -> list[NDArray[np.uint32]]:
-    """Matches (k, 2) of ``d1`` against each partner: exact nearest neighbours of the uint8
-    descriptors (as float32), COLMAP's distance and ratio tests both ways, mutual check."""
-    n1 = d1.shape[0]
-    sizes = [p.shape[0] for p in partners]
-    empty = np.zeros((0, 2), np.uint32)
-    if n1 == 0 or sum(sizes) == 0:
-        return [empty for _ in partners]
-    offsets = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
-    total = int(offsets[-1])
-    # one scratch matrix per thread, reused: a fresh 64 MB array costs its page faults anew
-    buf = getattr(_scratch, "buf", None)
-    if buf is None or buf.size < n1 * total:
-        buf = _scratch.buf = np.empty(max(n1 * total, MAX_BLOCK_CELLS), np.float32)
-    S = buf[:n1 * total].reshape(n1, total)
-    np.matmul(d1, np.concatenate(partners).T, out=S)  # integer dot products, exact in float32
-    nseg = len(partners)
-    r_best = np.empty((nseg, n1), np.float32)
-    r_second = np.empty((nseg, n1), np.float32)
-    r_idx = np.empty((nseg, n1), np.int64)
-    c_best = np.empty(S.shape[1], np.float32)
-    c_second = np.empty(S.shape[1], np.float32)
-    c_idx = np.empty(S.shape[1], np.int64)
-    _top2(S, offsets, r_best, r_second, r_idx, c_best, c_second, c_idx)
-    col_ok = _passes(c_best, c_second)
-    out = []
-    for k in range(nseg):
-        if sizes[k] == 0:
-            out.append(empty)
-            continue
-        ok = _passes(r_best[k], r_second[k])
-        rows = np.nonzero(ok)[0]
-        cols = r_idx[k, rows]
-        g = cols + offsets[k]
-        mutual = col_ok[g] & (c_idx[g] == rows)
-        m = np.column_stack([rows[mutual], cols[mutual]]).astype(np.uint32)
-        out.append(m[:MAX_NUM_MATCHES])
-    return out
 
 
 class _PerImage:
@@ -485,7 +357,7 @@ def _tasks(pairs: list[tuple[int, int]], sizes: dict[int, int]
 def verification_options(seed: int) -> Any:
     """COLMAP's two-view geometry options (its defaults), RANSAC seeded: the verification of a
     pair does not depend on threads or on the other pairs."""
-    import pycolmap
+    import pycolmap  # heavy: imported where it is used
 
     opt = pycolmap.TwoViewGeometryOptions()
     opt.ransac.random_seed = int(seed)
@@ -497,8 +369,6 @@ def _blas_single_threaded() -> Iterator[None]:
     """numpy's OpenBLAS on one thread while the matcher's own workers run (each a product at a
     time: two BLAS threads per worker only spin against each other on a loaded machine).  A
     no-op where the library or its symbol is not found."""
-    import re
-
     setter = getter = None
     try:
         with open("/proc/self/maps") as f:
@@ -531,7 +401,7 @@ def match(db_path: Path, name_pairs: list[tuple[str, str]], options: SfmOptions,
     default options and a seeded RANSAC).  This thread reads the inputs and writes the matches
     and two-view geometries, in pair order.  Progress every :data:`VERIFY_BLOCK` pairs.
     ``work`` is unused (the pycolmap matcher's pair lists go there).  Returns counts."""
-    import pycolmap
+    import pycolmap  # heavy: imported where it is used
 
     del work
     ids = {name: image_id for image_id, name, _, _ in _image_table(db_path)}
@@ -601,7 +471,7 @@ def cache_tag(extractor: str) -> list[Any]:
     """What the features and matches depend on beyond the photos and the [sfm] options."""
     if extractor != "opencv":
         return [extractor]
-    import cv2
+    import cv2  # heavy: imported where it is used
 
     return [extractor, FRONTEND_VERSION, cv2.__version__, SIFT_CONTRAST_THRESHOLD,
             SIFT_EDGE_THRESHOLD, SIFT_PRECISE_UPSCALE, MAX_NUM_ORIENTATIONS,

@@ -1,8 +1,8 @@
-"""The OpenCV SfM front end (pipeline.stages.sfm_frontend): features in a COLMAP database that
-pycolmap
-reads back, keypoints where pycolmap's own SIFT puts them (EXIF orientation included), the block
-matcher against a brute-force reference, the right pairs verified on a rendered sequence, and
-the whole SfM registering the sample walk's photos."""
+"""The OpenCV SfM front end (pipeline.stages.sfm_frontend, its matcher sfm_matching): features
+in a COLMAP database that pycolmap reads back, keypoints where pycolmap's own SIFT puts them
+(EXIF orientation included), the block matcher against a brute-force reference, the right pairs
+(sfm_options.image_pairs) verified on a rendered sequence, and the whole SfM registering the
+sample walk's photos."""
 
 from __future__ import annotations
 
@@ -15,12 +15,12 @@ import numpy as np
 import pytest
 
 from pipeline.options import apply_section
-from pipeline.photos.exif import read_photo_meta, write_photo_exif
-from pipeline.stages import sfm, sfm_frontend
+from pipeline.photos import read_photo_meta, write_photo_exif
+from pipeline.stages import sfm, sfm_frontend, sfm_matching
 
 pycolmap = pytest.importorskip("pycolmap")
 
-ROOT = Path(__file__).resolve().parents[2]
+ROOT = Path(__file__).resolve().parents[3]
 WALK = ROOT / "sample_projects" / "walk" / "images"
 TRUTH = ROOT / "sample_projects" / "walk_truth" / "cameras.json"
 NAMES = sorted(p.name for p in WALK.iterdir())
@@ -228,7 +228,7 @@ def test_block_matcher_equals_brute_force(rng):
             b[:k] = sfm_frontend.root_sift_uint8(np.clip(noisy, 0, None) ** 2)
         partners.append(b)
     partners[2][200] = partners[2][0]  # an exact tie: no match survives the ratio test
-    got = sfm_frontend.match_block(a.astype(np.float32),
+    got = sfm_matching.match_block(a.astype(np.float32),
                                    [p.astype(np.float32) for p in partners])
     for b, m in zip(partners, got, strict=True):
         assert m.dtype == np.uint32 and m.shape[1] == 2

@@ -1,6 +1,6 @@
-"""The dense stage (pipeline/stages/dense.py) on a small rendered scene with known geometry: a
-textured
-facade and the ground, seen by a few 160x120 cameras moving sideways.
+"""The dense stage (pipeline/stages/dense.py and its dense_* modules) on a small rendered scene
+with known geometry: a textured facade and the ground, seen by a few 160x120 cameras moving
+sideways.
 
 The cameras, the sparse points and their observations are the truth (no SfM), so the depth
 maps, the fused points and the COLMAP files can be checked exactly: depth maps against the
@@ -20,7 +20,7 @@ import pytest
 
 from pipeline.cache import StageCache
 from pipeline.simulate.render import Plane, Scene, SceneOptions, render
-from pipeline.stages import dense
+from pipeline.stages import dense, dense_views, dense_workspace
 
 pycolmap = pytest.importorskip("pycolmap")
 
@@ -146,13 +146,13 @@ def _preset(**kw):
 
 def _depth_map(rec, images, ref_name, preset, seed=0, threads=2):
     dense._set_threads(threads)
-    views = dense._views(rec)
+    views = dense_views.read_views(rec)
     points = {i: np.asarray(p.xyz) for i, p in rec.points3D.items()}
     ref = next(i for i, v in views.items() if v.name == ref_name)
-    srcs = dense.select_sources(views, points, ref, preset["source_views"])
-    cache = dense._ImageCache(images, 8)
+    srcs = dense_views.select_sources(views, points, ref, preset["source_views"])
+    cache = dense_views.ImageCache(images, 8)
     return dense.compute_depth_map(views[ref], [views[j] for j in srcs], cache,
-                                   dense.depth_range(views[ref], points), preset, seed), \
+                                   dense_views.depth_range(views[ref], points), preset, seed), \
         views[ref]
 
 
@@ -219,23 +219,24 @@ def test_normal_maps_reach_colmap_in_its_planar_layout(project, tmp_path):
         ok = np.isfinite(depth)
         n_cam = np.array([pl.normal for pl in scene.planes])[np.clip(which, 0, None)] @ R.T
         n_cam[~ok] = 0.0
-        dense.write_depth_map(ws / "stereo/depth_maps" / f"{im.name}.geometric.bin",
-                              np.where(ok, depth, 0.0))
-        dense.write_normal_map(ws / "stereo/normal_maps" / f"{im.name}.geometric.bin", n_cam)
-        back = dense.read_mat(ws / "stereo/normal_maps" / f"{im.name}.geometric.bin")
+        dense_workspace.write_depth_map(ws / "stereo/depth_maps" / f"{im.name}.geometric.bin",
+                                        np.where(ok, depth, 0.0))
+        dense_workspace.write_normal_map(ws / "stereo/normal_maps" / f"{im.name}.geometric.bin",
+                                         n_cam)
+        back = dense_workspace.read_mat(ws / "stereo/normal_maps" / f"{im.name}.geometric.bin")
         np.testing.assert_array_equal(back, n_cam.astype(np.float32))
         names.append(im.name)
         total += int(ok.sum())
     (ws / "stereo/fusion.cfg").write_text("".join(f"{n}\n" for n in names))
     opts = dense.DenseOptions(min_triangulation_deg=0.0, min_consistent_views=3,
                               max_normal_error_deg=10.0)
-    planar = len(dense.fuse(ws, opts)[0])
+    planar = len(dense_workspace.fuse(ws, opts)[0])
     for name in names:  # the same normals, interleaved
         path = ws / "stereo/normal_maps" / f"{name}.geometric.bin"
-        n = dense.read_mat(path)
+        n = dense_workspace.read_mat(path)
         h, w, _ = n.shape
         path.write_bytes(f"{w}&{h}&3&".encode() + n.astype("<f4").tobytes())
-    interleaved = len(dense.fuse(ws, opts)[0])
+    interleaved = len(dense_workspace.fuse(ws, opts)[0])
     assert planar >= min_perfect_fused_share * total
     assert interleaved < 0.5 * planar
 
@@ -255,11 +256,12 @@ def test_streaming_memory_does_not_grow_with_the_photos(tmp_path):
     """Depth maps of 8 photos one at a time: the peak memory traced while one photo is
     processed stays that of the first, and what is left between photos does not pile up."""
     scene, rec, images, _, _ = _make_project(tmp_path, n_photos=8, spacing_m=0.3)
-    views = dense._views(rec)
+    views = dense_views.read_views(rec)
     points = {i: np.asarray(p.xyz) for i, p in rec.points3D.items()}
     order = sorted(views, key=lambda i: views[i].name)
     preset = _preset()
-    sources = {i: dense.select_sources(views, points, i, preset["source_views"]) for i in order}
+    sources = {i: dense_views.select_sources(views, points, i, preset["source_views"])
+               for i in order}
     ws = tmp_path / "ws"
     for sub in ("depth_maps", "normal_maps"):
         (ws / "stereo" / sub).mkdir(parents=True)
@@ -274,8 +276,8 @@ def test_streaming_memory_does_not_grow_with_the_photos(tmp_path):
         return out
 
     dense._set_threads(1)
-    real(views[order[0]], [views[j] for j in sources[order[0]]],
-         dense._ImageCache(images, 2), dense.depth_range(views[order[0]], points), preset, 0)
+    real(views[order[0]], [views[j] for j in sources[order[0]]], dense_views.ImageCache(images, 2),
+         dense_views.depth_range(views[order[0]], points), preset, 0)
     tracemalloc.start()
     try:
         dense.compute_depth_map = traced
@@ -294,15 +296,15 @@ def test_streaming_memory_does_not_grow_with_the_photos(tmp_path):
 
 def test_sources_come_from_both_sides_and_share_points(project):
     _, rec, _, _, _ = project
-    views = dense._views(rec)
+    views = dense_views.read_views(rec)
     points = {i: np.asarray(p.xyz) for i, p in rec.points3D.items()}
     ref = next(i for i, v in views.items() if v.name == "IMG_01.png")
-    two = dense.select_sources(views, points, ref, 2)
+    two = dense_views.select_sources(views, points, ref, 2)
     # IMG_00 lies left of IMG_01, IMG_02 and IMG_03 right of it: one of each side first
     names = {views[j].name for j in two}
     assert "IMG_00.png" in names and names & {"IMG_02.png", "IMG_03.png"}
-    assert len(dense.select_sources(views, points, ref, 10)) == 3
-    assert ref not in dense.select_sources(views, points, ref, 10)
+    assert len(dense_views.select_sources(views, points, ref, 10)) == 3
+    assert ref not in dense_views.select_sources(views, points, ref, 10)
 
 
 def test_options_presets_and_errors():

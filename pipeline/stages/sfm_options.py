@@ -1,0 +1,101 @@
+"""The ``[sfm]`` options and the pairs of photos they select for matching.
+
+Both SfM front ends read them: pycolmap's (:mod:`pipeline.stages.sfm`) and the OpenCV one
+(:mod:`pipeline.stages.sfm_frontend`); the stage picks the pairs (:func:`image_pairs`) and
+hands them to either.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+#: ``[sfm] extractor`` and ``pairing`` values
+EXTRACTORS = ("opencv", "colmap")
+PAIRINGS = ("auto", "exhaustive", "geotagged")
+
+
+@dataclass
+class SfmOptions:
+    """``[sfm]`` in fusemap.toml."""
+
+    max_image_size: int = 1024  # longest image side for feature extraction, px
+    max_num_features: int = 4096  # SIFT features per image
+    # the front end: "opencv" (OpenCV SIFT on a reduced JPEG decode, RootSIFT, an exact block
+    # matcher; pipeline.stages.sfm_frontend) or "colmap" (pycolmap's own extraction and
+    # matcher); both write a COLMAP database that pycolmap's geometric verification and mapper
+    # use.  "colmap" stays the default: the OpenCV front end is 2-2.5x faster (CPU) but
+    # registers fewer real photos (Lund: 21 of 29 against 28) and its camera RMSE on the sample
+    # walk is 12-19 % worse (benchmarks/bench_frontend.py)
+    extractor: str = "colmap"
+    # the pairs matched (image_pairs): "auto" is "geotagged" for the OpenCV front end (a
+    # geotagged walk longer than 2 x sequential_overlap: its sequential pairs plus spatial
+    # neighbours, whatever its size) and as before for pycolmap's (every pair up to
+    # exhaustive_max_images photos); or "geotagged", or "exhaustive"
+    pairing: str = "auto"
+    exhaustive_max_images: int = 40  # up to this many photos: every pair is matched
+    sequential_overlap: int = 10  # longer sets: each photo against its next N
+    spatial_neighbours: int = 8  # longer geotagged sets: also each against its N nearest
+    threads: int = 2  # pycolmap threads
+    seed: int = 0  # mapper random seed
+    mapping_attempts: int = 3  # mapper seeds tried (seed, seed + 1, ...); the best model kept
+    min_model_size: int = 3  # smaller models are dropped
+    single_camera: bool = True  # one camera for all photos (one phone); False: one per photo
+    # a walk is forward motion: COLMAP's defaults (0.95, 16 deg, 100) find no initial pair in
+    # street sequences such as the Lund set; these register all 29 of its photos
+    init_max_forward_motion: float = 0.9999  # initial pair may move along the view direction
+    init_min_tri_angle_deg: float = 2.0  # initial pair's minimum triangulation angle
+    init_min_num_inliers: int = 30  # initial pair's minimum verified matches
+    # bundle adjustment refines the focal length (then pipeline.photos.intrinsics holds it at the
+    # EXIF prior where the images cannot separate it from the distance); false: the focal is
+    # held at the EXIF value throughout (principal point: never refined, as in COLMAP)
+    refine_focal: bool = True
+
+
+def image_pairs(names: list[str], options: SfmOptions,
+                geotags: list[tuple[float, float] | None] | None = None
+                ) -> tuple[str, list[tuple[str, str]]]:
+    """The pairs of photos to match and how they were chosen (``options.pairing``).  The names'
+    order is taken as the capture order (a phone numbers its photos so).
+
+    Every pair for a small set (up to ``exhaustive_max_images``); a longer set: each photo with
+    its next ``sequential_overlap`` and at quadratic offsets 2^k, plus, when photos are
+    geotagged, each with its ``spatial_neighbours`` nearest by geotag (a walk that comes back
+    past a place).  ``"geotagged"`` (the OpenCV front end's ``"auto"``) takes fewer pairs for a
+    geotagged set (at least half the photos tagged) longer than 2 x ``sequential_overlap``,
+    whatever its size: the sequential pairs without the quadratic offsets plus the spatial
+    neighbours.  ``"exhaustive"``: every pair."""
+    n = len(names)
+    tagged = [i for i, g in enumerate(geotags or []) if g is not None]
+    spatial = options.spatial_neighbours > 0 and len(tagged) > options.spatial_neighbours
+    walk = (options.pairing == "geotagged"
+            or (options.pairing == "auto" and options.extractor == "opencv")) \
+        and spatial and 2 * len(tagged) >= n and n > 2 * options.sequential_overlap
+    if options.pairing == "exhaustive" or (not walk and n <= options.exhaustive_max_images):
+        return "exhaustive", [(names[i], names[j]) for i in range(n) for j in range(i + 1, n)]
+    offs = set(range(1, options.sequential_overlap + 1))
+    how = f"sequential (overlap {options.sequential_overlap}"
+    if not walk:
+        offs |= {1 << k for k in range(options.sequential_overlap)}  # quadratic overlap
+        how += ", quadratic"
+    how += ")"
+    pairs = {(i, i + d) for i in range(n) for d in offs if i + d < n}
+    if spatial:
+        assert geotags is not None
+        ll = np.array([geotags[i] for i in tagged], dtype=np.float64)
+        lat0 = np.radians(np.mean(ll[:, 0]))
+        xy = np.column_stack([np.radians(ll[:, 1]) * np.cos(lat0), np.radians(ll[:, 0])])
+        xy *= 6.371e6
+        k = options.spatial_neighbours + 1
+        _, nb = cKDTree(xy).query(xy, k=k)
+        before = len(pairs)
+        for a_i, row in enumerate(nb):
+            for b_i in row[1:]:
+                i, j = sorted((tagged[a_i], tagged[int(b_i)]))
+                if i != j:
+                    pairs.add((i, j))
+        how += f" + spatial ({options.spatial_neighbours} nearest geotags, " \
+               f"{len(pairs) - before} more pairs)"
+    return how, [(names[i], names[j]) for i, j in sorted(pairs)]
