@@ -6,7 +6,6 @@ import functools
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
-from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -123,7 +122,7 @@ class BlockChains:
         self.pP[block, :k] = covs
         self.pU[block] = uniform_mass / tot
 
-    def _pack_obs(self) -> tuple[NDArray[Any], ...]:
+    def _pack_obs(self) -> chain.ObservationRows:
         B, N, d = self.B, self.N, self.d
         M = max([len(o) for o in self.obs] + [1])
         ptr = np.zeros((B, N + 1), np.int64)
@@ -148,7 +147,7 @@ class BlockChains:
             oL[bi, :k] = o.L[order]
             counts = np.bincount(o.node, minlength=N)
             ptr[bi, 1:] = np.cumsum(counts)
-        return ptr, oh, oz, orr, oeps, oL
+        return chain.ObservationRows(ptr, oh, oz, orr, oeps, oL)
 
     def tasks(
         self, start: int = 0, stop: int | None = None, tol: float = -1.0,
@@ -156,17 +155,18 @@ class BlockChains:
     ) -> tuple[list[Callable[[], None]], NDArray[np.bool_]]:
         """One forward-backward pass as one task per block (each releases the GIL), and the
         touched-node mask those tasks fill in."""
-        ptr, oh, oz, orr, oeps, oL = self._pack_obs()
+        obs = self._pack_obs()
         touched = np.zeros((self.B, self.N), dtype=np.bool_)
-        box_c, box_var = self.box_c, self.box_var
-        stop_i = int(self.N - 1 if stop is None else stop)
+        trans = chain.Transitions(self.F, self.b, self.Q)
+        prior = chain.Prior(self.pw, self.pm, self.pP, self.pU, self.pn)
+        box = chain.Box(self.box_c, self.box_var, self.circular)
+        fwd = chain.Forward(self.fw, self.fm, self.fP, self.fU, self.fn)
+        bwd = chain.Backward(self.bell, self.bLam, self.beta, self.bn)
+        bel = chain.Beliefs(self.bel_m, self.bel_P, self.bel_u)
+        span = chain.Span(int(start), int(self.N - 1 if stop is None else stop), float(tol))
 
         def task(bi: int) -> None:
-            chain.sweep_block(bi, self.F, self.b, self.Q, self.pw, self.pm, self.pP, self.pU,
-                              self.pn, ptr, oh, oz, orr, oeps, oL, box_c, box_var, self.circular,
-                              self.K, self.fw, self.fm, self.fP, self.fU, self.fn, self.bell,
-                              self.bLam, self.beta, self.bn, self.bel_m, self.bel_P, self.bel_u,
-                              int(start), stop_i, float(tol), touched)
+            chain.sweep_block(bi, trans, prior, obs, box, self.K, fwd, bwd, bel, span, touched)
 
         ids = range(self.B) if blocks is None else blocks
         return [functools.partial(task, bi) for bi in ids], touched
@@ -205,10 +205,10 @@ class BlockChains:
                 eta2, ell2 = eta.copy(), ell
                 if self.circular[block] and Lam[0, 0] > 0:
                     mu_b = eta[0] / Lam[0, 0]
-                    shift = chain._wrap(mu_b - m[0]) - (mu_b - m[0])
+                    shift = chain.wrap(mu_b - m[0]) - (mu_b - m[0])
                     eta2[0] += Lam[0, 0] * shift
                     ell2 = ell - 0.5 * Lam[0, 0] * (shift * shift + 2 * shift * mu_b)
-                lw = chain._info_times_gauss(lw0, m, P, ell2, Lam, eta2, d, pm, pP)
+                lw = chain.info_times_gauss(lw0, m, P, ell2, Lam, eta2, d, pm, pP)
                 means.append(pm[dim])
                 variances.append(pP[dim, dim])
                 logw.append(lw)
@@ -218,7 +218,7 @@ class BlockChains:
         w /= w.sum()
         circ = bool(self.circular[block])
         gm = BoundedGMM(means, variances, np.ones(len(means)), 0.0, lo, hi, circ)
-        mass = w[:-1] * (1.0 if circ else gm._truncation())
+        mass = w[:-1] * (1.0 if circ else gm.truncation())
         return BoundedGMM(means, variances, mass, w[-1] / (hi - lo), lo, hi, circ)
 
 

@@ -27,15 +27,21 @@ Messages are mixtures of at most K kernels plus a uniform part:
 For a linear-Gaussian chain with one kernel and no uniform part this is exactly the two-filter
 form of the Rauch-Tung-Striebel smoother; tests check it to 1e-6.
 
-All blocks of one call share N and d and are processed in parallel (``prange``) over both cores.
+One call of :func:`sweep_block` passes one block; the blocks run in threads (it releases the GIL).
+Its arrays hold every block of a chain set (B blocks, N nodes, d dimensions, K kernels) and come
+grouped in small named tuples (numba takes them as they are, at no cost in speed):
+:class:`Transitions`, :class:`Prior`, :class:`ObservationRows`, :class:`Box` (the model) and
+:class:`Forward`, :class:`Backward`, :class:`Beliefs` (what the sweep writes), :class:`Span`.
 """
 
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import numpy as np
 from numba import njit
+from numpy.typing import NDArray
 
 LOG_2PI = math.log(2.0 * math.pi)
 #: kernels holding less of a message's mass than this are dropped: their pull on any mean is below
@@ -48,6 +54,86 @@ PRUNE_REL = 1e-4
 MERGE_COST = 1e-4
 #: a flat (uniform) backward kernel has all |Lam| below this
 FLAT_EPS = 1e-300
+
+
+# --------------------------------------------------------------------------- the kernels' inputs
+class Transitions(NamedTuple):
+    """s[n+1] = F[n] s[n] + b[n] + N(0, Q[n]): F (B, N-1, d, d), b (B, N-1, d), Q like F."""
+
+    F: NDArray[np.float64]
+    b: NDArray[np.float64]
+    Q: NDArray[np.float64]
+
+
+class Prior(NamedTuple):
+    """Prior on node 0 per block: n kernels of weights w (B, K), means m (B, K, d), covariances
+    P (B, K, d, d), and the mass U (B,) of the uniform box."""
+
+    w: NDArray[np.float64]
+    m: NDArray[np.float64]
+    P: NDArray[np.float64]
+    U: NDArray[np.float64]
+    n: NDArray[np.int64]
+
+
+class ObservationRows(NamedTuple):
+    """Constant nodes packed per block, sorted by node: rows ptr[bi, n]:ptr[bi, n+1] belong to
+    node n; h (B, M, d), z, r (variance), eps (outlier share), L (range of z) (B, M)."""
+
+    ptr: NDArray[np.int64]
+    h: NDArray[np.float64]
+    z: NDArray[np.float64]
+    r: NDArray[np.float64]
+    eps: NDArray[np.float64]
+    L: NDArray[np.float64]
+
+
+class Box(NamedTuple):
+    """Each block's bounded box: centre c and variance var (B, d) of its uniform density, and
+    whether the block is a circular angle (B,)."""
+
+    c: NDArray[np.float64]
+    var: NDArray[np.float64]
+    circular: NDArray[np.bool_]
+
+
+class Forward(NamedTuple):
+    """Forward messages in moment form: n (B, N) kernels of weights w (B, N, K), means m
+    (B, N, K, d), covariances P (B, N, K, d, d); U (B, N) the uniform part's mass."""
+
+    w: NDArray[np.float64]
+    m: NDArray[np.float64]
+    P: NDArray[np.float64]
+    U: NDArray[np.float64]
+    n: NDArray[np.int64]
+
+
+class Backward(NamedTuple):
+    """Backward messages in information form: n (B, N) kernels exp(ell - s'Lam s/2 + eta's),
+    ell (B, N, K), Lam (B, N, K, d, d), eta (B, N, K, d)."""
+
+    ell: NDArray[np.float64]
+    Lam: NDArray[np.float64]
+    eta: NDArray[np.float64]
+    n: NDArray[np.int64]
+
+
+class Beliefs(NamedTuple):
+    """Belief moments per node: mean m (B, N, d), covariance P (B, N, d, d), uniform share u
+    (B, N)."""
+
+    m: NDArray[np.float64]
+    P: NDArray[np.float64]
+    u: NDArray[np.float64]
+
+
+class Span(NamedTuple):
+    """Which nodes a sweep recomputes: all for start = 0, stop = N - 1, tol < 0; an incremental
+    update runs from ``start`` and stops past ``stop`` once beliefs move less than ``tol``."""
+
+    start: int
+    stop: int
+    tol: float
 
 
 # --------------------------------------------------------------------------- small dense algebra
@@ -122,7 +208,7 @@ def _inv(A, out, d):
 
 
 @njit(cache=True)
-def _wrap(x):
+def wrap(x):
     """Angle to (-pi, pi]."""
     return x - 2.0 * math.pi * math.floor((x + math.pi) / (2.0 * math.pi))
 
@@ -144,7 +230,7 @@ def _kalman(m, P, h, z, r, d, circ):
         hm += h[i] * m[i]
     nu = z - hm
     if circ:
-        nu = _wrap(nu)
+        nu = wrap(nu)
     for i in range(d):
         m[i] += Ph[i] * nu / S
     for i in range(d):
@@ -154,7 +240,7 @@ def _kalman(m, P, h, z, r, d, circ):
 
 
 @njit(cache=True)
-def _info_times_gauss(w_log, m, P, ell, Lam, eta, d, m_out, P_out):
+def info_times_gauss(w_log, m, P, ell, Lam, eta, d, m_out, P_out):
     """Product of moment kernel exp(w_log) N(s | m, P) with information kernel
     exp(ell - s'Lam s/2 + eta's).  Writes the posterior mean/cov; returns the log mass.
 
@@ -317,7 +403,7 @@ def _predict_moment(n, w, m, P, F, b, Q, d, circ):
                 acc += F[i, j] * m[k, j]
             mm[i] = acc
         for i in range(d):
-            m[k, i] = _wrap(mm[i]) if circ else mm[i]
+            m[k, i] = wrap(mm[i]) if circ else mm[i]
         for i in range(d):  # tmp = F P
             for j in range(d):
                 acc = 0.0
@@ -425,11 +511,16 @@ def _is_flat(Lam, d):
 
 # --------------------------------------------------------------------------- per-node steps
 @njit(cache=True)
-def _filter_node(n_in, w, m, P, U, obs_lo, obs_hi, oh, oz, orr, oeps, oL,
-                 box_c, box_var, d, K, circ, wk, mk, Pk):
-    """Multiply the forward message (n_in kernels in w/m/P, uniform mass U) by the node's
-    measurements obs_lo:obs_hi.  Work arrays wk/mk/Pk hold up to 2K+1 kernels.  Returns
-    (count, U) with the result (normalised) in w/m/P."""
+def _filter_node(bi, n, n_in, w, m, P, U, obs, box, K, work):
+    """Multiply the forward message of block bi at node n (n_in kernels in w/m/P, uniform mass
+    U) by the node's measurements.  Work arrays ``work`` = (wk, mk, Pk) hold up to 2K+1
+    kernels.  Returns (count, U) with the result (normalised) in w/m/P."""
+    obs_ptr, oh_b, oz_b, orr_b, oeps_b, oL_b = obs
+    obs_lo, obs_hi = obs_ptr[bi, n], obs_ptr[bi, n + 1]
+    oh, oz, orr, oeps, oL = oh_b[bi], oz_b[bi], orr_b[bi], oeps_b[bi], oL_b[bi]
+    box_c, box_var, circ = box.c[bi], box.var[bi], box.circular[bi]
+    d = m.shape[1]
+    wk, mk, Pk = work
     cnt = n_in
     for k in range(cnt):
         wk[k] = w[k]
@@ -500,9 +591,13 @@ def _filter_node(n_in, w, m, P, U, obs_lo, obs_hi, oh, oz, orr, oeps, oL,
 
 
 @njit(cache=True)
-def _forward_one(bi, n, F, bb, Q, pw, pm, pP, pU, pn, obs_ptr, oh, oz, orr, oeps, oL,
-                 box_c, box_var, circ, K, fw, fm, fP, fU, fn, wk, mk, Pk):
-    """Compute filtered message f[n] of block bi (from f[n-1] or the prior)."""
+def _forward_one(bi, n, trans, prior, obs, box, K, fwd, work):
+    """Compute filtered message f[n] of block bi (from f[n-1] or the prior); ``work``: arrays
+    (w, m, P) of 2K+2 kernels."""
+    F, bb, Q = trans
+    pw, pm, pP, pU, pn = prior
+    circ = box.circular
+    fw, fm, fP, fU, fn = fwd
     d = fm.shape[3]
     w = fw[bi, n]
     m = fm[bi, n]
@@ -522,9 +617,7 @@ def _forward_one(bi, n, F, bb, Q, pw, pm, pP, pU, pn, obs_ptr, oh, oz, orr, oeps
             P[k] = fP[bi, n - 1, k]
         U = fU[bi, n - 1]
         _predict_moment(cnt, w, m, P, F[bi, n - 1], bb[bi, n - 1], Q[bi, n - 1], d, circ[bi])
-    cnt, U = _filter_node(cnt, w, m, P, U, obs_ptr[bi, n], obs_ptr[bi, n + 1], oh[bi], oz[bi],
-                          orr[bi], oeps[bi], oL[bi], box_c[bi], box_var[bi], d, K, circ[bi],
-                          wk, mk, Pk)
+    cnt, U = _filter_node(bi, n, cnt, w, m, P, U, obs, box, K, work)
     fn[bi, n] = cnt
     fU[bi, n] = U
 
@@ -560,13 +653,16 @@ def _logaddexp(a, b):
 
 
 @njit(cache=True)
-def _belief_node(bi, n, fw, fm, fP, fU, fn, bell, bLam, beta, bn, box_c, box_var, circ,
-                 bel_m, bel_P, bel_u):
+def _belief_node(bi, n, fwd, bwd, box, bel):
     """Belief moments at node n = f[n] x beta[n]; prunes negligible backward kernels.
 
     The forward uniform part times a flat backward kernel stays uniform (bel_u is its share);
     times any other backward kernel it is taken as the box's moment-matched Gaussian.
     """
+    fw, fm, fP, fU, fn = fwd
+    bell, bLam, beta, bn = bwd
+    box_c, box_var, circ = box
+    bel_m, bel_P, bel_u = bel
     d = fm.shape[3]
     nf = fn[bi, n]
     nb = bn[bi, n]
@@ -593,10 +689,10 @@ def _belief_node(bi, n, fw, fm, fP, fU, fn, bell, bLam, beta, bn, box_c, box_var
             if circ[bi] and Lam[0, 0] > 0.0:
                 # move the backward kernel's mean to the image nearest the forward kernel
                 mu_b = eta2[0] / Lam[0, 0]
-                shift = _wrap(mu_b - mk[0]) - (mu_b - mk[0])
+                shift = wrap(mu_b - mk[0]) - (mu_b - mk[0])
                 eta2[0] += Lam[0, 0] * shift
                 ell2 = ell - 0.5 * Lam[0, 0] * (shift * shift + 2.0 * shift * mu_b)
-            lw[q] = _info_times_gauss(math.log(fw[bi, n, k]), mk, fP[bi, n, k], ell2, Lam,
+            lw[q] = info_times_gauss(math.log(fw[bi, n, k]), mk, fP[bi, n, k], ell2, Lam,
                                       eta2, d, pm[q], pP[q])
             owner[q] = j
             q += 1
@@ -604,7 +700,7 @@ def _belief_node(bi, n, fw, fm, fP, fU, fn, bell, bLam, beta, bn, box_c, box_var
             if _is_flat(Lam, d):
                 flat_log = _logaddexp(flat_log, math.log(fU[bi, n]) + ell)
             else:
-                lw[q] = _info_times_gauss(math.log(fU[bi, n]), bc, bP, ell, Lam, beta[bi, n, j],
+                lw[q] = info_times_gauss(math.log(fU[bi, n]), bc, bP, ell, Lam, beta[bi, n, j],
                                           d, pm[q], pP[q])
                 owner[q] = j
                 q += 1
@@ -632,7 +728,7 @@ def _belief_node(bi, n, fw, fm, fP, fU, fn, bell, bLam, beta, bn, box_c, box_var
         mean[0] = c
         acc = uw * bP[0, 0]
         for i in range(q):
-            dd = _wrap(pm[i, 0] - c)
+            dd = wrap(pm[i, 0] - c)
             acc += wts[i] * (pP[i, 0, 0] + dd * dd)
         cov[0, 0] = acc / tot
     else:
@@ -682,7 +778,7 @@ def _reduce_info(cnt, ell, Lam, eta, ref_m, ref_P, d, K):
     P = np.empty((cnt, d, d))
     lw = np.empty(cnt)
     for k in range(cnt):
-        lw[k] = _info_times_gauss(0.0, ref_m, ref_P, ell[k], Lam[k], eta[k], d, m[k], P[k])
+        lw[k] = info_times_gauss(0.0, ref_m, ref_P, ell[k], Lam[k], eta[k], d, m[k], P[k])
     mx = lw[0]
     for k in range(cnt):
         if lw[k] > mx:
@@ -726,24 +822,26 @@ def _reduce_info(cnt, ell, Lam, eta, ref_m, ref_P, d, K):
         # choose ell so that the kernel times the reference has the merged mass
         mt = np.empty(d)
         Pt = np.empty((d, d))
-        l0 = _info_times_gauss(0.0, ref_m, ref_P, 0.0, Lam[k], eta[k], d, mt, Pt)
+        l0 = info_times_gauss(0.0, ref_m, ref_P, 0.0, Lam[k], eta[k], d, mt, Pt)
         ell[k] = math.log(w[k]) + mx - l0
     return n
 
 
 @njit(cache=True)
-def _backward_one(bi, n, F, bb, Q, obs_ptr, oh, oz, orr, oeps, oL, box_c, box_var, circ, K,
-                  fw, fm, fP, fU, fn, bell, bLam, beta, bn, bel_m, bel_P, bel_u,
-                  pw, pm, pP, pU, pn, is_last):
+def _backward_one(bi, n, trans, obs, box, K, fwd, bwd, bel, is_last):
     """Belief at node n, then the backward message beta[n-1] (if n > 0)."""
+    F, bb, Q = trans
+    obs_ptr, oh, oz, orr, oeps, oL = obs
+    box_c, box_var, circ = box
+    fw, fm, fP, fU, fn = fwd
+    bell, bLam, beta, bn = bwd
     d = fm.shape[3]
     if is_last:
         bn[bi, n] = 1
         bell[bi, n, 0] = 0.0
         bLam[bi, n, 0] = 0.0
         beta[bi, n, 0] = 0.0
-    _belief_node(bi, n, fw, fm, fP, fU, fn, bell, bLam, beta, bn, box_c, box_var, circ,
-                 bel_m, bel_P, bel_u)
+    _belief_node(bi, n, fwd, bwd, box, bel)
     if n == 0:
         return
     # beta~[n] = phi[n] x beta[n], in work arrays of 2K+1 kernels
@@ -776,7 +874,7 @@ def _backward_one(bi, n, F, bb, Q, obs_ptr, oh, oz, orr, oeps, oL, box_c, box_va
             hm = 0.0
             for i in range(d):
                 hm += h[i] * ref_m[i]
-            z = hm + _wrap(z - hm)
+            z = hm + wrap(z - hm)
         base = cnt
         if eps > 0.0:
             for k in range(cnt):
@@ -820,17 +918,20 @@ def _changed(bi, n, old_m, old_P, new_m, new_P, d, tol):
 
 
 @njit(cache=True, nogil=True)
-def sweep_block(bi, F, bb, Q, pw, pm, pP, pU, pn, obs_ptr, oh, oz, orr, oeps, oL, box_c,
-                box_var, circ, K, fw, fm, fP, fU, fn, bell, bLam, beta, bn, bel_m, bel_P, bel_u,
-                start, stop, tol, touched):
-    """One forward-backward pass over block ``bi`` (releases the GIL: blocks run in threads).
+def sweep_block(bi, trans, prior, obs, box, K, fwd, bwd, bel, span, touched):
+    """One forward-backward pass over block ``bi`` (releases the GIL: blocks run in threads),
+    writing ``fwd``, ``bwd`` and ``bel``.
 
-    For a full pass: start = 0, stop = N - 1, tol < 0.  For an incremental update after new
-    measurements on nodes start..stop: the forward pass runs from ``start`` and stops once past
-    ``stop`` when the filtered message no longer changes (relative ``tol``); the backward pass runs
-    down from where the forward pass stopped and stops once below ``start`` when the belief no
-    longer changes.  ``touched[bi, n]`` is set for every node recomputed.
+    For a full pass: start = 0, stop = N - 1, tol < 0 (``span``).  For an incremental update
+    after new measurements on nodes start..stop: the forward pass runs from ``start`` and stops
+    once past ``stop`` when the filtered message no longer changes (relative ``tol``); the
+    backward pass runs down from where the forward pass stopped and stops once below ``start``
+    when the belief no longer changes.  ``touched[bi, n]`` is set for every node recomputed.
     """
+    start, stop, tol = span
+    box_c, box_var, _circ = box
+    fw, fm, fP, fU, fn = fwd
+    bel_m, bel_P, _bel_u = bel
     N = fm.shape[1]
     d = fm.shape[3]
     wk = np.empty(2 * K + 2)
@@ -843,8 +944,7 @@ def sweep_block(bi, F, bb, Q, pw, pm, pP, pU, pn, obs_ptr, oh, oz, orr, oeps, oL
         if tol >= 0.0 and n > stop:
             _moment_match(fn[bi, n], fw[bi, n], fm[bi, n], fP[bi, n], fU[bi, n], box_c[bi],
                           box_var[bi], d, old_m, old_P)
-        _forward_one(bi, n, F, bb, Q, pw, pm, pP, pU, pn, obs_ptr, oh, oz, orr, oeps, oL,
-                     box_c, box_var, circ, K, fw, fm, fP, fU, fn, wk, mk, Pk)
+        _forward_one(bi, n, trans, prior, obs, box, K, fwd, (wk, mk, Pk))
         touched[bi, n] = True
         if tol >= 0.0 and n > stop:
             nm = np.empty((1, 1, d))
@@ -861,9 +961,7 @@ def sweep_block(bi, F, bb, Q, pw, pm, pP, pU, pn, obs_ptr, oh, oz, orr, oeps, oL
                 old_m[i] = bel_m[bi, n, i]
                 for j in range(d):
                     old_P[i, j] = bel_P[bi, n, i, j]
-        _backward_one(bi, n, F, bb, Q, obs_ptr, oh, oz, orr, oeps, oL, box_c, box_var, circ,
-                      K, fw, fm, fP, fU, fn, bell, bLam, beta, bn, bel_m, bel_P, bel_u,
-                      pw, pm, pP, pU, pn, n == N - 1)
+        _backward_one(bi, n, trans, obs, box, K, fwd, bwd, bel, n == N - 1)
         touched[bi, n] = True
         if tol >= 0.0 and n < start:
             if not _changed(bi, n, old_m, old_P, bel_m, bel_P, d, tol):

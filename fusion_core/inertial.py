@@ -64,6 +64,7 @@ import enum
 import math
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 from numba import njit
@@ -419,12 +420,81 @@ def _logdet_inv3(S):
     return ld, np.linalg.inv(S)
 
 
+class Trajectory(NamedTuple):
+    """Rigid-body states: world_from_device R, position p (m), velocity v (m/s), accelerometer
+    and gyro biases ba (m/s^2), bg (rad/s); one state (R (3, 3), ...) or n (R (n, 3, 3), ...)."""
+
+    R: NDArray[np.float64]
+    p: NDArray[np.float64]
+    v: NDArray[np.float64]
+    ba: NDArray[np.float64]
+    bg: NDArray[np.float64]
+
+
+class Motion(NamedTuple):
+    """The intervals between rigid bodies: lengths dt (s), the IMU preintegrated about the
+    biases ba_ref, bg_ref (dR, dv, dp, bias Jacobians J, noise S; see ``_preintegrate``) and
+    the biases' random-walk densities qba, qbg."""
+
+    dt: NDArray[np.float64]
+    dR: NDArray[np.float64]
+    dv: NDArray[np.float64]
+    dp: NDArray[np.float64]
+    J: NDArray[np.float64]
+    S: NDArray[np.float64]
+    ba_ref: NDArray[np.float64]
+    bg_ref: NDArray[np.float64]
+    qba: float
+    qbg: float
+
+
+class FixRows(NamedTuple):
+    """GNSS fixes by rigid body (node sorted): ENU z (m), per-axis variance, outlier share eps,
+    weight (used when not adaptive), and log_u the uniform part's log density."""
+
+    node: NDArray[np.int64]
+    z: NDArray[np.float64]
+    var: NDArray[np.float64]
+    eps: NDArray[np.float64]
+    weight: NDArray[np.float64]
+    log_u: float
+
+
+class VectorRows(NamedTuple):
+    """Direct measurements of a 3-vector of the state (velocity or gyro bias: ``offset`` IV or
+    IBG) by rigid body: z and per-axis variance."""
+
+    node: NDArray[np.int64]
+    offset: NDArray[np.int64]
+    z: NDArray[np.float64]
+    var: NDArray[np.float64]
+
+
+class HeadingRows(NamedTuple):
+    """Heading constant nodes by rigid body: z (rad), variance, outlier share, weight."""
+
+    node: NDArray[np.int64]
+    z: NDArray[np.float64]
+    var: NDArray[np.float64]
+    eps: NDArray[np.float64]
+    weight: NDArray[np.float64]
+
+
+class PassMode(NamedTuple):
+    """fixed: run about the given nominal (a Gauss-Newton step); adaptive: mixtures' weights
+    computed in the pass; reset_after: rejected fixes in a row that re-initialise (0: never);
+    store: keep what the backward pass needs and run it."""
+
+    fixed: bool
+    adaptive: bool
+    reset_after: int
+    store: bool
+
+
 @njit(cache=True, nogil=True)
-def _chain(R0, p0, v0, ba0, bg0, P0, dx0, fixed, nomR, nomp, nomv, nomba, nombg,
-           dt_int, dR, dv, dp, J, S, ba_ref, bg_ref, qba, qbg,
-           fk, fz, fvar, feps, fw, log_u, vk, voff, vz, vvar, hk, hz, hvar, heps, hw,
-           adaptive, reset_after, store):
-    """One forward pass (and, if ``store``, the backward RTS pass) over the chain.
+def _chain(start, P0, dx0, nominal, motion, fixes, vectors, headings, mode):
+    """One forward pass (and, if ``store``, the backward RTS pass) over the chain, from the
+    state ``start`` with error covariance P0 and error dx0.
 
     fixed = False: the nominal trajectory is built as the filter goes (each update is folded
     into it, so the error mean is 0 after every node: an error-state filter); fixed = True:
@@ -434,6 +504,13 @@ def _chain(R0, p0, v0, ba0, bg0, P0, dx0, fixed, nomR, nomp, nomv, nomba, nombg,
     otherwise they are Gaussians with variance / given weight (fw, hw).
     Returns the smoothed nominal + error (or the filtered trajectory if not store), the
     covariances, the log evidence and the fixes' and headings' weights."""
+    R0, p0, v0, ba0, bg0 = start
+    nomR, nomp, nomv, nomba, nombg = nominal
+    dt_int, dR, dv, dp, J, S, ba_ref, bg_ref, qba, qbg = motion
+    fk, fz, fvar, feps, fw, log_u = fixes
+    vk, voff, vz, vvar = vectors
+    hk, hz, hvar, heps, hw = headings
+    fixed, adaptive, reset_after, store = mode
     n = dt_int.size + 1
     outR = np.empty((n, 3, 3))
     outp = np.empty((n, 3))
@@ -797,16 +874,20 @@ class InertialEngine:
         eps_f = np.full(sf.size, o.gnss_outlier_prob)
         eps_h = np.full(sh.size, o.heading_outlier_prob)
         dR, dv, dp, J, S = pre
-        return _chain(R0, p0, v0, ba0, bg0, P0, dx0, fixed, nomR, nomp, nomv, nomba, nombg,
-                      np.diff(self.t), dR, dv, dp, J, S, ba_ref, bg_ref,
-                      o.accel_bias_rw**2, o.gyro_bias_rw**2,
-                      self.fix_node[sf], m.fix_enu_m[sf], self.fix_sigma_m[sf] ** 2, eps_f,
-                      np.ones(sf.size) if fw is None else fw, self.log_u,
-                      self.vel_node[sv], self.d_off[sv].astype(np.int64),
-                      np.ascontiguousarray(self.d_z[sv]), np.ascontiguousarray(self.d_var[sv]),
-                      self.hd_node[sh], m.heading_rad[sh], m.heading_sigma_rad[sh] ** 2, eps_h,
-                      np.ones(sh.size) if hw is None else hw,
-                      adaptive, o.reset_after_rejections if reset else 0, store) if n else None
+        if not n:
+            return None
+        return _chain(
+            Trajectory(R0, p0, v0, ba0, bg0), P0, dx0, Trajectory(nomR, nomp, nomv, nomba, nombg),
+            Motion(np.diff(self.t), dR, dv, dp, J, S, ba_ref, bg_ref, o.accel_bias_rw**2,
+                   o.gyro_bias_rw**2),
+            FixRows(self.fix_node[sf], m.fix_enu_m[sf], self.fix_sigma_m[sf] ** 2, eps_f,
+                    np.ones(sf.size) if fw is None else fw, self.log_u),
+            VectorRows(self.vel_node[sv], self.d_off[sv].astype(np.int64),
+                       np.ascontiguousarray(self.d_z[sv]), np.ascontiguousarray(self.d_var[sv])),
+            HeadingRows(self.hd_node[sh], m.heading_rad[sh], m.heading_sigma_rad[sh] ** 2, eps_h,
+                        np.ones(sh.size) if hw is None else hw),
+            PassMode(bool(fixed), bool(adaptive), o.reset_after_rejections if reset else 0,
+                     bool(store)))
 
     def _weights(self, p: NDArray, Ps: NDArray, R: NDArray):
         """E-step: posterior inlier probabilities of the fixes and headings given the smoothed

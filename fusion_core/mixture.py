@@ -22,7 +22,8 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.special import ndtr
 
-_SQRT_2PI = math.sqrt(2.0 * math.pi)
+#: sqrt(2 pi), the normal density's constant
+SQRT_2PI = math.sqrt(2.0 * math.pi)
 #: images of a wrapped normal summed on each side of the period
 _WRAP_IMAGES = 3
 #: relative mass below which a kernel is dropped by products and reducers
@@ -122,7 +123,7 @@ class BoundedGMM:
     def width(self) -> float:
         return self.upper - self.lower
 
-    def _truncation(self) -> NDArray[np.float64]:
+    def truncation(self) -> NDArray[np.float64]:
         """Z_i: the mass of each untruncated kernel inside the bounds (1 when circular)."""
         if self.circular:
             return np.ones_like(self.means)
@@ -132,7 +133,7 @@ class BoundedGMM:
 
     def amplitudes(self) -> NDArray[np.float64]:
         """Weights of the untruncated Gaussians whose restriction is this mixture: w_i / Z_i."""
-        return self.weights / self._truncation()
+        return self.weights / self.truncation()
 
     # ------------------------------------------------------------------ evaluation
     def pdf(self, x: ArrayLike) -> NDArray[np.float64]:
@@ -295,7 +296,7 @@ def _pair_product(a: BoundedGMM, b: BoundedGMM) -> BoundedGMM:
     v = np.concatenate(variances)
     A = np.concatenate(amps)
     out = BoundedGMM(m, v, np.zeros_like(m), a.uniform * b.uniform, a.lower, a.upper, a.circular)
-    w = A * out._truncation()
+    w = A * out.truncation()
     return BoundedGMM(m, v, w, a.uniform * b.uniform, a.lower, a.upper, a.circular)
 
 
@@ -336,7 +337,7 @@ def convolve(mixture: BoundedGMM, gain: float = 1.0, offset: float = 0.0,
     v = gain**2 * mixture.variances + noise_var
     amp = mixture.amplitudes()  # an untruncated kernel keeps its mass through the convolution
     out = BoundedGMM(m, v, amp, mixture.uniform, mixture.lower, mixture.upper, mixture.circular)
-    w = amp * out._truncation()
+    w = amp * out.truncation()
     return BoundedGMM(m, v, w, mixture.uniform, mixture.lower, mixture.upper, mixture.circular)
 
 

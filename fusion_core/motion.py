@@ -25,7 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from fusion_core.graph import Headings
+from fusion_core.nodes import Headings
 from fusion_core.rotation import G, heading_of, wrap_angle
 
 

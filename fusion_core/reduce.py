@@ -15,7 +15,7 @@ import math
 
 import numpy as np
 
-from fusion_core.mixture import _SQRT_2PI, BoundedGMM, gauss_pdf
+from fusion_core.mixture import SQRT_2PI, BoundedGMM, gauss_pdf
 
 #: iterations of the width search in resample_paper (the step halves each time: 2^-40 of sigma)
 _MAX_WIDTH_STEPS = 40
@@ -86,7 +86,7 @@ def resample_paper(
             break
         sigma = sigma0
         devstep = sigma / 2.0
-        w = sigma * _SQRT_2PI * top
+        w = sigma * SQRT_2PI * top
         for _ in range(_MAX_WIDTH_STEPS):
             err = resid(mu + sigma) + resid(mu - sigma) - 2.0 * w * float(
                 gauss_pdf(mu + sigma, mu, sigma * sigma))
@@ -94,7 +94,7 @@ def resample_paper(
                 break
             sigma = sigma + devstep if err > 0.0 else max(sigma - devstep, 1e-3 * sigma0)
             devstep /= 2.0
-            w = sigma * _SQRT_2PI * top
+            w = sigma * SQRT_2PI * top
         r_amp.append(-w)
         r_mu.append(mu)
         r_sig.append(sigma)
@@ -103,7 +103,7 @@ def resample_paper(
         new_amp.append(w)
     var = np.asarray(new_sig) ** 2
     out = BoundedGMM(new_mu, var, np.asarray(new_amp), 0.0, lo, hi, mixture.circular)
-    masses = np.asarray(new_amp) * out._truncation()
+    masses = np.asarray(new_amp) * out.truncation()
     leftover = mixture.kernel_mass() - float(np.sum(masses))
     uniform = mixture.uniform
     if leftover > 0.0 and math.isfinite(lo) and math.isfinite(hi):
@@ -168,5 +168,5 @@ def reduce_runnalls(mixture: BoundedGMM, K: int = 5) -> BoundedGMM:
     idx = [k for k in range(n) if alive[k]]
     mm, vv, aa = np.asarray(m)[idx], np.asarray(v)[idx], np.asarray(w)[idx]
     out = BoundedGMM(mm, vv, aa, mixture.uniform, mixture.lower, mixture.upper, mixture.circular)
-    return BoundedGMM(mm, vv, aa * out._truncation(), mixture.uniform, mixture.lower,
+    return BoundedGMM(mm, vv, aa * out.truncation(), mixture.uniform, mixture.lower,
                       mixture.upper, mixture.circular)

@@ -27,21 +27,20 @@ import numpy as np
 from numpy.typing import NDArray
 
 from fusion_core.blocks import BlockChains, Observations, run_tasks
-from fusion_core.graph import (
+from fusion_core.graph import RigidBodyGraph
+from fusion_core.mixture import BoundedGMM
+from fusion_core.nodes.base import (
     MAX_ACCEL_M_S2,
     MAX_SPEED_M_S,
-    AngularRate,
-    Headings,
-    PositionFixes,
-    PreintegratedImu,
-    RigidBodyGraph,
-    SpecificForce,
-    Stream,
-    VelocityFixes,
+    UNIFORM_ANGLE_VAR,
+    AngleBeliefs,
+    Block,
+    Chains,
+    ConstantNode,
+    Reference,
+    Solution,
 )
-from fusion_core.mixture import BoundedGMM
 from fusion_core.rotation import (
-    G,
     compose_sequence,
     exp_so3,
     heading_of,
@@ -49,13 +48,6 @@ from fusion_core.rotation import (
     tilt_from_up,
     wrap_angle,
 )
-
-#: share of an angle's belief variance counted as white noise in the IMU-driven motion model:
-#: the angles' errors are nearly constant over many intervals (the gyro carries them), so adding
-#: their full variance to every interval's process noise would count it thousands of times
-WHITE_SHARE = 1e-3
-#: variance given to an angle with no information (uniform on the circle)
-UNIFORM_ANGLE_VAR = np.pi**2 / 3.0
 
 
 @dataclass
@@ -128,19 +120,12 @@ def _shift(c: BlockChains, bi: int, k: int, d: NDArray[np.float64],
     c.beta[bi] -= c.bLam[bi, :, :, :, k] * dd[:, :, None]
 
 
-def _per_sample_var(sigma: float | NDArray[np.float64], n: int) -> NDArray[np.float64]:
-    """(n, 3) variances from a sigma given as a scalar, per axis (3,), per sample (n,) or
-    per sample and axis (n, 3)."""
-    s = np.asarray(sigma, dtype=np.float64)
-    if s.ndim == 1 and s.shape[0] == n and n != 3:
-        s = s[:, None]
-    elif s.ndim == 1 and s.shape[0] == 3 and n == 3:
-        s = s[None, :]
-    return np.broadcast_to(s**2, (n, 3))
-
-
 class Engine:
-    """Beliefs of a :class:`RigidBodyGraph` and the schedules that compute them."""
+    """Beliefs of a :class:`RigidBodyGraph` and the schedules that compute them.
+
+    The engine knows the blocks and the schedules, not the sensors: every constant node enters
+    through the hooks of its class (:mod:`fusion_core.nodes`), called in
+    :data:`fusion_core.nodes.NODE_TYPES` order."""
 
     def __init__(self, graph: RigidBodyGraph, options: SolveOptions | None = None) -> None:
         self.graph = graph
@@ -154,7 +139,7 @@ class Engine:
     def _boxes(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """Bounds per ENU axis of (x, v, a): the data's extent plus a margin, and the paper's
         limits of 300 m/s and 1000 g."""
-        fixes = [s.enu_m for s in self.graph.streams if isinstance(s, PositionFixes)]
+        fixes = [p for s in self.graph.constant_nodes() if (p := s.positions_m()) is not None]
         allp = np.concatenate(fixes) if fixes else np.zeros((1, 3))
         margin = self.graph.options.position_margin_m
         lo = np.column_stack([allp.min(0) - margin, np.full(3, -MAX_SPEED_M_S),
@@ -170,36 +155,25 @@ class Engine:
         N = t.size
         w = np.zeros((N, 3))
         walk = np.full(N, self.graph.options.no_gyro_walk)
-        for s in self.graph.streams:
-            if not isinstance(s, AngularRate) or s.t_s.size == 0:
-                continue
-            order = np.argsort(s.t_s)
-            ts, ws = s.t_s[order], s.w_rad_s[order]
-            k = np.clip(np.searchsorted(ts, t, side="right") - 1, 0, ts.size - 1)
-            inside = (t >= ts[0]) & (t < ts[-1])
-            period = float(np.median(np.diff(ts))) if ts.size > 1 else 0.01
-            if s.interval_rates or N < 2:
-                w[inside] = ws[k[inside]]
-            else:
-                # the rate at each interval's midpoint (a zero-order hold lags by half a sample)
-                mid = np.r_[(t[:-1] + t[1:]) / 2, t[-1]]
-                w_mid = np.column_stack([np.interp(mid, ts, ws[:, j]) for j in range(3)])
-                w[inside] = w_mid[inside]
-            walk[inside] = s.sigma_rad_s**2 * period + self.graph.options.gyro_walk_floor
+        for s in self.graph.constant_nodes():
+            r = s.gyro_rates(t, self.graph.options.gyro_walk_floor)
+            if r is not None:
+                w[r.inside] = r.w_rad_s
+                walk[r.inside] = r.walk_rad2_s
         return w, walk
 
     def _init_reference(self) -> None:
         N = self.graph.n_nodes
         w, _ = self._gyro_at_nodes()
-        acc = [s for s in self.graph.streams if isinstance(s, SpecificForce) and s.t_s.size]
         R0 = np.eye(3)
-        pre = [s for s in self.graph.streams if isinstance(s, PreintegratedImu) and s.t0_s.size]
-        if acc:
-            first = min(acc, key=lambda a: a.t_s.min())
-            R0 = tilt_from_up(first.f_m_s2[int(np.argmin(first.t_s))])
-        elif pre:
-            fp = min(pre, key=lambda a: a.t0_s.min())
-            R0 = tilt_from_up(fp.dv_m_s[int(np.argmin(fp.t0_s))])
+        # the first registered type whose streams give an up vector: its earliest sample
+        ups: dict[type, list[tuple[float, NDArray[np.float64]]]] = {}
+        for s in self.graph.constant_nodes():
+            if (u := s.first_up()) is not None:
+                ups.setdefault(type(s), []).append(u)
+        if ups:
+            first = min(next(iter(ups.values())), key=lambda u: u[0])
+            R0 = tilt_from_up(first[1])
         dt = np.diff(self.graph.t_s)
         inc = exp_so3(w[:-1] * dt[:, None]) if N > 1 else np.zeros((0, 3, 3))
         self.R_ref = compose_sequence(R0, inc)
@@ -254,192 +228,49 @@ class Engine:
         var = np.where(known, self.hdg.bel_P[0, :, 0, 0], UNIFORM_ANGLE_VAR)
         return mu, var
 
-    def _tilt_state(self, first: bool) -> tuple[NDArray[np.float64], NDArray[np.float64],
-                                                NDArray[np.float64], NDArray[np.float64]]:
-        """Up-angle perturbation means and variances per node: (d_n mean, var, d_e mean, var);
-        before the first sweep 0 with a (0.1 rad)^2 assumption."""
+    def _angle_beliefs(self, first: bool) -> AngleBeliefs:
+        """The orientation perturbation's beliefs per node; before the first sweep the up angles
+        are 0 with a (0.1 rad)^2 assumption."""
         assert self.hor is not None
+        du_mu, du_var = self._heading_state()
         if first:
             z, v = np.zeros(self.graph.n_nodes), np.full(self.graph.n_nodes, 0.1**2)
-            return z, v, z, v
-        return (self.hor.bel_m[0, :, 3], self.hor.bel_P[0, :, 3, 3],
-                self.hor.bel_m[1, :, 3], self.hor.bel_P[1, :, 3, 3])
+            return AngleBeliefs(du_mu, du_var, z, v, z, v)
+        # the east block holds tilt_n, the north block tilt_e
+        return AngleBeliefs(du_mu, du_var, self.hor.bel_m[0, :, 3], self.hor.bel_P[0, :, 3, 3],
+                            self.hor.bel_m[1, :, 3], self.hor.bel_P[1, :, 3, 3])
+
+    def _reference(self) -> Reference:
+        lo, hi = self._boxes()
+        return Reference(self.graph.t_s, self.R_ref, heading_of(self.R_ref), lo, hi)
+
+    def _chain_set(self) -> Chains:
+        assert self.hor is not None and self.ver is not None and self.hdg is not None
+        return Chains(self.hor, self.ver, self.hdg)
 
     def _set_observations(self, first: bool) -> None:
-        """Constant nodes -> observation rows of the blocks, expanded about the reference.
+        """Constant nodes -> observation rows of the blocks, expanded about the reference
+        (each type's :meth:`~fusion_core.nodes.base.ConstantNode.observe`)."""
+        chains = self._chain_set()
+        ref, angles = self._reference(), self._angle_beliefs(first)
+        parts: dict[Block, list[Observations]] = {b: [] for b in Block}
+        for s in self.graph.constant_nodes():
+            for rows in s.observe(ref, angles):
+                parts[rows.block].append(rows.obs)
+        for block, obs in parts.items():
+            c, bi = chains.of(block)
+            c.obs[bi] = Observations.concat(obs, c.d)
 
-        Accelerometer (errata 2: a = R f + g_w, R = Exp(delta) R_ref, m = R_ref f):
-            a_e - m_u d_n = m_e - m_n d_u        (east block, exact in (a_e, d_n))
-            a_n + m_u d_e = m_n + m_e d_u        (north block, exact in (a_n, d_e))
-            a_u = m_u - g + m_n d_e - m_e d_n    (up block)
-        The heading d_u and, in the up block, the up angles enter through their current beliefs
-        (their mean in z, their variance times the coefficient squared added to r).
-        """
-        assert self.hor is not None and self.ver is not None and self.hdg is not None
-        g = self.graph
-        lo, hi = self._boxes()
-        hor_parts: list[list[Observations]] = [[], []]
-        ver_parts: list[Observations] = []
-        for fx in g.of_type(PositionFixes):
-            s, nodes = fx.stream, fx.node
-            n = nodes.size
-            for ax in range(3):
-                L = float(hi[ax, 0] - lo[ax, 0])
-                h = np.zeros((n, 4 if ax < 2 else 3))
-                h[:, 0] = 1.0
-                o = Observations(nodes, h, s.enu_m[:, ax], s.sigma_m[:, ax] ** 2,
-                                 np.full(n, s.outlier_prob), np.full(n, L))
-                (hor_parts[ax] if ax < 2 else ver_parts).append(o)
-        for vf in g.of_type(VelocityFixes):
-            nodes = vf.node
-            n = nodes.size
-            for ax in range(3):
-                h = np.zeros((n, 4 if ax < 2 else 3))
-                h[:, 1] = 1.0
-                o = Observations(nodes, h, vf.stream.enu_m_s[:, ax],
-                                 vf.stream.sigma_m_s[:, ax] ** 2, np.zeros(n), np.ones(n))
-                (hor_parts[ax] if ax < 2 else ver_parts).append(o)
-        du_mu, du_var = self._heading_state()
-        dn_mu, dn_var, de_mu, de_var = self._tilt_state(first)
-        for sf in g.of_type(SpecificForce):
-            nodes = sf.node
-            n = nodes.size
-            sig2 = _per_sample_var(sf.stream.sigma_m_s2, n).T
-            m = np.einsum("nij,nj->ni", self.R_ref[nodes], sf.stream.f_m_s2)
-            me, mn, mu = m[:, 0], m[:, 1], m[:, 2]
-            # (the point summaries keep the expansion about the reference heading with the
-            # heading's variance: at rest, the usual case for them, the horizontal specific
-            # force is the tilt's own signal; the preintegrated model treats motion with an
-            # unknown heading exactly, see _set_imu_transitions)
-            h = np.zeros((n, 4))
-            h[:, 2], h[:, 3] = 1.0, -mu
-            hor_parts[0].append(Observations(
-                nodes, h, me - mn * du_mu[nodes], sig2[0] + mn**2 * du_var[nodes],
-                np.zeros(n), np.ones(n)))
-            h = np.zeros((n, 4))
-            h[:, 2], h[:, 3] = 1.0, mu
-            hor_parts[1].append(Observations(
-                nodes, h, mn + me * du_mu[nodes], sig2[1] + me**2 * du_var[nodes],
-                np.zeros(n), np.ones(n)))
-            h = np.zeros((n, 3))
-            h[:, 2] = 1.0
-            ver_parts.append(Observations(
-                nodes, h, mu - G + mn * de_mu[nodes] - me * dn_mu[nodes],
-                sig2[2] + mn**2 * de_var[nodes] + me**2 * dn_var[nodes], np.zeros(n), np.ones(n)))
-        for bi in range(2):
-            self.hor.obs[bi] = Observations.concat(hor_parts[bi], 4)
-        self.ver.obs[0] = Observations.concat(ver_parts, 3)
-        self.hdg.obs[0] = self._heading_obs()
-
-    def _set_imu_transitions(self, first: bool) -> None:
-        """Intervals with preintegrated IMU (:class:`PreintegratedImu`) get the IMU-driven
-        motion model instead of the constant-acceleration prior.  With R = Exp(delta) R_ref at
-        the interval start, m_v = R_ref dv, m_p = R_ref dp (world) and delta x m = the tilt and
-        heading terms (as for the accelerometer's constant nodes):
-
-            v_e' = v_e + m_v,e + m_v,u d_n - m_v,n d_u          (east block: (x, v, a, d_n))
-            v_n' = v_n + m_v,n - m_v,u d_e + m_v,e d_u          (north block: (x, v, a, d_e))
-            v_u' = v_u + m_v,u - g dt + m_v,n d_e - m_v,e d_n   (up block)
-
-        and likewise x' = x + v dt + m_p (+ the same terms with m_p); a' = the interval's mean
-        acceleration (v' - v) / dt.  The heading (and, in the up block, the up angles) enter by
-        their current beliefs: mean into b, WHITE_SHARE of the variance times the coefficient
-        squared into Q.
-        """
-        assert self.hor is not None and self.ver is not None
-        g = self.graph
-        pre = [s for s in g.streams if isinstance(s, PreintegratedImu) and s.t0_s.size]
-        if not pre or g.n_nodes < 2:
+    def _set_drives(self, first: bool) -> None:
+        """Intervals driven by a constant node (:class:`fusion_core.nodes.PreintegratedImu`)
+        get its motion model instead of the constant-acceleration prior (each type's
+        :meth:`~fusion_core.nodes.base.ConstantNode.drive`)."""
+        if self.graph.n_nodes < 2:
             return
-        du_mu, du_var = self._heading_state()
-        dn_mu, dn_var, de_mu, de_var = self._tilt_state(first)
-        for s in pre:
-            n0 = g._attach(s.t0_s)
-            ok = (n0 < g.n_nodes - 1) & (np.abs(g.t_s[np.minimum(n0 + 1, g.n_nodes - 1)]
-                                                - s.t1_s) < 1e-6)
-            n0 = n0[ok]
-            if n0.size == 0:
-                continue
-            dt = (s.t1_s - s.t0_s)[ok]
-            mv = np.einsum("nij,nj->ni", self.R_ref[n0], s.dv_m_s[ok])
-            mp = np.einsum("nij,nj->ni", self.R_ref[n0], s.dp_m[ok])
-            vdv, vdp, cpv = s.var_dv[ok], s.var_dp[ok], s.cov_dpdv[ok]
-            base = np.zeros((n0.size, 3, 3))
-            base[:, 0, 0], base[:, 0, 1], base[:, 1, 0] = vdp, cpv, cpv
-            base[:, 1, 1] = vdv
-            base[:, 0, 2] = base[:, 2, 0] = cpv / dt
-            base[:, 1, 2] = base[:, 2, 1] = vdv / dt
-            base[:, 2, 2] = vdv / dt**2
-
-            def coeff(cp: NDArray[np.float64], cv: NDArray[np.float64],
-                      dt: NDArray[np.float64] = dt) -> NDArray[np.float64]:
-                return np.column_stack([cp, cv, cv / dt])
-
-            hu_mu, hu_var = du_mu[n0], du_var[n0]
-            # an unknown (uniform) heading: the horizontal increments are rotated by a uniform
-            # angle, mean zero and covariance (u_i . u_j) / 2 between the x, v, a rows (u the
-            # horizontal increment vectors); a known heading enters linearised
-            unk = hu_var >= UNIFORM_ANGLE_VAR
-            uh = np.stack([mp[:, :2], mv[:, :2], mv[:, :2] / dt[:, None]], axis=1)
-            Q_unk = np.einsum("nik,njk->nij", uh, uh) / 2
-            h_white = np.where(unk, 0.0, hu_var * WHITE_SHARE)
-            for bi, (i_own, i_other, sgn_tilt, sgn_h) in enumerate(((0, 1, 1.0, -1.0),
-                                                                     (1, 0, -1.0, 1.0))):
-                F = np.zeros((n0.size, 4, 4))
-                F[:, 0, 0] = F[:, 1, 1] = F[:, 3, 3] = 1.0
-                F[:, 0, 1] = dt
-                F[:, 0, 3] = sgn_tilt * mp[:, 2]
-                F[:, 1, 3] = sgn_tilt * mv[:, 2]
-                F[:, 2, 3] = sgn_tilt * mv[:, 2] / dt
-                # with the heading unknown a moving phone's tilt cannot be told from its
-                # horizontal acceleration: the up angles are not updated from these intervals
-                # (they keep the gyro's propagation of the start) until the heading is known
-                F[unk, :3, 3] = 0.0
-                c = coeff(mp[:, i_other], mv[:, i_other]) * sgn_h
-                bb = coeff(mp[:, i_own], mv[:, i_own]) + c * hu_mu[:, None]
-                bb[unk] = 0.0
-                Q = base + np.einsum("ni,nj->nij", c, c) * h_white[:, None, None]
-                Q[unk] += Q_unk[unk]
-                self.hor.F[bi, n0] = F
-                self.hor.b[bi, n0, :3] = bb
-                self.hor.Q[bi, n0, :3, :3] = Q
-                self.hor.Q[bi, n0, :3, 3] = 0.0
-                self.hor.Q[bi, n0, 3, :3] = 0.0
-            F = np.zeros((n0.size, 3, 3))
-            F[:, 0, 0] = F[:, 1, 1] = 1.0
-            F[:, 0, 1] = dt
-            ce = coeff(mp[:, 1], mv[:, 1])  # times d_e
-            cn = -coeff(mp[:, 0], mv[:, 0])  # times d_n
-            grav = coeff(-G * dt**2 / 2, -G * dt)
-            bb = coeff(mp[:, 2], mv[:, 2]) + grav + ce * de_mu[n0, None] + cn * dn_mu[n0, None]
-            Q = base + WHITE_SHARE * (np.einsum("ni,nj->nij", ce, ce) * de_var[n0, None, None]
-                                      + np.einsum("ni,nj->nij", cn, cn) * dn_var[n0, None, None])
-            # while the heading is unknown the up angles are too (a moving phone's tilt and its
-            # horizontal acceleration separate only once the heading is known): their leak
-            # into the vertical is a slowly varying bias, covered by a white acceleration noise
-            # so the GNSS can hold the height
-            qa = self.options.unknown_heading_accel_psd
-            wa = np.zeros((n0.size, 3, 3))
-            wa[:, 0, 0], wa[:, 0, 1], wa[:, 1, 0] = dt**3 / 3, dt**2 / 2, dt**2 / 2
-            wa[:, 1, 1] = dt
-            wa[:, 2, 2] = 1.0 / dt
-            wa[:, 0, 2] = wa[:, 2, 0] = dt / 2
-            wa[:, 1, 2] = wa[:, 2, 1] = 1.0
-            Q[unk] += qa * wa[unk]
-            self.ver.F[0, n0] = F
-            self.ver.b[0, n0] = bb
-            self.ver.Q[0, n0] = Q
-
-    def _heading_obs(self) -> Observations:
-        parts = []
-        ref_heading = heading_of(self.R_ref)
-        for ni in self.graph.of_type(Headings):
-            s = ni.stream
-            n = ni.node.size
-            z = wrap_angle(s.heading_rad - ref_heading[ni.node])
-            parts.append(Observations(ni.node, np.ones((n, 1)), z, np.asarray(s.sigma_rad) ** 2,
-                                      np.full(n, s.outlier_prob), np.full(n, 2 * np.pi)))
-        return Observations.concat(parts, 1)
+        chains = self._chain_set()
+        ref, angles = self._reference(), self._angle_beliefs(first)
+        for s in self.graph.constant_nodes():
+            s.drive(ref, angles, chains, self.options.unknown_heading_accel_psd)
 
     # ------------------------------------------------------------------ relinearisation
     def _perturbation(self) -> NDArray[np.float64]:
@@ -496,7 +327,7 @@ class Engine:
         it = 0
         for it in range(1, self.options.max_iterations + 1):
             self._set_observations(first=(it == 1))
-            self._set_imu_transitions(first=(it == 1))
+            self._set_drives(first=(it == 1))
             self._sweep()
             dtheta = self._relinearise()
             pos_m, pos_s = self.position()
@@ -513,7 +344,7 @@ class Engine:
         secs = time.perf_counter() - t0
         return SolveReport(it, converged, secs, it * self.graph.n_nodes, changes)
 
-    def add(self, *streams: Stream) -> SolveReport:
+    def add(self, *streams: ConstantNode) -> SolveReport:
         """Add measurements to a solved graph and recompute only the nodes they affect: the
         forward pass starts at the first changed node and the backward pass at the last, each
         stopping once the messages no longer change (``incremental_tol`` of a sigma)."""
@@ -526,7 +357,7 @@ class Engine:
             self._reindex(old_to_new)
         self._set_transitions()
         self._set_observations(first=False)
-        self._set_imu_transitions(first=False)
+        self._set_drives(first=False)
         touched = self._sweep(first, last, self.options.incremental_tol)
         secs = time.perf_counter() - t0
         return SolveReport(1, True, secs, int(touched.sum()), [])
@@ -564,34 +395,22 @@ class Engine:
     def objective(self, fix_cap_sigma: float = 3.0) -> float:
         """The MAP objective of the current solution, as a chi-square: GNSS residuals (each
         capped at ``fix_cap_sigma`` so an outlier counts as one) plus, on the intervals the
-        IMU drives (:class:`PreintegratedImu`), the (x, v) transition residuals r = s' - F s - b
-        weighted by Q^-1, and the up angles' transitions.  Heading constant nodes are left
-        out, so a heading held fixed by tight constant nodes can be profiled: J(psi) is the
-        data's misfit at that heading."""
+        IMU drives (:class:`~fusion_core.nodes.PreintegratedImu`), the (x, v) transition
+        residuals r = s' - F s - b weighted by Q^-1, and the up angles' transitions.  Heading
+        constant nodes are left out, so a heading held fixed by tight constant nodes can be
+        profiled: J(psi) is the data's misfit at that heading.  (The constant nodes' terms are their
+        :meth:`~fusion_core.nodes.base.ConstantNode.misfit`.)"""
         assert self.hor is not None and self.ver is not None
         g = self.graph
         # re-expand the transitions about the current reference (the last relinearisation
         # moved it after the sweep) so residuals and beliefs refer to the same point
-        self._set_imu_transitions(first=False)
+        self._set_drives(first=False)
         J = 0.0
         x, _ = self.position()
-        for fx in g.of_type(PositionFixes):
-            r2 = ((fx.stream.enu_m - x[fx.node]) / fx.stream.sigma_m) ** 2
-            J += float(np.minimum(r2, fix_cap_sigma**2).sum())
-        pre = [s for s in g.streams if isinstance(s, PreintegratedImu) and s.t0_s.size]
-        for s in pre:
-            n0 = g._attach(s.t0_s)
-            n0 = n0[n0 < g.n_nodes - 1]
-            for c, bi in ((self.hor, 0), (self.hor, 1), (self.ver, 0)):
-                m0, m1 = c.bel_m[bi, n0], c.bel_m[bi, n0 + 1]
-                pred = np.einsum("nij,nj->ni", c.F[bi, n0], m0) + c.b[bi, n0]
-                r = (m1 - pred)[:, :2]
-                Q = c.Q[bi, n0][:, :2, :2]
-                det = Q[:, 0, 0] * Q[:, 1, 1] - Q[:, 0, 1] ** 2
-                ok = det > 0
-                qi00, qi11, qi01 = Q[:, 1, 1] / det, Q[:, 0, 0] / det, -Q[:, 0, 1] / det
-                q = qi00 * r[:, 0] ** 2 + qi11 * r[:, 1] ** 2 + 2 * qi01 * r[:, 0] * r[:, 1]
-                J += float(q[ok].sum())
+        solution = Solution(x, self._chain_set(), fix_cap_sigma)
+        for s in g.constant_nodes():
+            for term in s.misfit(g.t_s, solution):
+                J += term
         # the up angles' own chain (gyro-driven): without it a wrong heading could be bought
         # back by a free tilt (in a steady turn one mimics the other)
         for bi in range(2):

@@ -24,7 +24,7 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
-from fusion_core.graph import (
+from fusion_core.nodes import (
     AngularRate,
     PositionFixes,
     PreintegratedImu,

@@ -106,7 +106,8 @@ def test_incremental_update_stops_where_beliefs_stop_changing(stationary):
     n_before = g0.n_nodes
     # a weak fix (1 km sigma) on an existing node's time
     t = float(g0.t_s[n_before // 2])
-    rep = eng.add(PositionFixes(np.array([t]), np.array([[5.0, 5.0, 5.0]]), 1000.0, 0.0))
+    rep = eng.add(PositionFixes(np.array([t]), np.array([[5.0, 5.0, 5.0]]), np.full(3, 1000.0),
+                                0.0))
     assert g0.n_nodes == n_before
     assert 0 < rep.node_updates < max_touched_share * g0.n_nodes
 
@@ -118,7 +119,7 @@ def test_add_new_nodes_midway(stationary):
     eng = Engine(g, SolveOptions(threads=1))
     eng.solve()
     n0 = g.n_nodes
-    rep = eng.add(PositionFixes(np.array([32.3456]), np.array([[0.3, -0.2, 0.5]]), 1.0))
+    rep = eng.add(PositionFixes(np.array([32.3456]), np.array([[0.3, -0.2, 0.5]]), np.ones(3)))
     assert g.n_nodes == n0 + 1
     assert rep.node_updates > 0
     x, _ = eng.position()

@@ -12,10 +12,16 @@ from fusion_core.inertial import (
     IP,
     IV,
     NX,
+    FixRows,
+    HeadingRows,
     ImuSamples,
     InertialEngine,
     InertialMeasurements,
     InertialOptions,
+    Motion,
+    PassMode,
+    Trajectory,
+    VectorRows,
     _chain,
     _exp,
     _log,
@@ -26,6 +32,8 @@ from pipeline.simulate.walk import SimulationOptions, simulate
 
 #: the filter + RTS pass must equal the dense solve of the same linear model to this
 oracle_tol = 1e-7
+#: and its covariances to this relative tolerance
+oracle_cov_rtol = 1e-6
 #: a simulated bias must be recovered to this share of its size
 bias_rel_tol = 0.2
 #: heading error after the first turn, from a start the mixture does not know
@@ -77,12 +85,15 @@ def test_forward_backward_equals_dense_least_squares(rng):
     c = _random_chain(rng, n)
     nomR, nomp, nomv, nomba, nombg = c["nom"]
     z0 = np.zeros(0)
-    out = _chain(nomR[0], nomp[0], nomv[0], nomba[0], nombg[0], c["P0"], c["dx0"], True,
-                 nomR, nomp, nomv, nomba, nombg, c["dt"], c["dR"], c["dv"], c["dp"], c["J"],
-                 c["S"], c["ref"], c["ref"], c["qba"], c["qbg"], c["fk"], c["fz"], c["fvar"],
-                 np.zeros(c["fk"].size), np.ones(c["fk"].size), -10.0, c["vk"], c["voff"],
-                 c["vz"], c["vvar"], np.zeros(0, dtype=np.int64), z0, z0, z0, z0, False, 0,
-                 True)
+    out = _chain(Trajectory(nomR[0], nomp[0], nomv[0], nomba[0], nombg[0]), c["P0"], c["dx0"],
+                 Trajectory(nomR, nomp, nomv, nomba, nombg),
+                 Motion(c["dt"], c["dR"], c["dv"], c["dp"], c["J"], c["S"], c["ref"], c["ref"],
+                        c["qba"], c["qbg"]),
+                 FixRows(c["fk"], c["fz"], c["fvar"], np.zeros(c["fk"].size),
+                         np.ones(c["fk"].size), -10.0),
+                 VectorRows(c["vk"], c["voff"], c["vz"], c["vvar"]),
+                 HeadingRows(np.zeros(0, dtype=np.int64), z0, z0, z0, z0),
+                 PassMode(fixed=True, adaptive=False, reset_after=0, store=True))
     R, p, v, ba, bg, Ps = out[:6]
     # the dense problem: information matrix and vector over all 15 n unknowns
     N = NX * n
@@ -123,7 +134,7 @@ def test_forward_backward_equals_dense_least_squares(rng):
     np.testing.assert_allclose(got, d, atol=oracle_tol, rtol=0)
     for k in range(n):
         np.testing.assert_allclose(Ps[k], C[NX * k:NX * (k + 1), NX * k:NX * (k + 1)],
-                                   atol=oracle_tol, rtol=1e-6)
+                                   atol=oracle_tol, rtol=oracle_cov_rtol)
 
 
 def _engine_on(sim, **opts):
@@ -247,8 +258,8 @@ def test_samples_beyond_the_limits_are_rows_not_failures():
     runs on the rest."""
     import pymap3d
 
-    from pipeline.io.sensorlog import GnssFixes
-    from pipeline.stages.fuse import FuseOptions, fuse_streams
+    from pipeline.io import GnssFixes
+    from pipeline.stages.fuse import FuseOptions, FusionInputs, fuse_streams
 
     sim = simulate(SimulationOptions(scenario="stationary", duration_s=10.0, seed=1))
     t0 = 1.78e9
@@ -258,8 +269,8 @@ def test_samples_beyond_the_limits_are_rows_not_failures():
     n = sim.gnss.t_s.size
     gnss = GnssFixes(sim.gnss.t_s + t0, lat, lon, h, np.full(n, 2.0), np.full(n, 3.0),
                      np.full(n, np.nan), np.full(n, np.nan), "test")
-    res = fuse_streams({"accel": (sim.accel.t_s + t0, f),
-                        "gyro": (sim.gyro.t_s + t0, sim.gyro.w_rad_s), "gnss": gnss},
+    res = fuse_streams(FusionInputs(accel=(sim.accel.t_s + t0, f),
+                                    gyro=(sim.gyro.t_s + t0, sim.gyro.w_rad_s), gnss=gnss),
                        FuseOptions())
     assert res.report["accelerometer_rows_beyond_1000g"] == 1
     assert np.all(np.isfinite(res.enu_m))
