@@ -1,0 +1,50 @@
+"""The terminal summaries (cli.summary) draw every count from the report they are given."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from cli.summary import points_row, print_run_summary, rejected_rows
+from pipeline.project import Project
+
+REPORT = {
+    "photos": {"found": 5, "registered": 4, "heic": 1, "matching": "exhaustive",
+               "other_models": 0},
+    "points": 1234, "sparse_points": 99,
+    "dense": {"points": 1234, "density": {"per_m2_occupied": 52.4}},
+    "georeference": {"priors": {"positions": "EXIF geotags",
+                                "up": "EXIF orientation flag (45 degrees)"},
+                     "position_residual_rms_m": 1.234},
+    "time_offset_s": None, "time_offset_method": "no log: not needed",
+    "camera_from_device_method": "phone default",
+    "warnings": ["a", "b"], "cache": {"reused": ["sfm"]},
+    "timings_s": {"sfm": 12.34, "total": 20.0},
+    "outputs": ["cloud.ply", "report.json"],
+}
+
+
+def test_run_summary_rows_are_the_reports(tmp_path: Path, capsys) -> None:
+    args = argparse.Namespace(quiet=False, log_json=True)
+    print_run_summary(args, REPORT, Project(tmp_path))
+    line = json.loads(capsys.readouterr().out)
+    assert line["summary"] == "fusemap run"
+    assert line["images registered"] == "4 of 5 (1 HEIC) (exhaustive matching)"
+    assert line["points"] == "1234 dense, 52 per m^2 (sparse: 99)"
+    assert line["sensors used"] == "photos only (geotags + orientation)"
+    assert line["georeferenced with"] == "EXIF geotags"
+    assert line["heading from"] == "positions (and the log)"
+    assert line["camera residual"] == "1.23 m RMS"
+    assert "camera clock - log clock" not in line  # no log, no offset
+    assert line["warnings"] == "2" and line["cached stages reused"] == "sfm"
+    assert line["outputs"] == [str(tmp_path / "out" / "cloud.ply"),
+                               str(tmp_path / "out" / "report.json")]
+
+
+def test_rows_and_points() -> None:
+    assert rejected_rows({}) == "0"
+    assert rejected_rows({"rows_rejected": {"gnss": 2, "accel": 0, "gyro": 1}}) == \
+        "3 (gnss 2, gyro 1)"
+    assert points_row({"points": 7, "sparse_points": 7, "dense": {"enabled": False}}) == \
+        "7 sparse"
