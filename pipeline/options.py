@@ -328,9 +328,11 @@ def load_options(defaults: T, path: Path, section: str,
 
 def _load(defaults: T, sections: dict[str, dict[str, Any]], path: Path, section: str,
           flags: dict[str, dict[str, Any]]) -> T:
+    # the nested sections first ([sfm], [fuse], [dense]), then the command's own: an error
+    # names the first bad section in that order
+    nested = {f.name: _load(getattr(defaults, f.name), sections, path, f.name, flags)
+              for f in dataclasses.fields(defaults)  # type: ignore[arg-type]
+              if f.name in KNOWN_SECTIONS and dataclasses.is_dataclass(getattr(defaults, f.name))}
     out = apply_section(defaults, sections.get(section), path, section)
-    nested = {f.name: _load(getattr(out, f.name), sections, path, f.name, flags)
-              for f in dataclasses.fields(out)  # type: ignore[arg-type]
-              if f.name in KNOWN_SECTIONS and dataclasses.is_dataclass(getattr(out, f.name))}
     given = {k: v for k, v in flags.get(section, {}).items() if v is not None}
     return dataclasses.replace(out, **nested, **given)  # type: ignore[type-var]
