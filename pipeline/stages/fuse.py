@@ -34,7 +34,7 @@ from fusion_core.graph import MAX_ACCEL_M_S2, VelocityFixes
 from pipeline.cache import StageCache, file_digest, tree_digest
 from pipeline.cache import key as cache_key
 from pipeline.errors import BadInputError
-from pipeline.options import apply_section, read_options_file
+from pipeline.options import load_options
 from pipeline.outputs.registry import outputs_of
 from pipeline.outputs.report_html import write_html_report
 from pipeline.outputs.report_inputs import fusion_inputs
@@ -228,9 +228,7 @@ def run(project: Project, options: FuseOptions | None = None, *,
     """``fusemap fuse``: read, fuse, write; returns report.json's content (with the
     timings, which are written to timings.json)."""
     if options is None:
-        sections = read_options_file(project.options_path)
-        options = apply_section(FuseOptions(), sections.get("fuse"), project.options_path,
-                                "fuse")
+        options = load_options(FuseOptions(), project.options_path, "fuse")
     cache = StageCache(project.cache_dir, force=force)
     cache.clean_temporaries()
     remove_stale_temporaries(project.out_dir)

@@ -454,11 +454,12 @@ def test_failed_first_write_leaves_nothing(tmp_path, rng, monkeypatch):
 
 def test_las_options_in_fusemap_toml_and_cli(tmp_path):
     from cli.main import build_parser
-    from pipeline.options import CHOICES, apply_section
+    from pipeline.options import apply_section, option_spec
     from pipeline.run import RunOptions
 
-    assert CHOICES["run"]["las_heights"] == las_out.LAS_HEIGHTS
-    assert CHOICES["run"]["las_format"] == las_out.LAS_FORMATS
+    run_fields = RunOptions.__dataclass_fields__
+    assert option_spec(run_fields["las_heights"], "run").choices == las_out.LAS_HEIGHTS
+    assert option_spec(run_fields["las_format"], "run").choices == las_out.LAS_FORMATS
     toml = tmp_path / "fusemap.toml"
     o = apply_section(RunOptions(), {"las_heights": "egm2008", "las_format": "laz"}, toml, "run")
     assert (o.las_heights, o.las_format) == ("egm2008", "laz")
