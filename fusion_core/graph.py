@@ -40,6 +40,8 @@ from fusion_core.nodes import (
 )
 from fusion_core.nodes.base import MAX_ACCEL_M_S2, MAX_SPEED_M_S, nearest_node
 
+T = TypeVar("T", bound=ConstantNode)
+
 
 @dataclass
 class GraphOptions:
@@ -57,9 +59,6 @@ class GraphOptions:
     K: int = 5
     #: half-width of the position box around the data, m
     position_margin_m: float = 1e4
-
-
-T = TypeVar("T", bound=ConstantNode)
 
 
 @dataclass

@@ -31,6 +31,7 @@ from pipeline.cache import StageCache
 from pipeline.options import NON_NEGATIVE, POSITIVE, load_options, option
 from pipeline.outputs import view
 from pipeline.outputs.las import LAS_FORMATS, LAS_HEIGHTS, check_las_options
+from pipeline.outputs.registry import REPORTS
 from pipeline.outputs.report_html import write_html_report
 from pipeline.outputs.report_inputs import fusion_inputs, geotags_from_photos
 from pipeline.photos import check_focal
@@ -215,7 +216,7 @@ def run(project: Project, options: RunOptions | None = None, *, sfm_result: Any 
             outputs.append("view.png")
         except Exception as e:  # noqa: BLE001 - a view is a convenience, never fatal
             report["warnings"].append(f"view.png not rendered: {e}")
-    report["outputs"] = outputs + ["report.json", "timings.json", "report.html"]
+    report["outputs"] = outputs + list(REPORTS)
     report["timings_s"]["total"] = round(time.perf_counter() - t_all, 3)
     project.save_report(report)
     log.info("writing report.html")

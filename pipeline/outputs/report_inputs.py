@@ -39,7 +39,7 @@ def track_from_fused(fused: Any) -> dict[str, NDArray[np.float64]]:
 def gnss_from_streams(streams: Mapping[str, Any] | Any, origin: Mapping[str, float], *,
                       fused: Any = None, options: Any = None) -> dict[str, Any] | None:
     """The GNSS fixes of :func:`pipeline.stages.fuse.load_log`'s streams (or a
-    :class:`pipeline.io.sensorlog.GnssFixes`) in ENU about ``origin``, as the fusion saw them.
+    :class:`pipeline.io.GnssFixes`) in ENU about ``origin``, as the fusion saw them.
 
     ``sigma`` is the one-sigma per axis the fusion gave each fix
     (:func:`pipeline.stages.fusion_inputs.gnss_enu`, with the defaults of the

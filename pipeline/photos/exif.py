@@ -50,7 +50,7 @@ FULL_FRAME_DIAGONAL_MM = math.hypot(36.0, 24.0)
 #: TrueHeading and MagneticHeading further apart than this cannot differ by declination alone
 HEADING_DISAGREEMENT_DEG = 30.0
 #: a Mapillary gravity vector longer than this (g) is refused, as accelerometer rows beyond
-#: 1000 g are in pipeline.io.sensorlog
+#: 1000 g are in pipeline.io.screening
 MAX_GRAVITY_G = 1000.0
 #: bytes read before looking for the JPEG frame header (APP segments are at most 64 KiB each)
 _HEAD_BYTES = 1 << 20

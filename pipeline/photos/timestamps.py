@@ -21,7 +21,7 @@ __all__ = ["MAX_UNIX_S", "MIN_UNIX_S", "TIMEZONE_OPTION", "as_tzinfo", "parse_ti
 
 # EXIF tag numbers used here (piexif.ExifIFD / GPSIFD)
 _EXF, _GPS = piexif.ExifIFD, piexif.GPSIFD
-#: capture times outside [1980-01-01, 2100-01-01) UTC are rejected (as in pipeline.io.sensorlog)
+#: capture times outside [1980-01-01, 2100-01-01) UTC are rejected (as in pipeline.io.screening)
 MIN_UNIX_S = 315_532_800.0
 MAX_UNIX_S = 4_102_444_800.0
 #: a time-zone offset inferred from DateTimeOriginal - GPS time must round to a quarter hour

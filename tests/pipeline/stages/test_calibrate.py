@@ -192,7 +192,7 @@ def test_partial_and_empty_files(tmp_path, caplog) -> None:
     np.testing.assert_array_equal(cal.accel_scale, np.ones(3))
     np.testing.assert_array_equal(cal.gyro_offset_rad_s, [0.001, 0.0, -0.002])
     path.write_text("")
-    with caplog.at_level("WARNING", logger="pipeline.stages.calibrate"):
+    with caplog.at_level("WARNING", logger="pipeline.stages.calibration"):
         assert read_calibration(path).is_identity()
     assert "empty" in caplog.text
 
