@@ -40,8 +40,11 @@ from pathlib import Path
 
 import numpy as np
 
+from pipeline.photos import list_photos
+from pipeline.project import Project
 from pipeline.simulate.render import SceneOptions, build_scene
 from pipeline.simulate.walk import SimulationOptions, simulate
+from pipeline.simulate.write import write_photos, write_project
 from pipeline.stages import dense, sfm
 
 #: the checkout (its sample projects); the package itself is imported as installed
@@ -51,12 +54,33 @@ WALK_TRUTH = ROOT / "sample_projects" / "walk_truth"
 
 
 # ------------------------------------------------------------------------------ the truth
-def walk_scene():
-    """The sample walk's scene, rebuilt from its recipe (``fusemap simulate walk --photos
-    --duration 66 --seed 3``; photos bring the 20-degree turns)."""
-    sim = simulate(SimulationOptions(scenario="walk", duration_s=66.0, seed=3, photos=True,
-                                     turn_deg=20.0))
-    return build_scene(sim.truth_enu_m, SceneOptions(seed=3))
+#: the sample walk's seed (``sample_projects/walk``); other seeds are rendered as bench_georef
+#: renders its sets (``fusemap simulate walk --photos --duration 66 --seed N``)
+SAMPLE_SEED = 3
+
+
+def walk_sim(seed: int = SAMPLE_SEED):
+    """The simulated walk of a seed (photos bring the 20-degree turns)."""
+    return simulate(SimulationOptions(scenario="walk", duration_s=66.0, seed=seed, photos=True,
+                                      turn_deg=20.0))
+
+
+def walk_scene(seed: int = SAMPLE_SEED, sim=None):
+    """The walk's scene, rebuilt from its recipe."""
+    sim = sim if sim is not None else walk_sim(seed)
+    return build_scene(sim.truth_enu_m, SceneOptions(seed=seed))
+
+
+def walk_project(seed: int, folder: Path) -> tuple[Path, Path, object]:
+    """The images and truth folders of a seed's walk: the sample project for the sample seed,
+    else a project rendered into ``folder``; and the scene."""
+    if seed == SAMPLE_SEED:
+        return WALK / "images", WALK_TRUTH, walk_scene(seed)
+    sim = walk_sim(seed)
+    proj = Project(folder / f"walk{seed}")
+    write_project(sim, proj)
+    write_photos(sim, proj)
+    return proj.images_dir, proj.truth_dir(), walk_scene(seed, sim)
 
 
 def truth_cameras(folder: Path = WALK_TRUTH) -> dict[str, dict]:
@@ -270,13 +294,11 @@ def epipoles_inside(rec, sources: dict[str, list[str]]) -> dict:
 
 
 # ------------------------------------------------------------------------------ runs
-def run_sfm(work: Path):
-    from pipeline.photos import list_photos
-
-    paths, _ = list_photos(WALK / "images")
+def run_sfm(work: Path, images: Path = WALK / "images"):
+    paths, _ = list_photos(images)
     names = [p.name for p in paths]
     t0, c0 = time.perf_counter(), time.process_time()
-    res = sfm.run(WALK / "images", names, work / "sfm", sfm.SfmOptions())
+    res = sfm.run(images, names, work / "sfm", sfm.SfmOptions())
     return res, time.perf_counter() - t0, time.process_time() - c0
 
 
@@ -285,7 +307,8 @@ def run_sfm(work: Path):
 METHODS = ("patchmatch", "patchmatch-photometric", "planesweep")
 
 
-def run_dense(res, work: Path, options: dense.DenseOptions, method: str = "patchmatch"):
+def run_dense(res, work: Path, options: dense.DenseOptions, method: str = "patchmatch",
+              images: Path = WALK / "images"):
     """dense.run, or the same pipeline with another depth-map method (for the comparison);
     returns the result, wall-clock and process (CPU) seconds."""
     if method not in METHODS:
@@ -303,7 +326,7 @@ def run_dense(res, work: Path, options: dense.DenseOptions, method: str = "patch
         dense.compute_depth_map = swapped
     t0, c0 = time.perf_counter(), time.process_time()
     try:
-        out = dense.run(res.reconstruction, WALK / "images", work, options)
+        out = dense.run(res.reconstruction, images, work, options)
     finally:
         dense.compute_depth_map = original
         dense.PRESETS.update(presets)
@@ -347,13 +370,26 @@ def main(argv: list[str] | None = None) -> int:
                     help="also run each method on the true cameras (no SfM error)")
     ap.add_argument("--sgbm-epipoles", action="store_true",
                     help="also count the pairs whose epipole lies inside the image")
+    ap.add_argument("--seeds", default=str(SAMPLE_SEED),
+                    help=f"comma-separated walk seeds ({SAMPLE_SEED}: the sample walk; others "
+                         "rendered as bench_georef's sets, e.g. 0,1,2)")
     args = ap.parse_args(argv)
-    scene = walk_scene()
-    truth = truth_cameras()
+    for seed in (int(s) for s in args.seeds.split(",")):
+        bench_seed(seed, args)
+    if args.e2e:
+        print(json.dumps(e2e()), flush=True)
+    return 0
+
+
+def bench_seed(seed: int, args: argparse.Namespace) -> None:
+    """SfM once on a seed's walk, then every method and preset asked for (JSON lines)."""
     with tempfile.TemporaryDirectory(prefix="bench-dense-") as tmp:
         work = Path(tmp)
-        res, sfm_s, sfm_cpu = run_sfm(work)
-        print(json.dumps({"bench": "sfm", "photos": len(res.names), "sfm_s": round(sfm_s, 1),
+        images, truth_dir, scene = walk_project(seed, work)
+        truth = truth_cameras(truth_dir)
+        res, sfm_s, sfm_cpu = run_sfm(work, images)
+        print(json.dumps({"bench": "sfm", "seed": seed, "photos": len(res.names),
+                          "sfm_s": round(sfm_s, 1),
                           "cpu_s": round(sfm_cpu, 1), "stages_s": res.timings_s,
                           "sparse_points": len(res.points_xyz), "load": _load()}), flush=True)
         true_rec = true_camera_model(res.reconstruction, truth) if args.true_cameras else None
@@ -365,9 +401,10 @@ def main(argv: list[str] | None = None) -> int:
         for method in args.methods.split(","):
             for q in args.qualities.split(","):
                 opts = dense.DenseOptions(quality=q)
-                out, wall, cpu = run_dense(res, work / f"{method}-{q}", opts, method)
+                out, wall, cpu = run_dense(res, work / f"{method}-{q}", opts, method, images)
                 sources = out.sources
-                row = {"bench": "dense", "method": method, "quality": q, "cameras": "sfm",
+                row = {"bench": "dense", "seed": seed, "method": method, "quality": q,
+                       "cameras": "sfm",
                        "dense_s": round(wall, 1), "cpu_s": round(cpu, 1),
                        "sfm_s": round(sfm_s, 1), "sfm_cpu_s": round(sfm_cpu, 1),
                        "dense_vs_sfm": round(wall / sfm_s, 3),
@@ -378,18 +415,16 @@ def main(argv: list[str] | None = None) -> int:
                 if true_rec is not None:
                     class _Res:
                         reconstruction = true_rec
-                    out, wall, cpu = run_dense(_Res, work / f"{method}-{q}-true", opts, method)
-                    row = {"bench": "dense", "method": method, "quality": q,
+                    out, wall, cpu = run_dense(_Res, work / f"{method}-{q}-true", opts, method,
+                                               images)
+                    row = {"bench": "dense", "seed": seed, "method": method, "quality": q,
                            "cameras": "true", "dense_s": round(wall, 1), "cpu_s": round(cpu, 1),
                            **evaluate(scene, truth, true_rec, out.points_xyz, surface,
                                       true_cameras=True)}
                     print(json.dumps(row), flush=True)
         if args.sgbm_epipoles and sources is not None:
-            print(json.dumps({"bench": "sgbm_epipoles", **epipoles_inside(rec, sources)}),
-                  flush=True)
-    if args.e2e:
-        print(json.dumps(e2e()), flush=True)
-    return 0
+            print(json.dumps({"bench": "sgbm_epipoles", "seed": seed,
+                              **epipoles_inside(rec, sources)}), flush=True)
 
 
 if __name__ == "__main__":

@@ -5,11 +5,12 @@ or a float), be finite, and lie in the option's range (e.g. ``0 < rate_hz``): a 
 thread count or a negative rate is refused here, naming the file and the key, instead of
 failing deep inside a stage.
 
-One source per option: a field made with :func:`option` carries its help, range, choices or
-check in its metadata (``[run]``, :class:`pipeline.run.RunOptions`); the stages' own dataclasses
-(``[fuse]``, ``[sfm]``, ``[dense]``) have theirs in the tables `HELP`, `RANGES` and `CHOICES`
-here, by section and key (:func:`option_spec` reads either).  :func:`load_options` is the one
-loader: fusemap.toml, then the command-line flags, for every command.
+One source per option: every field of the sections' dataclasses (``[run]``
+:class:`pipeline.run.RunOptions`, ``[fuse]`` :class:`pipeline.stages.fuse_types.FuseOptions`,
+``[sfm]`` :class:`pipeline.stages.sfm_options.SfmOptions`, ``[dense]``
+:class:`pipeline.stages.dense.DenseOptions`) is made with :func:`option` and carries its help,
+range, choices or check in its metadata (:func:`option_spec`).  :func:`load_options` is the
+one loader: fusemap.toml, then the command-line flags, for every command.
 """
 
 from __future__ import annotations
@@ -72,115 +73,6 @@ def option(default: Any, help: str, *, range: Range | None = None,  # noqa: A002
     return dataclasses.field(default=default, metadata=meta)
 
 
-#: allowed values of the numeric options of the stages' dataclasses whose fields do not carry
-#: them (:func:`option`), by section and key (keys not listed here are checked for type and
-#: finiteness only)
-RANGES: dict[str, dict[str, Range]] = {
-    "fuse": {
-        "rate_hz": POSITIVE, "jerk_psd": NON_NEGATIVE, "accel_sigma_m_s2": POSITIVE,
-        "gyro_sigma_rad_s": POSITIVE, "gnss_outlier_prob": Range(0.0, True, 1.0, False),
-        "reject_fix_chi2": NON_NEGATIVE, "default_gnss_accuracy_m": POSITIVE,
-        "max_imu_gap_s": POSITIVE, "refine_rate_hz": POSITIVE, "motion_window_s": POSITIVE,
-        "max_iterations": COUNT, "threads": THREADS, "kernels": Range(1, hi=100),
-    },
-    "sfm": {
-        "max_image_size": COUNT, "max_num_features": COUNT,
-        "exhaustive_max_images": Range(0), "sequential_overlap": COUNT, "threads": THREADS,
-        "seed": Range(0), "min_model_size": Range(2), "init_max_forward_motion":
-            Range(0.0, False, 1.0), "init_min_tri_angle_deg": Range(0.0, False, 90.0),
-        "init_min_num_inliers": COUNT, "spatial_neighbours": Range(0),
-        "mapping_attempts": Range(1, hi=20),
-    },
-    # pipeline.stages.dense.DenseOptions (0 for max_image_size / source_views: the preset's)
-    "dense": {
-        "max_image_size": Range(0), "source_views": Range(0, hi=32),
-        "min_consistent_views": Range(2, hi=100), "max_reproj_error_px": POSITIVE,
-        "max_depth_error": Range(0.0, False, 1.0), "max_normal_error_deg": Range(0.0, False, 180.0),
-        "min_triangulation_deg": Range(0.0, True, 90.0, False), "threads": THREADS,
-        "seed": Range(0),
-    },
-}
-
-#: allowed values of those dataclasses' string options, by section and key
-CHOICES: dict[str, dict[str, tuple[str, ...]]] = {
-    # pipeline.stages.sfm's EXTRACTORS and PAIRINGS
-    "sfm": {"extractor": ("opencv", "colmap"), "pairing": ("auto", "exhaustive", "geotagged")},
-    # pipeline.stages.dense's QUALITIES
-    "dense": {"quality": ("fast", "default", "high")},
-}
-
-#: the help text of those dataclasses' options, by section and key
-#: (tests/pipeline/test_options.py checks that every field of every section has one)
-HELP: dict[str, dict[str, str]] = {
-    "fuse": {
-        "mode": 'the engine: "default" (joint inertial chain: motion, IMU biases, heading '
-                'mixture), "blocks" (per-axis mixture blocks, IMU summarised) or "paper" '
-                "(per-axis blocks, a rigid body per sample)",
-        "rate_hz": "default / blocks mode: rigid bodies per second (plus every fix)",
-        "jerk_psd": "white jerk PSD of the motion model, (m/s^3)^2/Hz; 0 = from the data",
-        "accel_sigma_m_s2": "accelerometer white noise, one sigma, m/s^2 (paper Table 1)",
-        "gyro_sigma_rad_s": "gyroscope white noise, one sigma, rad/s (paper Table 1)",
-        "gnss_outlier_prob": "prior share of wrong GNSS fixes (the uniform part)",
-        "reject_fix_chi2": "a fix whose 3-D residual exceeds this (chi2, 3 dof) after the first "
-                           "solve is dropped whole; 0: keep every fix",
-        "default_gnss_accuracy_m": "a fix's accuracy when it reports none, m",
-        "preintegrate": "default mode: IMU-driven motion model (else point summaries)",
-        "max_imu_gap_s": "IMU gaps longer than this (s) are not bridged by preintegration",
-        "zero_velocity": "default mode: v = 0 where the IMU shows the phone at rest",
-        "heading_from_motion": "resolve the heading from accelerometer + GNSS",
-        "refine_heading": "default mode: profile the heading over the whole log",
-        "refine_rate_hz": "rigid bodies per second of the heading-profiling graph",
-        "motion_window_s": "window of the heading-from-motion fit, s",
-        "max_iterations": "engine sweeps",
-        "threads": "engine threads",
-        "kernels": "Gaussian kernels per message (K)",
-        "accel_bias_sigma_m_s2": "default mode: prior one sigma of the residual accelerometer "
-                                 "bias, m/s^2",
-        "gyro_bias_sigma_deg_s": "default mode: prior one sigma of the gyroscope bias, deg/s",
-        "accel_bias_rw": "default mode: accelerometer bias drift, m/s^2 per sqrt(s)",
-        "gyro_bias_rw_deg_s": "default mode: gyroscope bias drift, deg/s per sqrt(s)",
-        "heading_kernels": "default mode: kernels of the initial heading mixture",
-        "gnss_velocity": "default mode: the fixes' speed and bearing as velocity constraints",
-        "compass": "default mode: headings from the phone's orientation stream or compass",
-    },
-    "sfm": {
-        "max_image_size": "longest image side for feature extraction, px",
-        "max_num_features": "SIFT features per image",
-        "extractor": 'feature extractor: "colmap" (pycolmap SIFT) or "opencv"',
-        "pairing": 'which photos are matched: "auto", "exhaustive" or "geotagged"',
-        "exhaustive_max_images": "up to this many photos every pair is matched",
-        "sequential_overlap": "longer sets: each photo against its next N",
-        "spatial_neighbours": "longer geotagged sets: also each against its N nearest",
-        "threads": "pycolmap threads",
-        "seed": "mapper random seed",
-        "mapping_attempts": "mapper seeds tried (seed, seed + 1, ...); the best model is kept",
-        "min_model_size": "smaller models are dropped",
-        "single_camera": "one camera for all photos (one phone); false: one per photo",
-        "init_max_forward_motion": "the initial pair may move this much along the view "
-                                   "direction",
-        "init_min_tri_angle_deg": "the initial pair's least triangulation angle, degrees",
-        "init_min_num_inliers": "the initial pair's least verified matches",
-        "refine_focal": "refine the focal length where the images can tell it from the "
-                        "distance (else held at the EXIF value)",
-    },
-    "dense": {
-        "enabled": "compute the dense cloud (cloud.ply/.las); false: the sparse points",
-        "quality": 'preset: "fast", "default" or "high"',
-        "max_image_size": "longest side of the depth maps, px; 0: the preset's",
-        "source_views": "source photos per photo; 0: the preset's",
-        "min_consistent_views": "photos whose pixels must agree on a point",
-        "max_reproj_error_px": "fusion: reprojection error between agreeing pixels, px",
-        "max_depth_error": "fusion: relative depth difference between agreeing pixels",
-        "max_normal_error_deg": "fusion: normal difference between agreeing pixels, degrees",
-        "min_triangulation_deg": "fused points whose photos' rays meet at less than this "
-                                 "(degrees) are dropped",
-        "threads": "numba threads (and COLMAP's)",
-        "seed": "PatchMatch random seed",
-        "gpu": "with CUDA: pycolmap's patch_match_stereo instead of the CPU kernels",
-    },
-}
-
-
 class OptionSpec(NamedTuple):
     """What is known of one option: its help, and the values it may take."""
 
@@ -190,14 +82,10 @@ class OptionSpec(NamedTuple):
     check: tuple[Callable[[str], str | None], str] | None = None
 
 
-def option_spec(f: dataclasses.Field[Any], section: str) -> OptionSpec:
-    """An option's spec: from its field's metadata (:func:`option`), else from the tables
-    `HELP`, `RANGES` and `CHOICES` of ``section``."""
+def option_spec(f: dataclasses.Field[Any], section: str = "") -> OptionSpec:
+    """An option's spec, from its field's metadata (:func:`option`)."""
     m = f.metadata
-    if "help" in m:
-        return OptionSpec(m["help"], m.get("range"), m.get("choices"), m.get("check"))
-    return OptionSpec(HELP.get(section, {}).get(f.name, ""), RANGES.get(section, {}).get(f.name),
-                      CHOICES.get(section, {}).get(f.name))
+    return OptionSpec(m.get("help", ""), m.get("range"), m.get("choices"), m.get("check"))
 
 
 _FIX_SYNTAX = "fix the syntax (see https://toml.io) or delete the file"
@@ -263,7 +151,7 @@ def _short(value: Any, limit: int = 40) -> str:
 
 def apply_section(options: T, section: dict[str, Any] | None, path: Path, name: str) -> T:
     """A copy of the dataclass ``options`` with the section's keys set (types, finiteness and
-    `RANGES` checked)."""
+    ranges checked)."""
     if not section:
         return options
     fields = {f.name: f for f in dataclasses.fields(options)}  # type: ignore[arg-type]

@@ -82,6 +82,7 @@ from scipy.spatial import ConvexHull
 from pipeline.cache import StageCache, tree_digest
 from pipeline.cache import key as cache_key
 from pipeline.errors import FusemapError
+from pipeline.options import NON_NEGATIVE, POSITIVE, THREADS, Range, option
 from pipeline.progress import progress as report_progress
 from pipeline.stages.dense_depth import (
     GEOM_MAX_PX,
@@ -152,19 +153,33 @@ QUALITIES = tuple(PRESETS)
 class DenseOptions:
     """``[dense]`` in fusemap.toml."""
 
-    enabled: bool = True  # compute the dense cloud (cloud.ply/.las); False: the sparse points
-    quality: str = "default"  # fast | default | high (see PRESETS)
-    max_image_size: int = 0  # longest side of the depth maps, px; 0: the preset's
-    source_views: int = 0  # source photos per photo; 0: the preset's
-    min_consistent_views: int = 2  # photos whose pixels must agree on a point
-    max_reproj_error_px: float = 0.7  # fusion: reprojection error between agreeing pixels, px
-    max_depth_error: float = 0.02  # fusion: relative depth difference between agreeing pixels
-    max_normal_error_deg: float = 25.0  # fusion: normal difference between agreeing pixels
+    enabled: bool = option(
+        True, "compute the dense cloud (cloud.ply/.las); false: the sparse points")
+    quality: str = option("default", 'preset: "fast", "default" or "high"', choices=QUALITIES)
+    max_image_size: int = option(
+        0, "longest side of the depth maps, px; 0: the preset's", range=NON_NEGATIVE)
+    source_views: int = option(
+        0, "source photos per photo; 0: the preset's", range=Range(0, True, 32))
+    min_consistent_views: int = option(
+        2, "photos whose pixels must agree on a point", range=Range(2, True, 100))
+    max_reproj_error_px: float = option(
+        0.7, "fusion: reprojection error between agreeing pixels, px", range=POSITIVE)
+    max_depth_error: float = option(
+        0.02,
+        "fusion: relative depth difference between agreeing pixels",
+        range=Range(0.0, False, 1.0))
+    max_normal_error_deg: float = option(
+        25.0,
+        "fusion: normal difference between agreeing pixels, degrees",
+        range=Range(0.0, False, 180.0))
     # fused points whose photos' rays meet at less than this are dropped (poorly triangulated)
-    min_triangulation_deg: float = 4.0
-    threads: int = 2  # numba threads (and COLMAP's)
-    seed: int = 0  # PatchMatch random seed
-    gpu: bool = True  # with CUDA: pycolmap.patch_match_stereo instead of the CPU kernels
+    min_triangulation_deg: float = option(
+        4.0,
+        "fused points whose photos' rays meet at less than this (degrees) are dropped",
+        range=Range(0.0, True, 90.0, False))
+    threads: int = option(2, "numba threads (and COLMAP's)", range=THREADS)
+    seed: int = option(0, "PatchMatch random seed", range=NON_NEGATIVE)
+    gpu: bool = option(True, "with CUDA: pycolmap's patch_match_stereo instead of the CPU kernels")
 
     def resolved(self) -> dict[str, Any]:
         """The preset with this object's explicit values over it."""

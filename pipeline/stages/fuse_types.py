@@ -16,6 +16,7 @@ from numpy.typing import NDArray
 
 from fusion_core import AngularRate, PositionFixes, SpecificForce
 from fusion_core.inertial import InertialStatus
+from pipeline.options import COUNT, NON_NEGATIVE, POSITIVE, THREADS, Range, option
 
 __all__ = [
     "FUSE_MODES",
@@ -73,37 +74,61 @@ class FusionStatus(enum.StrEnum):
 class FuseOptions:
     """``[fuse]`` in fusemap.toml."""
 
-    mode: str = FusionMode.DEFAULT.value  # a FusionMode value: "default" (joint inertial
-    #                        chain: motion, IMU biases, heading mixture), "blocks" (per-axis
-    #                        mixture blocks, IMU summarised) or "paper" (per-axis blocks, a
-    #                        rigid body per sample)
-    rate_hz: float = 10.0  # default / blocks mode: rigid bodies per second (plus every fix)
-    jerk_psd: float = 0.0  # white jerk PSD of the motion model, (m/s^3)^2/Hz; 0 = from data
-    accel_sigma_m_s2: float = 0.03  # accelerometer white noise, one sigma (paper Table 1)
-    gyro_sigma_rad_s: float = float(np.deg2rad(0.055))  # gyroscope white noise (Table 1)
-    gnss_outlier_prob: float = 0.05  # prior share of wrong GNSS fixes (the uniform part)
-    reject_fix_chi2: float = 16.27  # a fix whose 3-D residual exceeds this (chi2, 3 dof,
-    #                                 p = 0.999) after the first solve is dropped whole; 0: keep
-    default_gnss_accuracy_m: float = 10.0  # when a fix reports no accuracy
-    preintegrate: bool = True  # default mode: IMU-driven motion model (else point summaries)
-    max_imu_gap_s: float = 0.5  # IMU gaps longer than this are not bridged by preintegration
-    zero_velocity: bool = True  # default mode: v = 0 where the IMU shows the phone at rest
-    heading_from_motion: bool = True  # resolve the heading from accelerometer + GNSS
-    refine_heading: bool = True  # default mode: profile the heading over the whole log
-    refine_rate_hz: float = 5.0  # rigid bodies per second of the profiling graph
-    motion_window_s: float = 30.0  # window of the heading-from-motion fit
-    max_iterations: int = 20  # engine sweeps
-    threads: int = 2  # engine threads
-    kernels: int = 5  # Gaussian kernels per message (K)
-    accel_bias_sigma_m_s2: float = 0.1  # default mode: prior one-sigma of the residual
-    #                                     accelerometer bias (calibration.toml is its mean)
-    gyro_bias_sigma_deg_s: float = 0.1  # default mode: prior one-sigma, gyroscope bias
-    accel_bias_rw: float = 0.002  # default mode: accelerometer bias drift, m/s^2 per sqrt(s)
-    gyro_bias_rw_deg_s: float = 0.001  # default mode: gyro bias drift, deg/s per sqrt(s)
-    heading_kernels: int = 12  # default mode: kernels of the initial heading mixture
-    gnss_velocity: bool = True  # default mode: the fixes' speed and bearing as velocity
-    compass: bool = True  # default mode: headings from the phone's orientation stream or
-    #                       magnetometer (WMM declination) as constant nodes
+    mode: str = option(
+        FusionMode.DEFAULT.value,
+        'the engine: "default" (joint inertial chain: motion, IMU biases, heading '
+        'mixture), "blocks" (per-axis mixture blocks, IMU summarised) or "paper" '
+        "(per-axis blocks, a rigid body per sample)")
+    rate_hz: float = option(
+        10.0, "default / blocks mode: rigid bodies per second (plus every fix)", range=POSITIVE)
+    jerk_psd: float = option(
+        0.0,
+        "white jerk PSD of the motion model, (m/s^3)^2/Hz; 0 = from the data",
+        range=NON_NEGATIVE)
+    accel_sigma_m_s2: float = option(
+        0.03, "accelerometer white noise, one sigma, m/s^2 (paper Table 1)", range=POSITIVE)
+    gyro_sigma_rad_s: float = option(
+        float(np.deg2rad(0.055)),
+        "gyroscope white noise, one sigma, rad/s (paper Table 1)",
+        range=POSITIVE)
+    gnss_outlier_prob: float = option(
+        0.05,
+        "prior share of wrong GNSS fixes (the uniform part)",
+        range=Range(0.0, True, 1.0, False))
+    reject_fix_chi2: float = option(
+        16.27,
+        "a fix whose 3-D residual exceeds this (chi2, 3 dof) after the first solve is "
+        "dropped whole; 0: keep every fix",
+        range=NON_NEGATIVE)
+    default_gnss_accuracy_m: float = option(
+        10.0, "a fix's accuracy when it reports none, m", range=POSITIVE)
+    preintegrate: bool = option(
+        True, "default mode: IMU-driven motion model (else point summaries)")
+    max_imu_gap_s: float = option(
+        0.5, "IMU gaps longer than this (s) are not bridged by preintegration", range=POSITIVE)
+    zero_velocity: bool = option(True, "default mode: v = 0 where the IMU shows the phone at rest")
+    heading_from_motion: bool = option(True, "resolve the heading from accelerometer + GNSS")
+    refine_heading: bool = option(True, "default mode: profile the heading over the whole log")
+    refine_rate_hz: float = option(
+        5.0, "rigid bodies per second of the heading-profiling graph", range=POSITIVE)
+    motion_window_s: float = option(
+        30.0, "window of the heading-from-motion fit, s", range=POSITIVE)
+    max_iterations: int = option(20, "engine sweeps", range=COUNT)
+    threads: int = option(2, "engine threads", range=THREADS)
+    kernels: int = option(5, "Gaussian kernels per message (K)", range=Range(1, True, 100))
+    accel_bias_sigma_m_s2: float = option(
+        0.1, "default mode: prior one sigma of the residual accelerometer bias, m/s^2")
+    gyro_bias_sigma_deg_s: float = option(
+        0.1, "default mode: prior one sigma of the gyroscope bias, deg/s")
+    accel_bias_rw: float = option(
+        0.002, "default mode: accelerometer bias drift, m/s^2 per sqrt(s)")
+    gyro_bias_rw_deg_s: float = option(
+        0.001, "default mode: gyroscope bias drift, deg/s per sqrt(s)")
+    heading_kernels: int = option(12, "default mode: kernels of the initial heading mixture")
+    gnss_velocity: bool = option(
+        True, "default mode: the fixes' speed and bearing as velocity constraints")
+    compass: bool = option(
+        True, "default mode: headings from the phone's orientation stream or compass")
 
 
 def _no_fixes() -> NDArray[np.float64]:

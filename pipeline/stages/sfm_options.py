@@ -12,6 +12,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
+from pipeline.options import COUNT, NON_NEGATIVE, THREADS, Range, option
+
 #: ``[sfm] extractor`` and ``pairing`` values
 EXTRACTORS = ("opencv", "colmap")
 PAIRINGS = ("auto", "exhaustive", "geotagged")
@@ -21,37 +23,56 @@ PAIRINGS = ("auto", "exhaustive", "geotagged")
 class SfmOptions:
     """``[sfm]`` in fusemap.toml."""
 
-    max_image_size: int = 1024  # longest image side for feature extraction, px
-    max_num_features: int = 4096  # SIFT features per image
+    max_image_size: int = option(
+        1024, "longest image side for feature extraction, px", range=COUNT)
+    max_num_features: int = option(4096, "SIFT features per image", range=COUNT)
     # the front end: "opencv" (OpenCV SIFT on a reduced JPEG decode, RootSIFT, an exact block
     # matcher; pipeline.stages.sfm_frontend) or "colmap" (pycolmap's own extraction and
     # matcher); both write a COLMAP database that pycolmap's geometric verification and mapper
     # use.  "colmap" stays the default: the OpenCV front end is 2-2.5x faster (CPU) but
     # registers fewer real photos (Lund: 21 of 29 against 28) and its camera RMSE on the sample
     # walk is 12-19 % worse (benchmarks/bench_frontend.py)
-    extractor: str = "colmap"
+    extractor: str = option(
+        "colmap", 'feature extractor: "colmap" (pycolmap SIFT) or "opencv"', choices=EXTRACTORS)
     # the pairs matched (image_pairs): "auto" is "geotagged" for the OpenCV front end (a
     # geotagged walk longer than 2 x sequential_overlap: its sequential pairs plus spatial
     # neighbours, whatever its size) and as before for pycolmap's (every pair up to
     # exhaustive_max_images photos); or "geotagged", or "exhaustive"
-    pairing: str = "auto"
-    exhaustive_max_images: int = 40  # up to this many photos: every pair is matched
-    sequential_overlap: int = 10  # longer sets: each photo against its next N
-    spatial_neighbours: int = 8  # longer geotagged sets: also each against its N nearest
-    threads: int = 2  # pycolmap threads
-    seed: int = 0  # mapper random seed
-    mapping_attempts: int = 3  # mapper seeds tried (seed, seed + 1, ...); the best model kept
-    min_model_size: int = 3  # smaller models are dropped
-    single_camera: bool = True  # one camera for all photos (one phone); False: one per photo
+    pairing: str = option(
+        "auto", 'which photos are matched: "auto", "exhaustive" or "geotagged"', choices=PAIRINGS)
+    exhaustive_max_images: int = option(
+        40, "up to this many photos every pair is matched", range=NON_NEGATIVE)
+    sequential_overlap: int = option(10, "longer sets: each photo against its next N", range=COUNT)
+    spatial_neighbours: int = option(
+        8, "longer geotagged sets: also each against its N nearest", range=NON_NEGATIVE)
+    threads: int = option(2, "pycolmap threads", range=THREADS)
+    seed: int = option(0, "mapper random seed", range=NON_NEGATIVE)
+    mapping_attempts: int = option(
+        3,
+        "mapper seeds tried (seed, seed + 1, ...); the best model is kept",
+        range=Range(1, True, 20))
+    min_model_size: int = option(3, "smaller models are dropped", range=Range(2))
+    single_camera: bool = option(
+        True, "one camera for all photos (one phone); false: one per photo")
     # a walk is forward motion: COLMAP's defaults (0.95, 16 deg, 100) find no initial pair in
     # street sequences such as the Lund set; these register all 29 of its photos
-    init_max_forward_motion: float = 0.9999  # initial pair may move along the view direction
-    init_min_tri_angle_deg: float = 2.0  # initial pair's minimum triangulation angle
-    init_min_num_inliers: int = 30  # initial pair's minimum verified matches
+    init_max_forward_motion: float = option(
+        0.9999,
+        "the initial pair may move this much along the view direction",
+        range=Range(0.0, False, 1.0))
+    init_min_tri_angle_deg: float = option(
+        2.0,
+        "the initial pair's least triangulation angle, degrees",
+        range=Range(0.0, False, 90.0))
+    init_min_num_inliers: int = option(
+        30, "the initial pair's least verified matches", range=COUNT)
     # bundle adjustment refines the focal length (then pipeline.photos.intrinsics holds it at the
     # EXIF prior where the images cannot separate it from the distance); false: the focal is
     # held at the EXIF value throughout (principal point: never refined, as in COLMAP)
-    refine_focal: bool = True
+    refine_focal: bool = option(
+        True,
+        "refine the focal length where the images can tell it from the distance (else "
+        "held at the EXIF value)")
 
 
 def image_pairs(names: list[str], options: SfmOptions,

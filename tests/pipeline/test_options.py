@@ -10,10 +10,7 @@ import pytest
 
 from pipeline.errors import BadInputError
 from pipeline.options import (
-    CHOICES,
-    HELP,
     KNOWN_SECTIONS,
-    RANGES,
     Range,
     load_options,
     option_spec,
@@ -46,18 +43,22 @@ def test_every_option_has_help_and_a_range_or_type(section: str) -> None:
     assert missing == []
 
 
-def test_the_tables_name_only_real_fields() -> None:
-    for table in (HELP, RANGES, CHOICES):
-        for section, keys in table.items():
-            names = {f.name for f in dataclasses.fields(SECTIONS[section])}
-            assert set(keys) <= names, (section, set(keys) - names)
+@pytest.mark.parametrize("section", sorted(SECTIONS))
+def test_every_option_is_made_with_option(section: str) -> None:
+    """The help, range and choices live in the field itself: one source per option."""
+    assert [f.name for f in dataclasses.fields(SECTIONS[section])
+            if "help" not in f.metadata] == []
 
 
-def test_run_options_carry_their_range_in_the_field() -> None:
+def test_options_carry_their_range_in_the_field() -> None:
     f = {x.name: x for x in dataclasses.fields(RunOptions)}
     assert f["sfm_position_sigma_m"].metadata["range"] == Range(0.0, False)
     assert f["las_format"].metadata["choices"] == ("las", "laz")
     assert "IANA" in f["timezone"].metadata["help"]
+    sf = {x.name: x for x in dataclasses.fields(SfmOptions)}
+    assert sf["extractor"].metadata["choices"] == ("opencv", "colmap")
+    ff = {x.name: x for x in dataclasses.fields(FuseOptions)}
+    assert ff["gnss_outlier_prob"].metadata["range"] == Range(0.0, True, 1.0, False)
 
 
 def test_one_loader_reads_the_file_then_the_flags(tmp_path: Path) -> None:

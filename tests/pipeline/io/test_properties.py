@@ -33,7 +33,7 @@ from hypothesis import strategies as st
 from pipeline.errors import BadInputError, FusemapError
 from pipeline.io import SensorLog, read_log
 from pipeline.io.screening import HEIGHT_RANGE_M, MAX_NORM, MAX_UNIX_S, MIN_UNIX_S
-from pipeline.options import RANGES
+from pipeline.options import option_spec
 from pipeline.photos import PhotoMeta, read_photo_meta
 from pipeline.photos.exif import MAX_GRAVITY_G
 from pipeline.stages.calibrate import Calibration, read_calibration
@@ -166,7 +166,7 @@ def check_options(opts: Any, label: str) -> None:
             v = getattr(o, f.name)
             if isinstance(v, float):
                 assert math.isfinite(v), (name, f.name, v)
-            rng = RANGES.get(name, {}).get(f.name)
+            rng = option_spec(f).range
             if rng is not None:
                 assert rng.holds(v), (name, f.name, v)
 
