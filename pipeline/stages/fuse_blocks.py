@@ -23,6 +23,7 @@ from fusion_core import (
     RigidBodyGraph,
     SolveOptions,
     SpecificForce,
+    VelocityFixes,
 )
 from fusion_core.motion import MotionHeadingOptions, motion_headings
 from fusion_core.rotation import wrap_angle
@@ -38,6 +39,7 @@ from fusion_core.summarise import (
 from pipeline.progress import progress
 from pipeline.stages.fix_check import fix_agreement
 from pipeline.stages.fuse_types import (
+    MAX_INERTIAL_GNSS_SIGMA_M,
     FuseOptions,
     FuseResult,
     FusionEngine,
@@ -45,8 +47,9 @@ from pipeline.stages.fuse_types import (
     FusionStatus,
     imu_covers,
 )
+from pipeline.stages.steps import detect_steps, step_velocities
 
-__all__ = ["fuse_blocks", "refine_heading", "screen_fixes"]
+__all__ = ["fuse_blocks", "refine_heading", "screen_fixes", "walking_velocities"]
 
 log = logging.getLogger(__name__)
 log.addHandler(logging.NullHandler())
@@ -159,10 +162,12 @@ def fuse_blocks(fixes: PositionFixes, accel: SpecificForce | None, gyro: Angular
     full_rate = not refine  # whether the current solve is on the full-rate graph
     acc_stream = coarse_acc if refine else (
         heading_accel or next((s for s in imu if isinstance(s, SpecificForce)), None))
+    final: list = []  # the heading constant nodes of the final solve
     if headings is not None:
         log.info("fusion: final solve with the heading from %s", headings_source)
         plan["solves"] = plan["done"] + 1
-        graph, engine, rep = solve([headings])
+        final = [headings]
+        graph, engine, rep = solve(final)
         solves.append(rep)
         full_rate = True
         heading_part = {"source": headings_source, "constant_nodes": int(headings.t_s.size),
@@ -185,7 +190,8 @@ def fuse_blocks(fixes: PositionFixes, accel: SpecificForce | None, gyro: Angular
                                           coarse or [], solve, solves)
                 heading_part.update(prof)
             log.info("fusion: final solve with the heading")
-            graph, engine, rep = solve([hd])
+            final = [hd]
+            graph, engine, rep = solve(final)
             solves.append(rep)
             full_rate = True
     if refine and not full_rate:
@@ -193,6 +199,15 @@ def fuse_blocks(fixes: PositionFixes, accel: SpecificForce | None, gyro: Angular
         # ran on the coarser profiling graph)
         graph, engine, rep = solve([])
         solves.append(rep)
+    steps_part: dict[str, Any] = {"used": False}
+    if options.steps and accel is not None and options.mode != FusionMode.PAPER:
+        pdr, steps_part = walking_velocities(accel, graph, engine, options,
+                                             float(np.median(fixes_h.sigma_m[:, :2])))
+        if pdr.t_s.size:
+            log.info("fusion: final solve with %d walking velocities", pdr.t_s.size)
+            plan["solves"] += 1
+            graph, engine, rep = solve([*final, pdr])
+            solves.append(rep)
     progress("fusion sweeps", plan["solves"] * it_max, plan["solves"] * it_max, "sweeps")
     x, sx = engine.position()
     v, _ = engine.velocity()
@@ -219,6 +234,7 @@ def fuse_blocks(fixes: PositionFixes, accel: SpecificForce | None, gyro: Angular
         "iterations": [r.iterations for r in solves],
         "converged": bool(all(r.converged for r in solves)),
         "heading": heading_part,
+        "steps": steps_part,
         "timings_s": {"prepare": round(t_prep, 4),
                       "solves": [round(r.seconds, 4) for r in solves],
                       "total": round(total, 4)},
@@ -236,6 +252,34 @@ def fuse_blocks(fixes: PositionFixes, accel: SpecificForce | None, gyro: Angular
                       fix_sigma_m=fixes.sigma_m, fix_residual_m=check.residual_m,
                       engine=FusionEngine.BLOCKS, status=FusionStatus.of_report(report))
 
+
+
+def walking_velocities(accel: SpecificForce, graph: RigidBodyGraph, engine: Engine,
+                       options: FuseOptions, fix_sigma_m: float
+                       ) -> tuple[VelocityFixes, dict[str, Any]]:
+    """Pedestrian dead reckoning (:mod:`pipeline.stages.steps`): the steps in the
+    accelerometer and, where the solve's heading is known, the walking velocities they give
+    along the fused orientation (``[fuse] step_length_m``); and the report part (``steps``).
+    Only where the fixes (median horizontal sigma ``fix_sigma_m``) are too poor to bound the
+    track (above ``MAX_INERTIAL_GNSS_SIGMA_M``): with good fixes the step model's own errors
+    cost more than it adds."""
+    steps = detect_steps(accel.t_s, accel.f_m_s2)
+    pdr = step_velocities(steps, graph.t_s, engine.world_from_device(), engine.heading_sigma(),
+                          options.step_length_m)
+    part: dict[str, Any] = {
+        "used": False, "detected": steps.count,
+        "walking_s": round(float(np.sum(np.diff(steps.walking, axis=1))), 2),
+        "rate_hz": round(steps.rate_hz, 3), "step_length_m": options.step_length_m,
+        "velocity_constant_nodes": 0}
+    if fix_sigma_m <= MAX_INERTIAL_GNSS_SIGMA_M:
+        if steps.count:
+            part["why_unused"] = (f"the fixes (median sigma {fix_sigma_m:.1f} m) bound the "
+                                  "track")
+        return VelocityFixes(np.zeros(0), np.zeros((0, 3)), np.ones(3)), part
+    if steps.count and not pdr.t_s.size:
+        part["why_unused"] = "the heading is unknown (or the phone's forward axis vertical)"
+    part.update(used=bool(pdr.t_s.size), velocity_constant_nodes=int(pdr.t_s.size))
+    return pdr, part
 
 
 def screen_fixes(fixes: PositionFixes, graph: RigidBodyGraph, engine: Engine,

@@ -17,6 +17,7 @@ from numpy.typing import NDArray
 from fusion_core import AngularRate, PositionFixes, SpecificForce
 from fusion_core.inertial import InertialStatus
 from pipeline.options import COUNT, NON_NEGATIVE, POSITIVE, THREADS, Range, option
+from pipeline.stages.steps import DEFAULT_STEP_LENGTH_M
 
 __all__ = [
     "FUSE_MODES",
@@ -129,6 +130,13 @@ class FuseOptions:
         True, "default mode: the fixes' speed and bearing as velocity constraints")
     compass: bool = option(
         True, "default mode: headings from the phone's orientation stream or compass")
+    steps: bool = option(
+        True, "blocks engine, fixes too poor to bound the track (indoors): a walking phone's "
+        "steps (accelerometer) and fused heading as velocity constraints (pedestrian dead "
+        "reckoning)")
+    step_length_m: float = option(
+        DEFAULT_STEP_LENGTH_M, "the walker's step length, m (a typical adult's by default)",
+        range=POSITIVE)
 
 
 def _no_fixes() -> NDArray[np.float64]:

@@ -12,9 +12,10 @@ import pytest
 from cli.main import EXIT_OK, main
 
 DATA = Path(__file__).resolve().parents[2] / "data" / "real"
-#: the phyphox walk is a 116 m indoor loop with 22-669 m GNSS accuracy: the fused track must
-#: stay within the fixes' own spread of its start
-max_loop_gap_m = 60.0
+#: the phyphox walk is a 116 m indoor loop (105 s, 168 steps) with 22-669 m GNSS accuracy: its
+#: steps (pedestrian dead reckoning) and magnetometer close the loop to 1.2 m (13.2 m without
+#: the steps, 20 m without the magnetometer either)
+max_loop_gap_m = 4.0
 
 
 def _project(tmp_path: Path, src: Path, pattern: str) -> Path:
@@ -41,6 +42,11 @@ def test_phyphox_walk(tmp_path):
     enu = _track(proj / "out")
     assert np.all(np.isfinite(enu))
     assert np.linalg.norm(enu[-1, :2] - enu[0, :2]) < max_loop_gap_m
+    steps = rep["steps"]
+    assert steps["used"] and 160 <= steps["detected"] <= 176
+    # 168 steps of 0.7 m: the fused path is the walk's 116 m (to the default step length's 15 %)
+    path = float(np.sum(np.linalg.norm(np.diff(enu[:, :2], axis=0), axis=1)))
+    assert 0.85 * 116.0 < path < 1.15 * 116.0
 
 
 def test_gnsslogger(tmp_path):
