@@ -373,12 +373,25 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seeds", default=str(SAMPLE_SEED),
                     help=f"comma-separated walk seeds ({SAMPLE_SEED}: the sample walk; others "
                          "rendered as bench_georef's sets, e.g. 0,1,2)")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="a [dense] option for every run, e.g. --set min_triangulation_deg=6")
     args = ap.parse_args(argv)
     for seed in (int(s) for s in args.seeds.split(",")):
         bench_seed(seed, args)
     if args.e2e:
         print(json.dumps(e2e()), flush=True)
     return 0
+
+
+def _overrides(pairs: list[str]) -> dict:
+    """``KEY=VALUE`` pairs as DenseOptions fields (values typed as the defaults are)."""
+    out = {}
+    defaults = dense.DenseOptions()
+    for pair in pairs:
+        k, _, v = pair.partition("=")
+        cur = getattr(defaults, k)
+        out[k] = (v.lower() == "true") if isinstance(cur, bool) else type(cur)(v)
+    return out
 
 
 def bench_seed(seed: int, args: argparse.Namespace) -> None:
@@ -388,7 +401,7 @@ def bench_seed(seed: int, args: argparse.Namespace) -> None:
         images, truth_dir, scene = walk_project(seed, work)
         truth = truth_cameras(truth_dir)
         res, sfm_s, sfm_cpu = run_sfm(work, images)
-        print(json.dumps({"bench": "sfm", "seed": seed, "photos": len(res.names),
+        print(json.dumps({"bench": "sfm", "seed": seed, "set": args.set, "photos": len(res.names),
                           "sfm_s": round(sfm_s, 1),
                           "cpu_s": round(sfm_cpu, 1), "stages_s": res.timings_s,
                           "sparse_points": len(res.points_xyz), "load": _load()}), flush=True)
@@ -400,7 +413,7 @@ def bench_seed(seed: int, args: argparse.Namespace) -> None:
         sources = None
         for method in args.methods.split(","):
             for q in args.qualities.split(","):
-                opts = dense.DenseOptions(quality=q)
+                opts = dense.DenseOptions(quality=q, **_overrides(args.set))
                 out, wall, cpu = run_dense(res, work / f"{method}-{q}", opts, method, images)
                 sources = out.sources
                 row = {"bench": "dense", "seed": seed, "method": method, "quality": q,
