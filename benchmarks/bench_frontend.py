@@ -28,7 +28,9 @@ Per run: wall and process CPU seconds of extraction and of matching (which inclu
 geometric verification in both front ends), mapping time, photos registered, camera RMSE after
 a similarity (Umeyama) to the true centres, features per photo, pairs matched and verified
 (>= 15 inliers).  Runs are interleaved, the front ends' order rotating with ``--repeats``;
-medians are reported.  The machine is shared, so the CPU seconds are the steadier figure.
+medians are reported (with ``--vary-seed``, over [sfm] seeds 0, 10, 20, ...: the verification
+and the mapper are seeded, so one seed's repeats differ only by thread timing).  The machine is
+shared, so the CPU seconds are the steadier figure.
 
 Bar (issue 12): extract + match of ``colmap`` over that of ``opencv`` >= 3, the same number of
 photos registered, and the OpenCV RMSE within 5 % of pycolmap's (<= 1.05x).
@@ -190,7 +192,7 @@ def _db_counts(db: Path, n_photos: int) -> dict[str, Any]:
 
 
 def run_one(set_name: str, images: Path, truth: Path | None, frontend: str, work: Path,
-            threads: int) -> dict[str, Any]:
+            threads: int, seed: int = 0) -> dict[str, Any]:
     from pipeline.photos import list_photos
 
     paths, _ = list_photos(images)
@@ -198,7 +200,8 @@ def run_one(set_name: str, images: Path, truth: Path | None, frontend: str, work
     metas = [read_photo_meta(p) for p in paths]
     geotags = [(m.lat_deg, m.lon_deg) if m.lat_deg is not None and m.lon_deg is not None
                else None for m in metas]
-    opt = sfm.SfmOptions(threads=threads, **FRONTENDS[frontend])  # type: ignore[arg-type]
+    opt = sfm.SfmOptions(threads=threads, seed=seed,
+                         **FRONTENDS[frontend])  # type: ignore[arg-type]
     out = work / "runs" / f"{set_name.replace(':', '')}-{frontend}"
     if out.exists():
         shutil.rmtree(out)
@@ -287,6 +290,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--frontends", nargs="+", default=list(FRONTENDS), choices=list(FRONTENDS))
     ap.add_argument("--repeats", type=int, default=1)
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--vary-seed", action="store_true",
+                    help="repeat r runs with [sfm] seed 10 r (the verification's RANSAC and the "
+                         "mapper seeds tried from it): medians over seeds, not over one "
+                         "seed's runs")
     ap.add_argument("--work", type=Path, default=Path("/tmp/fusemap-bench-frontend"))
     ap.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" /
                     "frontend_latest.jsonl")
@@ -301,8 +308,10 @@ def main(argv: list[str] | None = None) -> int:
             for set_name, (images, truth) in found.items():
                 k = rep % len(args.frontends)
                 for fe in args.frontends[k:] + args.frontends[:k]:
-                    row = run_one(set_name, images, truth, fe, args.work, args.threads)
+                    seed = 10 * rep if args.vary_seed else sfm.SfmOptions().seed
+                    row = run_one(set_name, images, truth, fe, args.work, args.threads, seed)
                     row["repeat"] = rep
+                    row["seed"] = seed
                     rows.append(row)
                     line = json.dumps(row)
                     print(line, flush=True)

@@ -17,8 +17,10 @@ Extraction, per photo:
   ``max_num_features`` as COLMAP caps its own SIFT (:func:`colmap_selection`: detections, the
   coarsest DoG levels first, two orientations each; OpenCV's ``nfeatures`` would cap
   descriptors by response instead, 4,096 where COLMAP keeps ~6,300 on the Lund photos),
-  RootSIFT descriptors (L1-normalised, square root) stored as COLMAP stores its own:
-  ``min(round(512 x), 255)`` as uint8;
+  descriptors computed unrounded (:mod:`pipeline.stages.sfm_sift`: OpenCV's own descriptor
+  at the same keypoints, bit for bit once rounded, but OpenCV rounds it to integers before
+  handing it out), then RootSIFT (L1-normalised, square root) quantised as COLMAP quantises its
+  own: ``min(round(512 x), 255)`` as uint8, one rounding after the square root;
 * the first octave doubled as VLFeat doubles it (:data:`SIFT_PRECISE_UPSCALE`), so that the
   keypoints both detectors find are where COLMAP puts them; positions in COLMAP's convention
   (pixel centres at +0.5), scaled back to the camera's (the original photo's) pixels as COLMAP
@@ -57,6 +59,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from pipeline.progress import progress as report_progress
+from pipeline.stages import sfm_sift
 from pipeline.stages.sfm_matching import (
     DESCRIPTOR_SCALE,
     MAX_BLOCK_CELLS,
@@ -83,11 +86,12 @@ MAX_NUM_ORIENTATIONS = 2
 #: without), and OpenCV's position + 0.5 is COLMAP's (pixel centres at +0.5)
 SIFT_PRECISE_UPSCALE = True
 KEYPOINT_OFFSET_PX = 0.5
-#: "l1_root" (RootSIFT, COLMAP's default normalisation) or "l2".  OpenCV's SIFT descriptors
-#: come out already quantised to integers at norm 512 (even as float32; 30 % of the bins are
-#: 0-2), and the square root of RootSIFT magnifies exactly those small, coarsely quantised bins:
-#: on the real Lund photos the OpenCV front end finds 15-25 % fewer inliers per pair than
-#: pycolmap's SIFT and registers 21 of 29 photos with RootSIFT, 24 with "l2", against 28
+#: "l1_root" (RootSIFT, COLMAP's default normalisation) or "l2", of the unrounded descriptors.
+#: (OpenCV's own descriptors come rounded to integers at norm 512, 30 % of the bins 0-2, and
+#: RootSIFT's square root magnified those: hence sfm_sift.)  "l2" lets more chance matches
+#: through the ratio test (on the walk: inliers 75 % of the raw matches of verified pairs
+#: against 84 %, 26 raw matches against 18 in the pairs that fail verification) and the
+#: verification's RANSAC runs longer: matching + verification 20 CPU s against 12
 DESCRIPTOR_NORMALIZATION = "l1_root"
 #: pairs matched and verified between progress reports
 VERIFY_BLOCK = 64
@@ -194,20 +198,25 @@ def sift_features(gray: NDArray[np.uint8], scale_xy: tuple[float, float],
                   max_num_features: int) -> tuple[NDArray[np.float32], NDArray[np.uint8]]:
     """OpenCV SIFT on ``gray``, the keypoints COLMAP's SIFT would keep
     (:func:`colmap_selection`); keypoints (n, 6) in COLMAP's convention scaled by ``scale_xy``
-    (camera pixels per decoded pixel) and RootSIFT uint8 descriptors."""
+    (camera pixels per decoded pixel) and uint8 descriptors (:data:`DESCRIPTOR_NORMALIZATION`)
+    of OpenCV's descriptors computed unrounded (:func:`pipeline.stages.sfm_sift.descriptors`;
+    OpenCV's compute is not run)."""
     import cv2  # heavy: imported where it is used
 
     sift = cv2.SIFT_create(  # type: ignore[attr-defined]
         nfeatures=0, nOctaveLayers=SIFT_OCTAVE_LAYERS,
         contrastThreshold=SIFT_CONTRAST_THRESHOLD, edgeThreshold=SIFT_EDGE_THRESHOLD,
         enable_precise_upscale=SIFT_PRECISE_UPSCALE)
-    kps, desc = sift.detectAndCompute(gray, None)
-    if not kps or desc is None:
+    kps = sift.detect(gray, None)
+    if not kps:
         return np.zeros((0, 6), np.float32), np.zeros((0, 128), np.uint8)
     a = np.array([(k.pt[0], k.pt[1], k.size, k.angle) for k in kps], np.float64)
     octave = np.array([k.octave for k in kps], np.int64)
     keep = colmap_selection(octave, a[:, :2], a[:, 3], max_num_features)
-    a, desc = a[keep], desc[keep]
+    a, octave = a[keep], octave[keep]
+    # OpenCV's descriptors of the kept keypoints, unrounded (its compute rounds to integers)
+    desc = sfm_sift.descriptors(gray, octave, a[:, :2], a[:, 2], a[:, 3], SIFT_OCTAVE_LAYERS,
+                                SIFT_PRECISE_UPSCALE)
     sx, sy = scale_xy
     x = (a[:, 0] + KEYPOINT_OFFSET_PX) * sx  # COLMAP's convention, rescaled as COLMAP does
     y = (a[:, 1] + KEYPOINT_OFFSET_PX) * sy
@@ -215,9 +224,8 @@ def sift_features(gray: NDArray[np.uint8], scale_xy: tuple[float, float],
     th = np.radians(a[:, 3])
     c, s = np.cos(th), np.sin(th)
     kp = np.column_stack([x, y, sigma * sx * c, -sigma * sx * s, sigma * sy * s, sigma * sy * c])
-    if DESCRIPTOR_NORMALIZATION == "l2":
-        norm = np.linalg.norm(desc, axis=1, keepdims=True)
-        u8 = np.minimum(np.round(DESCRIPTOR_SCALE * desc / np.maximum(norm, 1e-12)), 255)
+    if DESCRIPTOR_NORMALIZATION == "l2":  # the unit-L2 descriptors as COLMAP stores them
+        u8 = np.minimum(np.round(DESCRIPTOR_SCALE * desc), 255)
         return kp.astype(np.float32), u8.astype(np.uint8)
     return kp.astype(np.float32), root_sift_uint8(desc)
 
@@ -464,7 +472,7 @@ def match(db_path: Path, name_pairs: list[tuple[str, str]], options: SfmOptions,
 
 
 #: bump when the OpenCV front end's features or matches change for the same inputs
-FRONTEND_VERSION = 4
+FRONTEND_VERSION = 5
 
 
 def cache_tag(extractor: str) -> list[Any]:

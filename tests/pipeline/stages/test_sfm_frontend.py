@@ -1,6 +1,7 @@
 """The OpenCV SfM front end (pipeline.stages.sfm_frontend, its matcher sfm_matching): features
 in a COLMAP database that pycolmap reads back, keypoints where pycolmap's own SIFT puts them
-(EXIF orientation included), the block matcher against a brute-force reference, the right pairs
+(EXIF orientation included), the unrounded descriptors (sfm_sift) against OpenCV's rounded
+ones, the block matcher against a brute-force reference, the right pairs
 (sfm_options.image_pairs) verified on a rendered sequence, and the whole SfM registering the
 sample walk's photos."""
 
@@ -16,7 +17,7 @@ import pytest
 
 from pipeline.options import apply_section
 from pipeline.photos import read_photo_meta, write_photo_exif
-from pipeline.stages import sfm, sfm_frontend, sfm_matching
+from pipeline.stages import sfm, sfm_frontend, sfm_matching, sfm_sift
 
 pycolmap = pytest.importorskip("pycolmap")
 
@@ -115,6 +116,27 @@ def test_root_sift_is_stored_as_colmap_stores_its_own(rng):
     one = np.zeros((1, 128), np.float32)
     one[0, 3] = 1.0
     assert sfm_frontend.root_sift_uint8(one)[0, 3] == 255
+
+
+def test_float_descriptors_are_opencvs_unrounded():
+    """sfm_sift's descriptors of OpenCV's keypoints, rounded at norm 512, are OpenCV's own
+    (which come out rounded); unrounded they are unit vectors with fractional bins."""
+    img = cv2.imread(str(WALK / NAMES[0]), cv2.IMREAD_GRAYSCALE)
+    sift = cv2.SIFT_create(nOctaveLayers=sfm_frontend.SIFT_OCTAVE_LAYERS,
+                           contrastThreshold=sfm_frontend.SIFT_CONTRAST_THRESHOLD,
+                           edgeThreshold=sfm_frontend.SIFT_EDGE_THRESHOLD,
+                           enable_precise_upscale=sfm_frontend.SIFT_PRECISE_UPSCALE)
+    kps, ref = sift.detectAndCompute(img, None)
+    assert np.array_equal(ref, np.round(ref))  # OpenCV's float32 descriptors: integers
+    a = np.array([(k.pt[0], k.pt[1], k.size, k.angle) for k in kps], np.float64)
+    octave = np.array([k.octave for k in kps], np.int64)
+    assert len(np.unique(octave & 255)) >= 3  # octaves -1 (doubled), 0, 1, ...
+    got = sfm_sift.descriptors(img, octave, a[:, :2], a[:, 2], a[:, 3],
+                               sfm_frontend.SIFT_OCTAVE_LAYERS, sfm_frontend.SIFT_PRECISE_UPSCALE)
+    assert np.allclose(np.linalg.norm(got, axis=1), 1.0, atol=1e-4)
+    diff = np.abs(np.round(512 * got) - ref)
+    assert diff.max() <= 1 and (diff == 0).mean() > 0.999
+    assert np.mean(np.abs(512 * got - np.round(512 * got)) > 0.1) > 0.5  # not integers
 
 
 def test_extraction_writes_what_pycolmap_reads_back(tmp_path):
