@@ -7,7 +7,8 @@ error, a 4 degree common and 2 degree per-photo yaw error), pycolmap SfM once, t
 ``fusemap run`` on that model two ways:
 
 * ``gimbal``: the photos as written: levelled by the gimbal attitude (up, 2 degrees a photo)
-  and headed by the gimbal yaw;
+  and headed by the gimbal yaw, their heights relative to one another from the barometric
+  RelativeAltitude (``heights_from``; the absolute height from the geotags);
 * ``no_xmp``: the same JPEGs with the XMP removed, so that only EXIF is left: levelled by the
   EXIF orientation flag with the paper's 45 degrees (what fusemap did before issue 11).
 
@@ -81,6 +82,9 @@ def bench_seed(seed: int, threads: int = 1, options: DroneOptions | None = None,
                       for k in ("focal_held", "focal_rule", "scene_relief")},
                    "levelled_with": g["priors"]["up"],
                    "heading_from": g["priors"].get("heading"),
+                   "heights_from": g["priors"].get("heights"),
+                   "relative_height_residual_rms_m": _round(
+                       g.get("relative_height_residual_rms_m")),
                    "up_residual_rms_deg": _round(g.get("up_residual_rms_deg")),
                    "heading_residual_rms_deg": _round(g.get("heading_residual_rms_deg")),
                    "height_ok": abs(score["flying_height_error_m"]) <= MAX_FLYING_HEIGHT_ERROR_M,

@@ -11,7 +11,10 @@ has priors in the world (ENU) frame:
 * where the photo has one, a compass azimuth a_i of its viewing direction, with a sigma;
 * where the photo has one (a drone's gimbal yaw), a heading: the azimuth b_i of a given
   camera-frame axis h_i (for a nadir photo its viewing direction has no azimuth; DJI's yaw is
-  that of the gimbal's horizontal forward axis, camera -y at nadir), with a sigma.
+  that of the gimbal's horizontal forward axis, camera -y at nadir), with a sigma;
+* where the photos have them (a drone's barometric RelativeAltitude), heights q_i relative to
+  one another: q_i = height_i - A + noise, the offset A common to all of them and unknown
+  (the take-off point's height), with a sigma.
 
 The similarity x_enu = s R x_sfm + t is the robust least-squares fit of
 
@@ -19,7 +22,14 @@ The similarity x_enu = s R x_sfm + t is the robust least-squares fit of
     r_up,i  = horizontal part of R W_i u_i / sigma_up,i        (2 per camera)
     r_az,i  = wrap(azimuth(R W_i e_z) - a_i) |horizontal part| / sigma_az,i   (1 per camera)
     r_hd,i  = wrap(azimuth(R W_i h_i) - b_i) |horizontal part| / sigma_hd,i   (1 per camera)
+    r_q,i   = (d_i - A) / sigma_q,i,  d_i = (s R c_i + t)_up - q_i              (1 per camera)
 
+with A profiled out (its weighted least-squares value, sum d_i / sigma_q,i^2 over sum
+1 / sigma_q,i^2): the relative heights pull on the tilt and the cameras' heights relative to one
+another and on nothing absolute, which is left to the position priors' vertical (each photo's
+own, independent geotag noise), so that the offset the photos share is counted once.  They
+say nothing of the scale where the cameras fly level (their heights all alike): a level
+survey's scale, and so its flying height above the ground, stays the horizontal positions'.
 where c_i, W_i are the SfM camera centre and world_from_camera.  Positions alone (COLMAP's
 ``align_reconstruction_to_locations``) leave a ground-level scene tilted: its cameras lie near a
 plane, so only the vertical GNSS noise pins the roll; the up priors level it.  A soft-L1 loss
@@ -137,6 +147,10 @@ class CameraPriors:
     heading_rad: NDArray[np.float64] | None = None
     heading_sigma_rad: NDArray[np.float64] | None = None
     heading_axis_cam: NDArray[np.float64] | None = None
+    #: (n,) heights relative to one another up to one unknown common offset (a drone's
+    #: barometric altitude above its take-off point), NaN where unknown, and their one sigma
+    rel_height_m: NDArray[np.float64] | None = None
+    rel_height_sigma_m: NDArray[np.float64] | None = None
 
 
 @dataclass
@@ -346,6 +360,16 @@ def estimate_similarity(centres: NDArray[np.float64], world_from_camera: NDArray
     hd = priors.heading_rad[have_h] if priors.heading_rad is not None else np.zeros(0)
     sig_h = (priors.heading_sigma_rad[have_h] if priors.heading_sigma_rad is not None
              else np.zeros(0))
+    have_r = (np.isfinite(priors.rel_height_m) if priors.rel_height_m is not None
+              and priors.rel_height_sigma_m is not None
+              else np.zeros(len(centres), dtype=bool))
+    if have_r.sum() < 2:  # one relative height says nothing
+        have_r[:] = False
+    c_r = centres[have_r]
+    rel = priors.rel_height_m[have_r] if priors.rel_height_m is not None else np.zeros(0)
+    sig_r = (priors.rel_height_sigma_m[have_r] if priors.rel_height_sigma_m is not None
+             else np.zeros(0))
+    w_r = 1.0 / sig_r**2 if rel.size else np.zeros(0)
 
     def resid(x: NDArray[np.float64]) -> NDArray[np.float64]:
         s, R, t = unpack(x)
@@ -364,6 +388,9 @@ def estimate_similarity(centres: NDArray[np.float64], world_from_camera: NDArray
             d = head_sfm @ R.T
             err = np.angle(np.exp(1j * (np.arctan2(d[:, 0], d[:, 1]) - hd)))
             parts.append(err * np.hypot(d[:, 0], d[:, 1]) / sig_h)
+        if rel.size:  # the common offset profiled out: its weighted least-squares value
+            d = (s * c_r @ R[2]) + t[2] - rel
+            parts.append((d - float(w_r @ d) / float(w_r.sum())) / sig_r)
         return np.concatenate(parts)
 
     x_scale = np.r_[0.01, [0.01] * 3, [scale_c] * 3]
@@ -466,6 +493,8 @@ def estimate_similarity(centres: NDArray[np.float64], world_from_camera: NDArray
         rot_sigma_deg = [float("inf")] * 3
     r = resid(sol.x)
     pos_res = (s * c @ R.T + t - p)
+    i_hd = npos + 2 * len(ups) + len(az)  # where the headings' residuals start
+    i_rel = i_hd + len(hd)  # ... and the relative heights'
     report = {
         "cameras_with_position": int(have_p.sum()),
         "cameras_with_up": int(have_u.sum()),
@@ -481,10 +510,14 @@ def estimate_similarity(centres: NDArray[np.float64], world_from_camera: NDArray
             (r[npos + 2 * len(ups):npos + 2 * len(ups) + len(az)] * sig_c) ** 2))))
         if az.size else None,
         "heading_residual_rms_deg": float(np.degrees(np.sqrt(np.mean(
-            (r[npos + 2 * len(ups) + len(az):len(r)] * sig_h) ** 2)))) if hd.size else None,
+            (r[i_hd:i_rel] * sig_h) ** 2)))) if hd.size else None,
         "collinear_track": bool(collinear),
         "loss": loss,
     }
+    if rel.size:  # (only then: the reports of photos without relative heights are unchanged)
+        report["cameras_with_relative_height"] = int(have_r.sum())
+        report["relative_height_residual_rms_m"] = float(np.sqrt(np.mean(
+            (r[i_rel:] * sig_r) ** 2)))
     return Similarity(float(s), R, t, report, cov, warnings, scale_rule)
 
 

@@ -1,6 +1,9 @@
 """Each SfM camera's priors in ENU for the georeferencing fit (:mod:`pipeline.stages.georef`).
 
-Positions: the fused trajectory at the photo's time (log clock), else the photo's EXIF geotag.
+Positions: the fused trajectory at the photo's time (log clock), else the photo's EXIF geotag
+(its altitude, else a DJI photo's XMP AbsoluteAltitude).  Relative heights: a DJI photo's XMP
+RelativeAltitude (barometric, above the take-off point), the heights of the photos relative to
+one another (the fit profiles their common offset out: the absolute height stays the positions').
 Up: the fused device orientation times camera_from_device, else the photo's own attitude (a
 DJI gimbal's pitch and roll, a Mapillary accelerometer vector), else its EXIF orientation flag
 (the paper's 45 degrees; none for a photo pitched beyond ``FLAG_MAX_PITCH_DEG``).  Headings: the
@@ -51,6 +54,11 @@ FUSED_UP_SIGMA_RAD = float(np.radians(0.1))
 MIN_ACCEL_G = 0.5
 #: the sigma of a prior that is not there (a NaN in the fit's arrays)
 UNKNOWN_POSITION_SIGMA_M = 1e3
+#: a DJI photo's RelativeAltitude (XMP, the barometer's height above the take-off point): one
+#: sigma of one photo's height relative to the others' in a flight (a barometer reads 0.1-0.5 m
+#: between photos minutes apart; its offset, the take-off point's height and the weather's
+#: drift, is common to the flight and left to the fit)
+BARO_RELATIVE_SIGMA_M = 0.3
 
 
 class PositionSource(enum.StrEnum):
@@ -58,6 +66,8 @@ class PositionSource(enum.StrEnum):
 
     FUSED = "fused trajectory at the photo times"
     GEOTAGS = "EXIF geotags"
+    #: the heights relative to one another (report.json's ``georeference.priors.heights``)
+    RELATIVE_ALTITUDE = "DJI RelativeAltitude"
 
 
 class UpSource(enum.StrEnum):
@@ -86,6 +96,8 @@ class PriorSources:
     pitched: int = 0  # photos without an up prior: pitched beyond FLAG_MAX_PITCH_DEG
     compass_photos: int = 0
     gimbal_yaw_photos: int = 0
+    relative_altitude_photos: int = 0  # photos with a relative-height prior
+    absolute_altitude_photos: int = 0  # geotags without an altitude: XMP AbsoluteAltitude
 
     def drop(self, source: HeadingSource) -> None:
         """A heading source the fit found wrong (it is left out of the report)."""
@@ -111,6 +123,14 @@ class PriorSources:
                          "photos)")
         if heads:
             out["heading"] = "; ".join(heads)
+        if self.relative_altitude_photos:
+            absolute = [s.value for s in self.positions]
+            if self.absolute_altitude_photos:
+                absolute.append(f"XMP AbsoluteAltitude ({self.absolute_altitude_photos} photos)")
+            out["heights"] = (f"{PositionSource.RELATIVE_ALTITUDE.value} (XMP, "
+                              f"{self.relative_altitude_photos} photos, barometric, "
+                              f"{BARO_RELATIVE_SIGMA_M:g} m): the heights relative to one "
+                              f"another; their common offset from the {' + '.join(absolute)}")
         return out
 
 
@@ -202,6 +222,19 @@ def gimbal_headings(metas: list[Any]
     return az, np.where(np.isfinite(az), np.radians(sig), np.nan), axis
 
 
+def relative_heights(metas: list[Any]
+                     ) -> tuple[NDArray[np.float64] | None, NDArray[np.float64] | None]:
+    """The photos' heights relative to one another from DJI's RelativeAltitude (XMP), m, NaN
+    where a photo has none, and their one sigma (``BARO_RELATIVE_SIGMA_M``); (None, None) when
+    fewer than two photos have one.  Their common offset (the take-off point's height) is not
+    known from them: the fit profiles it out."""
+    rel = np.array([np.nan if m.relative_altitude_m is None else float(m.relative_altitude_m)
+                    for m in metas], dtype=float).reshape(len(metas))
+    if np.isfinite(rel).sum() < 2:
+        return None, None
+    return rel, np.where(np.isfinite(rel), BARO_RELATIVE_SIGMA_M, np.nan)
+
+
 def _fused_priors(fused: Any, sync: TimeSync, photo_t: NDArray[np.float64],
                   pos: NDArray[np.float64], sig: NDArray[np.float64], up: NDArray[np.float64],
                   up_sig: NDArray[np.float64], sources: PriorSources) -> NDArray[np.float64]:
@@ -265,12 +298,16 @@ def camera_priors(names: list[str], by_name: dict[str, Any], fused: Any, sync: T
         m = by_name[names[i]]
         if m.lat_deg is None or m.lon_deg is None:
             continue
-        e, nn, u = pymap3d.geodetic2enu(m.lat_deg, m.lon_deg, m.alt_m or origin["h_m"],
+        alt = m.alt_m
+        if alt is None and m.absolute_altitude_m is not None:  # a DJI photo's XMP
+            alt = m.absolute_altitude_m
+            sources.absolute_altitude_photos += 1
+        e, nn, u = pymap3d.geodetic2enu(m.lat_deg, m.lon_deg, alt or origin["h_m"],
                                         origin["lat_deg"], origin["lon_deg"], origin["h_m"])
         acc = m.gps_accuracy_m or default_geotag_accuracy_m
         pos[i] = (e, nn, u)
         sh = acc / HORIZONTAL_ACCURACY_PER_SIGMA
-        sig[i] = (sh, sh, 1.5 * acc if m.alt_m is not None else UNKNOWN_POSITION_SIGMA_M)
+        sig[i] = (sh, sh, 1.5 * acc if alt is not None else UNKNOWN_POSITION_SIGMA_M)
     if missing.any():
         sources.positions.append(PositionSource.GEOTAGS)
     own: set[UpSource] = set()
@@ -298,7 +335,10 @@ def camera_priors(names: list[str], by_name: dict[str, Any], fused: Any, sync: T
     heading, heading_sig, heading_axis = gimbal_headings([by_name[k] for k in names])
     sources.compass_photos = int(np.isfinite(compass).sum())
     sources.gimbal_yaw_photos = int(np.isfinite(heading).sum())
+    rel, rel_sig = relative_heights([by_name[k] for k in names])
+    sources.relative_altitude_photos = int(np.isfinite(rel).sum()) if rel is not None else 0
     return CameraPriors(pos, np.where(np.isfinite(sig), sig, UNKNOWN_POSITION_SIGMA_M), up,
                         np.where(np.isfinite(up_sig), up_sig, np.pi), compass,
                         compass_sig, heading_rad=heading, heading_sigma_rad=heading_sig,
-                        heading_axis_cam=heading_axis), sources
+                        heading_axis_cam=heading_axis, rel_height_m=rel,
+                        rel_height_sigma_m=rel_sig), sources

@@ -328,10 +328,43 @@ def test_disagreeing_gimbal_yaws_are_dropped_with_a_warning():
     assert np.degrees(np.linalg.norm(log_so3(sim3.R @ R_sfm))) < 0.1
 
 
+def test_relative_heights_level_the_flight_and_leave_the_absolute_height_to_the_geotags():
+    """A 4 x 5 lawnmower 40 m up, geotags 1.5 m / 2.5 m, no up priors: the barometer's heights
+    relative to one another (0.3 m) level the model where the geotags' altitudes alone tilt
+    it; their common offset (here 1 km off) moves nothing, the mean height stays the geotags'."""
+    c, _, _ = flight_plan(DroneOptions())
+    n = len(c)
+    rng = np.random.default_rng(3)
+    W = np.array([world_from_camera_dji(30.0, -90.0, 0.0) for _ in range(n)])
+    R_sfm = exp_so3(np.array([0.3, -0.2, 1.1]))  # sfm_from_enu
+    c_sfm, W_sfm = (c @ R_sfm.T) / 7.0, R_sfm @ W
+    geotags = c + rng.normal(0.0, 1.0, (n, 3)) * [1.5, 1.5, 2.5]
+    base = dict(pos_enu_m=geotags, pos_sigma_m=np.tile([1.5, 1.5, 2.5], (n, 1)),
+                up_cam=np.full((n, 3), np.nan), up_sigma_rad=np.full(n, np.pi))
+    baro = c[:, 2] + rng.normal(0.0, 0.3, n)
+
+    def tilt_deg(fit) -> float:
+        return float(np.degrees(np.arccos(np.clip((fit.R @ R_sfm)[2, 2], -1.0, 1.0))))
+
+    alone = estimate_similarity(c_sfm, W_sfm, CameraPriors(**base))
+    fits = [estimate_similarity(c_sfm, W_sfm, CameraPriors(
+        **base, rel_height_m=baro + offset, rel_height_sigma_m=np.full(n, 0.3)))
+        for offset in (0.0, 1000.0)]
+    assert tilt_deg(alone) > 5.0 * tilt_deg(fits[0]) and tilt_deg(fits[0]) < 0.3
+    assert fits[0].report["cameras_with_relative_height"] == n
+    assert fits[0].report["relative_height_residual_rms_m"] < 0.5
+    assert "cameras_with_relative_height" not in alone.report
+    np.testing.assert_allclose(fits[1].R, fits[0].R, atol=1e-9)
+    np.testing.assert_allclose(fits[1].t, fits[0].t, atol=1e-6)
+    heights = fits[0].apply(c_sfm)[:, 2]
+    assert heights.mean() == pytest.approx(geotags[:, 2].mean(), abs=0.05)
+
+
 # ------------------------------------------------------------------------------ end to end
 def test_rendered_flight_is_levelled_by_the_gimbal_to_the_bars(tmp_path):
     """12 nadir photos (3 lines of 4), pycolmap SfM, fusemap's georeference: the cameras'
-    height above the cloud's ground within 1 m of the truth, up within 0.5 degrees."""
+    height above the cloud's ground within 1 m of the truth, up within 0.5 degrees, the
+    heights relative to one another from DJI's RelativeAltitude (named in the report)."""
     pytest.importorskip("pycolmap")
     proj = Project(tmp_path / "drone")
     write_drone_project(proj, _small(seed=1))
@@ -343,6 +376,12 @@ def test_rendered_flight_is_levelled_by_the_gimbal_to_the_bars(tmp_path):
                         use_log=False, use_cache=False)
     assert rep["georeference"]["priors"]["up"] == "drone gimbal attitude (XMP)"
     assert rep["georeference"]["priors"]["heading"].startswith("drone gimbal yaw (XMP")
+    geo = rep["georeference"]
+    assert geo["priors"]["heights"].startswith(
+        f"DJI RelativeAltitude (XMP, {len(res.names)} photos, barometric")
+    assert geo["priors"]["heights"].endswith("their common offset from the EXIF geotags")
+    assert geo["cameras_with_relative_height"] == len(res.names)
+    assert geo["relative_height_residual_rms_m"] < 0.6  # the barometer's 0.2 m, and SfM's
     score = score_run(proj.out_dir, proj.truth_dir())
     print("drone score:", json.dumps(score))
     assert abs(score["flying_height_error_m"]) <= max_flying_height_error_m

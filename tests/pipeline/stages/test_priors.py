@@ -10,6 +10,7 @@ import pytest
 from pipeline.errors import BadInputError, FusemapError
 from pipeline.photos import PhotoMeta
 from pipeline.stages.priors import (
+    BARO_RELATIVE_SIGMA_M,
     FUSED_UP_SIGMA_RAD,
     LEVER_ARM_SIGMA_M,
     ORIENTATION_FLAG_SIGMA_RAD,
@@ -21,6 +22,7 @@ from pipeline.stages.priors import (
     camera_priors,
     enu_origin,
     geotag_fixes,
+    relative_heights,
 )
 from pipeline.stages.timesync import (
     PHONE_CAMERA_FROM_DEVICE,
@@ -111,3 +113,43 @@ def test_geotag_fixes_and_origin() -> None:
     assert enu_origin(SimpleNamespace(origin=ORIGIN), []) == ORIGIN
     with pytest.raises(BadInputError, match="nothing to georeference with"):
         enu_origin(None, [metas["b"]])
+
+
+def test_dji_relative_altitude_gives_relative_heights_and_the_report_names_it() -> None:
+    """RelativeAltitude (XMP) becomes a relative-height prior at the barometer's sigma; the
+    positions (their vertical: each photo's geotag altitude) are the geotags' as before, so the
+    absolute height is counted once, not once per photo."""
+    dji = [_meta(alt_m=60.0 + dz, relative_altitude_m=rel, attitude_source="drone-dji XMP")
+           for dz, rel in ((2.0, 39.8), (-3.0, 40.1), (0.5, 40.3))]
+    priors, sources = _priors(dji + [_meta()])  # and one photo without XMP
+    np.testing.assert_allclose(priors.rel_height_m[:3], [39.8, 40.1, 40.3])
+    assert np.isnan(priors.rel_height_m[3]) and np.isnan(priors.rel_height_sigma_m[3])
+    np.testing.assert_allclose(priors.rel_height_sigma_m[:3], BARO_RELATIVE_SIGMA_M)
+    np.testing.assert_allclose(priors.pos_enu_m[:4, 2], [42.0, 37.0, 40.5, 40.0], atol=1e-3)
+    np.testing.assert_allclose(priors.pos_sigma_m[:, 2], 15.0)  # 1.5 x the default 10 m
+    assert sources.relative_altitude_photos == 3
+    assert sources.report() == {
+        "positions": "EXIF geotags", "up": "EXIF orientation flag (45 degrees)",
+        "heights": "DJI RelativeAltitude (XMP, 3 photos, barometric, 0.3 m): the heights "
+                   "relative to one another; their common offset from the EXIF geotags"}
+    assert PositionSource.RELATIVE_ALTITUDE.value == "DJI RelativeAltitude"
+
+
+def test_photos_without_relative_altitude_keep_the_geotags_heights() -> None:
+    plain, sources = _priors([_meta(), _meta(alt_m=55.0)])
+    assert plain.rel_height_m is None and plain.rel_height_sigma_m is None
+    assert "heights" not in sources.report()
+    one, sources = _priors([_meta(relative_altitude_m=40.0), _meta()])  # one says nothing
+    assert one.rel_height_m is None and "heights" not in sources.report()
+    assert relative_heights([]) == (None, None)
+
+
+def test_absolute_altitude_stands_in_for_a_geotag_without_altitude() -> None:
+    metas = [_meta(alt_m=None, absolute_altitude_m=62.0, relative_altitude_m=40.0),
+             _meta(alt_m=None, absolute_altitude_m=61.0, relative_altitude_m=39.5),
+             _meta(alt_m=None)]
+    priors, sources = _priors(metas)
+    np.testing.assert_allclose(priors.pos_enu_m[:2, 2], [42.0, 41.0], atol=1e-3)
+    np.testing.assert_allclose(priors.pos_sigma_m[:, 2], [15.0, 15.0, 1e3])
+    assert sources.report()["heights"].endswith(
+        "their common offset from the EXIF geotags + XMP AbsoluteAltitude (2 photos)")
