@@ -106,7 +106,9 @@ class InertialOptions:
     n_headings: int = 12  # kernels of the initial heading mixture (evenly on the circle)
     tilt_sigma_rad: float = float(np.deg2rad(10.0))  # initial tilt one-sigma (from |f| mean)
     velocity_sigma_m_s: float = 2.0  # initial velocity one-sigma about the GNSS track's slope
-    iterations: int = 3  # Gauss-Newton passes after the first smoothing
+    iterations: int = 10  # at most this many Gauss-Newton passes after the first smoothing
+    #                       (they stop once no position moves by gn_tolerance_m)
+    gn_tolerance_m: float = 1e-3  # a Gauss-Newton pass moving no position more has converged
     smoothing_heading_sigma_rad: float = float(np.deg2rad(180.0))  # the chosen heading kernel's
     #                                    prior sigma in the smoothing passes
     max_imu_gap_s: float = 0.2  # longer steps between IMU samples count as gaps
@@ -191,6 +193,8 @@ class InertialResult:
     #: the heading's belief at the end of the log: a bounded circular mixture of at most K
     #: kernels (the heading mixture's modes, reduced)
     heading_belief: BoundedGMM | None = None
+    #: whether the last Gauss-Newton pass moved no position by more than gn_tolerance_m
+    gn_converged: bool = True
 
     @property
     def sigma_enu_m(self) -> NDArray[np.float64]:
@@ -826,6 +830,8 @@ class InertialEngine:
         self.fix_sigma_m = np.array(meas.fix_sigma_m, dtype=float)
         self.fix_sigma_scale = np.ones(3)
         self._pre0: tuple | None = None  # the IMU integrated about zero biases
+        #: the largest position change of the last smoothing's last Gauss-Newton pass (m)
+        self.gn_step_m = float("inf")
 
     # -------------------------------------------------------------------- building blocks
     def _preint(self, ba_ref: NDArray, bg_ref: NDArray):
@@ -924,6 +930,7 @@ class InertialEngine:
         pre = self._pre0
         R, p, v, ba, bg, Ps, ll, wf, wh = self._run(prior, pre, ba_ref, bg_ref, reset=True)
         passes = 1
+        self.gn_step_m = float("inf")
         for _ in range(o.iterations):
             # the IMU is re-integrated about the current biases only when they have moved
             # beyond where the first-order bias Jacobians hold; then one Gauss-Newton pass
@@ -938,7 +945,8 @@ class InertialEngine:
             step = float(np.max(np.abs(p2 - p)))
             R, p, v, ba, bg = R2, p2, v2, ba2, bg2
             passes += 1
-            if step < 1e-3:
+            self.gn_step_m = step
+            if step < o.gn_tolerance_m:
                 break
         wf, wh = self._weights(p, Ps, R)
         return R, p, v, ba, bg, Ps, ll, wf, passes
@@ -1022,6 +1030,7 @@ class InertialEngine:
             R, p, v, ba, bg, Ps, ll_s, wf, passes2 = self._smooth(prior, False)
             passes += passes2
         ok, share, rms = self._check(p, Ps, wf)
+        gn_step = self.gn_step_m
         if not ok:
             messages.append(f"first solve: {share:.0%} of fixes rejected, accepted fixes' "
                             f"residuals {rms:.1f} sigma RMS; re-initialised from the GNSS")
@@ -1032,10 +1041,15 @@ class InertialEngine:
                 R, p, v, ba, bg, Ps, ll_s, wf, passes2 = sol2
                 passes += passes2
                 share, rms = share2, rms2
+                gn_step = self.gn_step_m
             status = InertialStatus.RECOVERED if ok2 else InertialStatus.DIVERGED
             if not ok2:
                 messages.append(f"still {share:.0%} of fixes rejected and residuals "
                                 f"{rms:.1f} sigma RMS after re-initialising")
+        converged = o.iterations <= 0 or gn_step < o.gn_tolerance_m
+        if not converged:
+            messages.append(f"the Gauss-Newton passes stopped after {o.iterations} without "
+                            f"converging (the last moved the track by up to {gn_step:.3g} m)")
         if on_pass:
             on_pass(m + o.iterations + 1, m + o.iterations + 1)
         # the heading mixture at the end: kernels whose passes ended within 3 sigma merge
@@ -1075,4 +1089,5 @@ class InertialEngine:
             sigma_gyro_bias_rad_s=d(IBG, IBG + 3), fix_node=self.fix_node, fix_weight=weight,
             fix_normalised_residual=nres, heading_modes=modes, heading_resolved=bool(resolved),
             status=status, passes=passes, log_evidence=float(ll_s), messages=messages,
-            fix_sigma_scale=self.fix_sigma_scale, heading_belief=belief)
+            fix_sigma_scale=self.fix_sigma_scale, heading_belief=belief,
+            gn_converged=bool(converged))

@@ -120,6 +120,8 @@ def fuse_inertial(fixes: PositionFixes, accel: SpecificForce, gyro: AngularRate,
     outside = r.fix_node < 0
     ok = ~outside
     warnings: list[str] = list(r.messages) if r.status is not InertialStatus.OK else []
+    if not r.gn_converged and r.status is InertialStatus.OK:
+        warnings += [m for m in r.messages if m.startswith("the Gauss-Newton")]
     if r.status is InertialStatus.DIVERGED:
         warnings.append("the fused track diverged from the GNSS fixes: positions are not "
                         "trustworthy (check the log's IMU rates, calibration.toml and the "

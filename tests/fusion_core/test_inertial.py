@@ -274,3 +274,15 @@ def test_samples_beyond_the_limits_are_rows_not_failures():
                        FuseOptions())
     assert res.report["accelerometer_rows_beyond_1000g"] == 1
     assert np.all(np.isfinite(res.enu_m))
+
+
+def test_gauss_newton_passes_run_to_convergence_and_a_capped_run_says_so():
+    """The Gauss-Newton passes run until no position moves by gn_tolerance_m (a walk whose
+    first smoothing pass starts far off needs more than three); capped before that, the
+    result says it did not converge."""
+    sim = simulate(SimulationOptions(scenario="walk", outlier_fraction=0.1, seed=4))
+    res = _engine_on(sim).solve()
+    assert res.gn_converged and not any("Gauss-Newton" in m for m in res.messages)
+    capped = _engine_on(sim, iterations=1).solve()
+    assert not capped.gn_converged
+    assert any("Gauss-Newton" in m for m in capped.messages)

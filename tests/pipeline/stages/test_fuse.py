@@ -195,3 +195,18 @@ def test_a_cached_fusion_is_the_fusion(tmp_path):
         np.testing.assert_array_equal(getattr(again, a), getattr(first, a))
     assert (again.engine, again.status) == (first.engine, first.status)
     assert again.report == first.report
+
+
+def test_heading_within_its_sigma_after_a_poor_first_smoothing_pass():
+    """A walk with 10 % outliers, three of them in the standing start (seed 4): the smoothing's
+    first pass (the chosen kernel with its widened prior) starts far off, and three
+    Gauss-Newton passes left the heading 3-4 sigma off along the whole log (-16.8 degrees,
+    sigma 3.8, at the start); run to convergence it lies within 2 sigma everywhere."""
+    sim = simulate(SimulationOptions(scenario="walk", outlier_fraction=0.1, seed=4))
+    res = fuse_local(sim.gnss, sim.accel, sim.gyro, FuseOptions())
+    i = np.clip(np.searchsorted(sim.truth_t_s, res.t_unix_s), 0, sim.truth_t_s.size - 1)
+    d = heading_of(res.world_from_device) - heading_of(sim.truth_world_from_device[i])
+    err = np.abs(np.angle(np.exp(1j * d)))
+    assert res.report["heading"]["resolved"]
+    assert np.max(err / res.heading_sigma_rad) < 2.0
+    assert not any("Gauss-Newton" in w for w in res.report.get("warnings") or [])
