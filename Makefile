@@ -36,7 +36,7 @@ demo: setup
 	$(BIN)/fusemap run sample_projects/walk --out out/demo
 
 test: setup test-setup
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -n 2
 
 bench: setup
 	$(BIN)/pip install -q -e '.[bench]'
