@@ -298,7 +298,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" /
                     "frontend_latest.jsonl")
     args = ap.parse_args(argv)
-    sfm._silence()
+    sfm.quiet_pycolmap()
     args.work.mkdir(parents=True, exist_ok=True)
     found = sets(args.sets, args.work)
     rows: list[dict[str, Any]] = []

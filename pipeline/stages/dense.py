@@ -116,6 +116,7 @@ from pipeline.stages.dense_workspace import (
     write_depth_map,
     write_normal_map,
 )
+from pipeline.stages.sfm import quiet_pycolmap
 
 log = logging.getLogger(__name__)
 log.addHandler(logging.NullHandler())
@@ -237,10 +238,7 @@ def run(reconstruction, images_dir: Path, work_dir: Path, options: DenseOptions,
     when the model, the photos' bytes and the options are unchanged."""
     import pycolmap  # heavy: imported where it is used
 
-    try:
-        pycolmap.logging.minloglevel = 2
-    except AttributeError:  # pragma: no cover - older pycolmap
-        pass
+    quiet_pycolmap()
     say = progress or (lambda msg: log.info(msg))
     preset = options.resolved()
     cache = cache or StageCache(None)

@@ -69,7 +69,8 @@ class SfmResult:
     reconstruction: Any = None  # the pycolmap.Reconstruction
 
 
-def _silence() -> None:
+def quiet_pycolmap() -> None:
+    """pycolmap's own log lines only for errors (fusemap reports progress itself)."""
     import pycolmap  # heavy: imported where it is used
 
     try:
@@ -182,7 +183,7 @@ def run(images_dir: Path, names: list[str], work_dir: Path, options: SfmOptions,
     model of ``min_model_size`` images forms."""
     import pycolmap  # heavy: imported where it is used
 
-    _silence()
+    quiet_pycolmap()
     say = progress or (lambda msg: log.info(msg))
     cache = cache or StageCache(None)
     work_dir.mkdir(parents=True, exist_ok=True)

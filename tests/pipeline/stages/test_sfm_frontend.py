@@ -46,7 +46,7 @@ def _camera(c) -> tuple:
 
 def _colmap_features(images: Path, names: list[str], work: Path, **kw) -> Path:
     """pycolmap's own extraction of ``names``, for reference."""
-    sfm._silence()
+    sfm.quiet_pycolmap()
     db = work / "colmap.db"
     sfm._extract(db, images, names, sfm.SfmOptions(threads=1, **kw))
     return db
