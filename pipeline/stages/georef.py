@@ -44,7 +44,13 @@ Gauss-Newton covariance gives the scale's one sigma, ``scale_sigma_rel`` (of log
 relative), widened by sqrt(variance factor) when the positions scatter more about the fit than
 their sigmas say (a robust one: median of the squared normalised residuals / 0.455).  To first
 order sigma_rel = sigma_p / (s_spread sqrt(n)): the geotag noise against the centred cameras'
-spread.  While that is small the fit is trusted as it is.  When the noise swamps the spread
+spread.  Positions read off one fused track are not n independent priors: the track
+smooths the GNSS fixes over a window, so neighbouring photos share their errors.  Each prior's
+rows then count with its own share of the information (``CameraPriors.pos_info_share``, from
+:func:`pipeline.stages.priors.track_information_share`) in the covariance and the evidence
+below; the fit itself is unchanged.  Counting them as independent made the scale's sigma
+with a log 2-3x too small on bench_georef (errors of 2.5-3.3 sigma).  While the sigma is small
+the fit is trusted as it is.  When the noise swamps the spread
 the scale is not merely noisy but ill-posed, both ways (measured on three rendered hand-held
 sets, 12 photos 2.2 m apart, geotags 5 m / 8 m, 30 draws each; scale / truth):
 
@@ -151,6 +157,10 @@ class CameraPriors:
     #: barometric altitude above its take-off point), NaN where unknown, and their one sigma
     rel_height_m: NDArray[np.float64] | None = None
     rel_height_sigma_m: NDArray[np.float64] | None = None
+    #: (n, 3) the share of each position prior's information that is its own, in (0, 1]:
+    #: positions read off one smoothed track share their errors with their neighbours (see
+    #: :func:`pipeline.stages.priors.track_information_share`); None: every prior independent
+    pos_info_share: NDArray[np.float64] | None = None
 
 
 @dataclass
@@ -397,8 +407,13 @@ def estimate_similarity(centres: NDArray[np.float64], world_from_camera: NDArray
     x0 = np.zeros(7)
     sol = least_squares(resid, x0, loss=loss, f_scale=1.0, x_scale=x_scale)
     s, R, t = unpack(sol.x)
-    cov = _covariance(sol.jac)
     npos = 3 * int(have_p.sum())
+    # correlated position priors (one smoothed track) carry less than their count: their
+    # rows' information is their own share (the fit itself is unchanged)
+    share = (np.clip(priors.pos_info_share[have_p], 1e-6, 1.0).ravel()
+             if priors.pos_info_share is not None else np.ones(npos))
+    row_w = np.r_[np.sqrt(share), np.ones(len(sol.fun) - npos)]
+    cov = _covariance(sol.jac * row_w[:, None])
 
     # --- is the scale observed?  Its sigma and the likelihood ratio against the collapse
     r_pos = sol.fun[:npos]
@@ -413,7 +428,8 @@ def estimate_similarity(centres: NDArray[np.float64], world_from_camera: NDArray
     # (only its cost matters, to ~1e-3: without a compass its yaw is free, a flat valley)
     sol0 = least_squares(resid_collapse, sol.x[1:], loss=loss, f_scale=1.0,
                          x_scale=x_scale[1:], ftol=1e-6, max_nfev=100)
-    evidence = 2.0 * float(sol0.cost - sol.cost) / vf
+    # (the positions' evidence counted once: divided by their information's redundancy)
+    evidence = 2.0 * float(sol0.cost - sol.cost) / vf * float(share.mean())
     observable = bool(sigma_rel_fit <= SCALE_UNOBSERVABLE_SIGMA_REL
                       and evidence >= SCALE_MIN_EVIDENCE_CHI2)
     scale_report: dict = {
@@ -461,7 +477,8 @@ def estimate_similarity(centres: NDArray[np.float64], world_from_camera: NDArray
             sol = least_squares(resid_prior, np.r_[u_rule, sol.x[1:]],
                                 loss=_robust_loss(loss, 1), x_scale=x_scale)
             s, R, t = unpack(sol.x)
-            info = sol.jac.T @ sol.jac
+            jw = sol.jac * np.r_[row_w, 1.0][:, None]
+            info = jw.T @ jw
             info[0, 0] -= 1.0 / sig_fit**2  # the data's information, then the stated prior's
             sig_q = sig_rule if sig_rule is not None else max(sigma_rel_fit,
                                                               SCALE_UNOBSERVABLE_SIGMA_REL)

@@ -235,10 +235,41 @@ def relative_heights(metas: list[Any]
     return rel, np.where(np.isfinite(rel), BARO_RELATIVE_SIGMA_M, np.nan)
 
 
+def track_information_share(fused: Any, t_log: NDArray[np.float64],
+                            sigma_m: NDArray[np.float64]) -> NDArray[np.float64]:
+    """The share of its information that each of the fused track's positions at ``t_log``
+    (sigma ``sigma_m``, (n, 3)) holds on its own, per axis.
+
+    A fused position averages the GNSS fixes around it: with fixes of sigma s_f its sigma
+    s_t means it pools (s_f / s_t)^2 of them, so positions closer in time than that window
+    share their errors.  Over the photos' span the m accepted fixes then give
+    n_eff = 1 + sum_j (s_t / s_f,j)^2 independent positions, and each of the n photos'
+    priors holds min(1, n_eff / n) of its nominal information.  (The inertial engine's
+    variance factor, which widened the fixes, is applied to s_f; with no fixes known each
+    prior counts whole.)"""
+    n = t_log.size
+    ft = np.asarray(getattr(fused, "fix_t_unix_s", np.zeros(0)), dtype=float)
+    fs = np.asarray(getattr(fused, "fix_sigma_m", np.zeros((0, 3))), dtype=float)
+    if n < 2 or ft.size == 0 or fs.shape != (ft.size, 3):
+        return np.ones((n, 3))
+    rej = np.asarray(getattr(fused, "fix_rejected", np.zeros(ft.size, dtype=bool)), dtype=bool)
+    scale = np.asarray(fused.report.get("gnss_sigma_scale") or [1.0, 1.0, 1.0], dtype=float)
+    keep = (~rej if rej.shape == ft.shape else np.ones(ft.size, dtype=bool)) \
+        & (ft >= t_log.min()) & (ft <= t_log.max()) & np.all(np.isfinite(fs), axis=1)
+    if not keep.any():
+        return np.full((n, 3), 1.0 / n)  # one span of the track: one position's worth
+    s_fix = fs[keep] * scale[None, :]
+    s_track = np.median(sigma_m, axis=0)
+    n_eff = 1.0 + np.sum((s_track[None, :] / s_fix) ** 2, axis=0)
+    return np.broadcast_to(np.minimum(1.0, n_eff / n), (n, 3)).copy()
+
+
 def _fused_priors(fused: Any, sync: TimeSync, photo_t: NDArray[np.float64],
                   pos: NDArray[np.float64], sig: NDArray[np.float64], up: NDArray[np.float64],
-                  up_sig: NDArray[np.float64], sources: PriorSources) -> NDArray[np.float64]:
-    """Fill the photos inside the fused track's span from it; the position sigmas back."""
+                  up_sig: NDArray[np.float64], share: NDArray[np.float64],
+                  sources: PriorSources) -> NDArray[np.float64]:
+    """Fill the photos inside the fused track's span from it (and their information
+    ``share``); the position sigmas back."""
     if fused is None or sync.time_offset_s is None:
         return sig
     t_log = photo_t - sync.time_offset_s
@@ -249,6 +280,7 @@ def _fused_priors(fused: Any, sync: TimeSync, photo_t: NDArray[np.float64],
     for ax in range(3):
         pos[inside, ax] = np.interp(tl, fused.t_unix_s, fused.enu_m[:, ax])
         sig[inside, ax] = np.interp(tl, fused.t_unix_s, fused.sigma_enu_m[:, ax])
+    share[inside] = track_information_share(fused, tl, sig[inside])
     sig = np.maximum(sig, LEVER_ARM_SIGMA_M)
     Rwd = interpolate_rotations(fused.t_unix_s, fused.world_from_device, tl)
     up_dev = Rwd[:, 2, :]  # R^T e_z
@@ -292,7 +324,8 @@ def camera_priors(names: list[str], by_name: dict[str, Any], fused: Any, sync: T
     up = np.full((n, 3), np.nan)
     up_sig = np.full(n, np.nan)
     sources = PriorSources()
-    sig = _fused_priors(fused, sync, photo_t, pos, sig, up, up_sig, sources)
+    share = np.ones((n, 3))
+    sig = _fused_priors(fused, sync, photo_t, pos, sig, up, up_sig, share, sources)
     missing = ~np.all(np.isfinite(pos), axis=1)
     for i in np.nonzero(missing)[0]:
         m = by_name[names[i]]
@@ -341,4 +374,5 @@ def camera_priors(names: list[str], by_name: dict[str, Any], fused: Any, sync: T
                         np.where(np.isfinite(up_sig), up_sig, np.pi), compass,
                         compass_sig, heading_rad=heading, heading_sigma_rad=heading_sig,
                         heading_axis_cam=heading_axis, rel_height_m=rel,
-                        rel_height_sigma_m=rel_sig), sources
+                        rel_height_sigma_m=rel_sig,
+                        pos_info_share=share if np.any(share < 1.0) else None), sources

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 from dataclasses import replace
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -19,6 +20,7 @@ from pipeline.stages.georef import (
     ground_plane,
     umeyama,
 )
+from pipeline.stages.priors import track_information_share
 
 #: Monte Carlo against the Gauss-Newton predictive covariance: relative error of the sigmas
 max_sigma_rel_error = 0.15
@@ -135,6 +137,63 @@ def test_scale_sigma_matches_monte_carlo():
     emp = float(np.std(logs))
     assert abs(float(np.mean(sigmas)) / emp - 1) < max_sigma_rel_error, (np.mean(sigmas), emp)
     assert abs(float(np.mean(logs))) < 3 * emp / np.sqrt(200)  # no bias
+
+
+def _track_priors(enu, W_enu, rng, half_window_s=10.0):
+    """Positions read off a smoothed track: 30 photos over 58 s, each the mean of the 1 Hz
+    fixes (sigma 3/3/5 m) within +-half_window_s, so neighbours share their errors."""
+    n = len(enu)
+    t_photo, t_fix = np.linspace(0.0, 58.0, n), np.arange(0.0, 61.0)
+    s_fix = np.array([3.0, 3.0, 5.0])
+    noise = rng.normal(size=(t_fix.size, 3)) * s_fix
+    near = np.abs(t_fix[:, None] - t_photo[None]) <= half_window_s  # (fixes, photos)
+    err = (near.T @ noise) / near.sum(0)[:, None]
+    s_track = s_fix / np.sqrt(near.sum(0).mean())
+    fused = SimpleNamespace(fix_t_unix_s=t_fix, fix_sigma_m=np.tile(s_fix, (t_fix.size, 1)),
+                            fix_rejected=np.zeros(t_fix.size, dtype=bool), report={})
+    share = track_information_share(fused, t_photo, np.tile(s_track, (n, 1)))
+    return _priors(enu + err, W_enu, s_track, 2.0), share
+
+
+def test_scale_sigma_of_positions_from_one_track_covers_their_correlated_errors():
+    """Positions from one fused track: counted as independent, the scale's sigma is 2-3x too
+    small (2-sigma coverage ~50 %); with each prior's information share it matches the Monte
+    Carlo spread."""
+    enu, sfm, W_sfm, W_enu, (s_true, _, _) = _walk()
+    rng = np.random.default_rng(3)
+    logs, sig_own, sig_indep = [], [], []
+    for _ in range(200):
+        pr, share = _track_priors(enu, W_enu, rng)
+        assert np.all((share > 0.05) & (share < 0.3))  # n_eff ~4 of 30
+        indep = estimate_similarity(sfm, W_sfm, pr, loss="linear")
+        own = estimate_similarity(sfm, W_sfm, replace(pr, pos_info_share=share), loss="linear")
+        assert own.scale == pytest.approx(indep.scale, rel=1e-9)  # the fit is unchanged
+        assert own.report["scale_observable"] and not own.warnings
+        logs.append(np.log(own.scale / s_true))
+        sig_own.append(own.report["scale_sigma_rel"])
+        sig_indep.append(indep.report["scale_sigma_rel"])
+    emp = float(np.std(logs))
+    assert float(np.mean(sig_indep)) < 0.5 * emp  # the defect this guards against
+    assert abs(float(np.mean(sig_own)) / emp - 1) < max_sigma_rel_error, (np.mean(sig_own), emp)
+    cov2 = float(np.mean(np.abs(logs) <= 2 * np.asarray(sig_own)))
+    assert 0.88 <= cov2 <= 0.99, cov2
+
+
+def test_track_information_share_counts_the_fixes_under_the_photos():
+    """n_eff = 1 + sum (s_track / s_fix)^2 over the accepted fixes inside the photos' span,
+    the fixes' sigma widened by the engine's variance factor."""
+    t_fix = np.arange(0.0, 100.0)
+    rej = np.zeros(t_fix.size, dtype=bool)
+    rej[::10] = True  # 10 rejected
+    fused = SimpleNamespace(fix_t_unix_s=t_fix, fix_sigma_m=np.tile([3.0, 3.0, 5.0], (100, 1)),
+                            fix_rejected=rej, report={"gnss_sigma_scale": [1.0, 1.0, 2.0]})
+    t_photo = np.linspace(20.0, 59.0, 20)  # 40 fixes inside, 4 of them rejected
+    share = track_information_share(fused, t_photo, np.tile([0.6, 0.6, 1.0], (20, 1)))
+    want = (1.0 + 36 * np.array([0.6 / 3.0, 0.6 / 3.0, 1.0 / 10.0]) ** 2) / 20
+    assert np.allclose(share, want[None, :])
+    # no fixes known (a track from elsewhere): each prior counts whole
+    bare = SimpleNamespace(report={})
+    assert np.all(track_information_share(bare, t_photo, np.ones((20, 3))) == 1.0)
 
 
 #: an unobservable scale set by the rule must land within this factor of the truth
