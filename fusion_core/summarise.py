@@ -306,6 +306,57 @@ def zero_velocity(accel: SpecificForce, gyro: AngularRate | None, nodes_s: NDArr
     return VelocityFixes(ts, np.zeros((ts.size, 3)), np.full(3, sigma_m_s))
 
 
+#: a hand-held phone held still: its accelerometer varies by hand tremor (0.03-0.1 m/s^2 on
+#: a standing walker), its gyro by a few degrees per second; the walker sways a few cm/s
+HAND_HELD_ACCEL_STD_M_S2 = 0.15
+HAND_HELD_GYRO_STD_RAD_S = float(np.radians(3.0))
+HAND_HELD_TURN_RAD_S = float(np.radians(3.0))
+HAND_HELD_SIGMA_M_S = 0.05
+
+
+def _window_stats(t: NDArray[np.float64], x: NDArray[np.float64], nodes_s: NDArray[np.float64],
+                  window_s: float) -> tuple[NDArray[np.int64], NDArray[np.float64],
+                                            NDArray[np.float64]]:
+    """Sample count, per-axis mean and standard deviation of ``x`` in the window of
+    ``window_s`` around each node (running sums)."""
+    lo = np.searchsorted(t, nodes_s - window_s / 2)
+    hi = np.searchsorted(t, nodes_s + window_s / 2)
+    cnt = hi - lo
+    cs = np.vstack([np.zeros((1, 3)), np.cumsum(x, axis=0)])
+    cs2 = np.vstack([np.zeros((1, 3)), np.cumsum(x**2, axis=0)])
+    c = np.maximum(cnt, 1)[:, None]
+    mean = (cs[hi] - cs[lo]) / c
+    return cnt, mean, np.sqrt(np.maximum((cs2[hi] - cs2[lo]) / c - mean**2, 0.0))
+
+
+def hand_held_still(accel: SpecificForce, gyro: AngularRate, nodes_s: NDArray[np.float64],
+                    window_s: float = 1.0, g: float = 9.81,
+                    fixes: PositionFixes | None = None,
+                    exclude_s: NDArray[np.float64] | None = None) -> VelocityFixes:
+    """Near-zero-velocity updates where a hand-held phone is held still (its walker standing):
+    within ``window_s`` around the node every accelerometer axis varies by less than
+    ``HAND_HELD_ACCEL_STD_M_S2`` and |f| is within 0.15 m/s^2 of g, the gyro varies by less
+    than ``HAND_HELD_GYRO_STD_RAD_S`` and does not turn (mean rate below
+    ``HAND_HELD_TURN_RAD_S``), and, given ``fixes``, the GNSS track does not move.  Velocity 0
+    with sigma ``HAND_HELD_SIGMA_M_S`` (the walker's sway); no gyro-bias reading: the hand
+    turns the phone.  :func:`zero_velocity`'s nodes (``exclude_s``: a phone truly at rest)
+    are left out.  Walking shakes the phone by 1-3 m/s^2, so a walk is never taken for this;
+    a smooth constant-velocity ride is, by the IMU alone, which is why the GNSS overrules."""
+    nodes_s = np.asarray(nodes_s, dtype=float)
+    na, ma, sa = _window_stats(accel.t_s, accel.f_m_s2, nodes_s, window_s)
+    ng, mg, sg = _window_stats(gyro.t_s, gyro.w_rad_s, nodes_s, window_s)
+    still = (na >= 10) & (ng >= 10) & np.all(sa < HAND_HELD_ACCEL_STD_M_S2, axis=1) \
+        & (np.abs(np.linalg.norm(ma, axis=1) - g) < 0.15) \
+        & np.all(sg < HAND_HELD_GYRO_STD_RAD_S, axis=1) \
+        & (np.linalg.norm(mg, axis=1) < HAND_HELD_TURN_RAD_S)
+    if fixes is not None and fixes.t_s.size >= 3:
+        still &= ~_gnss_moving(nodes_s, fixes)
+    if exclude_s is not None and exclude_s.size:
+        still &= ~np.isin(nodes_s, exclude_s)
+    ts = nodes_s[still]
+    return VelocityFixes(ts, np.zeros((ts.size, 3)), np.full(3, HAND_HELD_SIGMA_M_S))
+
+
 def _gnss_moving(t_s: NDArray[np.float64], fixes: PositionFixes, half_window_s: float = 3.0,
                  min_speed_m_s: float = 0.3) -> NDArray[np.bool_]:
     """Where the GNSS track shows motion: the horizontal slope of a line fitted to the fixes

@@ -24,15 +24,19 @@ from fusion_core.inertial import (
     InertialStatus,
 )
 from fusion_core.rotation import heading_of
-from fusion_core.summarise import zero_velocity
+from fusion_core.summarise import hand_held_still, zero_velocity
 from pipeline.progress import progress
 from pipeline.stages.fix_check import fix_agreement
 from pipeline.stages.fuse_types import FuseOptions, FuseResult, FusionEngine, FusionStatus
+from pipeline.stages.steps import detect_steps
 
 __all__ = ["fuse_inertial", "gyro_at_rest"]
 
 log = logging.getLogger(__name__)
 log.addHandler(logging.NullHandler())
+
+#: the steps that make a log a walker's (then a phone held still is the walker standing)
+MIN_WALK_STEPS = 10
 
 
 def gyro_at_rest(gyro: AngularRate, t_s: NDArray[np.float64], sigma_rad_s: float,
@@ -61,6 +65,17 @@ def gyro_at_rest(gyro: AngularRate, t_s: NDArray[np.float64], sigma_rad_s: float
 
 
 
+def _overruled(zv: VelocityFixes, velocities: VelocityFixes | None) -> VelocityFixes:
+    """``zv`` without the nodes within 1.5 s of a fix's velocity: a fix showing speed
+    overrules a quiet IMU (a smooth drive is not rest)."""
+    if velocities is None or not velocities.t_s.size or not zv.t_s.size:
+        return zv
+    near = np.abs(velocities.t_s[np.clip(np.searchsorted(velocities.t_s, zv.t_s), 0,
+                                         velocities.t_s.size - 1)] - zv.t_s) < 1.5
+    sig = zv.sigma_m_s if np.ndim(zv.sigma_m_s) == 1 else zv.sigma_m_s[~near]
+    return VelocityFixes(zv.t_s[~near], zv.enu_m_s[~near], sig)
+
+
 def fuse_inertial(fixes: PositionFixes, accel: SpecificForce, gyro: AngularRate,
                   options: FuseOptions, t0: float, origin: dict[str, float],
                   headings: Headings | None = None, headings_source: str = "external headings",
@@ -81,19 +96,25 @@ def fuse_inertial(fixes: PositionFixes, accel: SpecificForce, gyro: AngularRate,
     imu = ImuSamples(accel.t_s, accel.f_m_s2, gyro.t_s, gyro.w_rad_s)
     # zero-velocity constant nodes where the IMU is quiet and the GNSS does not move
     vt, vz, vs = np.zeros(0), np.zeros((0, 3)), np.zeros((0, 3))
-    n_zv = 0
+    n_zv = n_hh = 0
     gt, gz, gs = np.zeros(0), np.zeros((0, 3)), np.zeros((0, 3))
     if options.zero_velocity:
         lo, hi = max(accel.t_s[0], gyro.t_s[0]), min(accel.t_s[-1], gyro.t_s[-1])
         grid = np.arange(lo, hi, 1.0 / options.rate_hz)
-        zv = zero_velocity(accel, gyro, grid, fixes=fixes)
-        if velocities is not None and velocities.t_s.size:
-            # a fix showing speed overrules a quiet IMU (a smooth drive is not rest)
-            near = np.abs(velocities.t_s[np.clip(np.searchsorted(velocities.t_s, zv.t_s), 0,
-                                                 velocities.t_s.size - 1)] - zv.t_s) < 1.5
-            zv = VelocityFixes(zv.t_s[~near], zv.enu_m_s[~near], zv.sigma_m_s[~near])
-        vt, vz, vs, n_zv = zv.t_s, zv.enu_m_s, np.broadcast_to(zv.sigma_m_s, zv.enu_m_s.shape), \
-            zv.t_s.size
+        zv = _overruled(zero_velocity(accel, gyro, grid, fixes=fixes), velocities)
+        # a hand-held phone held still (its walker standing) is near rest too, looser
+        # only in a walker's log (steps found): a smooth slow ride looks held still too
+        walking = options.hand_held_still and \
+            detect_steps(accel.t_s, accel.f_m_s2).count >= MIN_WALK_STEPS
+        hh = _overruled(hand_held_still(accel, gyro, grid, fixes=fixes, exclude_s=zv.t_s),
+                        velocities) if walking else VelocityFixes(
+            np.zeros(0), np.zeros((0, 3)), np.zeros(3))
+        o = np.argsort(np.r_[zv.t_s, hh.t_s], kind="stable")
+        vt = np.r_[zv.t_s, hh.t_s][o]
+        vz = np.zeros((vt.size, 3))
+        vs = np.vstack([np.broadcast_to(zv.sigma_m_s, zv.enu_m_s.shape),
+                        np.broadcast_to(hh.sigma_m_s, hh.enu_m_s.shape)])[o]
+        n_zv, n_hh = zv.t_s.size, hh.t_s.size
         gt, gz, gs = gyro_at_rest(gyro, zv.t_s, options.gyro_sigma_rad_s)
     n_gv = 0
     if velocities is not None and velocities.t_s.size:
@@ -185,7 +206,7 @@ def fuse_inertial(fixes: PositionFixes, accel: SpecificForce, gyro: AngularRate,
                     "accelerometer_samples": int(accel.t_s.size),
                     "gyroscope_samples": int(gyro.t_s.size)},
         "constant_nodes": {"gnss_fixes": int(ok.sum()), "zero_velocity": int(n_zv),
-                           "gnss_velocity": int(n_gv),
+                           "hand_held_still": int(n_hh), "gnss_velocity": int(n_gv),
                            "headings": 0 if headings is None else int(headings.t_s.size)},
         "gnss_fixes_rejected_3d": int(rejected.sum()),
         "gnss_sigma_scale": r.fix_sigma_scale.round(4).tolist(),

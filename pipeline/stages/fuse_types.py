@@ -108,6 +108,9 @@ class FuseOptions:
     max_imu_gap_s: float = option(
         0.5, "IMU gaps longer than this (s) are not bridged by preintegration", range=POSITIVE)
     zero_velocity: bool = option(True, "default mode: v = 0 where the IMU shows the phone at rest")
+    hand_held_still: bool = option(
+        True, "default mode: v = 0 +- 0.05 m/s where a hand-held phone is held still (hand "
+        "tremor, no turning, GNSS not moving)")
     heading_from_motion: bool = option(True, "resolve the heading from accelerometer + GNSS")
     refine_heading: bool = option(True, "default mode: profile the heading over the whole log")
     refine_rate_hz: float = option(

@@ -210,3 +210,24 @@ def test_heading_within_its_sigma_after_a_poor_first_smoothing_pass():
     assert res.report["heading"]["resolved"]
     assert np.max(err / res.heading_sigma_rad) < 2.0
     assert not any("Gauss-Newton" in w for w in res.report.get("warnings") or [])
+
+
+def test_a_walker_standing_phone_in_hand_is_held_still_and_a_smooth_ride_is_not(with_tremor):
+    """The inertial engine's near-zero-velocity nodes: a walk whose standing start shakes
+    with hand tremor (the strict rest test sees none) gets them, with the heading within 3 of
+    its sigmas; a smooth constant-velocity cruise (no steps, GNSS moving) never does."""
+    sim = with_tremor(simulate(SimulationOptions(scenario="walk", duration_s=90.0, seed=7)),
+                      until_s=5.0)
+    res = fuse_local(sim.gnss, sim.accel, sim.gyro, FuseOptions())
+    nodes = res.report["constant_nodes"]
+    assert nodes["zero_velocity"] == 0 and nodes["hand_held_still"] >= 40
+    ti = min(int(np.searchsorted(sim.truth_t_s, res.t_unix_s[-1])), sim.truth_t_s.size - 1)
+    err = np.degrees(np.angle(np.exp(1j * (heading_of(res.world_from_device[-1])
+                                           - heading_of(sim.truth_world_from_device[ti])))))
+    assert abs(err) < 3 * res.report["heading"]["sigma_deg_end"]
+    off = fuse_local(sim.gnss, sim.accel, sim.gyro, FuseOptions(hand_held_still=False))
+    assert off.report["constant_nodes"]["hand_held_still"] == 0
+    cruise = simulate(SimulationOptions(scenario="cruise", duration_s=60.0, seed=1))
+    res = fuse_local(cruise.gnss, cruise.accel, cruise.gyro, FuseOptions())
+    assert res.report["constant_nodes"]["hand_held_still"] == 0
+    assert res.report["constant_nodes"]["zero_velocity"] == 0

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from fusion_core.rotation import G
-from fusion_core.summarise import node_times, preintegrate, zero_velocity
+from fusion_core.summarise import hand_held_still, node_times, preintegrate, zero_velocity
 from pipeline.simulate.walk import SimulationOptions, simulate
 
 #: per-interval velocity-increment error allowed, in units of its predicted sigma
@@ -41,3 +41,24 @@ def test_zero_velocity_only_when_still():
     assert zv.t_s.size > 40  # the walker stands for the first 5 s
     assert speed.max() < 0.01
     assert zv.t_s.max() < 5.5
+
+
+def test_hand_held_still_finds_a_standing_walker_and_never_a_walk(with_tremor):
+    """A phone in a standing walker's hand (tremor 0.06 m/s^2, 1.5 deg/s: 10-30x the sensor
+    noise, as in the independent log) is not at rest for the strict test, but is held still;
+    the walk itself never is."""
+    sim = with_tremor(simulate(SimulationOptions(scenario="walk", seed=8, duration_s=30.0)),
+                      until_s=5.0)
+    nodes = node_times(0.0, 29.0, 10.0)
+    strict = zero_velocity(sim.accel, sim.gyro, nodes)
+    held = hand_held_still(sim.accel, sim.gyro, nodes, fixes=sim.gnss, exclude_s=strict.t_s)
+    assert strict.t_s.size < 5  # the tremor hides the rest from the strict test
+    assert held.t_s.size >= 30 and held.t_s.max() < 5.5  # 4 of the 5 standing seconds
+    speed = np.linalg.norm(_interp(held.t_s, sim.truth_t_s, sim.truth_velocity_m_s), axis=1)
+    assert speed.max() < 0.05
+    assert np.all(held.sigma_m_s == 0.05)
+    # without the tremor the strict test has the start, and held still adds nothing
+    plain = simulate(SimulationOptions(scenario="walk", seed=8, duration_s=30.0))
+    z = zero_velocity(plain.accel, plain.gyro, nodes)
+    assert hand_held_still(plain.accel, plain.gyro, nodes, fixes=plain.gnss,
+                           exclude_s=z.t_s).t_s.size <= 2
