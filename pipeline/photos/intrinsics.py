@@ -245,7 +245,9 @@ def check_focal(rec, metas_by_name: dict[str, Any], refine_focal: bool = True,
         if ch is not None and abs(ch) > FOCAL_WARN_CHANGE:
             what = (f"held at the EXIF value ({why[cid]})" if cid in hold else
                     f"kept ({why[cid]}; check the photos for digital zoom or cropping, or set "
-                    "[sfm] refine_focal = false to hold the EXIF value)")
+                    "[sfm] refine_focal = false to hold the EXIF value; with uncropped photos "
+                    "the model may have folded, an unlucky SfM start: try another [sfm] seed, "
+                    "e.g. 10)")
             warnings.append(
                 f"SfM's self-calibrated focal length of camera {cid} "
                 f"({r['focal_refined_px']:.1f} px) departs {ch:+.1%} from the photos' EXIF "
