@@ -13,7 +13,8 @@ from numpy.typing import NDArray
 
 from fusion_core import PositionFixes
 
-__all__ = ["FIX_FAR_SHARE", "FIX_WORST_SIGMA", "FixAgreement", "fix_agreement"]
+__all__ = ["FIX_FAR_SHARE", "FIX_WORST_SIGMA", "FixAgreement", "fix_agreement",
+           "widen_for_correlation"]
 
 #: accepted fixes beyond 3 sigma on an axis happen at 0.3 % per axis by chance: more than this
 #: share of them, or any beyond FIX_WORST_SIGMA, means the track and the fixes disagree
@@ -33,6 +34,10 @@ class FixAgreement:
     residual_m: NDArray[np.float64] = field(default_factory=lambda: np.zeros((0, 3)))
     #: ... over sqrt(sigma_fix^2 + sigma_track^2) per axis (NaN outside the track's span)
     normalised: NDArray[np.float64] = field(default_factory=lambda: np.zeros((0, 3)))
+    #: per axis: the lag-1 autocorrelation of the accepted fixes' normalised residuals, and
+    #: the factor on the track's sigma it calls for (1 where the residuals are white)
+    lag1: NDArray[np.float64] = field(default_factory=lambda: np.zeros(3))
+    sigma_factor: NDArray[np.float64] = field(default_factory=lambda: np.ones(3))
 
 
 def fix_agreement(fixes: PositionFixes, t_s: NDArray[np.float64], enu_m: NDArray[np.float64],
@@ -68,12 +73,72 @@ def fix_agreement(fixes: PositionFixes, t_s: NDArray[np.float64], enu_m: NDArray
                         f"track (worst {worst:.1f} sigma): the track or the fixes' stated "
                         "accuracy is wrong")
     dist = np.linalg.norm(fixes.enu_m - x, axis=1)
+    lag1, factor = _correlation(fixes.t_s[acc], z[acc])
     summary = {
         "normalised_rms": round(float(np.sqrt(np.mean(z[acc] ** 2))), 4) if acc.any() else None,
         "max_normalised": round(worst, 4),
         "beyond_3_sigma": n_far,
         "max_distance_m": round(float(np.max(dist[acc])), 3) if acc.any() else None,
-        "rejected_share": round(share, 4)}
+        "rejected_share": round(share, 4),
+        "lag1_autocorrelation": lag1.round(4).tolist(),
+        "sigma_factor": factor.round(4).tolist()}
     outside = ~within[:, None]
     return FixAgreement(agrees, warnings, summary,
-                        np.where(outside, np.nan, fixes.enu_m - x), np.where(outside, np.nan, z))
+                        np.where(outside, np.nan, fixes.enu_m - x), np.where(outside, np.nan, z),
+                        lag1, factor)
+
+
+#: the residuals' lag-1 autocorrelation must exceed this many of its white-noise sigmas
+#: (1 / sqrt(n)) to count
+CORRELATION_SIGNIFICANCE = 2.0
+#: the largest lag-1 autocorrelation used (the factor is finite)
+MAX_LAG1 = 0.99
+
+
+def _correlation(t_s: NDArray[np.float64], z: NDArray[np.float64]
+                 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Per axis, the lag-1 autocorrelation rho of normalised residuals ``z`` (fixes in time
+    order; pairs across a gap over 3x the median spacing skipped) and the factor
+    sqrt((1 + rho) / (1 - rho)) on the track's sigma (1 unless rho exceeds
+    ``CORRELATION_SIGNIFICANCE`` / sqrt(n))."""
+    lag1, factor = np.zeros(3), np.ones(3)
+    if t_s.size < 10:
+        return lag1, factor
+    o = np.argsort(t_s)
+    t, zz = t_s[o], z[o]
+    dt = np.diff(t)
+    pair = dt <= 3.0 * float(np.median(dt))
+    if pair.sum() < 8:
+        return lag1, factor
+    for k in range(3):
+        x = zz[:, k] - float(np.mean(zz[:, k]))
+        den = float(np.sum(x * x))
+        if den <= 0:
+            continue
+        rho = float(np.sum((x[1:] * x[:-1])[pair]) / den) * t.size / max(int(pair.sum()), 1)
+        lag1[k] = rho
+        if rho > CORRELATION_SIGNIFICANCE / np.sqrt(t.size):
+            r = min(rho, MAX_LAG1)
+            factor[k] = float(np.sqrt((1.0 + r) / (1.0 - r)))
+    return lag1, factor
+
+
+def widen_for_correlation(sigma_enu_m: NDArray[np.float64], check: FixAgreement,
+                          fix_sigma_m: NDArray[np.float64]) -> NDArray[np.float64]:
+    """The track's sigma widened where its fixes' errors are correlated in time.
+
+    The fusion takes the fixes' errors as independent; where they are not (a GNSS receiver's
+    errors drift over tens of seconds; a GoPro's 18 Hz fixes are consecutive readings of one
+    slowly moving error) its sigma counts (1 + rho) / (1 - rho) times too many independent
+    fixes.  Their accepted residuals' lag-1 autocorrelation rho shows it (on fusemap's
+    simulator, whose fixes are white, |rho| < 0.2 and nothing changes; the GoPro MAX walk has
+    0.95-0.98).  Each axis is widened by sqrt of that factor, but never beyond one fix's own
+    sigma (the fixes cannot say less than one of them)."""
+    f = np.asarray(check.sigma_factor, dtype=float)
+    if np.all(f <= 1.0):
+        return sigma_enu_m
+    cap = np.nanmedian(np.asarray(fix_sigma_m, dtype=float), axis=0) if len(fix_sigma_m) \
+        else np.full(3, np.inf)
+    wide = sigma_enu_m * f[None, :]
+    return np.where(f[None, :] > 1.0, np.minimum(wide, np.maximum(sigma_enu_m, cap[None, :])),
+                    sigma_enu_m)

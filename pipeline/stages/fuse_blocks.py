@@ -37,7 +37,7 @@ from fusion_core.summarise import (
     zero_velocity,
 )
 from pipeline.progress import progress
-from pipeline.stages.fix_check import fix_agreement
+from pipeline.stages.fix_check import fix_agreement, widen_for_correlation
 from pipeline.stages.fuse_types import (
     MAX_INERTIAL_GNSS_SIGMA_M,
     FuseOptions,
@@ -230,7 +230,6 @@ def fuse_blocks(fixes: PositionFixes, accel: SpecificForce | None, gyro: Angular
             "gyroscope_samples": 0 if gyro is None else gyro.t_s.size}.items()},
         "constant_nodes": graph.sensors(),
         "gnss_fixes_rejected_3d": int(n_rejected_3d),
-        "sigma_median_m": np.median(sx, axis=0).round(4).tolist(),
         "iterations": [r.iterations for r in solves],
         "converged": bool(all(r.converged for r in solves)),
         "heading": heading_part,
@@ -244,6 +243,8 @@ def fuse_blocks(fixes: PositionFixes, accel: SpecificForce | None, gyro: Angular
     if n_rejected_3d:
         rejected = ~np.isin(fixes.t_s, used["fixes"].t_s)
     check = fix_agreement(fixes, graph.t_s, x, sx, rejected)
+    sx = widen_for_correlation(sx, check, fixes.sigma_m)  # fixes correlated in time
+    report["sigma_median_m"] = np.median(sx, axis=0).round(4).tolist()
     report["gnss_fix_residuals"] = check.summary
     report["warnings"] = check.warnings
     report["track_agrees_with_fixes"] = check.agrees

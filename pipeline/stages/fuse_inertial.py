@@ -26,7 +26,7 @@ from fusion_core.inertial import (
 from fusion_core.rotation import heading_of
 from fusion_core.summarise import hand_held_still, zero_velocity
 from pipeline.progress import progress
-from pipeline.stages.fix_check import fix_agreement
+from pipeline.stages.fix_check import fix_agreement, widen_for_correlation
 from pipeline.stages.fuse_types import FuseOptions, FuseResult, FusionEngine, FusionStatus
 from pipeline.stages.steps import detect_steps
 
@@ -188,7 +188,8 @@ def fuse_inertial(fixes: PositionFixes, accel: SpecificForce, gyro: AngularRate,
         heading_part.pop("sigma_deg")
     if headings is not None:
         heading_part["constant_nodes"] = int(headings.t_s.size)
-    sx = r.sigma_enu_m
+    # the fixes' errors correlated in time: the track knows less than they count for
+    sx = widen_for_correlation(r.sigma_enu_m, check, fixes.sigma_m * r.fix_sigma_scale)
 
     def bias_part(b: NDArray[np.float64], s: NDArray[np.float64], scale: float,
                   unit: str) -> dict[str, Any]:
