@@ -42,7 +42,10 @@ The fit above is the maximum of the full likelihood with the priors' own sigmas 
 (the SfM centres are the precise regressors, the position priors the noisy targets).  Its
 Gauss-Newton covariance gives the scale's one sigma, ``scale_sigma_rel`` (of log s, i.e.
 relative), widened by sqrt(variance factor) when the positions scatter more about the fit than
-their sigmas say (a robust one: median of the squared normalised residuals / 0.455).  To first
+their sigmas say (a robust one: median of the squared normalised residuals / 0.455), and
+narrowed by it too when the sigmas were only assumed (``CameraPriors.pos_sigma_assumed``:
+geotags with no accuracy tag get ``[run] default_geotag_accuracy_m`` = 10 m, 4.4x a drone's
+1.5 m; the drone sets' scale sigma was 5.4-5.8 % for errors of 0.2-2.3 %).  To first
 order sigma_rel = sigma_p / (s_spread sqrt(n)): the geotag noise against the centred cameras'
 spread.  Positions read off one fused track are not n independent priors: the track
 smooths the GNSS fixes over a window, so neighbouring photos share their errors.  Each prior's
@@ -124,6 +127,10 @@ HANDHELD_CAMERA_HEIGHT_M = 1.5
 HANDHELD_CAMERA_HEIGHT_SIGMA_M = 0.25
 #: a ground plane's normal lies within this of the up the priors give
 GROUND_MAX_TILT_DEG = 40.0
+#: assumed geotag sigmas (no accuracy tag) may be narrowed by the fit's scatter down to this
+#: variance factor, given this many cameras at least
+MIN_ASSUMED_VARIANCE_FACTOR = 0.01
+MIN_CAMERAS_TO_NARROW = 8
 #: E[chi^2_1] median: a robust variance factor is median(r^2) / this
 _CHI2_1_MEDIAN = 0.4549364231195724
 
@@ -161,6 +168,10 @@ class CameraPriors:
     #: positions read off one smoothed track share their errors with their neighbours (see
     #: :func:`pipeline.stages.priors.track_information_share`); None: every prior independent
     pos_info_share: NDArray[np.float64] | None = None
+    #: every position prior's sigma is an assumed default (geotags that state no accuracy, as
+    #: DJI's do not): the positions' scatter about the fit may then narrow the scale's sigma
+    #: as well as widen it
+    pos_sigma_assumed: bool = False
 
 
 @dataclass
@@ -417,7 +428,10 @@ def estimate_similarity(centres: NDArray[np.float64], world_from_camera: NDArray
 
     # --- is the scale observed?  Its sigma and the likelihood ratio against the collapse
     r_pos = sol.fun[:npos]
-    vf = max(1.0, float(np.median(r_pos**2)) / _CHI2_1_MEDIAN)
+    vf = float(np.median(r_pos**2)) / _CHI2_1_MEDIAN
+    # a stated accuracy is the floor (a phone's own claim); an assumed one is only a start
+    vf = max(MIN_ASSUMED_VARIANCE_FACTOR, vf) if priors.pos_sigma_assumed \
+        and have_p.sum() >= MIN_CAMERAS_TO_NARROW else max(1.0, vf)
     sigma_rel_fit = float(np.sqrt(max(cov[0, 0], 0.0)) * np.sqrt(vf)) if cov is not None \
         else float("inf")
     u_collapse = float(np.log(1e-6))  # s = 1e-6 s0: every camera on one point

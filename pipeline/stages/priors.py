@@ -327,6 +327,7 @@ def camera_priors(names: list[str], by_name: dict[str, Any], fused: Any, sync: T
     share = np.ones((n, 3))
     sig = _fused_priors(fused, sync, photo_t, pos, sig, up, up_sig, share, sources)
     missing = ~np.all(np.isfinite(pos), axis=1)
+    assumed = tagged = 0  # geotags without an accuracy tag, of all geotags
     for i in np.nonzero(missing)[0]:
         m = by_name[names[i]]
         if m.lat_deg is None or m.lon_deg is None:
@@ -338,6 +339,8 @@ def camera_priors(names: list[str], by_name: dict[str, Any], fused: Any, sync: T
         e, nn, u = pymap3d.geodetic2enu(m.lat_deg, m.lon_deg, alt or origin["h_m"],
                                         origin["lat_deg"], origin["lon_deg"], origin["h_m"])
         acc = m.gps_accuracy_m or default_geotag_accuracy_m
+        assumed += m.gps_accuracy_m is None
+        tagged += 1
         pos[i] = (e, nn, u)
         sh = acc / HORIZONTAL_ACCURACY_PER_SIGMA
         sig[i] = (sh, sh, 1.5 * acc if alt is not None else UNKNOWN_POSITION_SIGMA_M)
@@ -370,9 +373,11 @@ def camera_priors(names: list[str], by_name: dict[str, Any], fused: Any, sync: T
     sources.gimbal_yaw_photos = int(np.isfinite(heading).sum())
     rel, rel_sig = relative_heights([by_name[k] for k in names])
     sources.relative_altitude_photos = int(np.isfinite(rel).sum()) if rel is not None else 0
-    return CameraPriors(pos, np.where(np.isfinite(sig), sig, UNKNOWN_POSITION_SIGMA_M), up,
-                        np.where(np.isfinite(up_sig), up_sig, np.pi), compass,
-                        compass_sig, heading_rad=heading, heading_sigma_rad=heading_sig,
-                        heading_axis_cam=heading_axis, rel_height_m=rel,
-                        rel_height_sigma_m=rel_sig,
-                        pos_info_share=share if np.any(share < 1.0) else None), sources
+    cam = CameraPriors(pos, np.where(np.isfinite(sig), sig, UNKNOWN_POSITION_SIGMA_M), up,
+                       np.where(np.isfinite(up_sig), up_sig, np.pi), compass,
+                       compass_sig, heading_rad=heading, heading_sigma_rad=heading_sig,
+                       heading_axis_cam=heading_axis, rel_height_m=rel,
+                       rel_height_sigma_m=rel_sig,
+                       pos_info_share=share if np.any(share < 1.0) else None,
+                       pos_sigma_assumed=bool(missing.all() and 0 < assumed == tagged))
+    return cam, sources

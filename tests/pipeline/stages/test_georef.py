@@ -179,6 +179,28 @@ def test_scale_sigma_of_positions_from_one_track_covers_their_correlated_errors(
     assert 0.88 <= cov2 <= 0.99, cov2
 
 
+def test_an_assumed_geotag_sigma_is_narrowed_to_the_scatter_a_stated_one_is_not():
+    """Geotags with no accuracy tag (a drone's) get the 10 m default, 4.4x their real 1.5 m:
+    the scale's sigma then follows the positions' scatter about the fit (Monte Carlo), while a
+    stated accuracy stays the floor."""
+    enu, sfm, W_sfm, W_enu, (s_true, _, _) = _walk()
+    rng = np.random.default_rng(5)
+    assumed = np.array([6.6, 6.6, 15.0])
+    logs, narrowed, stated = [], [], []
+    for _ in range(200):
+        pr = _priors(enu, W_enu, assumed, 2.0)
+        pr.pos_enu_m = enu + rng.normal(size=enu.shape) * np.array([1.5, 1.5, 2.5])
+        fit_stated = estimate_similarity(sfm, W_sfm, pr, loss="linear")
+        fit = estimate_similarity(sfm, W_sfm, replace(pr, pos_sigma_assumed=True),
+                                  loss="linear")
+        logs.append(np.log(fit.scale / s_true))
+        narrowed.append(fit.report["scale_sigma_rel"])
+        stated.append(fit_stated.report["scale_sigma_rel"])
+    emp = float(np.std(logs))
+    assert abs(float(np.mean(narrowed)) / emp - 1) < 0.25, (np.mean(narrowed), emp)
+    assert float(np.mean(stated)) > 3 * emp  # the stated (here: too wide) sigma is kept
+
+
 def test_track_information_share_counts_the_fixes_under_the_photos():
     """n_eff = 1 + sum (s_track / s_fix)^2 over the accepted fixes inside the photos' span,
     the fixes' sigma widened by the engine's variance factor."""
