@@ -23,7 +23,7 @@ def print_fuse_summary(args: argparse.Namespace, report: dict, project: Any) -> 
         ("GNSS fixes rejected", str(report.get("gnss_fixes_rejected_3d", 0))),
         ("status", str(report.get("status", "ok" if report["converged"] else "not converged"))),
         ("accuracy (median 1 sigma)", "n/a" if sig is None else
-         f"E {sig[0]:.2f} m, N {sig[1]:.2f} m, U {sig[2]:.2f} m"),
+         f"E {sig[0]:.2f} m, N {sig[1]:.2f} m, U {sig[2]:.2f} m" + widened(report)),
         ("heading", h["source"] + (f" (sigma {h['sigma_deg']:.1f} deg)"
                                    if h.get("sigma_deg") else "")),
         ("ENU origin", f"{o['lat_deg']:.7f}, {o['lon_deg']:.7f}, h {o['h_m']:.2f} m "
@@ -41,6 +41,17 @@ def print_fuse_summary(args: argparse.Namespace, report: dict, project: Any) -> 
         for w in report.get("warnings", []):
             print(f"warning: {w}")
     print_table(args, "fusemap fuse", rows, [str(project.output(n)) for n in report["outputs"]])
+
+
+def widened(report: dict) -> str:
+    """The accuracy line's note when the sigma was widened for fixes correlated in time
+    (report.json ``gnss_fix_residuals.sigma_factor``), else ""."""
+    f = (report.get("gnss_fix_residuals") or {}).get("sigma_factor") or [1.0, 1.0, 1.0]
+    if max(f) <= 1.0:
+        return ""
+    lag1 = report["gnss_fix_residuals"].get("lag1_autocorrelation") or []
+    return (" (widened: the fixes' errors are correlated in time, lag-1 "
+            + "/".join(f"{r:.2f}" for r in lag1) + ")")
 
 
 def print_table(args: argparse.Namespace, title: str, rows: list[tuple[str, str]],

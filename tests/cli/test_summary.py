@@ -6,7 +6,7 @@ import argparse
 import json
 from pathlib import Path
 
-from cli.summary import points_row, print_run_summary, rejected_rows
+from cli.summary import points_row, print_run_summary, rejected_rows, widened
 from pipeline.project import Project
 
 REPORT = {
@@ -48,3 +48,13 @@ def test_rows_and_points() -> None:
         "3 (gnss 2, gyro 1)"
     assert points_row({"points": 7, "sparse_points": 7, "dense": {"enabled": False}}) == \
         "7 sparse"
+
+
+def test_the_accuracy_line_says_when_correlated_fixes_widened_the_sigma() -> None:
+    white = {"gnss_fix_residuals": {"lag1_autocorrelation": [0.01, -0.1, 0.05],
+                                    "sigma_factor": [1.0, 1.0, 1.0]}}
+    assert widened(white) == "" and widened({}) == ""
+    gopro = {"gnss_fix_residuals": {"lag1_autocorrelation": [0.9513, 0.9835, 0.9787],
+                                    "sigma_factor": [6.33, 10.95, 9.65]}}
+    assert widened(gopro) == (" (widened: the fixes' errors are correlated in time, lag-1 "
+                              "0.95/0.98/0.98)")
