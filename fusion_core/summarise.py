@@ -267,53 +267,6 @@ def _max_sample_gap(ta: NDArray[np.float64], nodes: NDArray[np.float64]) -> NDAr
     return out
 
 
-def zero_velocity(accel: SpecificForce, gyro: AngularRate | None, nodes_s: NDArray[np.float64],
-                  window_s: float = 0.5, k_sigma: float = 2.5, g: float = 9.81,
-                  sigma_m_s: float = 0.005,
-                  fixes: PositionFixes | None = None) -> VelocityFixes:
-    """Zero-velocity updates at the rigid bodies whose window (``window_s`` around the node)
-    shows the phone at rest: every accelerometer axis varies by no more than ``k_sigma`` times
-    its noise sigma, |f| is within that of g, and the gyro varies by no more than k_sigma of
-    its sigma; and, given ``fixes``, the GNSS track does not show motion there.  The phone at
-    rest is the classic aid of inertial navigation: it pins the velocity the IMU alone lets
-    drift."""
-    t, f = accel.t_s, accel.f_m_s2
-    sa = float(np.mean(np.broadcast_to(np.asarray(accel.sigma_m_s2, dtype=float), (3,))))
-    lo = np.searchsorted(t, nodes_s - window_s / 2)
-    hi = np.searchsorted(t, nodes_s + window_s / 2)
-    cnt = hi - lo
-    cs = np.vstack([np.zeros((1, 3)), np.cumsum(f, axis=0)])
-    cs2 = np.vstack([np.zeros((1, 3)), np.cumsum(f**2, axis=0)])
-    ok = cnt >= 5
-    c = np.maximum(cnt, 1)[:, None]
-    mean = (cs[hi] - cs[lo]) / c
-    var = np.maximum((cs2[hi] - cs2[lo]) / c - mean**2, 0.0)
-    still = ok & np.all(np.sqrt(var) < k_sigma * sa, axis=1) & (
-        np.abs(np.linalg.norm(mean, axis=1) - g) < k_sigma * sa + 0.05)
-    if gyro is not None and gyro.t_s.size > 5:
-        tw, w = gyro.t_s, gyro.w_rad_s
-        lo = np.searchsorted(tw, nodes_s - window_s / 2)
-        hi = np.searchsorted(tw, nodes_s + window_s / 2)
-        cw = np.vstack([np.zeros((1, 3)), np.cumsum(w, axis=0)])
-        cw2 = np.vstack([np.zeros((1, 3)), np.cumsum(w**2, axis=0)])
-        c = np.maximum(hi - lo, 1)[:, None]
-        m = (cw[hi] - cw[lo]) / c
-        v = np.maximum((cw2[hi] - cw2[lo]) / c - m**2, 0.0)
-        still &= (hi - lo >= 5) & np.all(np.sqrt(v) < k_sigma * gyro.sigma_rad_s, axis=1)
-    if fixes is not None and fixes.t_s.size >= 3:
-        still &= ~_gnss_moving(nodes_s, fixes)
-    ts = nodes_s[still]
-    return VelocityFixes(ts, np.zeros((ts.size, 3)), np.full(3, sigma_m_s))
-
-
-#: a hand-held phone held still: its accelerometer varies by hand tremor (0.03-0.1 m/s^2 on
-#: a standing walker), its gyro by a few degrees per second; the walker sways a few cm/s
-HAND_HELD_ACCEL_STD_M_S2 = 0.15
-HAND_HELD_GYRO_STD_RAD_S = float(np.radians(3.0))
-HAND_HELD_TURN_RAD_S = float(np.radians(3.0))
-HAND_HELD_SIGMA_M_S = 0.05
-
-
 def _window_stats(t: NDArray[np.float64], x: NDArray[np.float64], nodes_s: NDArray[np.float64],
                   window_s: float) -> tuple[NDArray[np.int64], NDArray[np.float64],
                                             NDArray[np.float64]]:
@@ -327,6 +280,37 @@ def _window_stats(t: NDArray[np.float64], x: NDArray[np.float64], nodes_s: NDArr
     c = np.maximum(cnt, 1)[:, None]
     mean = (cs[hi] - cs[lo]) / c
     return cnt, mean, np.sqrt(np.maximum((cs2[hi] - cs2[lo]) / c - mean**2, 0.0))
+
+
+def zero_velocity(accel: SpecificForce, gyro: AngularRate | None, nodes_s: NDArray[np.float64],
+                  window_s: float = 0.5, k_sigma: float = 2.5, g: float = 9.81,
+                  sigma_m_s: float = 0.005,
+                  fixes: PositionFixes | None = None) -> VelocityFixes:
+    """Zero-velocity updates at the rigid bodies whose window (``window_s`` around the node)
+    shows the phone at rest: every accelerometer axis varies by no more than ``k_sigma`` times
+    its noise sigma, |f| is within that of g, and the gyro varies by no more than k_sigma of
+    its sigma; and, given ``fixes``, the GNSS track does not show motion there.  The phone at
+    rest is the classic aid of inertial navigation: it pins the velocity the IMU alone lets
+    drift."""
+    sa = float(np.mean(np.broadcast_to(np.asarray(accel.sigma_m_s2, dtype=float), (3,))))
+    cnt, mean, std = _window_stats(accel.t_s, accel.f_m_s2, nodes_s, window_s)
+    still = (cnt >= 5) & np.all(std < k_sigma * sa, axis=1) & (
+        np.abs(np.linalg.norm(mean, axis=1) - g) < k_sigma * sa + 0.05)
+    if gyro is not None and gyro.t_s.size > 5:
+        n_g, _, std_g = _window_stats(gyro.t_s, gyro.w_rad_s, nodes_s, window_s)
+        still &= (n_g >= 5) & np.all(std_g < k_sigma * gyro.sigma_rad_s, axis=1)
+    if fixes is not None and fixes.t_s.size >= 3:
+        still &= ~_gnss_moving(nodes_s, fixes)
+    ts = nodes_s[still]
+    return VelocityFixes(ts, np.zeros((ts.size, 3)), np.full(3, sigma_m_s))
+
+
+#: a hand-held phone held still: its accelerometer varies by hand tremor (0.03-0.1 m/s^2 on
+#: a standing walker), its gyro by a few degrees per second; the walker sways a few cm/s
+HAND_HELD_ACCEL_STD_M_S2 = 0.15
+HAND_HELD_GYRO_STD_RAD_S = float(np.radians(3.0))
+HAND_HELD_TURN_RAD_S = float(np.radians(3.0))
+HAND_HELD_SIGMA_M_S = 0.05
 
 
 def hand_held_still(accel: SpecificForce, gyro: AngularRate, nodes_s: NDArray[np.float64],
