@@ -81,7 +81,7 @@ def bench_seed(seed: int, threads: int = 1, options: DroneOptions | None = None,
                    # the scale's own one sigma, and the flying height's it implies
                    "scale_sigma_pct": _round(100.0 * g["scale_sigma_rel"]),
                    "flying_height_sigma_m": _round(g["scale_sigma_rel"] * abs(
-                       score["flying_height_error_m"] + DroneOptions().altitude_m)),
+                       score["flying_height_error_m"] + opts.altitude_m)),
                    **{f"sfm_{k}": rep.get("sfm", {}).get(k)
                       for k in ("focal_held", "focal_rule", "scene_relief")},
                    "levelled_with": g["priors"]["up"],

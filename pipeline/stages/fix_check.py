@@ -139,6 +139,5 @@ def widen_for_correlation(sigma_enu_m: NDArray[np.float64], check: FixAgreement,
         return sigma_enu_m
     cap = np.nanmedian(np.asarray(fix_sigma_m, dtype=float), axis=0) if len(fix_sigma_m) \
         else np.full(3, np.inf)
-    wide = sigma_enu_m * f[None, :]
-    return np.where(f[None, :] > 1.0, np.minimum(wide, np.maximum(sigma_enu_m, cap[None, :])),
-                    sigma_enu_m)
+    # (an axis with factor 1 keeps its sigma: min(s, max(s, cap)) = s)
+    return np.minimum(sigma_enu_m * f[None, :], np.maximum(sigma_enu_m, cap[None, :]))

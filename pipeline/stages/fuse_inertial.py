@@ -102,13 +102,16 @@ def fuse_inertial(fixes: PositionFixes, accel: SpecificForce, gyro: AngularRate,
         lo, hi = max(accel.t_s[0], gyro.t_s[0]), min(accel.t_s[-1], gyro.t_s[-1])
         grid = np.arange(lo, hi, 1.0 / options.rate_hz)
         zv = _overruled(zero_velocity(accel, gyro, grid, fixes=fixes), velocities)
-        # a hand-held phone held still (its walker standing) is near rest too, looser
-        # only in a walker's log (steps found): a smooth slow ride looks held still too
-        walking = options.hand_held_still and \
-            detect_steps(accel.t_s, accel.f_m_s2).count >= MIN_WALK_STEPS
-        hh = _overruled(hand_held_still(accel, gyro, grid, fixes=fixes, exclude_s=zv.t_s),
-                        velocities) if walking else VelocityFixes(
-            np.zeros(0), np.zeros((0, 3)), np.zeros(3))
+        # a hand-held phone held still (its walker standing) is near rest too, looser; only
+        # in a walker's log (steps found, looked for only then): a smooth slow ride looks
+        # held still too
+        hh = VelocityFixes(np.zeros(0), np.zeros((0, 3)), np.zeros(3))
+        if options.hand_held_still:
+            held = _overruled(hand_held_still(accel, gyro, grid, fixes=fixes,
+                                              exclude_s=zv.t_s), velocities)
+            if held.t_s.size and \
+                    detect_steps(accel.t_s, accel.f_m_s2).count >= MIN_WALK_STEPS:
+                hh = held
         o = np.argsort(np.r_[zv.t_s, hh.t_s], kind="stable")
         vt = np.r_[zv.t_s, hh.t_s][o]
         vz = np.zeros((vt.size, 3))

@@ -256,11 +256,9 @@ def track_information_share(fused: Any, t_log: NDArray[np.float64],
     scale = np.asarray(fused.report.get("gnss_sigma_scale") or [1.0, 1.0, 1.0], dtype=float)
     keep = (~rej if rej.shape == ft.shape else np.ones(ft.size, dtype=bool)) \
         & (ft >= t_log.min()) & (ft <= t_log.max()) & np.all(np.isfinite(fs), axis=1)
-    if not keep.any():
-        return np.full((n, 3), 1.0 / n)  # one span of the track: one position's worth
     s_fix = fs[keep] * scale[None, :]
     s_track = np.median(sigma_m, axis=0)
-    n_eff = 1.0 + np.sum((s_track[None, :] / s_fix) ** 2, axis=0)
+    n_eff = 1.0 + np.sum((s_track[None, :] / s_fix) ** 2, axis=0)  # no fixes: 1 position
     return np.broadcast_to(np.minimum(1.0, n_eff / n), (n, 3)).copy()
 
 
