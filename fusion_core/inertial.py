@@ -55,7 +55,9 @@ comes from the chosen mode (or from the mixture's circular spread while unresolv
 After the solve every accepted fix is checked against the track: when the track leaves the
 fixes beyond what its sigmas allow, or more than ``max_rejected_share`` of the fixes are
 rejected, the forward pass is re-initialised from the GNSS with widened uncertainty and the
-chain solved again; if it still fails the result says so (``status``).
+chain solved again; if it still fails the result says so (``status``): ``diverged`` when
+the accepted fixes' residuals are too large, ``many fixes rejected`` when they agree and only
+the rejected share is over the bound (true outliers, or a stretch the track does not follow).
 """
 
 from __future__ import annotations
@@ -88,6 +90,9 @@ class InertialStatus(enum.Enum):
     OK = "ok"
     RECOVERED = "recovered after re-initialising from the GNSS"
     DIVERGED = "diverged: the track leaves the GNSS fixes beyond their sigma"
+    #: the track agrees with the fixes it accepted, but more than ``max_rejected_share`` of
+    #: them were rejected: outliers, or a stretch the track does not follow
+    MANY_REJECTED = "many fixes rejected: the track agrees with the rest"
 
 
 @dataclass
@@ -1042,8 +1047,15 @@ class InertialEngine:
                 passes += passes2
                 share, rms = share2, rms2
                 gn_step = self.gn_step_m
-            status = InertialStatus.RECOVERED if ok2 else InertialStatus.DIVERGED
-            if not ok2:
+            if ok2:
+                status = InertialStatus.RECOVERED
+            elif rms <= o.max_normalised_rms:
+                # only the share fails: the accepted fixes sit where their sigma says
+                status = InertialStatus.MANY_REJECTED
+                messages.append(f"still {share:.0%} of fixes rejected after re-initialising; "
+                                f"the accepted ones agree ({rms:.1f} sigma RMS)")
+            else:
+                status = InertialStatus.DIVERGED
                 messages.append(f"still {share:.0%} of fixes rejected and residuals "
                                 f"{rms:.1f} sigma RMS after re-initialising")
         converged = o.iterations <= 0 or gn_step < o.gn_tolerance_m

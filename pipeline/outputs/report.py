@@ -55,3 +55,17 @@ def report_files(report: dict[str, Any]) -> tuple[bytes, bytes]:
 def read_json(path: Path | str) -> Any:
     """A JSON output read back."""
     return json.loads(Path(path).read_text(encoding="utf-8"))
+
+
+def fix_counts(fusion: dict[str, Any]) -> tuple[int, int]:
+    """(rejected, checked): the GNSS fixes the fusion rejected, of those it checked against
+    its track (the fixes inside the IMU's span), from a fusion's report.json part: the one
+    pair of counts the summary and report.html show."""
+    res = fusion.get("gnss_fix_residuals") or {}
+    rejected = int(res.get("rejected", fusion.get("gnss_fixes_rejected_3d", 0)) or 0)
+    checked = res.get("fixes_checked")
+    if checked is None:
+        checked = (fusion.get("constant_nodes") or {}).get("gnss_fixes")
+    if checked is None:
+        checked = (fusion.get("sensors") or {}).get("gnss_fixes", 0)
+    return rejected, int(checked)

@@ -29,6 +29,7 @@ from typing import Any
 import numpy as np
 
 from pipeline.outputs.atomic import atomic_write
+from pipeline.outputs.report import fix_counts
 from pipeline.outputs.report_figures import (
     height_figure,
     plan_figure,
@@ -134,6 +135,14 @@ def _get(report: Mapping[str, Any], *path: str) -> Any:
     return d
 
 
+def _fusion_part(report: Mapping[str, Any]) -> dict[str, Any] | None:
+    """The fusion's report.json part: the report itself (fuse) or its "log" (run)."""
+    if "gnss_fixes_rejected_3d" in report:
+        return dict(report)
+    log_part = report.get("log")
+    return dict(log_part) if isinstance(log_part, Mapping) else None
+
+
 def _either(report: Mapping[str, Any], *path: str) -> Any:
     """A value at the top level, else under "log" (run reports nest the fusion's part)."""
     v = _get(report, *path)
@@ -163,10 +172,10 @@ def _warnings(report: Mapping[str, Any], gnss, notes: Sequence[str]) -> list[tup
         out.append(("warn", f"{total} log row(s) skipped when reading:<ul>{items}</ul>"))
     for f in _either(report, "files_skipped") or []:
         out.append(("warn", f"log file skipped: {_esc(f)}"))
-    n_rej = _either(report, "gnss_fixes_rejected_3d")
+    fusion = _fusion_part(report)
+    n_rej, n_checked = fix_counts(fusion) if fusion is not None else (0, 0)
     if n_rej:
-        n_all = _either(report, "sensors", "gnss_fixes")
-        out.append(("warn", f"{_esc(n_rej)} of {_esc(n_all)} GNSS fixes rejected as outliers "
+        out.append(("warn", f"{n_rej} of {n_checked} GNSS fixes rejected as outliers "
                             "by the fusion"))
     elif gnss is not None and rejected_mask(gnss).any():
         out.append(("warn", f"{int(rejected_mask(gnss).sum())} GNSS fixes beyond the fusion's "
@@ -209,9 +218,12 @@ def _summary(report: Mapping[str, Any], track, gnss) -> list[tuple[str, str]]:
         if v is not None:
             items.append((label, fmt.format(v)))
     n = _either(report, "sensors", "gnss_fixes")
-    if n is not None:
-        rej = _either(report, "gnss_fixes_rejected_3d")
-        items.append(("GNSS fixes", f"{n}" + (f" ({rej} rejected)" if rej else "")))
+    fusion = _fusion_part(report)
+    if n is not None and fusion is not None:
+        rej, checked = fix_counts(fusion)
+        inside = f", {checked} in the IMU's span" if checked != n else ""
+        items.append(("GNSS fixes", f"{n}" + (f" ({rej} of {checked} rejected{inside})"
+                                               if rej else "")))
     for label, path in (("rigid bodies", ("rigid_bodies",)), ("fuse mode", ("mode",))):
         v = _either(report, *path)
         if v is not None:

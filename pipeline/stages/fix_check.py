@@ -63,8 +63,9 @@ def fix_agreement(fixes: PositionFixes, t_s: NDArray[np.float64], enu_m: NDArray
     if share > max_rejected_share:
         agrees = False
         warnings.append(f"{int((rejected & inside).sum())} of {n_used} GNSS fixes rejected as "
-                        f"outliers ({share:.0%}, more than {max_rejected_share:.0%}): the log "
-                        "disagrees with its own fixes")
+                        f"outliers ({share:.0%}, more than {max_rejected_share:.0%}): the fixes "
+                        "hold many outliers, or the track misses a stretch of them (see the "
+                        "rejected fixes in report.html)")
     worst = float(np.max(np.abs(z[acc]))) if acc.any() else 0.0
     n_far = int(np.sum(np.any(np.abs(z[acc]) > 3.0, axis=1))) if acc.any() else 0
     if acc.any() and (n_far > max(2, FIX_FAR_SHARE * acc.sum()) or worst > FIX_WORST_SIGMA):
@@ -79,6 +80,8 @@ def fix_agreement(fixes: PositionFixes, t_s: NDArray[np.float64], enu_m: NDArray
         "max_normalised": round(worst, 4),
         "beyond_3_sigma": n_far,
         "max_distance_m": round(float(np.max(dist[acc])), 3) if acc.any() else None,
+        "fixes_checked": n_used,
+        "rejected": int((rejected & inside).sum()),
         "rejected_share": round(share, 4),
         "lag1_autocorrelation": lag1.round(4).tolist(),
         "sigma_factor": factor.round(4).tolist()}

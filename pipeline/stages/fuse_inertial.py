@@ -143,8 +143,15 @@ def fuse_inertial(fixes: PositionFixes, accel: SpecificForce, gyro: AngularRate,
     rejected = r.fix_rejected
     outside = r.fix_node < 0
     ok = ~outside
-    warnings: list[str] = list(r.messages) if r.status is not InertialStatus.OK else []
-    if not r.gn_converged and r.status is InertialStatus.OK:
+    # the engine's own account of a failed first solve; when only the rejected share fails,
+    # the fix check's warning below says it with the counts, and the account goes to the log
+    warnings: list[str] = []
+    if r.status in (InertialStatus.RECOVERED, InertialStatus.DIVERGED):
+        warnings += r.messages
+    elif r.status is InertialStatus.MANY_REJECTED:
+        for m in r.messages:
+            log.info("fusion: %s", m)
+    if not r.gn_converged and r.status in (InertialStatus.OK, InertialStatus.MANY_REJECTED):
         warnings += [m for m in r.messages if m.startswith("the Gauss-Newton")]
     if r.status is InertialStatus.DIVERGED:
         warnings.append("the fused track diverged from the GNSS fixes: positions are not "

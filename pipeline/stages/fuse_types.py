@@ -61,6 +61,7 @@ class FusionStatus(enum.StrEnum):
     OK = InertialStatus.OK.value
     RECOVERED = InertialStatus.RECOVERED.value
     DIVERGED = InertialStatus.DIVERGED.value
+    MANY_REJECTED = InertialStatus.MANY_REJECTED.value
     NOT_CONVERGED = "not converged"  # the blocks: a solve ran out of sweeps
 
     @classmethod

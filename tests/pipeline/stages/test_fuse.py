@@ -116,6 +116,40 @@ def test_good_log_has_no_warnings_and_a_jump_is_reported():
     assert bad.report["gnss_fixes_rejected_3d"] == int(bad.fix_rejected.sum())
 
 
+
+def test_many_true_outliers_are_not_called_a_divergence():
+    """A walk whose GNSS holds 15 % outliers (no standing start, drifting IMU biases) fuses
+    well: the fusion rejects exactly the moved fixes and the track agrees with the rest.  That
+    is more than the 10 % the check allows, so the report says so, once, with the counts the
+    summary and report.html show, but its status is "many fixes rejected", not "diverged"."""
+    from pipeline.outputs.report import fix_counts
+    from pipeline.stages.fuse_types import FusionStatus
+
+    sim = simulate(SimulationOptions(
+        scenario="walk", seed=4, outlier_fraction=0.15, start_still_s=0.0,
+        accel_bias_m_s2=(0.05, -0.03, 0.02), gyro_bias_rad_s=tuple(np.radians([0.03, -0.02, 0.01])),
+        accel_bias_rw=0.002, gyro_bias_rw=2e-5))
+    res = fuse_local(sim.gnss, sim.accel, sim.gyro, FuseOptions())
+    rep = res.report
+    assert res.status is FusionStatus.MANY_REJECTED
+    assert rep["converged"] is True and rep["track_agrees_with_fixes"] is False
+    rejected, checked = fix_counts(rep)
+    assert rejected == int(res.fix_rejected.sum()) == rep["gnss_fixes_rejected_3d"]
+    n_out = int(sim.gnss_outlier.sum())
+    assert rejected / checked > 0.10 and n_out / checked > 0.10
+    # the rejected fixes are the moved ones (at most one either way)
+    assert int(np.sum(res.fix_rejected & ~sim.gnss_outlier)) <= 1
+    assert int(np.sum(~res.fix_rejected & sim.gnss_outlier)) <= 1
+    share = [w for w in rep["warnings"] if "rejected as outliers" in w]
+    assert len(share) == 1 and share[0].startswith(f"{rejected} of {checked} ")
+    assert not any("diverged" in w for w in rep["warnings"])
+    truth = np.column_stack([np.interp(sim.gnss.t_s, sim.truth_t_s, sim.truth_enu_m[:, k])
+                             for k in range(3)])
+    x = np.column_stack([np.interp(sim.gnss.t_s, res.t_unix_s, res.enu_m[:, k])
+                         for k in range(3)])
+    raw = float(np.sqrt(np.mean(np.sum((sim.gnss.enu_m - truth) ** 2, axis=1))))
+    assert float(np.sqrt(np.mean(np.sum((x - truth) ** 2, axis=1)))) < 0.3 * raw
+
 #: residuals the result carries are the fix minus the track interpolated at the fix's time:
 #: equal to float rounding
 residual_atol_m = 1e-9
