@@ -100,7 +100,7 @@ class _StageClock:
         setattr(owner, name, timed)
 
     def __enter__(self) -> _StageClock:
-        self.wrap(sfm, "_extract", "extract")
+        self.wrap(sfm, "extract_colmap", "extract")
         self.wrap(sfm_frontend, "extract", "extract")
         self.wrap(sfm, "_match", "match")
         self.wrap(sfm_frontend, "match", "match")

@@ -247,6 +247,8 @@ def _gtsam_part(truth: Truth, t_fix: np.ndarray, solve_args: tuple, rw: dict[str
         out[f"{key}_rmse_h_m"] = sc["rmse_h_m"]
         out[f"{key}_rmse_v_m"] = sc["rmse_v_m"]
         out[f"{key}_heading_err_end_deg"] = sc["heading_err_end_deg"]
+        out[f"{key}_heading_sigma_end_deg"] = (None if g.heading_sigma_end_rad is None
+                                               else _r(float(np.degrees(g.heading_sigma_end_rad))))
         out[f"{key}_s"] = _r(g.seconds)
         out[f"{key}_iterations"] = g.iterations
     out["gtsam_bias_rw"] = rw

@@ -61,6 +61,9 @@ class GtsamResult:
     gyro_bias_rad_s: np.ndarray | None = None  # (n,3) estimated gyro bias
     has_gnss: np.ndarray | None = None  # (n,) bool: keyframe carries a GPSFactor
     bias_model: str = "constant"  # the bias model solved with (see ``solve``)
+    #: GTSAM's own one-sigma of the heading (rotation about world up) at the last keyframe,
+    #: from its marginal covariance at the solution (None if the marginal failed)
+    heading_sigma_end_rad: float | None = None
 
 
 # --------------------------------------------------------------------------------------------
@@ -437,6 +440,15 @@ def solve(accel_t_s, accel_m_s2, gyro_t_s, gyro_rad_s, gnss_t_s, gnss_enu_m, gns
     res, iters, err = _lm(graph, values, max_iterations=max_iterations)
 
     poses = [res.atPose3(X(k)) for k in range(n)]
+    heading_sigma_end = None
+    try:
+        # Pose3's tangent is (rotation, translation) in the body frame: rotate the rotation
+        # block to the world and read its up axis
+        cov = gtsam.Marginals(graph, res).marginalCovariance(X(n - 1))[:3, :3]
+        Rn = poses[-1].rotation().matrix()
+        heading_sigma_end = float(np.sqrt(max((Rn @ cov @ Rn.T)[2, 2], 0.0)))
+    except RuntimeError:
+        pass
     biases = [res.atConstantBias(bias_key(k)) for k in range(n)]
     return GtsamResult(
         t_s=kt,
@@ -450,6 +462,7 @@ def solve(accel_t_s, accel_m_s2, gyro_t_s, gyro_rad_s, gnss_t_s, gnss_enu_m, gns
         gyro_bias_rad_s=np.array([b.gyroscope() for b in biases]),
         has_gnss=fix_of >= 0,
         bias_model=bias_model,
+        heading_sigma_end_rad=heading_sigma_end,
     )
 
 

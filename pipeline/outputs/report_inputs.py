@@ -17,9 +17,10 @@ import pymap3d
 from numpy.typing import NDArray
 
 from fusion_core.rotation import G, interpolate_rotations, log_so3
+from pipeline.io import GnssFixes
 from pipeline.outputs.geojson import read_cameras_geojson
 from pipeline.stages.fuse_types import FuseOptions
-from pipeline.stages.fusion_inputs import gnss_enu
+from pipeline.stages.fusion_inputs import FusionInputs, gnss_enu
 
 #: a GNSS fix whose up sigma is this or more has no height (the fusion gives those 1e4 m)
 NO_HEIGHT_SIGMA_M = 1e3
@@ -36,7 +37,7 @@ def track_from_fused(fused: Any) -> dict[str, NDArray[np.float64]]:
 
 
 
-def gnss_from_streams(streams: Mapping[str, Any] | Any, origin: Mapping[str, float], *,
+def gnss_from_streams(streams: FusionInputs | GnssFixes, origin: Mapping[str, float], *,
                       fused: Any = None, options: Any = None) -> dict[str, Any] | None:
     """The GNSS fixes of :func:`pipeline.stages.fuse.load_log`'s streams (or a
     :class:`pipeline.io.GnssFixes`) in ENU about ``origin``, as the fusion saw them.
@@ -47,7 +48,7 @@ def gnss_from_streams(streams: Mapping[str, Any] | Any, origin: Mapping[str, flo
     the fixes the fusion rejected: its own mask
     (:attr:`pipeline.stages.fuse.FuseResult.fix_rejected`, the one source of every rejected-fix
     count), matched by time; never a second screening (None without the fusion's mask)."""
-    g = streams.get("gnss") if isinstance(streams, Mapping) else streams
+    g = streams.gnss if isinstance(streams, FusionInputs) else streams
     if g is None or g.t_s.size == 0:
         return None
     _, _, sigma = gnss_enu(g, options or FuseOptions())
@@ -65,7 +66,7 @@ def gnss_from_streams(streams: Mapping[str, Any] | Any, origin: Mapping[str, flo
     return out
 
 
-def residuals_from_fused(fused: Any, streams: Mapping[str, Any],
+def residuals_from_fused(fused: Any, streams: FusionInputs,
                          gnss: Mapping[str, Any] | None = None) -> dict[str, dict[str, Any]]:
     """Per-sensor residuals against a :class:`pipeline.stages.fuse.FuseResult`.
 
@@ -97,7 +98,7 @@ def residuals_from_fused(fused: Any, streams: Mapping[str, Any],
     ok = dt_n > 0
     t_mid = (t_n[:-1] + t_n[1:]) / 2
     R = np.asarray(fused.world_from_device, dtype=float)
-    acc = streams.get("accel")
+    acc = streams.accel
     if acc is not None and len(acc[0]):
         ta = np.asarray(acc[0], dtype=float)
         f_world = np.einsum("nij,nj->ni", interpolate_rotations(t_n, R, ta),
@@ -110,7 +111,7 @@ def residuals_from_fused(fused: Any, streams: Mapping[str, Any],
         keep = ok & np.all(np.isfinite(r), axis=1)
         out["accelerometer"] = {"t": t_mid[keep], "r": r[keep], "unit": "m/s^2",
                                 "labels": ["x", "y", "z"]}
-    gyr = streams.get("gyro")
+    gyr = streams.gyro
     if gyr is not None and len(gyr[0]):
         w_meas = interval_means(t_n, np.asarray(gyr[0], dtype=float),
                                  np.asarray(gyr[1], dtype=float))
@@ -143,7 +144,7 @@ def geotags_from_photos(photos: Mapping[str, Any], origin: Mapping[str, float],
     return {"names": names, "enu": np.column_stack([e, n, u]), "t": np.asarray(t, dtype=float)}
 
 
-def fusion_inputs(fused: Any, streams: Mapping[str, Any], options: Any = None
+def fusion_inputs(fused: Any, streams: FusionInputs, options: Any = None
                   ) -> dict[str, Any]:
     """``track``, ``gnss`` and ``residuals`` for :func:`write_report_html` from a fusion:
     ``write_report_html(out, report, **fusion_inputs(fused, streams, options))``."""

@@ -7,8 +7,7 @@ compass headings; geotags and SfM camera centres as more position fixes).
 from __future__ import annotations
 
 import logging
-from collections.abc import Iterator, Mapping
-from dataclasses import dataclass, fields, replace
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -45,7 +44,7 @@ Stream = tuple[NDArray[np.float64], NDArray[np.float64]]
 
 
 @dataclass(eq=False)
-class FusionInputs(Mapping[str, Any]):
+class FusionInputs:
     """What a fusion fuses (times UTC unix seconds): the log's streams, calibrated, as
     :func:`load_log` reads them, and what the run adds to them.
 
@@ -55,9 +54,6 @@ class FusionInputs(Mapping[str, Any]):
     ``heading_rad``, ``sigma_rad``, ``source``, ``outlier_prob``: e.g. the georeferenced SfM
     cameras') and ``positions`` (``t_s``, ``enu_m``, ``sigma_m`` about ``origin``,
     ``outlier_prob``: the georeferenced SfM camera centres) are the run's, None when absent.
-
-    Read the fields as attributes; the read-only mapping view (``inputs["gnss"]``,
-    ``inputs.get("accel")``) serves the callers that still take the former dict of streams.
     """
 
     accel: Stream | None = None
@@ -74,20 +70,6 @@ class FusionInputs(Mapping[str, Any]):
                     positions: dict[str, Any] | None = None) -> FusionInputs:
         """These streams with the run's geotags, headings and positions (None: none)."""
         return replace(self, geotags=geotags, headings=headings, positions=positions)
-
-    def __getitem__(self, name: str) -> Any:
-        if name not in _FIELDS:
-            raise KeyError(name)
-        return getattr(self, name)
-
-    def __iter__(self) -> Iterator[str]:
-        return iter(_FIELDS)
-
-    def __len__(self) -> int:
-        return len(_FIELDS)
-
-
-_FIELDS = tuple(f.name for f in fields(FusionInputs))
 
 
 def pick_stream(logs: list, attr: str) -> Any:

@@ -97,8 +97,9 @@ def _match(db: Path, pairs: list[tuple[str, str]], options: SfmOptions, work: Pa
         report_progress("match photos", k + len(block), len(pairs), "pairs")
 
 
-def _extract(db: Path, images_dir: Path, names: list[str], options: SfmOptions) -> None:
-    """SIFT features, a few photos at a time (progress between blocks; one shared camera)."""
+def extract_colmap(db: Path, images_dir: Path, names: list[str], options: SfmOptions) -> None:
+    """pycolmap's own SIFT features, a few photos at a time (progress between blocks; one shared
+    camera)."""
     import pycolmap  # heavy: imported where it is used
 
     ext = pycolmap.FeatureExtractionOptions()
@@ -230,7 +231,7 @@ def run(images_dir: Path, names: list[str], work_dir: Path, options: SfmOptions,
         if options.extractor == "opencv":
             sfm_frontend.extract(db, images_dir, names, options)
         else:
-            _extract(db, images_dir, names, options)
+            extract_colmap(db, images_dir, names, options)
         timings["extract"] = time.perf_counter() - t0
         cache.put("features", k_feat, db)
     if have_matches is None:

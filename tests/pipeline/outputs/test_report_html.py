@@ -22,7 +22,7 @@ from fusion_core.rotation import G, exp_so3
 from pipeline.io import GnssFixes
 from pipeline.outputs import geojson, ply, report_figures, report_html, report_inputs, view
 from pipeline.outputs.trajectory import read_trajectory_csv, trajectory_csv
-from pipeline.stages.fuse import FuseResult
+from pipeline.stages.fuse import FuseResult, FusionInputs
 
 ORIGIN = {"lat_deg": -32.0, "lon_deg": 115.9, "h_m": 20.0}
 EVIL = "<script>alert(1)</script>.jpg"
@@ -270,7 +270,7 @@ def test_fusion_inputs_of_a_consistent_fusion():
     nan = np.full(tg.size, np.nan)
     fixes = GnssFixes(tg, lat, lon, h, np.full(tg.size, 2.0), np.full(tg.size, 3.0), nan, nan,
                       "synthetic")
-    streams = {"accel": (ta, f), "gyro": (tgy, np.tile(w, (tgy.size, 1))), "gnss": fixes}
+    streams = FusionInputs(accel=(ta, f), gyro=(tgy, np.tile(w, (tgy.size, 1))), gnss=fixes)
     # without the fusion's mask nothing is marked: the page never screens the fixes itself
     assert report_inputs.fusion_inputs(fused, streams)["gnss"]["rejected"] is None
     fused.fix_t_unix_s = tg.copy()

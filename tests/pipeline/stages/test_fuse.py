@@ -171,12 +171,9 @@ def _inputs(duration_s: float = 10.0, seed: int = 1):
                         gyro=(sim.gyro.t_s + t0, sim.gyro.w_rad_s), gnss=gnss)
 
 
-def test_fusion_inputs_are_a_dataclass_with_a_read_only_mapping_view():
+def test_fusion_inputs_are_a_dataclass_with_the_run_s_extras():
     streams = _inputs()
-    assert streams["gnss"] is streams.gnss and streams.get("accel") is streams.accel
-    assert streams.get("magnetometer") is None and "orientation" in streams
-    with pytest.raises(KeyError):
-        streams["nope"]
+    assert streams.magnetometer is None and streams.orientation is None
     tags = {"t_s": [], "lat_deg": [], "lon_deg": [], "h_m": [], "accuracy_m": []}
     more = streams.with_extras(geotags=tags)
     assert more.geotags is tags and more.gyro is streams.gyro and streams.geotags is None

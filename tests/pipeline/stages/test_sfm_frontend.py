@@ -48,7 +48,7 @@ def _colmap_features(images: Path, names: list[str], work: Path, **kw) -> Path:
     """pycolmap's own extraction of ``names``, for reference."""
     sfm.quiet_pycolmap()
     db = work / "colmap.db"
-    sfm._extract(db, images, names, sfm.SfmOptions(threads=1, **kw))
+    sfm.extract_colmap(db, images, names, sfm.SfmOptions(threads=1, **kw))
     return db
 
 
