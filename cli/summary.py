@@ -10,7 +10,7 @@ from typing import Any
 from rich.console import Console
 from rich.table import Table
 
-from pipeline.outputs.report import fix_counts
+from pipeline.outputs.report import fix_counts_row
 
 
 def print_fuse_summary(args: argparse.Namespace, report: dict, project: Any) -> None:
@@ -22,7 +22,7 @@ def print_fuse_summary(args: argparse.Namespace, report: dict, project: Any) -> 
                          f"{report['converged']}"),
         ("sensors used", ", ".join(f"{k} {v}" for k, v in report["sensors"].items())),
         ("rows rejected", rejected_rows(report)),
-        ("GNSS fixes rejected", "{} of {}".format(*fix_counts(report))),
+        fix_counts_row(report),
         ("status", str(report.get("status", "ok" if report["converged"] else "not converged"))),
         ("accuracy (median 1 sigma)", "n/a" if sig is None else
          f"E {sig[0]:.2f} m, N {sig[1]:.2f} m, U {sig[2]:.2f} m" + widened(report)),
@@ -113,7 +113,7 @@ def print_run_summary(args: argparse.Namespace, rep: dict, project: Any) -> None
         ("rows rejected", "n/a" if lg is None else rejected_rows(lg)),
     ]
     if lg is not None:
-        rows += [("GNSS fixes rejected", "{} of {}".format(*fix_counts(lg))),
+        rows += [fix_counts_row(lg),
                  ("fusion status", str(lg.get("status", "ok" if lg.get("converged", True)
                                                  else "not converged")))]
     rows += [

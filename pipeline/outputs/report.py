@@ -69,3 +69,18 @@ def fix_counts(fusion: dict[str, Any]) -> tuple[int, int]:
     if checked is None:
         checked = (fusion.get("sensors") or {}).get("gnss_fixes", 0)
     return rejected, int(checked)
+
+
+def fix_counts_row(fusion: dict[str, Any]) -> tuple[str, str]:
+    """The summary row of :func:`fix_counts`: ("GNSS fixes rejected", "3 of 60"), or, when the
+    run fused the photos' geotags and SfM camera centres as more position fixes, ("position
+    fixes rejected", "3 of 125 (GNSS 66, photo geotags 30, SfM cameras 30)")."""
+    rejected, checked = fix_counts(fusion)
+    sensors = fusion.get("sensors") or {}
+    parts = [(label, sensors.get(key)) for label, key in (
+        ("GNSS", "gnss_fixes"), ("photo geotags", "photo_geotags"),
+        ("SfM cameras", "sfm_camera_positions"))]
+    if not any(n for label, n in parts[1:]):
+        return "GNSS fixes rejected", f"{rejected} of {checked}"
+    made_of = ", ".join(f"{label} {n}" for label, n in parts if n)
+    return "position fixes rejected", f"{rejected} of {checked} ({made_of})"

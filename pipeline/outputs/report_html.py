@@ -29,7 +29,7 @@ from typing import Any
 import numpy as np
 
 from pipeline.outputs.atomic import atomic_write
-from pipeline.outputs.report import fix_counts
+from pipeline.outputs.report import fix_counts, fix_counts_row
 from pipeline.outputs.report_figures import (
     height_figure,
     plan_figure,
@@ -173,10 +173,13 @@ def _warnings(report: Mapping[str, Any], gnss, notes: Sequence[str]) -> list[tup
     for f in _either(report, "files_skipped") or []:
         out.append(("warn", f"log file skipped: {_esc(f)}"))
     fusion = _fusion_part(report)
-    n_rej, n_checked = fix_counts(fusion) if fusion is not None else (0, 0)
-    if n_rej:
-        out.append(("warn", f"{n_rej} of {n_checked} GNSS fixes rejected as outliers "
-                            "by the fusion"))
+    n_rej = fix_counts(fusion)[0] if fusion is not None else 0
+    if fusion is not None and n_rej:
+        label, counts = fix_counts_row(fusion)
+        head, _, made_of = counts.partition(" (")
+        what = label.removesuffix(" rejected")
+        out.append(("warn", f"{_esc(head)} {what} rejected as outliers by the fusion"
+                            + (f" ({_esc(made_of)}" if made_of else "")))
     elif gnss is not None and rejected_mask(gnss).any():
         out.append(("warn", f"{int(rejected_mask(gnss).sum())} GNSS fixes beyond the fusion's "
                             "outlier test against the fused track"))
@@ -220,10 +223,8 @@ def _summary(report: Mapping[str, Any], track, gnss) -> list[tuple[str, str]]:
     n = _either(report, "sensors", "gnss_fixes")
     fusion = _fusion_part(report)
     if n is not None and fusion is not None:
-        rej, checked = fix_counts(fusion)
-        inside = f", {checked} in the IMU's span" if checked != n else ""
-        items.append(("GNSS fixes", f"{n}" + (f" ({rej} of {checked} rejected{inside})"
-                                               if rej else "")))
+        items.append(("GNSS fixes", str(n)))
+        items.append(fix_counts_row(fusion))
     for label, path in (("rigid bodies", ("rigid_bodies",)), ("fuse mode", ("mode",))):
         v = _either(report, *path)
         if v is not None:

@@ -62,7 +62,7 @@ def fix_agreement(fixes: PositionFixes, t_s: NDArray[np.float64], enu_m: NDArray
     share = float((rejected & inside).sum() / max(n_used, 1))
     if share > max_rejected_share:
         agrees = False
-        warnings.append(f"{int((rejected & inside).sum())} of {n_used} GNSS fixes rejected as "
+        warnings.append(f"{int((rejected & inside).sum())} of {n_used} position fixes rejected as "
                         f"outliers ({share:.0%}, more than {max_rejected_share:.0%}): the fixes "
                         "hold many outliers, or the track misses a stretch of them (see the "
                         "rejected fixes in report.html)")
@@ -70,7 +70,7 @@ def fix_agreement(fixes: PositionFixes, t_s: NDArray[np.float64], enu_m: NDArray
     n_far = int(np.sum(np.any(np.abs(z[acc]) > 3.0, axis=1))) if acc.any() else 0
     if acc.any() and (n_far > max(2, FIX_FAR_SHARE * acc.sum()) or worst > FIX_WORST_SIGMA):
         agrees = False
-        warnings.append(f"{n_far} accepted GNSS fixes lie more than 3 sigma from the fused "
+        warnings.append(f"{n_far} accepted position fixes lie more than 3 sigma from the fused "
                         f"track (worst {worst:.1f} sigma): the track or the fixes' stated "
                         "accuracy is wrong")
     dist = np.linalg.norm(fixes.enu_m - x, axis=1)

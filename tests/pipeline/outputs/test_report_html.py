@@ -371,3 +371,23 @@ def test_chromium_renders_the_page(chromium, case, tmp_path):
     assert r.returncode == 0 and full.exists(), r.stderr[-2000:]
     rgb = np.round(imread(full)[:, :, :3] * 255).astype(int)
     assert _near(rgb, CLOUD_RGB, 30) > min_cloud_pixels
+
+
+def test_rejected_fix_counts_come_from_the_fusion_check_and_name_what_was_fused():
+    """One pair of counts: the fix check's (fixes inside the IMU's span), labelled by what the
+    run fused as position fixes; the page shows that same row."""
+    from pipeline.outputs.report import fix_counts, fix_counts_row
+
+    fusion = {"sensors": {"gnss_fixes": 66, "photo_geotags": 30, "sfm_camera_positions": 30},
+              "constant_nodes": {"gnss_fixes": 126}, "gnss_fixes_rejected_3d": 2,
+              "gnss_fix_residuals": {"fixes_checked": 125, "rejected": 2}}
+    assert fix_counts(fusion) == (2, 125)
+    assert fix_counts_row(fusion) == (
+        "position fixes rejected", "2 of 125 (GNSS 66, photo geotags 30, SfM cameras 30)")
+    plain = {"sensors": {"gnss_fixes": 120}, "gnss_fixes_rejected_3d": 18,
+             "gnss_fix_residuals": {"fixes_checked": 119, "rejected": 18}}
+    assert fix_counts_row(plain) == ("GNSS fixes rejected", "18 of 119")
+    # a cached report from before the check counted: the fusion's own numbers
+    old = {"sensors": {"gnss_fixes": 60}, "constant_nodes": {"gnss_fixes": 59},
+           "gnss_fixes_rejected_3d": 3}
+    assert fix_counts(old) == (3, 59)

@@ -111,7 +111,7 @@ def test_good_log_has_no_warnings_and_a_jump_is_reported():
     sim.gnss.enu_m[half, 0] += 40.0
     bad = fuse_local(sim.gnss, sim.accel, sim.gyro, FuseOptions())
     assert bad.report["track_agrees_with_fixes"] is False
-    assert any("GNSS fixes" in w for w in bad.report["warnings"])
+    assert any("position fixes" in w for w in bad.report["warnings"])
     # the counts come from the mask the result carries
     assert bad.report["gnss_fixes_rejected_3d"] == int(bad.fix_rejected.sum())
 
