@@ -65,7 +65,7 @@ class SfmResult:
     other_models: list[int]  # image counts of the models not used
     timings_s: dict[str, float] = field(default_factory=dict)
     matching: str = ""
-    mapping: str = ""  # which mapper seed made the model, of how many tried
+    mapping: str = ""  # which mapper start (seed or initial pair) made the model, of how many
     reconstruction: Any = None  # the pycolmap.Reconstruction
 
 
@@ -209,6 +209,7 @@ def run(images_dir: Path, names: list[str], work_dir: Path, options: SfmOptions,
     k_map = cache_key(k_match, options.seed, options.threads, options.min_model_size,
                       options.init_max_forward_motion, options.init_min_tri_angle_deg,
                       options.init_min_num_inliers, options.mapping_attempts,
+                      options.init_pair_attempts,
                       *(() if options.refine_focal else ("focal held",)))
     hit = cache.get("sfm", k_map)
     if hit is not None:
@@ -250,23 +251,33 @@ def run(images_dir: Path, names: list[str], work_dir: Path, options: SfmOptions,
     # split it; mapping is cheap next to matching, so a few seeds are tried and the model that
     # registers most photos kept, ties going to the lowest mean reprojection error (a folded
     # model fits its own observations worse: 0.72 px against 0.44 px there)
+    # ... and the mapper's own choice of initial pair can start the model on a wrong branch
+    # whatever the seed, so a few more starts are spread over the capture order
+    starts: list[tuple[int, tuple[int, int] | None, str]] = [
+        (options.seed + a, None, f"seed {options.seed + a}")
+        for a in range(max(1, options.mapping_attempts))]
+    for id1, id2, label in spread_initial_pairs(db, names, options.init_pair_attempts,
+                                                options.init_min_num_inliers):
+        starts.append((options.seed, (id1, id2), f"initial pair {label}"))
     candidates = []
-    for attempt in range(max(1, options.mapping_attempts)):
-        seed = options.seed + attempt
-        models = _map(db, images_dir, maps / str(attempt), options, seed, len(names))
+    for attempt, (seed, init_pair, what) in enumerate(starts):
+        models = _map(db, images_dir, maps / str(attempt), options, seed, len(names),
+                      init_pair)
         if not models:
+            log.info("SfM: mapping from %s: no model", what)
             continue
         sz = {k: m.num_reg_images() for k, m in models.items()}
         k_best = max(sz, key=lambda k: sz[k])
         err = float(np.mean([p.error for p in models[k_best].points3D.values()]) or 0.0)
-        candidates.append((-sz[k_best], round(err, 4), seed, models[k_best], sz, k_best))
-        log.info("SfM: mapper seed %d registered %d of %d photos (%d models), mean "
-                 "reprojection error %.3f px", seed, sz[k_best], len(names), len(sz), err)
-    attempts = max(1, options.mapping_attempts)
+        candidates.append((-sz[k_best], round(err, 4), attempt, models[k_best], sz, k_best))
+        log.info("SfM: mapping from %s registered %d of %d photos (%d models), mean "
+                 "reprojection error %.3f px", what, sz[k_best], len(names), len(sz), err)
+    attempts = len(starts)
     if not candidates:
         raise SfmFailed("no model: the photos do not overlap enough (take photos closer "
                         "together, with more texture in view)")
-    _, best_err, best_seed, rec, sizes, best = min(candidates, key=lambda c: c[:3])
+    _, best_err, best_attempt, rec, sizes, best = min(candidates, key=lambda c: c[:3])
+    best_start = starts[best_attempt][2]
     timings["map"] = time.perf_counter() - t0
     report_progress("register photos", sizes[best], sizes[best], "photos")
     others = sorted((v for k, v in sizes.items() if k != best), reverse=True)
@@ -277,23 +288,59 @@ def run(images_dir: Path, names: list[str], work_dir: Path, options: SfmOptions,
     (entry / "model").mkdir(parents=True)
     rec.write(str(entry / "model"))
     rec = pycolmap.Reconstruction(str(entry / "model"))
-    mapping = (f"mapper seed {best_seed} of {attempts} tried (most photos, then the lowest "
-               f"mean reprojection error: {best_err:.3f} px)")
+    mapping = (f"mapper {best_start}, the best of {attempts} starts (most photos, then the "
+               f"lowest mean reprojection error: {best_err:.3f} px)")
     (entry / "meta.json").write_text(json.dumps({"other_models": others, "mapping": mapping,
                                                  "timings_s": timings}))
     cache.put("sfm", k_map, entry)
     return result_from_reconstruction(rec, names, others, timings, matching, mapping)
 
 
+def spread_initial_pairs(db: Path, names: list[str], count: int, min_inliers: int
+                         ) -> list[tuple[int, int, str]]:
+    """``count`` initial pairs spread over the photos' capture order (the names' order): the
+    photo at k / (count + 1) of the set with the partner 2-4 photos later that has the most
+    verified inliers (at least ``min_inliers``); (image id, image id, "A + B") each."""
+    import pycolmap  # heavy: imported where it is used
+
+    n = len(names)
+    if count <= 0 or n < 6:
+        return []
+    d = pycolmap.Database.open(str(db))
+    try:
+        ids = {im.name: im.image_id for im in d.read_all_images()}
+        pair_ids, n_inliers = d.read_two_view_geometry_num_inliers()
+    finally:
+        d.close()
+    inliers: dict[tuple[int, int], int] = {}
+    for pid, k in zip(pair_ids, n_inliers, strict=True):
+        a, b = pycolmap.pair_id_to_image_pair(pid)
+        inliers[(min(a, b), max(a, b))] = int(k)
+    out = []
+    for k in range(1, count + 1):
+        i = int(round(k * (n - 1) / (count + 1)))
+        if names[i] not in ids:
+            continue
+        a = ids[names[i]]
+        best = max(((inliers.get((min(a, ids[names[j]]), max(a, ids[names[j]])), 0), j)
+                    for j in range(i + 2, min(i + 5, n)) if names[j] in ids), default=None)
+        if best is not None and best[0] >= min_inliers:
+            out.append((a, ids[names[best[1]]], f"{names[i]} + {names[best[1]]}"))
+    return out
+
+
 def _map(db: Path, images_dir: Path, out: Path, options: SfmOptions, seed: int,
-         n: int) -> dict:
-    """One incremental mapping run with the mapper seeded by ``seed``."""
+         n: int, init_pair: tuple[int, int] | None = None) -> dict:
+    """One incremental mapping run with the mapper seeded by ``seed``, from the mapper's own
+    initial pair or ``init_pair`` (two image ids)."""
     import pycolmap  # heavy: imported where it is used
 
     out.mkdir(parents=True, exist_ok=True)
     pycolmap.set_random_seed(seed)
     iopt = pycolmap.IncrementalPipelineOptions()
     iopt.random_seed = seed
+    if init_pair is not None:
+        iopt.init_image_id1, iopt.init_image_id2 = int(init_pair[0]), int(init_pair[1])
     iopt.num_threads = options.threads
     iopt.min_model_size = options.min_model_size
     iopt.mapper.init_max_forward_motion = options.init_max_forward_motion
@@ -311,8 +358,15 @@ def _map(db: Path, images_dir: Path, out: Path, options: SfmOptions, seed: int,
         report_progress("register photos", min(registered[0], n), n, "photos")
 
     report_progress("register photos", 0, n, "photos")
-    return pycolmap.incremental_mapping(db, images_dir, out, options=iopt,
-                                        next_image_callback=next_image)
+    try:
+        return pycolmap.incremental_mapping(db, images_dir, out, options=iopt,
+                                            next_image_callback=next_image)
+    except (RuntimeError, ValueError) as e:
+        if init_pair is None:
+            raise
+        # a given initial pair the mapper cannot start from is one start fewer
+        log.info("SfM: no model from initial pair %s: %s", init_pair, e)
+        return {}
 
 
 def result_from_reconstruction(rec, names: list[str], others: list[int],

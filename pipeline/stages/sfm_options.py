@@ -51,6 +51,14 @@ class SfmOptions:
         3,
         "mapper seeds tried (seed, seed + 1, ...); the best model is kept",
         range=Range(1, True, 20))
+    # the mapper's own initial pair can start a model on a wrong branch: on one simulated walk
+    # the first six photos land 8-39 m off in about 9 of 10 runs whatever the seed (mean
+    # reprojection error 0.72 px against 0.44 px); a start further into the set does not
+    init_pair_attempts: int = option(
+        2,
+        "also map from this many initial pairs spread over the capture order (photo k/(N+1) "
+        "with its best-verified partner 2-4 photos later); the best model is kept",
+        range=Range(0, True, 10))
     min_model_size: int = option(3, "smaller models are dropped", range=Range(2))
     single_camera: bool = option(
         True, "one camera for all photos (one phone); false: one per photo")

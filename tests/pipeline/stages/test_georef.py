@@ -628,3 +628,29 @@ def test_refine_focal_false_holds_the_focal_in_the_mapper(tmp_path, monkeypatch)
         sfm._map(tmp_path / "db", tmp_path, tmp_path / f"out{refine}",
                  sfm.SfmOptions(refine_focal=refine), 0, 1)
         assert seen == {"focal": refine, "pp": False, "extra": True}
+
+
+def test_the_mapper_also_starts_from_initial_pairs_spread_over_the_photos(handheld_set):
+    """Besides the mapper's own initial pair, SfM maps from pairs spread over the capture
+    order (photo k/3 and 2k/3 with its best-verified partner 2-4 photos on), and keeps the
+    model with the most photos, then the lowest reprojection error."""
+    import pycolmap
+
+    from pipeline.stages import sfm
+
+    _, _, res, folder = handheld_set
+    names = sorted(res.names)
+    db = folder / "work" / "database.db"
+    pairs = sfm.spread_initial_pairs(db, names, 2, 30)
+    d = pycolmap.Database.open(str(db))
+    name_of = {im.image_id: im.name for im in d.read_all_images()}
+    d.close()
+    n = len(names)
+    assert [names.index(name_of[a]) for a, _, _ in pairs] == [round((n - 1) / 3),
+                                                               round(2 * (n - 1) / 3)]
+    for a, b, label in pairs:
+        gap = names.index(name_of[b]) - names.index(name_of[a])
+        assert 2 <= gap <= 4 and label == f"{name_of[a]} + {name_of[b]}"
+    assert sfm.spread_initial_pairs(db, names, 0, 30) == []
+    assert sfm.spread_initial_pairs(db, names, 2, 10**6) == []  # none verified that well
+    assert "the best of 3 starts" in res.mapping  # one seed + the two spread pairs
