@@ -225,6 +225,8 @@ def _summary(report: Mapping[str, Any], track, gnss) -> list[tuple[str, str]]:
     if n is not None and fusion is not None:
         items.append(("GNSS fixes", str(n)))
         items.append(fix_counts_row(fusion))
+    if fusion is not None and fusion.get("status"):
+        items.append(("fusion status", str(fusion["status"])))
     for label, path in (("rigid bodies", ("rigid_bodies",)), ("fuse mode", ("mode",))):
         v = _either(report, *path)
         if v is not None:

@@ -103,6 +103,7 @@ def _report(names):
                         "profile_chi2": [391.037, 360.485, 355.976]},
             "converged": True,
             "gnss_fixes_rejected_3d": 3,
+            "status": "many fixes rejected: the track agrees with the rest",
         },
         "outputs": ["cloud.ply", "cameras.geojson", "report.json", "report.html"],
     }
@@ -160,6 +161,7 @@ def test_warnings_are_listed(case):
     assert "a &lt;b&gt;bold&lt;/b&gt; &amp; odd warning" in box
     assert "1 other model" in box
     assert "3 rejected GNSS fixes" in case.page  # their table
+    assert "many fixes rejected: the track agrees with the rest" in case.page  # the status
 
 
 def _numbers(v):
