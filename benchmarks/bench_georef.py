@@ -5,7 +5,8 @@ GPS-tagged with 3 m / 5 m noise, plus the phone's log), run pycolmap SfM once, t
 model three ways:
 
 * ``colmap``: ``pycolmap.align_reconstruction_to_locations`` to the geotags (RANSAC max error
-  2x the GPS sigma), the route COLMAP / OpenSfM users take;
+  2x the GPS sigma), the route COLMAP / OpenSfM users take; its RANSAC is random, so the row is
+  the median of 11 seeded draws (their range in ``*_range``);
 * ``fusemap_photos``: fusemap without the log (geotags + orientation flags, soft-L1);
 * ``fusemap_log``: fusemap with the log (fused trajectory and device orientation at the photo
   times, clock offset and camera_from_device found from the gyro; the geotags join the GNSS
@@ -45,6 +46,9 @@ from pipeline.simulate.walk import simulate
 from pipeline.simulate.write import PHOTO_GEOTAG_SIGMA_M, write_photos, write_project
 from pipeline.stages import sfm
 from pipeline.stages.georef import umeyama
+
+#: seeded RANSAC draws of COLMAP's alignment per model (the baseline is their median)
+COLMAP_RANSAC_SEEDS = 11
 
 
 def _true_similarity(res, truth: dict) -> tuple[float, np.ndarray, np.ndarray]:
@@ -106,17 +110,33 @@ def bench_seed(seed: int, duration_s: float = 66.0) -> list[dict]:
         geo = np.array(geo)
         ransac = pycolmap.RANSACOptions()
         ransac.max_error = 2.0 * PHOTO_GEOTAG_SIGMA_M[0]
+        # COLMAP's RANSAC draws from pycolmap's global generator: one unseeded draw moved seed
+        # 2's scale error between 1.4 and 3.6 % from run to run, so the baseline is the median
+        # of COLMAP_RANSAC_SEEDS seeded alignments (its range is kept)
         t0 = time.perf_counter()
-        sim3 = pycolmap.align_reconstruction_to_locations(res.reconstruction, res.names, geo, 3,
-                                                          ransac)
-        t_colmap = time.perf_counter() - t0
-        if sim3 is None:
+        draws = []
+        for k in range(COLMAP_RANSAC_SEEDS):
+            pycolmap.set_random_seed(k)
+            sim3 = pycolmap.align_reconstruction_to_locations(res.reconstruction, res.names,
+                                                              geo, 3, ransac)
+            if sim3 is not None:
+                M = np.asarray(sim3.matrix())
+                sc = float(np.cbrt(np.linalg.det(M[:, :3])))
+                draws.append(_metrics(sc, M[:, :3] / sc, M[:, 3], res, truth, s_true, R_true))
+        t_colmap = (time.perf_counter() - t0) / COLMAP_RANSAC_SEEDS
+        if not draws:
             out.append({"seed": seed, "route": "colmap", "failed": True})
         else:
-            M = np.asarray(sim3.matrix())
-            sc = float(np.cbrt(np.linalg.det(M[:, :3])))
-            out.append({"seed": seed, "route": "colmap", "registered": len(res.names),
-                        **_metrics(sc, M[:, :3] / sc, M[:, 3], res, truth, s_true, R_true),
+            med = {k: float(np.median([abs(d[k]) for d in draws])) for k in draws[0]}
+            out.append({"seed": seed, "route": "colmap", "registered": len(res.names), **med,
+                        "ransac_seeds": len(draws), "failed_draws": COLMAP_RANSAC_SEEDS
+                        - len(draws),
+                        "scale_error_pct_range": [round(min(abs(d["scale_error_pct"])
+                                                            for d in draws), 3),
+                                                  round(max(abs(d["scale_error_pct"])
+                                                            for d in draws), 3)],
+                        "camera_rmse_m_range": [round(min(d["camera_rmse_m"] for d in draws), 3),
+                                                round(max(d["camera_rmse_m"] for d in draws), 3)],
                         "seconds_after_sfm": round(t_colmap, 3)})
         for route, use_log, geotags in (("fusemap_photos", False, False),
                                         ("fusemap_log", True, True),

@@ -247,7 +247,7 @@ def check_focal(rec, metas_by_name: dict[str, Any], refine_focal: bool = True,
                     f"kept ({why[cid]}; check the photos for digital zoom or cropping, or set "
                     "[sfm] refine_focal = false to hold the EXIF value; with uncropped photos "
                     "the model may have folded, an unlucky SfM start: try another [sfm] seed, "
-                    "e.g. 10)")
+                    "e.g. 10, or more [sfm] init_pair_attempts)")
             warnings.append(
                 f"SfM's self-calibrated focal length of camera {cid} "
                 f"({r['focal_refined_px']:.1f} px) departs {ch:+.1%} from the photos' EXIF "
