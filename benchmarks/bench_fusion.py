@@ -89,6 +89,13 @@ SCENARIOS: list[tuple[str, dict[str, Any], tuple[int, ...] | None]] = [
     ("ellipse_bias_0.1", dict(scenario="ellipse", accel_bias_m_s2=(0.1, 0.0, 0.0),
                               gyro_bias_rad_s=(0.0, 0.0, 0.05 * _DEG)), None),
     ("walk_600s", dict(scenario="walk", duration_s=600.0), (0,)),
+    # more outliers than the 10 % the fix check allows, no standing start, drifting biases:
+    # the status must say "many fixes rejected", not "diverged", when the track is right
+    ("walk_outliers15_moving_drift", dict(scenario="walk", outlier_fraction=0.15,
+                                          start_still_s=0.0, accel_bias_m_s2=_BIAS_A,
+                                          gyro_bias_rad_s=_BIAS_G,
+                                          accel_bias_rw=PHONE_ACCEL_BIAS_RW,
+                                          gyro_bias_rw=PHONE_GYRO_BIAS_RW), None),
 ]
 #: what --quick runs (seed 0 only)
 QUICK = ("stationary_60s", "walk_120s", "walk_120s_outliers10", "walk_120s_gap30",

@@ -749,22 +749,58 @@ def _imu_steps(imu: ImuSamples, t_nodes: NDArray[np.float64], max_gap_s: float):
     return seg.astype(np.int64), dt, a, w, gap
 
 
+#: a fix of the start is an outlier to the robust line through the first fixes beyond this
+#: many of its sigmas on an axis
+START_OUTLIER_SIGMA = 4.0
+
+
+def _start_fixes(meas: InertialMeasurements, t0: float) -> NDArray[np.int64]:
+    """The fixes of the first 5 s after t0 (or the nearest 3) that are not outliers to a
+    robust line through them (Theil-Sen per axis: the median of the pairwise slopes, then of
+    the intercepts; an outlier lies over :data:`START_OUTLIER_SIGMA` of its sigmas off it on an
+    axis).  A start that begins on an outlier would otherwise put the chain's prior 30-50 m off
+    with the sigma of a good fix.  All of them if fewer than 2 would remain."""
+    ft = meas.fix_t_s
+    sel = np.flatnonzero((ft >= t0 - 1.0) & (ft <= t0 + 5.0))
+    if sel.size < 3:
+        sel = np.sort(np.argsort(np.abs(ft - t0))[:3])
+    if sel.size < 3:
+        return sel
+    t = ft[sel]
+    i, j = np.triu_indices(sel.size, 1)
+    dt = t[j] - t[i]
+    ok = dt > 0
+    if not ok.any():
+        return sel
+    x = meas.fix_enu_m[sel]
+    slope = np.median((x[j[ok]] - x[i[ok]]) / dt[ok, None], axis=0)
+    icpt = np.median(x - slope * t[:, None], axis=0)
+    z = np.abs(x - (icpt + slope * t[:, None])) / np.maximum(meas.fix_sigma_m[sel], 1e-6)
+    keep = np.all(z <= START_OUTLIER_SIGMA, axis=1)
+    return sel[keep] if keep.sum() >= 2 else sel
+
+
 def _initial_velocity(meas: InertialMeasurements, t0: float) -> NDArray[np.float64]:
-    """Slope of a line fitted to the fixes of the first 5 s after t0 (or the nearest 3)."""
+    """Slope of a line fitted to the fixes of the first 5 s after t0 (or the nearest 3),
+    outliers to a robust line through them left out (:func:`_start_fixes`)."""
     ft = meas.fix_t_s
     if ft.size < 2:
         return np.zeros(3)
-    sel = np.flatnonzero((ft >= t0 - 1.0) & (ft <= t0 + 5.0))
-    if sel.size < 3:
-        sel = np.argsort(np.abs(ft - t0))[:3]
-    if np.ptp(ft[sel]) <= 0:
+    sel = _start_fixes(meas, t0)
+    if sel.size < 2 or np.ptp(ft[sel]) <= 0:
         return np.zeros(3)
     return np.array([np.polyfit(ft[sel], meas.fix_enu_m[sel, i], 1)[0] for i in range(3)])
 
 
 def _initial_position(meas: InertialMeasurements, t0: float) -> tuple[NDArray, NDArray]:
+    """The start's position from the fix nearest t0 among the start's non-outliers
+    (:func:`_start_fixes`), carried to t0 by the initial velocity; its variance the fix's
+    plus (2 m/s x the time between)^2."""
     ft = meas.fix_t_s
-    j = int(np.argmin(np.abs(ft - t0)))
+    good = _start_fixes(meas, t0) if ft.size >= 2 else np.arange(ft.size)
+    if good.size == 0:
+        good = np.arange(ft.size)
+    j = int(good[np.argmin(np.abs(ft[good] - t0))])
     v = _initial_velocity(meas, t0)
     return meas.fix_enu_m[j] + v * (t0 - ft[j]), meas.fix_sigma_m[j] ** 2 + (
         2.0 * abs(t0 - ft[j])) ** 2

@@ -286,3 +286,21 @@ def test_gauss_newton_passes_run_to_convergence_and_a_capped_run_says_so():
     capped = _engine_on(sim, iterations=1).solve()
     assert not capped.gn_converged
     assert any("Gauss-Newton" in m for m in capped.messages)
+
+
+def test_a_log_that_starts_on_an_outlier_starts_where_the_other_fixes_say():
+    """The chain's prior comes from the first fixes: when the very first fix (and another of
+    the first five) is 40 m off, the start is taken from the others (a robust line through
+    the first 5 s), so the first seconds are not dragged towards the outlier."""
+    sim = simulate(SimulationOptions(scenario="walk", duration_s=40.0, seed=3, start_still_s=0.0))
+    clean = _engine_on(sim).solve()
+    sim.gnss.enu_m[0, :2] += [40.0, -10.0]
+    sim.gnss.enu_m[3, :2] += [-35.0, 20.0]
+    res = _engine_on(sim).solve()
+    assert res.fix_rejected[0] and res.fix_rejected[3]
+    back = np.column_stack([np.interp(clean.t_s, res.t_s, res.enu_m[:, k]) for k in range(3)])
+    # within a fix's sigma of the clean log's track over the first 5 s (it was 10-25 m off
+    # when the prior took the first fix)
+    start_shift_m = 1.0
+    assert np.max(np.linalg.norm((back - clean.enu_m)[clean.t_s <= clean.t_s[0] + 5.0, :2],
+                                 axis=1)) < start_shift_m
