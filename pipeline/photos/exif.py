@@ -123,7 +123,8 @@ def _position(gps: Mapping[int, Any], mapillary: Mapping[str, Any], notes: Notes
         if ref == 1:
             alt = -alt
         elif ref is None:
-            notes.fallback("no GPSAltitudeRef: altitude taken as above sea level")
+            # EXIF 2.3: GPSAltitudeRef defaults to 0 (above sea level)
+            notes.info("no GPSAltitudeRef: altitude taken as above sea level (EXIF's default)")
         elif ref != 0:
             notes.broken(f"EXIF GPSAltitudeRef = {ref} is not 0 or 1: taken as above sea level")
     if (lat is None or lon is None) and mapillary:
@@ -402,7 +403,7 @@ def read_photo_meta(path: str | os.PathLike[str], *, tz_offset_h: tzinfo | float
         value = mapillary.get(key)
         if getattr(meta, attr) is None and isinstance(value, str) and value.strip():
             setattr(meta, attr, value.strip())
-            notes.fallback(f"no EXIF {attr.capitalize()}: using {key}")
+            notes.info(f"no EXIF {attr.capitalize()}: using {key}")
 
     focal = read_tag(exif, _EXF.FocalLength, tag_number, "FocalLength", notes)
     meta.focal_length_mm = focal if focal is not None and focal > 0 else None
@@ -427,4 +428,5 @@ def read_photo_meta(path: str | os.PathLike[str], *, tz_offset_h: tzinfo | float
     except (ValueError, TypeError, OverflowError) as e:  # a value the parser let through
         notes.broken(f"XMP unreadable ({type(e).__name__}: {e}): XMP ignored")
     meta.warnings = notes.items
+    meta.info = notes.info_items
     return meta

@@ -84,16 +84,25 @@ class PhotoMeta:
     attitude_source: str = "none"  # "drone-dji XMP", "Camera XMP"
     file_format: str = ""  # "jpeg", "png", "tiff", "heif" (from the content)
     warnings: list[str] = field(default_factory=list)
+    #: notes that are no warning: a value read from where the format puts it when a tag is
+    #: absent (EXIF's own default, the photo's Mapillary fields), with nothing lost
+    info: list[str] = field(default_factory=list)
 
 
 class Notes:
     """Collects a photo's warnings (fallbacks taken, broken tags ignored), each logged at DEBUG:
     a folder's notes reach the terminal and the run report once per kind, through
-    `summarize_notes`, not once per photo."""
+    `summarize_notes`, not once per photo.  ``info`` notes are kept with the photo's notes in
+    report.json but are no warning."""
 
     def __init__(self, path: str) -> None:
         self.path = path
         self.items: list[str] = []
+        self.info_items: list[str] = []
+
+    def info(self, message: str) -> None:
+        self.info_items.append(message)
+        logger.debug("%s: %s", self.path, message)
 
     def fallback(self, message: str) -> None:
         self.items.append(message)

@@ -270,7 +270,9 @@ def read_capture_time(exif: Mapping[int, Any], gps: Mapping[int, Any],
             label = "MAPCaptureTime" + ("+MAPLocalTimeZone" if zone is not None else "")
             t, source = resolve(map_naive, _fraction(m[7]), zone, label)
             if t is not None:
-                notes.fallback(f"{missing}: time from {label}")
+                # with its zone, Mapillary's capture time is as good as a zoned EXIF time
+                (notes.info if zone is not None else notes.fallback)(
+                    f"{missing}: time from {label}")
                 return t, source
 
     if gps_t is not None and _in_range(gps_t, "GPSDateStamp+GPSTimeStamp", notes):

@@ -80,18 +80,23 @@ def read_photos(project: Project, timezone: str = "") -> PhotoSet:
     if not keep:
         raise BadInputError("no usable photos", path=str(project.images_dir),
                             fix="add JPEG/PNG/TIFF/HEIC photos of the scene")
-    lines = summarize_notes(photo_notes(keep, metas))
+    lines = summarize_notes(photo_notes(keep, metas, warnings_only=True))
     for line in lines:  # once per kind (each photo's notes are logged at DEBUG)
         log.debug("photos: %s", line)
     return PhotoSet(keep, metas, warnings + lines)
 
 
-def photo_notes(paths: list[Path], metas: list[Any]) -> dict[str, list[str]]:
-    """Each photo's notes by file name (report.json's photos.notes; photos without notes are
-    left out)."""
+def photo_notes(paths: list[Path], metas: list[Any], warnings_only: bool = False
+                ) -> dict[str, list[str]]:
+    """Each photo's notes by file name (report.json's photos.notes: its warnings, then its
+    info notes unless ``warnings_only``; photos without notes are left out)."""
     # a name that is not UTF-8 is shown escaped (printing it would fail)
-    return {os.fsencode(p.name).decode("utf-8", errors="backslashreplace"): list(m.warnings)
-            for p, m in zip(paths, metas, strict=True) if m.warnings}
+    out = {}
+    for p, m in zip(paths, metas, strict=True):
+        notes = list(m.warnings) + ([] if warnings_only else list(getattr(m, "info", [])))
+        if notes:
+            out[os.fsencode(p.name).decode("utf-8", errors="backslashreplace")] = notes
+    return out
 
 
 def capture_date(photo_t: NDArray[np.float64]) -> datetime.date | None:

@@ -156,7 +156,7 @@ def test_mapillary_json_and_gps_edge_cases(tmp_path: Path, rng: np.random.Genera
     meta = read_photo_meta(out)  # out of range: falls back to MAPCaptureTime
     assert any("outside 1980..2100" in w for w in meta.warnings)
     assert meta.time_source == "MAPCaptureTime+MAPLocalTimeZone"
-    assert any(w.startswith("no usable DateTimeOriginal") for w in meta.warnings)
+    assert any(w.startswith("no usable DateTimeOriginal") for w in meta.warnings + meta.info)
 
 
 # ----------------------------------------------------------------------------- real photos
@@ -185,7 +185,9 @@ def test_lund_iphone_photos(name: str) -> None:
     expected_unix_s = (local - timedelta(hours=2)).replace(tzinfo=UTC).timestamp()
     assert abs(meta.time_unix_s - expected_unix_s) <= time_atol_s
     assert meta.time_source == "MAPCaptureTime+MAPLocalTimeZone"
-    assert any("no DateTimeOriginal" in w and "MAPCaptureTime" in w for w in meta.warnings)
+    # a zoned Mapillary capture time is as good as EXIF's: a note, not a warning
+    assert any("no DateTimeOriginal" in w and "MAPCaptureTime" in w for w in meta.info)
+    assert not any("MAPCaptureTime" in w for w in meta.warnings)
 
     # accuracy: the app's metres, in MAPGPSAccuracyMeters and (the same number) in GPSDOP
     assert meta.gps_accuracy_m in (5.0, 10.0)

@@ -211,3 +211,28 @@ def test_timezone_option_on_the_command_line(tmp_path: Path, rng: np.random.Gene
     assert main(["--quiet", "run", str(project)]) == EXIT_FAILED
     assert main(["--quiet", "run", str(project), "--timezone", "America/Denver"]) == EXIT_FAILED
     assert seen == ["+02:00", "America/Denver"]  # the command line wins over the file
+
+
+def test_mapillary_photos_read_as_the_format_means_are_no_warning(tmp_path: Path) -> None:
+    """Real Mapillary photos (Lund) carry make, model and a zoned capture time in their
+    Mapillary fields and no GPSAltitudeRef (EXIF's default: above sea level).  Reading them
+    so is right: each photo's notes in report.json still say where a value came from, but
+    the run's warnings do not (a warning on good data is a defect); the compass disagreement
+    of those photos stays a warning."""
+    import shutil
+
+    from pipeline.project import Project
+    from pipeline.stages.photo_set import read_photos
+
+    src = Path(__file__).resolve().parents[2] / "data" / "real" / "mapillary_lund"
+    project = Project(tmp_path / "lund")
+    project.images_dir.mkdir(parents=True)
+    for p in sorted(src.glob("*.jpg")):
+        shutil.copyfile(p, project.images_dir / p.name)
+    photos = read_photos(project, "")
+    joined = "\n".join(photos.warnings)
+    for quiet in ("MAPDeviceMake", "MAPDeviceModel", "GPSAltitudeRef",
+                  "time from MAPCaptureTime+MAPLocalTimeZone"):
+        assert quiet not in joined, quiet
+        assert any(quiet in n for notes in photos.notes().values() for n in notes), quiet
+    assert "MAPCompassHeading TrueHeading" in joined
