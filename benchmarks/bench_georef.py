@@ -127,16 +127,14 @@ def bench_seed(seed: int, duration_s: float = 66.0) -> list[dict]:
         if not draws:
             out.append({"seed": seed, "route": "colmap", "failed": True})
         else:
-            med = {k: float(np.median([abs(d[k]) for d in draws])) for k in draws[0]}
+            # (every metric is an error >= 0)
+            med = {k: float(np.median([d[k] for d in draws])) for k in draws[0]}
+            spread = {f"{k}_range": [round(min(d[k] for d in draws), 3),
+                                     round(max(d[k] for d in draws), 3)]
+                      for k in ("scale_error_pct", "camera_rmse_m")}
             out.append({"seed": seed, "route": "colmap", "registered": len(res.names), **med,
-                        "ransac_seeds": len(draws), "failed_draws": COLMAP_RANSAC_SEEDS
-                        - len(draws),
-                        "scale_error_pct_range": [round(min(abs(d["scale_error_pct"])
-                                                            for d in draws), 3),
-                                                  round(max(abs(d["scale_error_pct"])
-                                                            for d in draws), 3)],
-                        "camera_rmse_m_range": [round(min(d["camera_rmse_m"] for d in draws), 3),
-                                                round(max(d["camera_rmse_m"] for d in draws), 3)],
+                        "ransac_seeds": len(draws),
+                        "failed_draws": COLMAP_RANSAC_SEEDS - len(draws), **spread,
                         "seconds_after_sfm": round(t_colmap, 3)})
         for route, use_log, geotags in (("fusemap_photos", False, False),
                                         ("fusemap_log", True, True),

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 from pathlib import Path
 
 #: the bias bar (a known simulated bias within 20 %) holds for a constant bias; a drifting bias
@@ -87,11 +88,7 @@ def failures(rows: list[dict]) -> list[str]:
         if r.get("scenario") == "walk_600s" and (r.get(D + "s") or 0) >= 10.0:
             out.append(f"{tag}: default took {r.get(D + 's')} s >= 10 s")
         if r.get("scenario") in CONSTANT_BIAS_SCENARIOS:
-            for k in ("accel_bias", "gyro_bias"):
-                e = r.get(D + f"{k}_rel_err")
-                if e is None or e > 0.2:
-                    out.append(f"{tag}: {k} at end {r.get(D + k + '_end')} vs truth "
-                               f"{r.get(D + k + '_truth_end')}: relative error {e} > 0.2")
+            out += [f"{m} > 0.2" for m in _bias_misses(r, tag)]
     sims = [r for r in rows if D + "cov2_e" in r
             and not str(r.get("scenario")).startswith("independent")]
     if sims:
@@ -117,11 +114,18 @@ def notes(rows: list[dict]) -> list[str]:
                 out.append(f"{tag}: 2-sigma coverage {a} = {c}")
         if r.get("scenario") in BIAS_SCENARIOS and r.get("scenario") not in \
                 CONSTANT_BIAS_SCENARIOS:
-            for k in ("accel_bias", "gyro_bias"):
-                e = r.get(D + f"{k}_rel_err")
-                if e is None or e > 0.2:
-                    out.append(f"{tag}: {k} at end {r.get(D + k + '_end')} vs truth "
-                               f"{r.get(D + k + '_truth_end')}: relative error {e}")
+            out += _bias_misses(r, tag)
+    return out
+
+
+def _bias_misses(r: dict, tag: str) -> list[str]:
+    """The row's accelerometer and gyro biases at the end more than 20 % off the truth."""
+    out = []
+    for k in ("accel_bias", "gyro_bias"):
+        e = r.get(D + f"{k}_rel_err")
+        if e is None or e > 0.2:
+            out.append(f"{tag}: {k} at end {r.get(D + k + '_end')} vs truth "
+                       f"{r.get(D + k + '_truth_end')}: relative error {e}")
     return out
 
 
@@ -147,8 +151,6 @@ def heading_calibration(rows: list[dict]) -> str:
     """Where fusemap reports the heading resolved: the RMS of (error at the end / its reported
     sigma) per solver, over the simulated rows (1 when a sigma is honest), and the share
     within 2 sigma."""
-    import math
-
     lines = ["| solver | rows | RMS error/sigma | within 2 sigma |", "|---|---|---|---|"]
     for name, err, sig in (("fusemap default", D + "heading_err_end_deg",
                             D + "heading_sigma_end_deg"),

@@ -780,13 +780,14 @@ def _start_fixes(meas: InertialMeasurements, t0: float) -> NDArray[np.int64]:
     return sel[keep] if keep.sum() >= 2 else sel
 
 
-def _initial_velocity(meas: InertialMeasurements, t0: float) -> NDArray[np.float64]:
+def _initial_velocity(meas: InertialMeasurements, t0: float,
+                      start: NDArray[np.int64] | None = None) -> NDArray[np.float64]:
     """Slope of a line fitted to the fixes of the first 5 s after t0 (or the nearest 3),
-    outliers to a robust line through them left out (:func:`_start_fixes`)."""
+    outliers to a robust line through them left out (``start``: :func:`_start_fixes`)."""
     ft = meas.fix_t_s
     if ft.size < 2:
         return np.zeros(3)
-    sel = _start_fixes(meas, t0)
+    sel = _start_fixes(meas, t0) if start is None else start
     if sel.size < 2 or np.ptp(ft[sel]) <= 0:
         return np.zeros(3)
     return np.array([np.polyfit(ft[sel], meas.fix_enu_m[sel, i], 1)[0] for i in range(3)])
@@ -797,11 +798,9 @@ def _initial_position(meas: InertialMeasurements, t0: float) -> tuple[NDArray, N
     (:func:`_start_fixes`), carried to t0 by the initial velocity; its variance the fix's
     plus (2 m/s x the time between)^2."""
     ft = meas.fix_t_s
-    good = _start_fixes(meas, t0) if ft.size >= 2 else np.arange(ft.size)
-    if good.size == 0:
-        good = np.arange(ft.size)
+    good = _start_fixes(meas, t0)
     j = int(good[np.argmin(np.abs(ft[good] - t0))])
-    v = _initial_velocity(meas, t0)
+    v = _initial_velocity(meas, t0, good)
     return meas.fix_enu_m[j] + v * (t0 - ft[j]), meas.fix_sigma_m[j] ** 2 + (
         2.0 * abs(t0 - ft[j])) ** 2
 

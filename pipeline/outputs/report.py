@@ -6,6 +6,7 @@ timings.json, keyed by where they were (``"timings_s"``, ``"log.timings_s"``, ..
 from __future__ import annotations
 
 import json
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -57,7 +58,7 @@ def read_json(path: Path | str) -> Any:
     return json.loads(Path(path).read_text(encoding="utf-8"))
 
 
-def fix_counts(fusion: dict[str, Any]) -> tuple[int, int]:
+def fix_counts(fusion: Mapping[str, Any]) -> tuple[int, int]:
     """(rejected, checked): the GNSS fixes the fusion rejected, of those it checked against
     its track (the fixes inside the IMU's span), from a fusion's report.json part: the one
     pair of counts the summary and report.html show."""
@@ -71,16 +72,25 @@ def fix_counts(fusion: dict[str, Any]) -> tuple[int, int]:
     return rejected, int(checked)
 
 
-def fix_counts_row(fusion: dict[str, Any]) -> tuple[str, str]:
-    """The summary row of :func:`fix_counts`: ("GNSS fixes rejected", "3 of 60"), or, when the
-    run fused the photos' geotags and SfM camera centres as more position fixes, ("position
-    fixes rejected", "3 of 125 (GNSS 66, photo geotags 30, SfM cameras 30)")."""
-    rejected, checked = fix_counts(fusion)
+def fix_sources(fusion: Mapping[str, Any]) -> str:
+    """What the fusion's position fixes were made of when the run added the photos' geotags
+    or SfM camera centres to the GNSS fixes ("GNSS 66, photo geotags 30, SfM cameras 30"),
+    else "" (GNSS fixes only)."""
     sensors = fusion.get("sensors") or {}
     parts = [(label, sensors.get(key)) for label, key in (
         ("GNSS", "gnss_fixes"), ("photo geotags", "photo_geotags"),
         ("SfM cameras", "sfm_camera_positions"))]
-    if not any(n for label, n in parts[1:]):
+    if not any(n for _, n in parts[1:]):
+        return ""
+    return ", ".join(f"{label} {n}" for label, n in parts if n)
+
+
+def fix_counts_row(fusion: Mapping[str, Any]) -> tuple[str, str]:
+    """The summary row of :func:`fix_counts`: ("GNSS fixes rejected", "3 of 60"), or, when the
+    run fused the photos' geotags and SfM camera centres as more position fixes, ("position
+    fixes rejected", "3 of 125 (GNSS 66, photo geotags 30, SfM cameras 30)")."""
+    rejected, checked = fix_counts(fusion)
+    made_of = fix_sources(fusion)
+    if not made_of:
         return "GNSS fixes rejected", f"{rejected} of {checked}"
-    made_of = ", ".join(f"{label} {n}" for label, n in parts if n)
     return "position fixes rejected", f"{rejected} of {checked} ({made_of})"

@@ -29,7 +29,7 @@ from typing import Any
 import numpy as np
 
 from pipeline.outputs.atomic import atomic_write
-from pipeline.outputs.report import fix_counts, fix_counts_row
+from pipeline.outputs.report import fix_counts, fix_counts_row, fix_sources
 from pipeline.outputs.report_figures import (
     height_figure,
     plan_figure,
@@ -135,12 +135,12 @@ def _get(report: Mapping[str, Any], *path: str) -> Any:
     return d
 
 
-def _fusion_part(report: Mapping[str, Any]) -> dict[str, Any] | None:
+def _fusion_part(report: Mapping[str, Any]) -> Mapping[str, Any] | None:
     """The fusion's report.json part: the report itself (fuse) or its "log" (run)."""
     if "gnss_fixes_rejected_3d" in report:
-        return dict(report)
+        return report
     log_part = report.get("log")
-    return dict(log_part) if isinstance(log_part, Mapping) else None
+    return log_part if isinstance(log_part, Mapping) else None
 
 
 def _either(report: Mapping[str, Any], *path: str) -> Any:
@@ -173,13 +173,12 @@ def _warnings(report: Mapping[str, Any], gnss, notes: Sequence[str]) -> list[tup
     for f in _either(report, "files_skipped") or []:
         out.append(("warn", f"log file skipped: {_esc(f)}"))
     fusion = _fusion_part(report)
-    n_rej = fix_counts(fusion)[0] if fusion is not None else 0
+    n_rej, n_checked = fix_counts(fusion) if fusion is not None else (0, 0)
     if fusion is not None and n_rej:
-        label, counts = fix_counts_row(fusion)
-        head, _, made_of = counts.partition(" (")
-        what = label.removesuffix(" rejected")
-        out.append(("warn", f"{_esc(head)} {what} rejected as outliers by the fusion"
-                            + (f" ({_esc(made_of)}" if made_of else "")))
+        made_of = fix_sources(fusion)
+        out.append(("warn", f"{n_rej} of {n_checked} "
+                            f"{'position' if made_of else 'GNSS'} fixes rejected as outliers "
+                            "by the fusion" + (f" ({_esc(made_of)})" if made_of else "")))
     elif gnss is not None and rejected_mask(gnss).any():
         out.append(("warn", f"{int(rejected_mask(gnss).sum())} GNSS fixes beyond the fusion's "
                             "outlier test against the fused track"))

@@ -59,10 +59,11 @@ def fix_agreement(fixes: PositionFixes, t_s: NDArray[np.float64], enu_m: NDArray
     warnings: list[str] = []
     agrees = True
     n_used = int(inside.sum())
-    share = float((rejected & inside).sum() / max(n_used, 1))
+    n_rejected = int((rejected & inside).sum())
+    share = n_rejected / max(n_used, 1)
     if share > max_rejected_share:
         agrees = False
-        warnings.append(f"{int((rejected & inside).sum())} of {n_used} position fixes rejected as "
+        warnings.append(f"{n_rejected} of {n_used} position fixes rejected as "
                         f"outliers ({share:.0%}, more than {max_rejected_share:.0%}): the fixes "
                         "hold many outliers, or the track misses a stretch of them (see the "
                         "rejected fixes in report.html)")
@@ -81,7 +82,7 @@ def fix_agreement(fixes: PositionFixes, t_s: NDArray[np.float64], enu_m: NDArray
         "beyond_3_sigma": n_far,
         "max_distance_m": round(float(np.max(dist[acc])), 3) if acc.any() else None,
         "fixes_checked": n_used,
-        "rejected": int((rejected & inside).sum()),
+        "rejected": n_rejected,
         "rejected_share": round(share, 4),
         "lag1_autocorrelation": lag1.round(4).tolist(),
         "sigma_factor": factor.round(4).tolist()}

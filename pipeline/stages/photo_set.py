@@ -93,7 +93,7 @@ def photo_notes(paths: list[Path], metas: list[Any], warnings_only: bool = False
     # a name that is not UTF-8 is shown escaped (printing it would fail)
     out = {}
     for p, m in zip(paths, metas, strict=True):
-        notes = list(m.warnings) + ([] if warnings_only else list(getattr(m, "info", [])))
+        notes = list(m.warnings) + ([] if warnings_only else list(m.info))
         if notes:
             out[os.fsencode(p.name).decode("utf-8", errors="backslashreplace")] = notes
     return out
