@@ -151,7 +151,8 @@ def _run(args: argparse.Namespace) -> int:
     threads = {"threads": args.threads}
     opts = load_options(run_stage.RunOptions(), project.options_path, "run", {
         "run": {"render_view": False if args.no_view else None,
-                "las_format": "laz" if args.laz else None, "timezone": args.timezone},
+                "las_format": "laz" if args.laz else None, "timezone": args.timezone,
+                "control_points": str(args.gcp.resolve()) if args.gcp is not None else None},
         "sfm": {**threads, "max_image_size": args.max_image_size}, "fuse": threads,
         "dense": threads})
     with logs.status(args, "fusemap run: starting"):

@@ -140,7 +140,8 @@ def build_parser() -> argparse.ArgumentParser:
                     "\n\nInput layout:\n  PROJECT/images/       the photos (EXIF geotags, "
                     "times, orientation used when present)\n  PROJECT/sensors/      optional "
                     "phone log (Sensor Logger, phyphox, GnssLogger, GPX, NMEA)\n"
-                    "  PROJECT/calibration.toml, PROJECT/fusemap.toml   optional"
+                    "  PROJECT/calibration.toml, PROJECT/fusemap.toml   optional\n"
+                    "  PROJECT/gcp_list.txt  optional ground control points (see --gcp)"
                     "\n\nExample:\n  fusemap run sample_projects/lund --out out/lund",
         formatter_class=argparse.RawDescriptionHelpFormatter)
     ru.add_argument("project", type=Path, help="project folder (with images/)")
@@ -157,6 +158,12 @@ def build_parser() -> argparse.ArgumentParser:
     ru.add_argument("--laz", action="store_true",
                     help="write the cloud as cloud.laz (LAZ, compressed) instead of cloud.las "
                          "(as [run] las_format = \"laz\" in fusemap.toml)")
+    ru.add_argument("--gcp", type=Path, default=None, metavar="FILE",
+                    help="ground control points: OpenDroneMap's gcp_list.txt (a CRS line, then "
+                         "geo_x geo_y geo_z im_x im_y image [name] per mark) or OpenSfM's "
+                         "ground_control_points.json; default PROJECT/gcp_list.txt or "
+                         "PROJECT/ground_control_points.json when present (as [run] "
+                         "control_points in fusemap.toml)")
     ru.add_argument("--strict", action="store_true", help=STRICT_HELP)
     ru.add_argument("--force", action="store_true",
                     help="recompute every stage (features, matches, SfM, fusion) instead of "

@@ -10,7 +10,7 @@ from typing import Any
 from rich.console import Console
 from rich.table import Table
 
-from pipeline.outputs.report import fix_counts_row
+from pipeline.outputs.report import control_row, fix_counts_row
 
 
 def print_fuse_summary(args: argparse.Namespace, report: dict, project: Any) -> None:
@@ -118,6 +118,7 @@ def print_run_summary(args: argparse.Namespace, rep: dict, project: Any) -> None
                                                  else "not converged")))]
     rows += [
         ("georeferenced with", g["priors"]["positions"]),
+        *[r for r in [control_row(rep)] if r is not None],
         ("levelled with", g["priors"]["up"]),
         ("heading from", g["priors"].get("heading", "positions (and the log)")),
         ("camera residual", f"{g['position_residual_rms_m']:.2f} m RMS"),

@@ -36,7 +36,7 @@ from pipeline.outputs.report_html import write_html_report
 from pipeline.outputs.report_inputs import fusion_inputs, geotags_from_photos
 from pipeline.photos import check_focal
 from pipeline.project import Project, remove_stale_temporaries
-from pipeline.stages import alignment, exchange, priors, products, sfm
+from pipeline.stages import alignment, control, exchange, priors, products, sfm
 from pipeline.stages.dense import DenseOptions
 from pipeline.stages.fuse import FuseOptions, FuseResult, load_log
 from pipeline.stages.photo_set import read_photos, timezone_problem
@@ -89,6 +89,16 @@ class RunOptions:
               "constant nodes")
     sfm_position_sigma_m: float = option(
         0.05, "SfM camera centre noise and the lever arm, one sigma, m", range=POSITIVE)
+    control_points: str = option(
+        "", "ground control points: an OpenDroneMap gcp_list.txt or an OpenSfM "
+            "ground_control_points.json, relative to the project folder; \"\" uses "
+            "PROJECT/gcp_list.txt or PROJECT/ground_control_points.json when there is one")
+    control_sigma_h_m: float = option(
+        0.02, "a control point's surveyed position, horizontal one sigma, m", range=POSITIVE)
+    control_sigma_v_m: float = option(
+        0.05, "a control point's surveyed height, one sigma, m", range=POSITIVE)
+    control_mark_px: float = option(
+        1.0, "a control point's mark in a photo, one sigma, px", range=POSITIVE)
     sfm: SfmOptions = field(default_factory=SfmOptions, metadata={"help": "[sfm]"})
     fuse: FuseOptions = field(default_factory=FuseOptions, metadata={"help": "[fuse]"})
     dense: DenseOptions = field(default_factory=DenseOptions, metadata={"help": "[dense]"})
@@ -111,6 +121,7 @@ def run(project: Project, options: RunOptions | None = None, *, sfm_result: Any 
     log.info("reading the photos' metadata")
     photos = read_photos(project, options.timezone)
     warnings = list(photos.warnings)
+    gcps = control.read_project(project.root, options.control_points)  # a bad file fails now
     timings: dict[str, Any] = {}
     with tempfile.TemporaryDirectory(prefix="fusemap-sfm-") as work:
         t0 = time.perf_counter()
@@ -149,6 +160,12 @@ def run(project: Project, options: RunOptions | None = None, *, sfm_result: Any 
         fuse = exchange.Fusions(project, streams, options.fuse, cache, geotags)
         fused = fuse(None, None, "fusion")
         origin = priors.enu_origin(fused, [photos.by_name[n] for n in res.names])
+        cset = control.triangulate(gcps, res, origin, sigma_h_m=options.control_sigma_h_m,
+                                   sigma_v_m=options.control_sigma_v_m,
+                                   mark_px=options.control_mark_px) if gcps else None
+        if cset is not None:
+            log.info(f"control points: {cset.report()['used']} of {cset.listed} in the model")
+            warnings += cset.warnings()
         log.info("georeferencing and levelling")
         geo, headings, fused = exchange.converge(
             res, photos.by_name, fused, fuse, sync, origin, photo_t, warnings,
@@ -156,7 +173,8 @@ def run(project: Project, options: RunOptions | None = None, *, sfm_result: Any 
             compass_default_sigma_deg=options.compass_default_sigma_deg,
             use_sfm_headings=options.sfm_headings,
             min_sigma_deg=options.sfm_heading_min_sigma_deg,
-            photo_sigma_deg=options.sfm_heading_photo_sigma_deg)
+            photo_sigma_deg=options.sfm_heading_photo_sigma_deg,
+            control=cset.targets if cset is not None else None)
         track = fused
         if fused is not None and options.sfm_positions_in_trajectory and \
                 geo.similarity.cov is not None:
@@ -182,6 +200,9 @@ def run(project: Project, options: RunOptions | None = None, *, sfm_result: Any 
             project, res, geo.similarity, (cloud_xyz, cloud_rgb), origin, photo_t=photo_t,
             t_log=sync.log_times(photo_t), pos_sigma_m=geo.priors.pos_sigma_m,
             las_format=options.las_format, las_heights=options.las_heights, track=track)
+    geo_report = geo.report()
+    # the control points' counts (file, listed, skipped) and their residuals (the fit's)
+    control_part = cset.report(geo_report.pop("control", None)) if cset is not None else None
     report: dict[str, Any] = {
         "enu_origin": origin,
         "photos": {"found": len(photos.paths), "registered": len(res.names),
@@ -193,7 +214,8 @@ def run(project: Project, options: RunOptions | None = None, *, sfm_result: Any 
         "sparse_points": int(len(res.points_xyz)),  # in sparse.ply and sparse/
         "dense": dense_part,
         "sfm": sfm_part,
-        "georeference": geo.report(),
+        "georeference": geo_report,
+        "control_points": control_part,
         "agreement": alignment.agreement(res.names, photos.by_name,
                                          geo.similarity.apply(res.centres),
                                          geo.similarity.R @ res.world_from_camera, origin, sync),

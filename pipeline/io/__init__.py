@@ -12,6 +12,9 @@ Formats (DESIGN.md, "A project folder"), one module each (`pipeline.io.registry.
 `read_log` / `read_logs` (`pipeline.io.registry`) detect and read them; the data model is in
 `pipeline.io.model`, the row screening shared by the readers in `pipeline.io.screening`, file
 sets, zips and CSV tables in `pipeline.io.files`, the writer in `pipeline.io.writer`.
+
+Ground control points (OpenDroneMap's ``gcp_list.txt``, OpenSfM's
+``ground_control_points.json``) are read by `pipeline.io.control_points`.
 """
 
 from pipeline.io.files import ZipLimits

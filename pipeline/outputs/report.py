@@ -94,3 +94,17 @@ def fix_counts_row(fusion: Mapping[str, Any]) -> tuple[str, str]:
     if not made_of:
         return "GNSS fixes rejected", f"{rejected} of {checked}"
     return "position fixes rejected", f"{rejected} of {checked} ({made_of})"
+
+
+def control_row(report: Mapping[str, Any]) -> tuple[str, str] | None:
+    """The summary row of report.json's ``control_points`` (None without any): ("control
+    points", "5 of 5 used (gcp_list.txt), residual 0.031 m RMS"), with the points not used."""
+    cp = report.get("control_points")
+    if not isinstance(cp, Mapping):
+        return None
+    text = f"{cp.get('used', 0)} of {cp.get('listed', 0)} used ({cp.get('file', '')})"
+    if cp.get("residual_rms_m") is not None:
+        text += f", residual {cp['residual_rms_m']:.3f} m RMS"
+    if cp.get("skipped"):
+        text += f"; {len(cp['skipped'])} not used (see the warnings)"
+    return "control points", text

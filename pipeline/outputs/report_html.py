@@ -29,7 +29,7 @@ from typing import Any
 import numpy as np
 
 from pipeline.outputs.atomic import atomic_write
-from pipeline.outputs.report import fix_counts, fix_counts_row, fix_sources
+from pipeline.outputs.report import control_row, fix_counts, fix_counts_row, fix_sources
 from pipeline.outputs.report_figures import (
     height_figure,
     plan_figure,
@@ -219,6 +219,9 @@ def _summary(report: Mapping[str, Any], track, gnss) -> list[tuple[str, str]]:
         v = _get(report, *path)
         if v is not None:
             items.append((label, fmt.format(v)))
+    ctl = control_row(report)
+    if ctl is not None:
+        items.append(ctl)
     n = _either(report, "sensors", "gnss_fixes")
     fusion = _fusion_part(report)
     if n is not None and fusion is not None:

@@ -12,7 +12,7 @@ import numpy as np
 import pymap3d
 from numpy.typing import NDArray
 
-from pipeline.stages.georef import CameraPriors, Similarity, estimate_similarity
+from pipeline.stages.georef import CameraPriors, ControlTargets, Similarity, estimate_similarity
 from pipeline.stages.priors import HeadingSource, PriorSources
 from pipeline.stages.timesync import TimeSync
 
@@ -61,15 +61,16 @@ def _add(warnings: list[str], msg: str) -> None:
 
 
 def fit(centres: NDArray[np.float64], world_from_camera: NDArray[np.float64],
-        points: NDArray[np.float64] | None, priors: CameraPriors, sources: PriorSources
-        ) -> Georeference:
+        points: NDArray[np.float64] | None, priors: CameraPriors, sources: PriorSources,
+        control: ControlTargets | None = None) -> Georeference:
     """The SfM-to-ENU similarity; photo compasses and gimbal yaws that disagree with
     everything else as a whole (a phone writing the heading of another device axis) are dropped
     from ``priors`` and ``sources`` with a warning."""
     warnings: list[str] = []
 
     def solve() -> Similarity:
-        return estimate_similarity(centres, world_from_camera, priors, points=points)
+        return estimate_similarity(centres, world_from_camera, priors, points=points,
+                                   control=control)
 
     sim3 = solve()
     rms = sim3.report.get("compass_residual_rms_deg")

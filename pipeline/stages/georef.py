@@ -83,7 +83,12 @@ about (``Similarity.warnings``), with ``scale_observable = False`` in the report
    photo's ``HANDHELD_CAMERA_HEIGHT_M`` = 1.5 m with a one sigma of 0.25 m (adults hold a phone
    at chest to eye height, 1.2-1.7 m; the simulated phone is at 1.4 m).  The ground is the
    RANSAC plane of the sparse points below the cameras whose normal is within 40 degrees of the
-   up the up priors give (``ground_plane``).  This uses geometry the geotags do not: the SfM
+   up the up priors give, and within a street's slope (15 degrees) plus three sigmas of those
+   priors (``ground_plane``: with Mapillary accelerometer vectors, 24 degrees; the real
+   Berlin set's steps, tilted 39 degrees, had set its three cameras 13.7-23.4 "heights"
+   above them and the model 20x too small), and only where the cameras' heights above it
+   agree to ``HANDHELD_HEIGHT_SPREAD_REL`` (std / median 0.2; the Berlin steps at 22 degrees:
+   9.4-18.1, 0.26).  This uses geometry the geotags do not: the SfM
    model itself and a physical prior, good to ~17 % where the geotags are not good to 30 %.
    It is a Bayesian fit: the rule is a log-normal prior on s (sigma 0.25 / 1.5 in log s) added
    to the same likelihood, so the geotags still nudge the scale by what little they know, and
@@ -102,6 +107,21 @@ about (``Similarity.warnings``), with ``scale_observable = False`` in the report
 What would make it observable: a phone sensor log recorded with the photos (its IMU ties the
 photos' relative positions), photos taken further apart (an RMS spread about their centre of
 ~3.3 sigma_p / sqrt(n) or more), or ground control points.
+
+Ground control points
+---------------------
+Surveyed points marked in the photos (:mod:`pipeline.io.control_points`), triangulated in the
+SfM frame with their covariance Sigma_k (:mod:`pipeline.stages.control`), add
+
+    r_gcp,k = L_k^T (s R x_k + t - g_k)                       (3 per point)
+
+with L_k L_k^T = C_k^-1, C_k = diag(survey sigma^2) + s^2 R Sigma_k R^T (the survey's error
+and the triangulation's, whitened at the start's and then the fit's scale and rotation).
+Three points or more, not on a line, start the fit (Umeyama on them).  Their rows count at
+their own variance factor (the mean of their squared residuals, from three points on, never
+below 1) in the covariance, not at the camera positions'.  The report gives each point's
+residual, sigma and normalised 3-D residual; points beyond ``CONTROL_RESIDUAL_WARN`` sigma
+are warned about in one line (a wrong coordinate, CRS or mark; the soft-L1 loss outvotes it).
 """
 
 from __future__ import annotations
@@ -125,12 +145,22 @@ SCALE_MIN_EVIDENCE_CHI2 = 1.0 / SCALE_UNOBSERVABLE_SIGMA_REL**2
 #: the rule for an unobservable scale: a hand-held photo's camera height above the ground
 HANDHELD_CAMERA_HEIGHT_M = 1.5
 HANDHELD_CAMERA_HEIGHT_SIGMA_M = 0.25
-#: a ground plane's normal lies within this of the up the priors give
+#: ... and the cameras' heights above that ground agree to this share (std / median): one
+#: hand on one street varies by ~0.1 m; a plane the cameras approach (steps ahead) is no ground
+#: under them
+HANDHELD_HEIGHT_SPREAD_REL = 0.2
+#: a ground plane's normal lies within this of the up the priors give, and within the
+#: steepest street's slope plus three sigmas of those priors (a flight of steps in front of
+#: hand-held photos with accelerometer vectors is no ground under them)
 GROUND_MAX_TILT_DEG = 40.0
+GROUND_MAX_SLOPE_DEG = 15.0
 #: assumed geotag sigmas (no accuracy tag) may be narrowed by the fit's scatter down to this
 #: variance factor, given this many cameras at least
 MIN_ASSUMED_VARIANCE_FACTOR = 0.01
 MIN_CAMERAS_TO_NARROW = 8
+#: a control point whose normalised 3-D residual (Mahalanobis, chi with 3 dof) exceeds this
+#: is warned about (chi^2_3 beyond 16: p = 0.001)
+CONTROL_RESIDUAL_WARN = 4.0
 #: E[chi^2_1] median: a robust variance factor is median(r^2) / this
 _CHI2_1_MEDIAN = 0.4549364231195724
 
@@ -172,6 +202,25 @@ class CameraPriors:
     #: DJI's do not): the positions' scatter about the fit may then narrow the scale's sigma
     #: as well as widen it
     pos_sigma_assumed: bool = False
+
+
+@dataclass
+class ControlTargets:
+    """Ground control points for the fit (:mod:`pipeline.stages.control`): their triangulated
+    SfM-frame positions with covariance, and their surveyed ENU positions with one sigma."""
+
+    ids: list[str]
+    xyz_sfm: NDArray[np.float64]  # (m, 3)
+    cov_sfm: NDArray[np.float64]  # (m, 3, 3), SfM units^2
+    enu_m: NDArray[np.float64]  # (m, 3)
+    sigma_m: NDArray[np.float64]  # (m, 3) the survey's one sigma (east, north, up)
+
+    def whitening(self, s: float, R: NDArray[np.float64]) -> NDArray[np.float64]:
+        """(m, 3, 3) L^T with L L^T = C^-1, C = diag(sigma^2) + s^2 R cov_sfm R^T: the
+        residual L^T (s R x + t - enu) has unit covariance."""
+        C = np.einsum("ij,mjk,lk->mil", R, self.cov_sfm, R) * s**2 + \
+            np.einsum("mi,ij->mij", self.sigma_m**2, np.eye(3))
+        return np.transpose(np.linalg.cholesky(np.linalg.inv(C)), (0, 2, 1))
 
 
 @dataclass
@@ -332,9 +381,12 @@ def _ransac_scale(c: NDArray[np.float64], p: NDArray[np.float64],
 
 def estimate_similarity(centres: NDArray[np.float64], world_from_camera: NDArray[np.float64],
                         priors: CameraPriors, loss: str = "soft_l1",
-                        points: NDArray[np.float64] | None = None) -> Similarity:
+                        points: NDArray[np.float64] | None = None,
+                        control: ControlTargets | None = None) -> Similarity:
     """The robust fit described in the module docstring; ``points`` (the sparse cloud, SfM
-    frame) lets an unobservable scale be set by the cameras' height above the ground."""
+    frame) lets an unobservable scale be set by the cameras' height above the ground;
+    ``control`` (ground control points) adds their rows to the fit."""
+    ctl = control if control is not None and len(control.ids) else None
     have_p = np.all(np.isfinite(priors.pos_enu_m), axis=1)
     have_u = np.all(np.isfinite(priors.up_cam), axis=1)
     if have_p.sum() < 2:
@@ -344,14 +396,20 @@ def estimate_similarity(centres: NDArray[np.float64], world_from_camera: NDArray
     c, p = centres[have_p], priors.pos_enu_m[have_p]
     spread = np.linalg.svd(c - c.mean(0), compute_uv=False)
     collinear = have_p.sum() < 3 or spread[1] < 1e-3 * max(spread[0], 1e-12)
-    if not collinear:
-        s0, R0, t0 = umeyama(c, p)
+    ctl_spread = (np.linalg.svd(ctl.xyz_sfm - ctl.xyz_sfm.mean(0), compute_uv=False)
+                  if ctl is not None and len(ctl.ids) >= 3 else None)
+    from_control = bool(ctl_spread is not None and ctl_spread[1] > 1e-3 * ctl_spread[0])
+    if from_control:  # three control points or more, not on a line: they set the start
+        s0, R0, t0 = umeyama(ctl.xyz_sfm, ctl.enu_m)  # type: ignore[union-attr]
+    elif not collinear:
+        s0, R0, t0 = umeyama(c, p) if ctl is None else umeyama(np.vstack([c, ctl.xyz_sfm]),
+                                                               np.vstack([p, ctl.enu_m]))
     else:
         s0 = float(np.linalg.norm(p[-1] - p[0])) / max(float(np.linalg.norm(c[-1] - c[0])),
                                                        1e-12)
         R0 = np.eye(3)
         t0 = p.mean(0) - s0 * c.mean(0)
-    if have_u.any():
+    if have_u.any() and not from_control:
         # level the start: the mean up (rotated) should be +z
         mean_up = (R0 @ up_sfm[have_u].T).T.mean(0)
         if np.linalg.norm(mean_up) > 1e-6:
@@ -391,6 +449,9 @@ def estimate_similarity(centres: NDArray[np.float64], world_from_camera: NDArray
     sig_r = (priors.rel_height_sigma_m[have_r] if priors.rel_height_sigma_m is not None
              else np.zeros(0))
     w_r = 1.0 / sig_r**2 if rel.size else np.zeros(0)
+    # the control points' whitening, at the start's scale and rotation, then at the fit's
+    ctl_w = [ctl.whitening(s0, R0)] if ctl is not None else []
+    n_ctl = 3 * len(ctl.ids) if ctl is not None else 0
 
     def resid(x: NDArray[np.float64]) -> NDArray[np.float64]:
         s, R, t = unpack(x)
@@ -412,19 +473,24 @@ def estimate_similarity(centres: NDArray[np.float64], world_from_camera: NDArray
         if rel.size:  # the common offset profiled out: its weighted least-squares value
             d = (s * c_r @ R[2]) + t[2] - rel
             parts.append((d - float(w_r @ d) / float(w_r.sum())) / sig_r)
+        if ctl is not None:  # last, so that the other blocks' row indices stay as they are
+            e = s * ctl.xyz_sfm @ R.T + t - ctl.enu_m
+            parts.append(np.einsum("mij,mj->mi", ctl_w[0], e).ravel())
         return np.concatenate(parts)
 
     x_scale = np.r_[0.01, [0.01] * 3, [scale_c] * 3]
     x0 = np.zeros(7)
     sol = least_squares(resid, x0, loss=loss, f_scale=1.0, x_scale=x_scale)
     s, R, t = unpack(sol.x)
+    if ctl is not None:  # again with the control points weighted at the fitted scale
+        ctl_w[0] = ctl.whitening(s, R)
+        sol = least_squares(resid, sol.x, loss=loss, f_scale=1.0, x_scale=x_scale)
+        s, R, t = unpack(sol.x)
     npos = 3 * int(have_p.sum())
     # correlated position priors (one smoothed track) carry less than their count: their
     # rows' information is their own share (the fit itself is unchanged)
     share = (np.clip(priors.pos_info_share[have_p], 1e-6, 1.0).ravel()
              if priors.pos_info_share is not None else np.ones(npos))
-    row_w = np.r_[np.sqrt(share), np.ones(len(sol.fun) - npos)]
-    cov = _covariance(sol.jac * row_w[:, None])
 
     # --- is the scale observed?  Its sigma and the likelihood ratio against the collapse
     r_pos = sol.fun[:npos]
@@ -432,6 +498,12 @@ def estimate_similarity(centres: NDArray[np.float64], world_from_camera: NDArray
     # a stated accuracy is the floor (a phone's own claim); an assumed one is only a start
     vf = max(MIN_ASSUMED_VARIANCE_FACTOR, vf) if priors.pos_sigma_assumed \
         and have_p.sum() >= MIN_CAMERAS_TO_NARROW else max(1.0, vf)
+    # the control points' own variance factor (from three points on; never below 1): the
+    # covariance is scaled by the positions' vf below, so their rows are weighted vf / vf_ctl
+    vf_ctl = max(1.0, float(np.mean(sol.fun[-n_ctl:] ** 2))) if n_ctl >= 9 else 1.0
+    row_w = np.r_[np.sqrt(share), np.ones(len(sol.fun) - npos - n_ctl),
+                  np.full(n_ctl, np.sqrt(vf / vf_ctl))]
+    cov = _covariance(sol.jac * row_w[:, None])
     sigma_rel_fit = float(np.sqrt(max(cov[0, 0], 0.0)) * np.sqrt(vf)) if cov is not None \
         else float("inf")
     u_collapse = float(np.log(1e-6))  # s = 1e-6 s0: every camera on one point
@@ -454,18 +526,27 @@ def estimate_similarity(centres: NDArray[np.float64], world_from_camera: NDArray
     warnings: list[str] = []
     sigma_rel = sigma_rel_fit
     scale_rule = ScaleRule.FIT
+    if ctl is not None and cov is not None and observable:
+        cov = cov * vf  # (the control rows were weighted for this: every row at its own vf)
     if not observable:
         # level from the up priors alone (the collapsed fit: positions pull on no rotation)
         R_level = unpack(np.r_[u_collapse, sol0.x])[1] if have_u.any() else R
         rule: tuple[float, float | None, str, ScaleRule] | None = None
         scale_rule = ScaleRule.NONE
         if points is not None and len(points):
-            g = ground_plane(np.asarray(points, dtype=float), c, R_level.T[:, 2])
+            # the ground's tilt against the up the priors give: a street's slope and three
+            # sigmas of those priors (the orientation flag's 45 degrees: the 40-degree cap)
+            tilt = min(GROUND_MAX_TILT_DEG, GROUND_MAX_SLOPE_DEG + 3.0 * float(
+                np.degrees(np.median(sig_u)))) if sig_u.size else GROUND_MAX_TILT_DEG
+            g = ground_plane(np.asarray(points, dtype=float), c, R_level.T[:, 2], tilt)
             if g is not None:
                 normal, on_plane, count = g
                 h = (c - on_plane) @ normal
                 h_med = float(np.median(h))
-                if h_med > 0 and np.mean(h > 0) >= 0.9:
+                spread_rel = float(np.std(h)) / h_med if h_med > 0 else float("inf")
+                scale_report["ground_height_spread_rel"] = round(spread_rel, 3)
+                if h_med > 0 and np.mean(h > 0) >= 0.9 and \
+                        spread_rel <= HANDHELD_HEIGHT_SPREAD_REL:
                     s_rule = HANDHELD_CAMERA_HEIGHT_M / h_med
                     rule = (s_rule, HANDHELD_CAMERA_HEIGHT_SIGMA_M / HANDHELD_CAMERA_HEIGHT_M,
                             f"{ScaleRule.GROUND_HEIGHT.value} ({count} points) "
@@ -514,9 +595,13 @@ def estimate_similarity(centres: NDArray[np.float64], world_from_camera: NDArray
             f"the scale is not observable from the camera positions: their priors scatter "
             f"{float(np.median(sig_p[:, :2])):.1f} m (one sigma) while the cameras span "
             f"{span:.1f} m ({why_not}, fitted scale {scale_report['scale_fit']:.4g}); "
-            f"the scale is set from {why} (scale {s:.4g}, {sigma_rel:.0%} one sigma). A phone "
+            + (f"the scale is set from {why}" if scale_rule is not ScaleRule.NONE else
+               "no rule could set it (no ground plane under the cameras, no RANSAC Sim3), "
+               "so the fit's scale is kept")
+            + f" (scale {s:.4g}, {sigma_rel:.0%} one sigma). A phone "
             "sensor log recorded with the photos, photos taken further apart, or ground "
-            "control points would fix it")
+            "control points (gcp_list.txt in the project folder, or run --gcp FILE) would "
+            "fix it")
     # the rotation's sigma from the Jacobian (Gauss-Newton)
     if cov is not None:
         rot_sigma_deg = np.degrees(np.sqrt(np.clip(np.diag(cov)[1:4], 0, None))).tolist()
@@ -548,8 +633,41 @@ def estimate_similarity(centres: NDArray[np.float64], world_from_camera: NDArray
     if rel.size:  # (only then: the reports of photos without relative heights are unchanged)
         report["cameras_with_relative_height"] = int(have_r.sum())
         report["relative_height_residual_rms_m"] = float(np.sqrt(np.mean(
-            (r[i_rel:] * sig_r) ** 2)))
+            (r[i_rel:i_rel + len(rel)] * sig_r) ** 2)))
+    if ctl is not None:
+        report["control"] = _control_report(ctl, s, R, t, vf_ctl, warnings)
     return Similarity(float(s), R, t, report, cov, warnings, scale_rule)
+
+
+def _control_report(ctl: ControlTargets, s: float, R: NDArray[np.float64],
+                    t: NDArray[np.float64], vf_ctl: float, warnings: list[str]
+                    ) -> dict[str, Any]:
+    """report.json's ``georeference.control``: each control point's residual (fitted model
+    minus survey, ENU m), its one sigma (survey and triangulation), its normalised 3-D
+    residual; control points beyond ``CONTROL_RESIDUAL_WARN`` of their sigma are warned about,
+    in one line."""
+    e = s * ctl.xyz_sfm @ R.T + t - ctl.enu_m
+    C = np.einsum("ij,mjk,lk->mil", R, ctl.cov_sfm, R) * s**2 + \
+        np.einsum("mi,ij->mij", ctl.sigma_m**2, np.eye(3))
+    z = np.sqrt(np.einsum("mi,mij,mj->m", e, np.linalg.inv(C), e))
+    sig = np.sqrt(np.einsum("mii->mi", C))
+    bad = [k for k in range(len(ctl.ids)) if z[k] > CONTROL_RESIDUAL_WARN]
+    if bad:
+        k = bad[int(np.argmax(z[bad]))]
+        warnings.append(
+            f"{len(bad)} of {len(ctl.ids)} control points disagree with the fitted model beyond "
+            f"{CONTROL_RESIDUAL_WARN:g} sigma (worst: {ctl.ids[k]}, "
+            f"{float(np.linalg.norm(e[k])):.2f} m off, {z[k]:.1f} sigma): check their "
+            "coordinates, their CRS and their marks")
+    return {
+        "used": len(ctl.ids),
+        "residual_rms_m": round(float(np.sqrt(np.mean(np.sum(e**2, axis=1)))), 4),
+        "residual_rms_enu_m": np.sqrt(np.mean(e**2, axis=0)).round(4).tolist(),
+        "variance_factor": round(vf_ctl, 3),
+        "points": [{"id": ctl.ids[k], "residual_enu_m": e[k].round(4).tolist(),
+                    "sigma_m": sig[k].round(4).tolist(), "normalised": round(float(z[k]), 3)}
+                   for k in range(len(ctl.ids))],
+    }
 
 
 def _covariance(m: NDArray[np.float64], information: bool = False) -> NDArray[np.float64] | None:

@@ -334,7 +334,7 @@ def handheld_set(tmp_path_factory):
     """12 photos (320x240) rendered by pipeline.simulate.render of a street a person side-steps
     2.2 m along, 1.4 m above the ground, facing the facades across and pitched ~15 degrees
     down; pycolmap SfM once (one thread: repeatable).  Returns the JPEG bytes, the true
-    centres and the SfM result."""
+    centres, the SfM result, the folder and (true world_from_camera, scene, scene options)."""
     pycolmap = pytest.importorskip("pycolmap")
     import cv2
 
@@ -349,9 +349,10 @@ def handheld_set(tmp_path_factory):
     x = np.linspace(-HANDHELD_SPREAD_M / 2, HANDHELD_SPREAD_M / 2, n)
     centres = np.column_stack([x, 0.15 * rng.normal(size=n), 0.05 * rng.normal(size=n)])
     scene = build_scene(np.array([[-30.0, 0.0, 0.0], [30.0, 0.0, 0.0]]), opt)  # ground -1.4 m
-    jpegs = []
+    jpegs, rotations = [], []
     for k in range(n):
         R = _look(90 + rng.uniform(-8, 8), 15 + rng.uniform(-4, 4)) @ _roll(rng.uniform(-3, 3))
+        rotations.append(R)
         img = render(scene, R, centres[k], opt, rng=np.random.default_rng((0, k)))
         ok, buf = cv2.imencode(".jpg", cv2.cvtColor(img, cv2.COLOR_RGB2BGR),
                                [cv2.IMWRITE_JPEG_QUALITY, 90])
@@ -362,7 +363,7 @@ def handheld_set(tmp_path_factory):
     res = sfm.run(folder / "sfm" / "images", names, folder / "work",
                   sfm.SfmOptions(threads=1, mapping_attempts=1, max_image_size=w))
     assert len(res.names) == n
-    return jpegs, centres, res, folder
+    return jpegs, centres, res, folder, (np.array(rotations), scene, opt)
 
 
 def _roll(deg: float) -> np.ndarray:
@@ -394,19 +395,23 @@ def _write_handheld(root, jpegs, centres, geotag_error, accuracy_m=None):
                          make="fusemap", model="simulated phone", width=w, height=h)
 
 
-def _run_handheld(handheld_set, name, geotag_error, accuracy_m=None):
-    """fusemap run (photos only) on the set with these geotag errors; returns the report and
-    the fitted camera spread over the true one (the scale against the truth)."""
+def _run_handheld(handheld_set, name, geotag_error, accuracy_m=None, gcps=None):
+    """fusemap run (photos only) on the set with these geotag errors (and these ground control
+    points, as gcp_list.txt); returns the report and the fitted camera spread over the true one
+    (the scale against the truth)."""
     import json
 
     import pymap3d
 
     from pipeline import run as run_stage
+    from pipeline.io.control_points import write_odm
     from pipeline.project import Project
 
-    jpegs, centres, res, folder = handheld_set
+    jpegs, centres, res, folder, _ = handheld_set
     root = folder / name
     _write_handheld(root, jpegs, centres, geotag_error, accuracy_m)
+    if gcps is not None:
+        write_odm(root / "gcp_list.txt", gcps, GCP_CRS)
     rep = run_stage.run(Project(root), run_stage.RunOptions(render_view=False), sfm_result=res,
                         use_log=False, use_cache=False)
     cams = json.loads((root / "out" / "cameras.geojson").read_text())["features"]
@@ -446,6 +451,66 @@ def test_rendered_handheld_set_scale_is_ruled_not_collapsed(handheld_set, case):
     # the focal length is COLMAP's, within 5 % of EXIF: no word about it
     assert rep["sfm"]["focal_held"] is False and abs(rep["sfm"]["focal_change_rel"]) < 0.05
     assert not [w for w in rep["warnings"] if "focal length" in w]
+
+
+#: the hand-held set's control points: UTM 50S (the set lies at ORIGIN, Perth)
+GCP_CRS = "EPSG:32750"
+
+
+def _handheld_gcps(handheld_set, count, seed, survey_sigma_m=0.02):
+    """Ground control points on the street's ground between the walker and the facades,
+    marked (1 px) in every photo that sees them."""
+    from pipeline.simulate.control import mark_points
+
+    _, centres, _, _, (rotations, scene, opt) = handheld_set
+    gx, gy = np.meshgrid(np.arange(-3.0, 3.01, 0.5), np.arange(1.8, 3.61, 0.6))
+    cand = np.column_stack([gx.ravel(), gy.ravel(), np.full(gx.size, opt.ground_u_m)])
+    names = [f"IMG_{k + 1:04d}.jpg" for k in range(len(centres))]
+    return mark_points(cand, names, rotations, centres, opt.intrinsics(),
+                       (opt.width, opt.height), scene.planes, ORIGIN, count=count, mark_px=1.0,
+                       rng=np.random.default_rng(seed), min_photos=3,
+                       survey_sigma_m=survey_sigma_m)
+
+
+def test_rendered_handheld_set_with_control_points_is_scaled_by_them(handheld_set):
+    """The set whose 5 m geotags cannot fix the scale, with five ground control points (2 cm
+    survey, marks to 1 px, in UTM): observable, the scale within 2 % of the truth, no scale
+    warning; every point used, its residual within its sigma; the counts in report.json."""
+    rng = np.random.default_rng(1)
+    err = rng.normal(size=handheld_set[1].shape) * np.asarray(HANDHELD_GEOTAG_SIGMA_M)
+    gcps = _handheld_gcps(handheld_set, 5, seed=7)
+    assert len(gcps) == 5 and all(len(p.marks) >= 3 for p in gcps)
+    rep, ratio = _run_handheld(handheld_set, "gcp", err, gcps=gcps)
+    g, cp = rep["georeference"], rep["control_points"]
+    print(f"control points: scale / truth {ratio:.4f}, sigma {g['scale_sigma_rel']:.4f}, "
+          f"residual {cp['residual_rms_m']:.3f} m")
+    assert g["scale_observable"] is True and g["scale_method"] == "fit to the camera positions"
+    assert abs(ratio - 1) < 0.02
+    assert abs(ratio - 1) < 3 * g["scale_sigma_rel"] < 0.05
+    assert not [w for w in rep["warnings"] if "scale" in w or "control point" in w]
+    assert cp["file"] == "gcp_list.txt" and cp["listed"] == 5 and cp["used"] == 5
+    assert not cp["skipped"] and cp["bad_rows"] == 0
+    assert cp["residual_rms_m"] < 0.1
+    assert all(p["normalised"] < 4 and len(p["photos"]) >= 3 for p in cp["points"])
+
+
+def test_rendered_handheld_set_flags_a_wrong_control_point(handheld_set):
+    """One of five control points surveyed 1.5 m off: the fit outvotes it, and one warning
+    names it."""
+    import pymap3d
+
+    rng = np.random.default_rng(2)
+    err = rng.normal(size=handheld_set[1].shape) * np.asarray(HANDHELD_GEOTAG_SIGMA_M)
+    gcps = _handheld_gcps(handheld_set, 5, seed=8)
+    bad = gcps[2]
+    e, n, u = pymap3d.geodetic2enu(bad.lat_deg, bad.lon_deg, bad.h_m, *ORIGIN)
+    bad.lat_deg, bad.lon_deg, bad.h_m = pymap3d.enu2geodetic(e + 1.5, n, u, *ORIGIN)
+    rep, ratio = _run_handheld(handheld_set, "gcp_bad", err, gcps=gcps)
+    warned = [w for w in rep["warnings"] if "control points disagree" in w]
+    assert len(warned) == 1 and f"worst: {bad.id}" in warned[0], rep["warnings"]
+    worst = max(rep["control_points"]["points"], key=lambda p: p["normalised"])
+    assert worst["id"] == bad.id and abs(worst["residual_enu_m"][0]) > 1.0
+    assert abs(ratio - 1) < 0.05
 
 
 def test_rendered_handheld_set_with_good_geotags_keeps_its_fit(handheld_set):
@@ -638,7 +703,7 @@ def test_the_mapper_also_starts_from_initial_pairs_spread_over_the_photos(handhe
 
     from pipeline.stages import sfm
 
-    _, _, res, folder = handheld_set
+    _, _, res, folder, _ = handheld_set
     names = sorted(res.names)
     db = folder / "work" / "database.db"
     pairs = sfm.spread_initial_pairs(db, names, 2, 30)
