@@ -136,3 +136,51 @@ def test_berlin_control_points_triangulate_in_a_real_model(berlin_model):
         q.marks = [cp.ControlMark(m.image, flip[0] * m.x, flip[1] * m.y, True) for m in p0.marks]
         tri, why = control._triangulate(q, res, index, 1.0)
         assert tri is None and "marks disagree" in why
+
+
+@pytest.mark.parametrize("with_gcps", [False, True])
+def test_berlin_run_keeps_a_scale_its_geotags_allow(berlin_model, tmp_path, with_gcps):
+    """The real Berlin photos (geotags ~3 m, cameras ~7-14 m apart by them): without control
+    points the scale is flagged unobservable, and the ground-height rule must not take the
+    flight of steps ahead (tilted ~20-40 degrees, the cameras' "heights" above it 2:1) for the
+    ground under the cameras, which made the model 20x too small; the cameras' spacing stays
+    within 2x of their geotags'.  With OpenSfM's control points, point 0 is used and fitted."""
+    import json
+    import shutil
+
+    from pipeline import run as run_stage
+    from pipeline.project import Project
+
+    (tmp_path / "images").mkdir()
+    for n in ("01.jpg", "02.jpg", "03.jpg"):
+        shutil.copy(BERLIN / n, tmp_path / "images" / n)
+    if with_gcps:
+        shutil.copy(BERLIN / "ground_control_points.json", tmp_path)
+    opts = run_stage.RunOptions(render_view=False)
+    opts.dense.enabled = False
+    rep = run_stage.run(Project(tmp_path), opts, sfm_result=berlin_model, use_log=False,
+                        use_cache=False)
+    cams = json.loads((tmp_path / "out" / "cameras.geojson").read_text())["features"]
+    o = rep["enu_origin"]
+    P = {f["properties"]["image"]: np.array(pymap3d.geodetic2enu(
+        f["geometry"]["coordinates"][1], f["geometry"]["coordinates"][0],
+        f["geometry"]["coordinates"][2], o["lat_deg"], o["lon_deg"], o["h_m"])) for f in cams}
+    spacing = np.linalg.norm(P["01.jpg"] - P["03.jpg"])
+    # the geotags' own spacing of 01 and 03: about 19 m
+    from pipeline.photos import read_photo_meta
+
+    g1, g3 = (read_photo_meta(BERLIN / n) for n in ("01.jpg", "03.jpg"))
+    tags = np.linalg.norm(pymap3d.geodetic2enu(g1.lat_deg, g1.lon_deg, 0.0, g3.lat_deg,
+                                               g3.lon_deg, 0.0)[:2])
+    print(f"with_gcps={with_gcps}: cameras 01-03 {spacing:.2f} m, geotags {tags:.2f} m, "
+          f"{rep['georeference']['scale_method']}")
+    assert 0.5 < spacing / tags < 2.0
+    assert not rep["georeference"]["scale_method"].startswith("the cameras' height")
+    if with_gcps:
+        cp_rep = rep["control_points"]
+        assert cp_rep["used"] == 1 and cp_rep["points"][0]["normalised"] < 1.0
+        assert cp_rep["residual_rms_m"] < 0.05
+    else:
+        assert rep["control_points"] is None
+        assert rep["georeference"]["scale_observable"] is False
+        assert [w for w in rep["warnings"] if "scale is not observable" in w]

@@ -309,6 +309,34 @@ def test_without_a_ground_the_ransac_baseline_sets_it():
     assert len(sim.warnings) == 1
 
 
+def test_a_flight_of_steps_ahead_is_no_ground_under_the_cameras():
+    """Photos with accelerometer up vectors (3 degrees) walking 6 m toward a flight of steps
+    (30 degrees) whose points are the only ones below them: the steps are no ground for the
+    1.5 m rule (tilted beyond a street's slope + 3 sigma, and the cameras' heights above them
+    differ 2:1), so the rule does not shrink the model onto them (the real Berlin set)."""
+    rng = np.random.default_rng(6)
+    n = 8
+    enu = np.column_stack([0.2 * rng.normal(size=n), np.linspace(0, 6, n),
+                           1.4 + 0.03 * rng.normal(size=n)])
+    W_enu = np.array([_look(90 + rng.uniform(-5, 5), 10) for _ in range(n)])
+    a, b = rng.uniform(-5, 5, 700), rng.uniform(0, 6, 700)  # across, up the slope
+    steps = np.column_stack([a, 10 + b * np.cos(np.radians(30)), b * np.sin(np.radians(30))])
+    facade = np.column_stack([rng.uniform(-8, 8, 500), np.full(500, 16.0),
+                              rng.uniform(3, 12, 500)])
+    R_true = exp_so3(np.array([0.4, -0.3, 1.1]))
+    s_true, t_true = 0.2, np.array([3.0, -1.0, 2.0])
+    to_sfm = lambda x: (x - t_true) @ R_true / s_true  # noqa: E731
+    W_sfm = np.einsum("ji,njk->nik", R_true, W_enu)
+    up_cam = np.einsum("nji,j->ni", W_enu, [0.0, 0.0, 1.0])
+    p = enu + rng.normal(size=enu.shape) * [5.0, 5.0, 8.0]
+    pri = CameraPriors(p, np.tile([5.0, 5.0, 11.3], (n, 1)), up_cam,
+                       np.full(n, np.radians(3.0)))
+    sim = estimate_similarity(to_sfm(enu), W_sfm, pri,
+                              points=to_sfm(np.vstack([steps, facade])))
+    assert sim.report["scale_observable"] is False
+    assert sim.scale_rule is not ScaleRule.GROUND_HEIGHT, sim.report["scale_method"]
+
+
 def test_ground_plane_finds_the_ground_not_the_facade():
     enu, sfm, W_sfm, _, pts, s_true = _handheld(seed=2)
     R_true = exp_so3(np.array([0.4, -0.3, 1.1]))
