@@ -27,9 +27,9 @@ simulator's random-walk sigmas when it drifts, else the phone defaults; RMSE (3-
 times), heading error at the end, seconds.  ``better_gtsam`` = min of the two GTSAM RMSEs,
 ``ratio`` = fusemap default RMSE / better_gtsam.  Neither solver is given the true orientation.
 
-Plus one row for an independent project folder (``--independent``, default
-``/work/shared/data/independent/walk_arc_biased``, scored against its ``truth.csv`` the same
-way; fusemap runs ``pipeline.stages.fuse.fuse_streams`` on ``load_log``'s streams).
+Plus one row for an independent project folder (``--independent DIR``, or the environment's
+``FUSEMAP_INDEPENDENT_LOG``; the row is skipped without one), scored against its ``truth.csv``
+the same way; fusemap runs ``pipeline.stages.fuse.fuse_streams`` on ``load_log``'s streams).
 
 From the repository root (it imports ``benchmarks.gtsam_baseline`` and ``benchmarks.independent``):
 
@@ -43,6 +43,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 import traceback
@@ -62,7 +63,9 @@ from pipeline.simulate.walk import (
 )
 from pipeline.stages.fuse import FuseOptions, fuse_local, fuse_streams, load_log
 
-INDEPENDENT_DEFAULT = Path("/work/shared/data/independent/walk_arc_biased")
+#: the independent log's folder (a simulator that is not fusemap's, with truth.csv), if set
+INDEPENDENT_DEFAULT = Path(os.environ["FUSEMAP_INDEPENDENT_LOG"]) \
+    if os.environ.get("FUSEMAP_INDEPENDENT_LOG") else None
 INDEPENDENT_NAME = "independent_walk_arc_biased"
 ALL_MODES = ("default", "blocks", "paper", "nozupt")
 
@@ -408,7 +411,8 @@ def main() -> None:
                     help=f"comma-separated fusemap modes ({', '.join(ALL_MODES)})")
     ap.add_argument("--no-gtsam", action="store_true", help="skip the GTSAM anchor")
     ap.add_argument("--independent", type=Path, default=INDEPENDENT_DEFAULT,
-                    help="independent project folder (skipped if missing)")
+                    help="the independent log's folder (default: $FUSEMAP_INDEPENDENT_LOG; skipped "
+                         "if missing)")
     ap.add_argument("--json-out", type=Path, default=None, help="also write all rows here")
     ap.add_argument("--png", type=Path, default=None, help="write scatter plots here")
     a = ap.parse_args()
@@ -458,7 +462,7 @@ def main() -> None:
             emit(run_case(name, SimulationOptions(seed=seed, **kw), modes,
                           gtsam=not a.no_gtsam, png=a.png))
     if INDEPENDENT_NAME in wanted:
-        if a.independent.is_dir():
+        if a.independent is not None and a.independent.is_dir():
             try:
                 emit(run_independent(a.independent, modes, gtsam=not a.no_gtsam))
             except Exception as e:  # noqa: BLE001

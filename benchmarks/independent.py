@@ -21,7 +21,7 @@ GNSS sigma convention (``gnss_sigma``): ``"fusemap"`` takes fusemap's per-axis s
 
 From the repository root (it imports ``benchmarks.gtsam_baseline``):
 
-    python -m benchmarks.independent /work/shared/data/independent/walk_arc_biased
+    python -m benchmarks.independent DATA/independent/walk_arc_biased
 """
 
 from __future__ import annotations
