@@ -10,7 +10,10 @@ error, a 4 degree common and 2 degree per-photo yaw error), pycolmap SfM once, t
   and headed by the gimbal yaw, their heights relative to one another from the barometric
   RelativeAltitude (``heights_from``; the absolute height from the geotags);
 * ``no_xmp``: the same JPEGs with the XMP removed, so that only EXIF is left: levelled by the
-  EXIF orientation flag with the paper's 45 degrees (what fusemap did before issue 11).
+  EXIF orientation flag with the paper's 45 degrees (what fusemap did before issue 11);
+* ``gcp``: the photos as written plus ``CONTROL_POINTS`` ground control points on open ground
+  (``gcp_list.txt`` in UTM, 2 cm survey noise, marks to 1 px in every photo that sees them):
+  what a surveyor adds when the geotags cannot fix a level flight's scale.
 
 Metrics (``pipeline.simulate.drone.score_run``): flying height error (the cameras' height above
 the cloud's ground against the truth: the focal-length / scale confound), the ground's absolute
@@ -45,6 +48,8 @@ from pipeline.stages import sfm
 MAX_FLYING_HEIGHT_ERROR_M = 1.0
 MAX_UP_ERROR_DEG = 0.5
 MAX_FOCAL_ERROR_PCT = 2.0
+#: the gcp route's control points
+CONTROL_POINTS = 5
 
 
 def _strip_xmp(src: Path, dst: Path) -> None:
@@ -56,10 +61,13 @@ def _strip_xmp(src: Path, dst: Path) -> None:
 def bench_seed(seed: int, threads: int = 1, options: DroneOptions | None = None,
                scene: str = "buildings") -> list[dict]:
     opts = options or DroneOptions(seed=seed)
+    opts.control_points = CONTROL_POINTS  # (their own random draws: the photos are the same)
     rows = []
     with tempfile.TemporaryDirectory(prefix="fusemap-bench-drone-") as tmp:
         proj = Project(Path(tmp) / "drone")
         write_drone_project(proj, opts)
+        gcp_file = Path(tmp) / "gcp_list.txt"  # out of the project: only the gcp route uses it
+        (proj.root / "gcp_list.txt").rename(gcp_file)
         names = sorted(p.name for p in proj.images_dir.iterdir())
         t0 = time.perf_counter()
         res = sfm.run(proj.images_dir, names, Path(tmp) / "work", sfm.SfmOptions(threads=threads))
@@ -67,11 +75,12 @@ def bench_seed(seed: int, threads: int = 1, options: DroneOptions | None = None,
         bare = Project(Path(tmp) / "drone_no_xmp")
         _strip_xmp(proj.images_dir, bare.images_dir)
         shutil.copytree(proj.truth_dir(), bare.truth_dir())
-        for route, p in (("gimbal", proj), ("no_xmp", bare)):
+        for route, p in (("gimbal", proj), ("no_xmp", bare), ("gcp", proj)):
             out = Project(p.root, Path(tmp) / f"out_{route}")
             t0 = time.perf_counter()
-            rep = run_stage.run(out, run_stage.RunOptions(render_view=False), sfm_result=res,
-                                use_log=False, use_cache=False)
+            ro = run_stage.RunOptions(render_view=False,
+                                      control_points=str(gcp_file) if route == "gcp" else "")
+            rep = run_stage.run(out, ro, sfm_result=res, use_log=False, use_cache=False)
             t_rest = time.perf_counter() - t0
             score = score_run(out.out_dir, p.truth_dir())
             g = rep["georeference"]
@@ -95,6 +104,10 @@ def bench_seed(seed: int, threads: int = 1, options: DroneOptions | None = None,
                    "up_ok": score["up_error_deg"] <= MAX_UP_ERROR_DEG,
                    "focal_ok": score["focal_error_pct"] is not None
                    and abs(score["focal_error_pct"]) <= MAX_FOCAL_ERROR_PCT,
+                   "control_points_used": (rep.get("control_points") or {}).get("used"),
+                   "control_residual_rms_m": _round((rep.get("control_points") or {}).get(
+                       "residual_rms_m")),
+                   "warnings": len(rep["warnings"]),
                    "seconds_after_sfm": round(t_rest, 3), "sfm_seconds": round(t_sfm, 3)}
             rows.append(row)
     return rows
@@ -122,8 +135,8 @@ def main() -> None:
             rows.append(row)
             print(json.dumps(row), flush=True)
     summary: dict = {"summary": True, "seeds": a.seeds, "flat": a.flat}
-    for scene, route in (("buildings", "gimbal"), ("buildings", "no_xmp"), ("flat", "gimbal"),
-                         ("flat", "no_xmp")):
+    for scene, route in (("buildings", "gimbal"), ("buildings", "no_xmp"), ("buildings", "gcp"),
+                         ("flat", "gimbal"), ("flat", "no_xmp"), ("flat", "gcp")):
         r = [x for x in rows if x["route"] == route and x["scene"] == scene]
         if not r:
             continue

@@ -93,7 +93,10 @@ def _simulate_drone(args: argparse.Namespace, project: Project) -> int:
         print(f"fusemap simulate: {project.images_dir} is not empty; choose a new --out",
               file=sys.stderr)
         return EXIT_USAGE
-    opts = simulate_drone.DroneOptions(seed=args.seed)
+    if args.control_points < 0:
+        print("fusemap simulate: --control-points must be >= 0", file=sys.stderr)
+        return EXIT_USAGE
+    opts = simulate_drone.DroneOptions(seed=args.seed, control_points=args.control_points)
     if args.gnss_sigma is not None:
         if not all(v >= 0 for v in args.gnss_sigma):
             print("fusemap simulate: --gnss-sigma must be >= 0", file=sys.stderr)
@@ -103,6 +106,9 @@ def _simulate_drone(args: argparse.Namespace, project: Project) -> int:
     if not args.quiet:
         print(f"wrote {project.images_dir} ({summary['photos']} DJI nadir photos with EXIF and "
               f"XMP) and the truth in {project.truth_dir()}")
+        if summary["control_points"]:
+            print(f"wrote {project.root / 'gcp_list.txt'} ({len(summary['control_points'])} "
+                  "ground control points)")
         print(f"next: fusemap run {project.root}")
     return EXIT_OK
 

@@ -67,7 +67,7 @@ def build_parser() -> argparse.ArgumentParser:
                     "drone (20 nadir photos of a DJI FC300S flying a lawnmower pattern 40 m "
                     "over textured ground and box buildings: EXIF geotags with 1.5 m / 2.5 m "
                     "noise and DJI XMP gimbal attitude; images/ only, no log; --gnss-sigma "
-                    "sets the geotag noise)."
+                    "sets the geotag noise; --control-points N also writes gcp_list.txt)."
                     "\n\nExamples:\n"
                     "  fusemap simulate walk --out projects/walk --seed 3 --outliers 0.1\n"
                     "  fusemap simulate ellipse --out projects/ellipse --bias-drift "
@@ -89,6 +89,9 @@ def build_parser() -> argparse.ArgumentParser:
     sm.add_argument("--jitter", type=float, default=0.0, help="timestamp jitter sigma, s")
     sm.add_argument("--gnss-sigma", type=float, nargs=3, default=None, metavar=("E", "N", "U"),
                     help="GNSS one-sigma per axis, m")
+    sm.add_argument("--control-points", type=int, default=0, metavar="N",
+                    help="drone: also write N ground control points (2 cm survey, marks to "
+                         "1 px) as PROJECT/gcp_list.txt (default 0)")
     sm.add_argument("--photos", action="store_true",
                     help="also render rear-camera photos (640x480, one every 2 s) into images/")
     sm.add_argument("--no-log", action="store_true",

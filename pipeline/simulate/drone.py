@@ -171,6 +171,9 @@ class DroneOptions:
     timezone_h: float = 8.0  # the camera clock's zone (local time, no offset written)
     noise_sigma_dn: float = 1.5  # sensor noise, 8-bit DN
     fog_m: float = 3000.0  # clear air: 40 m keeps 99 % of the contrast
+    control_points: int = 0  # ground control points written to PROJECT/gcp_list.txt
+    control_survey_sigma_m: float = 0.02  # their surveyed positions' noise, per axis
+    control_mark_px: float = 1.0  # their marks' noise in the photos
 
     @property
     def focal_px(self) -> float:
@@ -315,6 +318,38 @@ def _wrap180(deg: float) -> float:
 
 
 # ------------------------------------------------------------------------------ the project
+def utm_epsg(lat_deg: float, lon_deg: float) -> str:
+    """The WGS84 UTM zone's EPSG code of a place (the CRS a surveyor's control points of it
+    would be in)."""
+    zone = int((lon_deg + 180.0) // 6.0) % 60 + 1
+    return f"EPSG:{(32600 if lat_deg >= 0 else 32700) + zone}"
+
+
+def _write_control_points(project: Project, opts: DroneOptions, centres: NDArray[np.float64],
+                          cameras: list[dict[str, Any]], scene: Any) -> list[dict[str, Any]]:
+    """``opts.control_points`` ground control points on open ground (seen by three photos or
+    more), marked in the photos, as PROJECT/gcp_list.txt in the take-off point's UTM zone;
+    returns their truth (id, true ENU)."""
+    from pipeline.io.control_points import write_odm
+    from pipeline.simulate.control import mark_points
+
+    rng = np.random.default_rng([opts.seed, 78])
+    lo, hi = centres[:, :2].min(0), centres[:, :2].max(0)
+    ge, gn = np.meshgrid(np.linspace(lo[0], hi[0], 9), np.linspace(lo[1], hi[1], 9))
+    cand = np.column_stack([ge.ravel(), gn.ravel(), np.zeros(ge.size)])
+    cand = cand[rng.permutation(len(cand))]  # spread over the area, not along one edge
+    sopt = SceneOptions(width=opts.width, height=opts.height, focal_px=opts.focal_px)
+    pts = mark_points(cand, [c["image"] for c in cameras],
+                      np.array([c["world_from_camera"] for c in cameras]), centres,
+                      sopt.intrinsics(), (opts.width, opts.height), scene.planes, opts.origin,
+                      count=opts.control_points, mark_px=opts.control_mark_px, rng=rng,
+                      min_photos=3, survey_sigma_m=opts.control_survey_sigma_m)
+    write_odm(project.root / "gcp_list.txt", pts, utm_epsg(opts.origin[0], opts.origin[1]))
+    truth = {f"gcp{k}": cand[k] for k in range(len(cand))}
+    return [{"id": p.id, "enu_true_m": truth[p.id].tolist(), "marks": len(p.marks)}
+            for p in pts]
+
+
 def write_drone_project(project: Project, opts: DroneOptions | None = None) -> dict[str, Any]:
     """Render the flight's photos into ``PROJECT/images/`` (DJI JPEGs: EXIF + XMP) and write
     the truth to ``PROJECT_truth/``: ``cameras.json`` (per photo ``centre_enu_m``,
@@ -375,6 +410,8 @@ def write_drone_project(project: Project, opts: DroneOptions | None = None) -> d
                 "flight_xmp_deg": dict(zip(("yaw", "pitch", "roll"), flight, strict=True)),
                 "relative_altitude_m": relative,
                 "geotag_enu_m": np.asarray(noisy).tolist()})
+    control = _write_control_points(project, opts, centres, cameras, scene) \
+        if opts.control_points > 0 else []
     summary = {
         "scenario": "drone", "photos": len(cameras), "focal_px": opts.focal_px,
         "focal_mm": DJI_FOCAL_MM, "sensor_width_mm": DJI_SENSOR_WIDTH_MM,
@@ -393,6 +430,7 @@ def write_drone_project(project: Project, opts: DroneOptions | None = None) -> d
                       "ENU_FROM_NED Rz(yaw) Rx(roll) Ry(pitch) GIMBAL_FROM_CAMERA "
                       "(pipeline/simulate/drone.py)"},
         "cameras": cameras,
+        "control_points": control,
     }
     atomic_write(tdir / "cameras.json", (json.dumps(summary, indent=1) + "\n").encode())
     info = {"scenario": "drone", "seed": opts.seed,

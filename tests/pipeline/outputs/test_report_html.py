@@ -393,3 +393,17 @@ def test_rejected_fix_counts_come_from_the_fusion_check_and_name_what_was_fused(
     old = {"sensors": {"gnss_fixes": 60}, "constant_nodes": {"gnss_fixes": 59},
            "gnss_fixes_rejected_3d": 3}
     assert fix_counts(old) == (3, 59)
+
+
+def test_control_point_row_comes_from_report_json():
+    """The summary's and the page's control-point row: one function of report.json's
+    control_points; none without them."""
+    from pipeline.outputs.report import control_row
+
+    assert control_row({}) is None and control_row({"control_points": None}) is None
+    rep = {"control_points": {"file": "gcp_list.txt", "listed": 6, "used": 5,
+                              "residual_rms_m": 0.0312, "skipped": [{"id": "7", "why": "x"}]}}
+    assert control_row(rep) == ("control points", "5 of 6 used (gcp_list.txt), residual "
+                                                  "0.031 m RMS; 1 not used (see the warnings)")
+    items = dict(report_html._summary(rep, None, None))
+    assert items["control points"] == control_row(rep)[1]

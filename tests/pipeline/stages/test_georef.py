@@ -653,7 +653,10 @@ def test_flat_nadir_flight_holds_the_focal_at_the_exif_prior(tmp_path):
 
     proj = Project(tmp_path / "flat")
     truth = write_drone_project(proj, DroneOptions(seed=0, width=320, height=240, lines=3,
-                                                   photos_per_line=4, buildings=0))
+                                                   photos_per_line=4, buildings=0,
+                                                   control_points=4))
+    gcp_file = tmp_path / "gcp_list.txt"  # for the second run only
+    (proj.root / "gcp_list.txt").rename(gcp_file)
     names = sorted(p.name for p in proj.images_dir.iterdir())
     res = sfm.run(proj.images_dir, names, tmp_path / "work",
                   sfm.SfmOptions(threads=1, mapping_attempts=1))
@@ -675,6 +678,22 @@ def test_flat_nadir_flight_holds_the_focal_at_the_exif_prior(tmp_path):
     assert len(departs) == (abs(s["focal_change_rel"]) > intrinsics.FOCAL_WARN_CHANGE)
     if departs:
         assert "held at the EXIF value" in departs[0] and "near-planar" in departs[0]
+    # the same flight with four ground control points: the scale, and so the flying height,
+    # from them (the geotags' 1.5 m noise over a 40 x 24 m flight leaves the scale ~1.5 %)
+    assert len(truth["control_points"]) == 4
+    out = Project(proj.root, tmp_path / "out_gcp")
+    rep2 = run_stage.run(out, run_stage.RunOptions(render_view=False,
+                                                   control_points=str(gcp_file)),
+                         sfm_result=res, use_log=False, use_cache=False)
+    score2 = score_run(out.out_dir, proj.truth_dir())
+    cp = rep2["control_points"]
+    print(f"with 4 control points: flying height error {score2['flying_height_error_m']:+.2f} m"
+          f", scale sigma {rep2['georeference']['scale_sigma_rel']:.2%} (without: "
+          f"{rep['georeference']['scale_sigma_rel']:.2%}), residual {cp['residual_rms_m']} m")
+    assert cp["used"] == 4 and all(p["normalised"] < 4 for p in cp["points"])
+    assert abs(score2["flying_height_error_m"]) <= 0.5
+    assert rep2["georeference"]["scale_sigma_rel"] < 0.5 * rep["georeference"]["scale_sigma_rel"]
+    assert not [w for w in rep2["warnings"] if "control point" in w]
 
 
 def test_a_street_keeps_its_refined_focal_and_warns_when_exif_disagrees(handheld_set):
