@@ -121,7 +121,8 @@ def print_run_summary(args: argparse.Namespace, rep: dict, project: Any) -> None
         *[r for r in [control_row(rep)] if r is not None],
         ("levelled with", g["priors"]["up"]),
         ("heading from", g["priors"].get("heading", "positions (and the log)")),
-        ("camera residual", f"{g['position_residual_rms_m']:.2f} m RMS"),
+        ("camera residual", f"{g['position_residual_rms_m']:.2f} m RMS"
+         if g.get("position_residual_rms_m") is not None else "n/a (no camera positions)"),
     ]
     if rep["time_offset_s"] is not None:
         rows.append(("camera clock - log clock", f"{rep['time_offset_s']:+.3f} s "

@@ -159,7 +159,7 @@ def run(project: Project, options: RunOptions | None = None, *, sfm_result: Any 
                 options.default_geotag_accuracy_m) if options.geotags_in_fusion else None
         fuse = exchange.Fusions(project, streams, options.fuse, cache, geotags)
         fused = fuse(None, None, "fusion")
-        origin = priors.enu_origin(fused, [photos.by_name[n] for n in res.names])
+        origin = priors.enu_origin(fused, [photos.by_name[n] for n in res.names], gcps)
         cset = control.triangulate(gcps, res, origin, sigma_h_m=options.control_sigma_h_m,
                                    sigma_v_m=options.control_sigma_v_m,
                                    mark_px=options.control_mark_px) if gcps else None

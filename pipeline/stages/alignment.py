@@ -47,8 +47,10 @@ class Georeference:
         return bool(self.similarity.report["scale_observable"])
 
     @property
-    def position_residual_rms_m(self) -> float:
-        return float(self.similarity.report["position_residual_rms_m"])
+    def position_residual_rms_m(self) -> float | None:
+        """None when no camera had a position prior (control points alone)."""
+        v = self.similarity.report["position_residual_rms_m"]
+        return None if v is None else float(v)
 
     def report(self) -> dict[str, Any]:
         """report.json's ``georeference``."""
@@ -97,8 +99,10 @@ def distortion_warning(geo: Georeference) -> str | None:
     """A warning when the cameras fit their position priors much worse than the priors' sigma
     (the SfM model may be distorted), else None."""
     p = geo.priors
-    pos_sig = float(np.median(p.pos_sigma_m[np.isfinite(p.pos_enu_m[:, 0])]))
     rms = geo.position_residual_rms_m
+    if rms is None:
+        return None
+    pos_sig = float(np.median(p.pos_sigma_m[np.isfinite(p.pos_enu_m[:, 0])]))
     if rms > POSITION_RESIDUAL_WARN_FACTOR * max(pos_sig, POSITION_RESIDUAL_MIN_SIGMA_M) \
             * np.sqrt(3.0):
         return (f"the SfM cameras fit their position priors to {rms:.1f} m RMS against a prior "

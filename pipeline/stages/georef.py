@@ -389,16 +389,19 @@ def estimate_similarity(centres: NDArray[np.float64], world_from_camera: NDArray
     ctl = control if control is not None and len(control.ids) else None
     have_p = np.all(np.isfinite(priors.pos_enu_m), axis=1)
     have_u = np.all(np.isfinite(priors.up_cam), axis=1)
-    if have_p.sum() < 2:
-        raise ValueError("georeferencing needs at least two camera positions (geotags or a "
-                         "fused trajectory)")
-    up_sfm = np.einsum("nij,nj->ni", world_from_camera, np.nan_to_num(priors.up_cam))
-    c, p = centres[have_p], priors.pos_enu_m[have_p]
-    spread = np.linalg.svd(c - c.mean(0), compute_uv=False)
-    collinear = have_p.sum() < 3 or spread[1] < 1e-3 * max(spread[0], 1e-12)
     ctl_spread = (np.linalg.svd(ctl.xyz_sfm - ctl.xyz_sfm.mean(0), compute_uv=False)
                   if ctl is not None and len(ctl.ids) >= 3 else None)
     from_control = bool(ctl_spread is not None and ctl_spread[1] > 1e-3 * ctl_spread[0])
+    if have_p.sum() < 2 and not from_control:
+        raise ValueError("georeferencing needs at least two camera positions (geotags or a "
+                         "fused trajectory) or three ground control points not on a line")
+    up_sfm = np.einsum("nij,nj->ni", world_from_camera, np.nan_to_num(priors.up_cam))
+    c, p = centres[have_p], priors.pos_enu_m[have_p]
+    if have_p.sum() >= 3:
+        spread = np.linalg.svd(c - c.mean(0), compute_uv=False)
+        collinear = bool(spread[1] < 1e-3 * max(spread[0], 1e-12))
+    else:
+        collinear = True
     if from_control:  # three control points or more, not on a line: they set the start
         s0, R0, t0 = umeyama(ctl.xyz_sfm, ctl.enu_m)  # type: ignore[union-attr]
     elif not collinear:
@@ -419,7 +422,8 @@ def estimate_similarity(centres: NDArray[np.float64], world_from_camera: NDArray
     sig_p = priors.pos_sigma_m[have_p]
     ups = up_sfm[have_u]
     sig_u = priors.up_sigma_rad[have_u]
-    scale_c = float(np.linalg.norm(c - c.mean(0), axis=1).mean()) or 1.0
+    anchors = c if len(c) >= 2 else ctl.xyz_sfm  # type: ignore[union-attr]
+    scale_c = float(np.linalg.norm(anchors - anchors.mean(0), axis=1).mean()) or 1.0
 
     def unpack(x: NDArray[np.float64]) -> tuple[float, NDArray[np.float64], NDArray[np.float64]]:
         return s0 * np.exp(x[0]), exp_so3(x[1:4]) @ R0, t0 + x[4:7]
@@ -494,7 +498,7 @@ def estimate_similarity(centres: NDArray[np.float64], world_from_camera: NDArray
 
     # --- is the scale observed?  Its sigma and the likelihood ratio against the collapse
     r_pos = sol.fun[:npos]
-    vf = float(np.median(r_pos**2)) / _CHI2_1_MEDIAN
+    vf = float(np.median(r_pos**2)) / _CHI2_1_MEDIAN if npos else 1.0
     # a stated accuracy is the floor (a phone's own claim); an assumed one is only a start
     vf = max(MIN_ASSUMED_VARIANCE_FACTOR, vf) if priors.pos_sigma_assumed \
         and have_p.sum() >= MIN_CAMERAS_TO_NARROW else max(1.0, vf)
@@ -515,7 +519,7 @@ def estimate_similarity(centres: NDArray[np.float64], world_from_camera: NDArray
     sol0 = least_squares(resid_collapse, sol.x[1:], loss=loss, f_scale=1.0,
                          x_scale=x_scale[1:], ftol=1e-6, max_nfev=100)
     # (the positions' evidence counted once: divided by their information's redundancy)
-    evidence = 2.0 * float(sol0.cost - sol.cost) / vf * float(share.mean())
+    evidence = 2.0 * float(sol0.cost - sol.cost) / vf * (float(share.mean()) if npos else 1.0)
     observable = bool(sigma_rel_fit <= SCALE_UNOBSERVABLE_SIGMA_REL
                       and evidence >= SCALE_MIN_EVIDENCE_CHI2)
     scale_report: dict = {
@@ -619,7 +623,8 @@ def estimate_similarity(centres: NDArray[np.float64], world_from_camera: NDArray
         "scale": s, "scale_sigma_rel": sigma_rel,
         **scale_report,
         "rotation_sigma_deg": rot_sigma_deg,
-        "position_residual_rms_m": float(np.sqrt(np.mean(np.sum(pos_res**2, axis=1)))),
+        "position_residual_rms_m": float(np.sqrt(np.mean(np.sum(pos_res**2, axis=1))))
+        if len(pos_res) else None,
         "up_residual_rms_deg": float(np.degrees(np.sqrt(np.mean(
             (r[npos:npos + 2 * len(ups)] * np.repeat(sig_u, 2)) ** 2)))) if ups.size else None,
         "compass_residual_rms_deg": float(np.degrees(np.sqrt(np.mean(

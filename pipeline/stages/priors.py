@@ -66,6 +66,7 @@ class PositionSource(enum.StrEnum):
 
     FUSED = "fused trajectory at the photo times"
     GEOTAGS = "EXIF geotags"
+    CONTROL = "ground control points"
     #: the heights relative to one another (report.json's ``georeference.priors.heights``)
     RELATIVE_ALTITUDE = "DJI RelativeAltitude"
 
@@ -167,16 +168,23 @@ def geotag_fixes(names: list[str], by_name: dict[str, Any], t_log: NDArray[np.fl
     return out
 
 
-def enu_origin(fused: Any, metas: list[Any]) -> dict[str, float]:
-    """The ENU origin: the fusion's, else the first geotagged photo's."""
+def enu_origin(fused: Any, metas: list[Any], control: Any = None) -> dict[str, float]:
+    """The ENU origin: the fusion's, else the first geotagged photo's, else the first ground
+    control point's (``control``: :class:`pipeline.io.control_points.ControlPoints`)."""
     if fused is not None:
         return dict(fused.origin)
     for m in metas:
         if m.lat_deg is not None and m.lon_deg is not None:
             return {"lat_deg": float(m.lat_deg), "lon_deg": float(m.lon_deg),
                     "h_m": float(m.alt_m or 0.0)}
-    raise BadInputError("no geotagged photo and no sensor log: nothing to georeference with",
-                        fix="turn on location for the camera app, or record a log in sensors/")
+    for p in (control.points if control is not None else []):
+        if p.has_position:
+            return {"lat_deg": float(p.lat_deg), "lon_deg": float(p.lon_deg),
+                    "h_m": float(p.h_m)}
+    raise BadInputError("no geotagged photo, no sensor log and no ground control points: "
+                        "nothing to georeference with",
+                        fix="turn on location for the camera app, record a log in sensors/, "
+                            "or add gcp_list.txt")
 
 
 def dji_attitude(m: Any) -> bool:
@@ -312,10 +320,12 @@ def _own_up(m: Any, sync: TimeSync) -> tuple[NDArray[np.float64] | None, float, 
 
 def camera_priors(names: list[str], by_name: dict[str, Any], fused: Any, sync: TimeSync,
                   origin: dict[str, float], photo_t: NDArray[np.float64], *,
-                  default_geotag_accuracy_m: float, compass_default_sigma_deg: float
-                  ) -> tuple[CameraPriors, PriorSources]:
-    """Each registered camera's priors (see the module docstring) and how they were chosen.
-    Raises FusemapError when no camera has a position prior."""
+                  default_geotag_accuracy_m: float, compass_default_sigma_deg: float,
+                  control_points: int = 0) -> tuple[CameraPriors, PriorSources]:
+    """Each registered camera's priors (see the module docstring) and how they were chosen;
+    ``control_points`` (triangulated ground control points) join the sources.  Raises
+    FusemapError when no camera has a position prior and fewer than three control points
+    stand in for them."""
     n = len(names)
     pos = np.full((n, 3), np.nan)
     sig = np.full((n, 3), np.nan)
@@ -342,7 +352,7 @@ def camera_priors(names: list[str], by_name: dict[str, Any], fused: Any, sync: T
         pos[i] = (e, nn, u)
         sh = acc / HORIZONTAL_ACCURACY_PER_SIGMA
         sig[i] = (sh, sh, 1.5 * acc if alt is not None else UNKNOWN_POSITION_SIGMA_M)
-    if missing.any():
+    if missing.any() and tagged:
         sources.positions.append(PositionSource.GEOTAGS)
     own: set[UpSource] = set()
     for i in np.nonzero(~np.all(np.isfinite(up), axis=1))[0]:
@@ -353,9 +363,13 @@ def camera_priors(names: list[str], by_name: dict[str, Any], fused: Any, sync: T
         up[i], up_sig[i] = vec, s
         own.add(src)
     sources.up += sorted(own)
-    if np.all(~np.isfinite(pos[:, 0])):
+    if control_points:
+        sources.positions.append(PositionSource.CONTROL)
+    if np.all(~np.isfinite(pos[:, 0])) and control_points < 3:
         raise FusemapError("no camera has a position prior (no geotags, no log at the photo "
-                           "times): cannot georeference")
+                           "times) and there are fewer than three ground control points: "
+                           "cannot georeference; add gcp_list.txt to the project (see fusemap "
+                           "run --help) or record a log")
     compass = np.full(n, np.nan)
     compass_sig = np.full(n, np.nan)
     for k, name in enumerate(names):

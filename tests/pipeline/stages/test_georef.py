@@ -400,8 +400,9 @@ def _roll(deg: float) -> np.ndarray:
 
 
 def _write_handheld(root, jpegs, centres, geotag_error, accuracy_m=None):
-    """The photos with phone EXIF: the geotag (true centre + error) and its accuracy, local
-    time, orientation 1, the 35 mm focal length."""
+    """The photos with phone EXIF: the geotag (true centre + error; none when
+    ``geotag_error`` is None) and its accuracy, local time, orientation 1, the 35 mm focal
+    length."""
     import datetime as dt
 
     import pymap3d
@@ -415,9 +416,13 @@ def _write_handheld(root, jpegs, centres, geotag_error, accuracy_m=None):
     acc = accuracy_m or HANDHELD_GEOTAG_SIGMA_M[0] * HORIZONTAL_ACCURACY_PER_SIGMA
     tz = dt.timezone(dt.timedelta(hours=8))
     for k, data in enumerate(jpegs):
-        lat, lon, alt = pymap3d.enu2geodetic(*(centres[k] + geotag_error[k]), *ORIGIN)
-        write_photo_exif(data, root / "images" / f"IMG_{k + 1:04d}.jpg", lat_deg=float(lat),
-                         lon_deg=float(lon), alt_m=float(alt), gps_accuracy_m=acc,
+        lat, lon, alt = pymap3d.enu2geodetic(*(centres[k] + geotag_error[k]), *ORIGIN) \
+            if geotag_error is not None else (None, None, None)
+        write_photo_exif(data, root / "images" / f"IMG_{k + 1:04d}.jpg",
+                         lat_deg=None if lat is None else float(lat),
+                         lon_deg=None if lon is None else float(lon),
+                         alt_m=None if alt is None else float(alt),
+                         gps_accuracy_m=acc if lat is not None else None,
                          capture_time=dt.datetime.fromtimestamp(1.7e9 + 3 * k, tz),
                          orientation=1, focal_length_mm=4.0, focal_length_35mm=float(round(f35)),
                          make="fusemap", model="simulated phone", width=w, height=h)
@@ -520,6 +525,34 @@ def test_rendered_handheld_set_with_control_points_is_scaled_by_them(handheld_se
     assert not cp["skipped"] and cp["bad_rows"] == 0
     assert cp["residual_rms_m"] < 0.1
     assert all(p["normalised"] < 4 and len(p["photos"]) >= 3 for p in cp["points"])
+
+
+def test_rendered_handheld_set_without_geotags_is_georeferenced_by_control_points(
+        handheld_set):
+    """The same photos without any geotag (a camera without GPS) and five control points:
+    georeferenced by them alone, the cameras within 0.1 m of the truth, the scale within 2 %."""
+    import json
+
+    gcps = _handheld_gcps(handheld_set, 5, seed=9)
+    rep, ratio = _run_handheld(handheld_set, "gcp_only", None, gcps=gcps)
+    g = rep["georeference"]
+    assert g["priors"]["positions"] == "ground control points"
+    assert g["cameras_with_position"] == 0 and g["position_residual_rms_m"] is None
+    assert g["scale_observable"] is True and abs(ratio - 1) < 0.02
+    assert rep["control_points"]["used"] == 5
+    assert not [w for w in rep["warnings"] if "scale" in w or "control point" in w]
+    import pymap3d
+
+    root = handheld_set[3] / "gcp_only"
+    cams = json.loads((root / "out" / "cameras.geojson").read_text())["features"]
+    centres = handheld_set[1]
+    err = [np.linalg.norm(np.array(pymap3d.geodetic2enu(
+        f["geometry"]["coordinates"][1], f["geometry"]["coordinates"][0],
+        f["geometry"]["coordinates"][2], *ORIGIN)) - centres[int(f["properties"]["image"][4:8])
+                                                           - 1]) for f in cams]
+    print(f"control points only: camera error median {np.median(err):.3f} m, max "
+          f"{max(err):.3f} m, scale / truth {ratio:.4f}")
+    assert max(err) < 0.1
 
 
 def test_rendered_handheld_set_flags_a_wrong_control_point(handheld_set):
