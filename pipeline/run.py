@@ -119,7 +119,8 @@ def run(project: Project, options: RunOptions | None = None, *, sfm_result: Any 
     cache.clean_temporaries()
     remove_stale_temporaries(project.out_dir)
     log.info("reading the photos' metadata")
-    photos = read_photos(project, options.timezone)
+    has_log = use_log and project.sensors_dir.is_dir() and any(project.sensors_dir.iterdir())
+    photos = read_photos(project, options.timezone, with_log=has_log)
     warnings = list(photos.warnings)
     gcps = control.read_project(project.root, options.control_points)  # a bad file fails now
     timings: dict[str, Any] = {}
@@ -141,8 +142,7 @@ def run(project: Project, options: RunOptions | None = None, *, sfm_result: Any 
         timings.update(sfm=round(time.perf_counter() - t0, 3), sfm_stages=res.timings_s)
         t0 = time.perf_counter()
         photo_t = photos.times(res.names)
-        streams, log_part = load_log(project) if use_log and project.sensors_dir.is_dir() and \
-            any(project.sensors_dir.iterdir()) else (None, {})
+        streams, log_part = load_log(project) if has_log else (None, {})
         log.info("matching the photos' rotations to the gyro (clock offset, camera mounting)")
         gyro = streams.gyro if streams is not None else None
         sync = synchronise(photo_t, res.world_from_camera,

@@ -429,4 +429,5 @@ def read_photo_meta(path: str | os.PathLike[str], *, tz_offset_h: tzinfo | float
         notes.broken(f"XMP unreadable ({type(e).__name__}: {e}): XMP ignored")
     meta.warnings = notes.items
     meta.info = notes.info_items
+    meta.clock = notes.clock_items
     return meta

@@ -87,6 +87,10 @@ class PhotoMeta:
     #: notes that are no warning: a value read from where the format puts it when a tag is
     #: absent (EXIF's own default, the photo's Mapillary fields), with nothing lost
     info: list[str] = field(default_factory=list)
+    #: the warnings about the camera clock's zone (also in ``warnings``): they matter only where
+    #: the photo times meet a sensor log (:func:`pipeline.stages.photo_set.read_photos` makes
+    #: them info notes in a photos-only project)
+    clock: list[str] = field(default_factory=list)
 
 
 class Notes:
@@ -99,6 +103,7 @@ class Notes:
         self.path = path
         self.items: list[str] = []
         self.info_items: list[str] = []
+        self.clock_items: list[str] = []
 
     def info(self, message: str) -> None:
         self.info_items.append(message)
@@ -111,6 +116,12 @@ class Notes:
     def broken(self, message: str) -> None:
         self.items.append(message)
         logger.debug("%s: broken: %s", self.path, message)
+
+    def clock(self, message: str) -> None:
+        """A warning about the camera clock's zone (see ``PhotoMeta.clock``)."""
+        self.items.append(message)
+        self.clock_items.append(message)
+        logger.debug("%s: clock: %s", self.path, message)
 
 
 # ----------------------------------------------------------------------------- notes

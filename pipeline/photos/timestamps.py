@@ -224,12 +224,12 @@ def read_capture_time(exif: Mapping[int, Any], gps: Mapping[int, Any],
             quarter = round(delta / 900.0) * 900.0
             if abs(delta - quarter) <= TZ_INFER_TOLERANCE_S and abs(quarter) <= 14 * 3600:
                 zone = timezone(timedelta(seconds=quarter))
-                notes.fallback(f"{label} has no time zone: UTC offset "
-                               f"{naive.replace(tzinfo=zone):%z} inferred from the GPS time")
+                notes.clock(f"{label} has no time zone: UTC offset "
+                            f"{naive.replace(tzinfo=zone):%z} inferred from the GPS time")
                 t = as_utc - quarter
                 return ((t, f"{label}+offset from GPS time") if _in_range(t, label, notes)
                         else (None, "none"))
-        notes.broken(f"{label} has no time zone and no GPS time to infer one from: taken as UTC "
+        notes.clock(f"{label} has no time zone and no GPS time to infer one from: taken as UTC "
                      f"(may be off by hours; give the camera's zone with {TIMEZONE_OPTION}, e.g. "
                      "Europe/Berlin or +02:00)")
         return (as_utc, f"{label} taken as UTC") if _in_range(as_utc, label, notes) else (

@@ -49,13 +49,14 @@ class PhotoSet:
         return photo_notes(self.paths, self.metas)
 
 
-def read_photos(project: Project, timezone: str = "") -> PhotoSet:
+def read_photos(project: Project, timezone: str = "", with_log: bool = True) -> PhotoSet:
     """The photos that read, their metadata, and the warnings: skipped files, unreadable
     photos, and the photos' notes as one line per kind (count and first file,
     :func:`pipeline.photos.meta.summarize_notes`); each photo's own notes are in
     :func:`photo_notes`.
     ``timezone`` (``--timezone``, ``[run] timezone``) is the camera clock's zone for photos
-    whose time has no offset."""
+    whose time has no offset.  Without a sensor log (``with_log`` False) the photos' notes on
+    their clock's zone are info notes, no warning: their times then meet nothing."""
     if not project.images_dir.is_dir():
         raise BadInputError("no images/ folder", path=str(project.root),
                             fix="put the photos in PROJECT/images/")
@@ -75,6 +76,9 @@ def read_photos(project: Project, timezone: str = "") -> PhotoSet:
         except BadInputError as e:
             warnings.append(str(e))
             continue
+        if not with_log and m.clock:
+            m.warnings = [w for w in m.warnings if w not in m.clock]
+            m.info = m.info + m.clock
         keep.append(p)
         metas.append(m)
     if not keep:

@@ -138,6 +138,11 @@ def test_run_reports_each_kind_of_note_once(tmp_path: Path, rng: np.random.Gener
     notes = photo_notes(paths, metas)
     assert sorted(notes) == [f"IMG_{i + 1:04d}.jpg" for i in range(n)]
     assert all(v == [note] for v in notes.values())
+    # without a sensor log the photo times meet nothing: the clock's zone is an info note
+    quiet = read_photos(project, "", with_log=False)
+    assert quiet.warnings == warnings[:1]
+    assert all(v == [note] for v in photo_notes(quiet.paths, quiet.metas).values())
+    assert all(m.warnings == [] and m.info == [note] for m in quiet.metas)
 
     # the camera's zone given: used, said once, and no inference
     paths, metas, warnings = _photos(project, "America/Los_Angeles")
