@@ -41,8 +41,9 @@ __all__ = ["FIX_DAMAGED", "FIX_NOT_IMAGE", "MAX_NOTE_VARIANTS", "Notes", "PhotoM
 logger = logging.getLogger(__name__)
 logger.addHandler(logging.NullHandler())
 
-#: a kind of note with more distinct texts than this is summarised as one line
-MAX_NOTE_VARIANTS = 3
+#: a kind of note with more distinct texts than this is summarised as one line (1: every
+#: kind is one line, whatever its values: three photos' compasses were three lines)
+MAX_NOTE_VARIANTS = 1
 #: the fixes `BadInputError` suggests for a file that is not a photo, and for a damaged one
 FIX_NOT_IMAGE = "remove it from the images folder, or re-export it from the phone as JPEG"
 FIX_DAMAGED = "re-export or re-copy the photo from the phone, or remove it from the images folder"

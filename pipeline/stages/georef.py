@@ -161,6 +161,9 @@ MIN_CAMERAS_TO_NARROW = 8
 #: a control point whose normalised 3-D residual (Mahalanobis, chi with 3 dof) exceeds this
 #: is warned about (chi^2_3 beyond 16: p = 0.001)
 CONTROL_RESIDUAL_WARN = 4.0
+#: fitted to control points, the cameras' mean height offset from their position priors is
+#: warned about beyond 3 sigma of that mean and this (a datum mix-up: geoid undulation)
+CONTROL_HEIGHT_WARN_M = 5.0
 #: E[chi^2_1] median: a robust variance factor is median(r^2) / this
 _CHI2_1_MEDIAN = 0.4549364231195724
 
@@ -641,6 +644,19 @@ def estimate_similarity(centres: NDArray[np.float64], world_from_camera: NDArray
             (r[i_rel:i_rel + len(rel)] * sig_r) ** 2)))
     if ctl is not None:
         report["control"] = _control_report(ctl, s, R, t, vf_ctl, warnings)
+        if len(pos_res) >= 3:  # the control points' heights against the photos' altitudes
+            w = 1.0 / sig_p[:, 2] ** 2
+            dz = float(w @ pos_res[:, 2] / w.sum())
+            dz_sig = float(np.sqrt(vf / w.sum()))
+            report["control"]["camera_height_offset_m"] = round(dz, 3)
+            if abs(dz) > max(3.0 * dz_sig, CONTROL_HEIGHT_WARN_M):
+                warnings.append(
+                    f"fitted to the control points, the cameras sit {dz:+.1f} m from their "
+                    f"position priors' heights on average ({abs(dz) / dz_sig:.0f} sigma): "
+                    "the control points' heights and the photos' altitudes disagree; check "
+                    "that both are ellipsoidal (WGS84) heights (an orthometric, sea-level "
+                    "height differs by the geoid's undulation, tens of metres) and the control "
+                    "points' CRS")
     return Similarity(float(s), R, t, report, cov, warnings, scale_rule)
 
 

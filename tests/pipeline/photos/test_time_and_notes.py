@@ -91,10 +91,12 @@ def test_summarize_notes() -> None:
     assert lines[2].startswith("5 photos: EXIF PixelX/YDimension 10x20 differ")
     assert "(first: IMG_0030.jpg; the values differ" in lines[2] and "photos.notes" in lines[2]
     assert len(lines) == 3
-    # two zones on one trip: a line each
+    # two zones on one trip, or three photos' compasses with their own values: still one
+    # line for the kind (each photo's text in report.json)
     two = {"a.jpg": [same], "b.jpg": [same.replace("-0700", "+0200")], "c.jpg": [same]}
-    assert summarize_notes(two) == [f"2 photos: {same} (first: a.jpg)",
-                                    f"b.jpg: {same.replace('-0700', '+0200')}"]
+    assert summarize_notes(two) == [f"3 photos: {same} (first: a.jpg; the values differ from "
+                                    "photo to photo: each photo's notes are under photos.notes "
+                                    "in report.json)"]
     assert summarize_notes({}) == []
 
 

@@ -521,6 +521,7 @@ def test_rendered_handheld_set_with_control_points_is_scaled_by_them(handheld_se
     assert abs(ratio - 1) < 0.02
     assert abs(ratio - 1) < 3 * g["scale_sigma_rel"] < 0.05
     assert not [w for w in rep["warnings"] if "scale" in w or "control point" in w]
+    assert abs(cp["camera_height_offset_m"]) < 5.0
     assert cp["file"] == "gcp_list.txt" and cp["listed"] == 5 and cp["used"] == 5
     assert not cp["skipped"] and cp["bad_rows"] == 0
     assert cp["residual_rms_m"] < 0.1
@@ -553,6 +554,21 @@ def test_rendered_handheld_set_without_geotags_is_georeferenced_by_control_point
     print(f"control points only: camera error median {np.median(err):.3f} m, max "
           f"{max(err):.3f} m, scale / truth {ratio:.4f}")
     assert max(err) < 0.1
+
+
+def test_rendered_handheld_set_flags_control_heights_on_another_datum(handheld_set):
+    """Control points whose heights are 40 m off the photos' (sea-level heights beside
+    ellipsoidal geotags): the fit follows the control points, and one warning says the two
+    height systems disagree."""
+    rng = np.random.default_rng(3)
+    err = rng.normal(size=handheld_set[1].shape) * np.asarray(HANDHELD_GEOTAG_SIGMA_M)
+    gcps = _handheld_gcps(handheld_set, 5, seed=7)
+    for p in gcps:
+        p.h_m -= 40.0
+    rep, _ = _run_handheld(handheld_set, "gcp_datum", err, gcps=gcps)
+    warned = [w for w in rep["warnings"] if "heights and the photos' altitudes disagree" in w]
+    assert len(warned) == 1, rep["warnings"]
+    assert rep["control_points"]["camera_height_offset_m"] == pytest.approx(-40.0, abs=5.0)
 
 
 def test_rendered_handheld_set_flags_a_wrong_control_point(handheld_set):
