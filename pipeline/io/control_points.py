@@ -26,7 +26,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import pyproj
+
 from pipeline.errors import BadInputError
+from pipeline.outputs.atomic import atomic_write
 
 #: the file names looked for in a project folder, in this order
 PROJECT_FILE_NAMES = ("gcp_list.txt", "ground_control_points.json")
@@ -133,8 +136,6 @@ def _read_opensfm(path: Path, text: str) -> ControlPoints:
 
 
 def _crs(header: str, path: Path) -> Any:
-    import pyproj  # imported where it is used (PROJ's database)
-
     m = _ODM_UTM.match(header)
     text = (f"+proj=utm +zone={int(m.group(1))} {'+south ' if m.group(2).upper() == 'S' else ''}"
             "+datum=WGS84 +units=m +no_defs") if m else header.strip()
@@ -146,8 +147,6 @@ def _crs(header: str, path: Path) -> Any:
 
 
 def _read_odm(path: Path, text: str) -> ControlPoints:
-    import pyproj
-
     lines = [(k + 1, ln.strip()) for k, ln in enumerate(text.splitlines())]
     lines = [(k, ln) for k, ln in lines if ln and not ln.startswith("#")]
     if not lines:
@@ -180,10 +179,6 @@ def _read_odm(path: Path, text: str) -> ControlPoints:
 def write_odm(path: Path, points: list[ControlPoint], crs: str = "EPSG:4326") -> None:
     """Write ``points`` (with positions, COLMAP-pixel marks) as an OpenDroneMap
     ``gcp_list.txt`` in ``crs`` (``geo_x`` east / longitude first)."""
-    import pyproj
-
-    from pipeline.outputs.atomic import atomic_write
-
     to_crs = pyproj.Transformer.from_crs(pyproj.CRS.from_epsg(4979),
                                          pyproj.CRS.from_user_input(crs), always_xy=True)
     geographic = pyproj.CRS.from_user_input(crs).is_geographic

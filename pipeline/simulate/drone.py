@@ -71,10 +71,12 @@ import pymap3d
 from numpy.typing import ArrayLike, NDArray
 
 from fusion_core.rotation import exp_so3
+from pipeline.io.control_points import write_odm
 from pipeline.outputs.geojson import read_cameras_geojson
 from pipeline.outputs.ply import read_ply
 from pipeline.photos.write import write_photo_exif
 from pipeline.project import Project, atomic_write
+from pipeline.simulate.control import mark_points
 from pipeline.simulate.dji_xmp import DJI_MAKE, DJI_MODEL, dji_xmp_packet, insert_xmp
 from pipeline.simulate.render import Plane, Scene, SceneOptions, render
 
@@ -330,9 +332,6 @@ def _write_control_points(project: Project, opts: DroneOptions, centres: NDArray
     """``opts.control_points`` ground control points on open ground (seen by three photos or
     more), marked in the photos, as PROJECT/gcp_list.txt in the take-off point's UTM zone;
     returns their truth (id, true ENU)."""
-    from pipeline.io.control_points import write_odm
-    from pipeline.simulate.control import mark_points
-
     rng = np.random.default_rng([opts.seed, 78])
     lo, hi = centres[:, :2].min(0), centres[:, :2].max(0)
     ge, gn = np.meshgrid(np.linspace(lo[0], hi[0], 9), np.linspace(lo[1], hi[1], 9))

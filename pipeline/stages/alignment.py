@@ -12,7 +12,8 @@ import numpy as np
 import pymap3d
 from numpy.typing import NDArray
 
-from pipeline.stages.georef import CameraPriors, ControlTargets, Similarity, estimate_similarity
+from pipeline.stages.control_fit import ControlTargets
+from pipeline.stages.georef import CameraPriors, Similarity, estimate_similarity
 from pipeline.stages.priors import HeadingSource, PriorSources
 from pipeline.stages.timesync import TimeSync
 

@@ -27,7 +27,7 @@ from numpy.typing import NDArray
 from pipeline.errors import BadInputError
 from pipeline.io import control_points
 from pipeline.io.control_points import ControlPoint, ControlPoints
-from pipeline.stages.georef import ControlTargets
+from pipeline.stages.control_fit import ControlTargets
 
 #: rays meeting at less than this are no triangulation, degrees
 MIN_RAY_ANGLE_DEG = 1.0

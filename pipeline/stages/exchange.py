@@ -20,8 +20,9 @@ from fusion_core.rotation import heading_of
 from pipeline.cache import StageCache
 from pipeline.project import Project
 from pipeline.stages.alignment import Georeference, fit
+from pipeline.stages.control_fit import ControlTargets
 from pipeline.stages.fuse import FuseOptions, FuseResult, FusionInputs, fuse_cached, log_digest
-from pipeline.stages.georef import ControlTargets, Similarity
+from pipeline.stages.georef import Similarity
 from pipeline.stages.priors import GeotagFixes, camera_priors
 from pipeline.stages.timesync import CameraFromDeviceSource, TimeSync
 

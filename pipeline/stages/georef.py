@@ -110,18 +110,8 @@ photos' relative positions), photos taken further apart (an RMS spread about the
 
 Ground control points
 ---------------------
-Surveyed points marked in the photos (:mod:`pipeline.io.control_points`), triangulated in the
-SfM frame with their covariance Sigma_k (:mod:`pipeline.stages.control`), add
-
-    r_gcp,k = L_k^T (s R x_k + t - g_k)                       (3 per point)
-
-with L_k L_k^T = C_k^-1, C_k = diag(survey sigma^2) + s^2 R Sigma_k R^T (the survey's error
-and the triangulation's, whitened at the start's and then the fit's scale and rotation).
-Three points or more, not on a line, start the fit (Umeyama on them).  Their rows count at
-their own variance factor (the mean of their squared residuals, from three points on, never
-below 1) in the covariance, not at the camera positions'.  The report gives each point's
-residual, sigma and normalised 3-D residual; points beyond ``CONTROL_RESIDUAL_WARN`` sigma
-are warned about in one line (a wrong coordinate, CRS or mark; the soft-L1 loss outvotes it).
+Surveyed points marked in the photos add whitened rows (3 per point) after the others; see
+:mod:`pipeline.stages.control_fit`.
 """
 
 from __future__ import annotations
@@ -136,6 +126,8 @@ from numpy.typing import NDArray
 from scipy.optimize import least_squares
 
 from fusion_core.rotation import exp_so3
+from pipeline.stages.control_fit import ControlTargets, camera_height_offset, control_report
+from pipeline.stages.ground import GROUND_MAX_SLOPE_DEG, GROUND_MAX_TILT_DEG, ground_plane
 
 #: the scale's relative one sigma beyond which the position priors are taken not to fix it
 SCALE_UNOBSERVABLE_SIGMA_REL = 0.3
@@ -149,21 +141,10 @@ HANDHELD_CAMERA_HEIGHT_SIGMA_M = 0.25
 #: hand on one street varies by ~0.1 m; a plane the cameras approach (steps ahead) is no ground
 #: under them
 HANDHELD_HEIGHT_SPREAD_REL = 0.2
-#: a ground plane's normal lies within this of the up the priors give, and within the
-#: steepest street's slope plus three sigmas of those priors (a flight of steps in front of
-#: hand-held photos with accelerometer vectors is no ground under them)
-GROUND_MAX_TILT_DEG = 40.0
-GROUND_MAX_SLOPE_DEG = 15.0
 #: assumed geotag sigmas (no accuracy tag) may be narrowed by the fit's scatter down to this
 #: variance factor, given this many cameras at least
 MIN_ASSUMED_VARIANCE_FACTOR = 0.01
 MIN_CAMERAS_TO_NARROW = 8
-#: a control point whose normalised 3-D residual (Mahalanobis, chi with 3 dof) exceeds this
-#: is warned about (chi^2_3 beyond 16: p = 0.001)
-CONTROL_RESIDUAL_WARN = 4.0
-#: fitted to control points, the cameras' mean height offset from their position priors is
-#: warned about beyond 3 sigma of that mean and this (a datum mix-up: geoid undulation)
-CONTROL_HEIGHT_WARN_M = 5.0
 #: E[chi^2_1] median: a robust variance factor is median(r^2) / this
 _CHI2_1_MEDIAN = 0.4549364231195724
 
@@ -205,25 +186,6 @@ class CameraPriors:
     #: DJI's do not): the positions' scatter about the fit may then narrow the scale's sigma
     #: as well as widen it
     pos_sigma_assumed: bool = False
-
-
-@dataclass
-class ControlTargets:
-    """Ground control points for the fit (:mod:`pipeline.stages.control`): their triangulated
-    SfM-frame positions with covariance, and their surveyed ENU positions with one sigma."""
-
-    ids: list[str]
-    xyz_sfm: NDArray[np.float64]  # (m, 3)
-    cov_sfm: NDArray[np.float64]  # (m, 3, 3), SfM units^2
-    enu_m: NDArray[np.float64]  # (m, 3)
-    sigma_m: NDArray[np.float64]  # (m, 3) the survey's one sigma (east, north, up)
-
-    def whitening(self, s: float, R: NDArray[np.float64]) -> NDArray[np.float64]:
-        """(m, 3, 3) L^T with L L^T = C^-1, C = diag(sigma^2) + s^2 R cov_sfm R^T: the
-        residual L^T (s R x + t - enu) has unit covariance."""
-        C = np.einsum("ij,mjk,lk->mil", R, self.cov_sfm, R) * s**2 + \
-            np.einsum("mi,ij->mij", self.sigma_m**2, np.eye(3))
-        return np.transpose(np.linalg.cholesky(np.linalg.inv(C)), (0, 2, 1))
 
 
 @dataclass
@@ -314,50 +276,6 @@ def _robust_loss(kind: str, n_quadratic: int) -> Callable[[NDArray[np.float64]],
             out[2, -n_quadratic:] = 0.0
         return out
     return rho
-
-
-def ground_plane(points: NDArray[np.float64], centres: NDArray[np.float64],
-                 up: NDArray[np.float64], max_tilt_deg: float = GROUND_MAX_TILT_DEG,
-                 seed: int = 0) -> tuple[NDArray[np.float64], NDArray[np.float64], int] | None:
-    """The ground under the cameras in the SfM frame: the RANSAC plane with most inliers among
-    the sparse points below the cameras' mean centre (along ``up``) whose normal lies within
-    ``max_tilt_deg`` of ``up`` (facades, being vertical, do not qualify), refined by least
-    squares on its inliers.  Inliers lie within 1 % of the points' median distance from the
-    cameras.  Returns (unit normal pointing up, a point on the plane, inlier count), or None
-    when fewer than 30 points (or 10 % of those below the cameras) support a plane."""
-    up = np.asarray(up, dtype=float) / np.linalg.norm(up)
-    c0 = centres.mean(0)
-    below = points[(points - c0) @ up < 0.0]
-    if len(below) < 30:
-        return None
-    tau = 0.01 * float(np.median(np.linalg.norm(below - c0, axis=1)))
-    rng = np.random.default_rng(seed)
-    cos_max = float(np.cos(np.radians(max_tilt_deg)))
-    trip = below[rng.integers(0, len(below), size=(400, 3))]
-    n = np.cross(trip[:, 1] - trip[:, 0], trip[:, 2] - trip[:, 0])
-    norm = np.linalg.norm(n, axis=1)
-    ok = norm > 1e-12 * max(float(np.max(norm)), 1e-300)
-    n = n[ok] / norm[ok, None]
-    n *= np.sign(n @ up)[:, None]
-    keep = n @ up >= cos_max
-    n, a = n[keep], trip[ok][keep, 0]
-    if not len(n):
-        return None
-    sub = below if len(below) <= 3000 else below[rng.choice(len(below), 3000, replace=False)]
-    counts = (np.abs(sub @ n.T - np.einsum("ij,ij->i", a, n)) < tau).sum(0)
-    k = int(np.argmax(counts))
-    inl = np.abs((below - a[k]) @ n[k]) < tau
-    for _ in range(2):  # least squares on the inliers, then their inliers again
-        if inl.sum() < 3:
-            return None
-        m = below[inl].mean(0)
-        normal = np.linalg.svd(below[inl] - m, full_matrices=False)[2][2]
-        normal *= np.sign(normal @ up) or 1.0
-        inl = np.abs((below - m) @ normal) < tau
-    count = int(inl.sum())
-    if count < max(30, 0.1 * len(below)) or normal @ up < cos_max:
-        return None
-    return normal, m, count
 
 
 def _ransac_scale(c: NDArray[np.float64], p: NDArray[np.float64],
@@ -643,52 +561,9 @@ def estimate_similarity(centres: NDArray[np.float64], world_from_camera: NDArray
         report["relative_height_residual_rms_m"] = float(np.sqrt(np.mean(
             (r[i_rel:i_rel + len(rel)] * sig_r) ** 2)))
     if ctl is not None:
-        report["control"] = _control_report(ctl, s, R, t, vf_ctl, warnings)
-        if len(pos_res) >= 3:  # the control points' heights against the photos' altitudes
-            w = 1.0 / sig_p[:, 2] ** 2
-            dz = float(w @ pos_res[:, 2] / w.sum())
-            dz_sig = float(np.sqrt(vf / w.sum()))
-            report["control"]["camera_height_offset_m"] = round(dz, 3)
-            if abs(dz) > max(3.0 * dz_sig, CONTROL_HEIGHT_WARN_M):
-                warnings.append(
-                    f"fitted to the control points, the cameras sit {dz:+.1f} m from their "
-                    f"position priors' heights on average ({abs(dz) / dz_sig:.0f} sigma): "
-                    "the control points' heights and the photos' altitudes disagree; check "
-                    "that both are ellipsoidal (WGS84) heights (an orthometric, sea-level "
-                    "height differs by the geoid's undulation, tens of metres) and the control "
-                    "points' CRS")
+        report["control"] = control_report(ctl, s, R, t, vf_ctl, warnings)
+        report["control"].update(camera_height_offset(pos_res, sig_p, vf, warnings))
     return Similarity(float(s), R, t, report, cov, warnings, scale_rule)
-
-
-def _control_report(ctl: ControlTargets, s: float, R: NDArray[np.float64],
-                    t: NDArray[np.float64], vf_ctl: float, warnings: list[str]
-                    ) -> dict[str, Any]:
-    """report.json's ``georeference.control``: each control point's residual (fitted model
-    minus survey, ENU m), its one sigma (survey and triangulation), its normalised 3-D
-    residual; control points beyond ``CONTROL_RESIDUAL_WARN`` of their sigma are warned about,
-    in one line."""
-    e = s * ctl.xyz_sfm @ R.T + t - ctl.enu_m
-    C = np.einsum("ij,mjk,lk->mil", R, ctl.cov_sfm, R) * s**2 + \
-        np.einsum("mi,ij->mij", ctl.sigma_m**2, np.eye(3))
-    z = np.sqrt(np.einsum("mi,mij,mj->m", e, np.linalg.inv(C), e))
-    sig = np.sqrt(np.einsum("mii->mi", C))
-    bad = [k for k in range(len(ctl.ids)) if z[k] > CONTROL_RESIDUAL_WARN]
-    if bad:
-        k = bad[int(np.argmax(z[bad]))]
-        warnings.append(
-            f"{len(bad)} of {len(ctl.ids)} control points disagree with the fitted model beyond "
-            f"{CONTROL_RESIDUAL_WARN:g} sigma (worst: {ctl.ids[k]}, "
-            f"{float(np.linalg.norm(e[k])):.2f} m off, {z[k]:.1f} sigma): check their "
-            "coordinates, their CRS and their marks")
-    return {
-        "used": len(ctl.ids),
-        "residual_rms_m": round(float(np.sqrt(np.mean(np.sum(e**2, axis=1)))), 4),
-        "residual_rms_enu_m": np.sqrt(np.mean(e**2, axis=0)).round(4).tolist(),
-        "variance_factor": round(vf_ctl, 3),
-        "points": [{"id": ctl.ids[k], "residual_enu_m": e[k].round(4).tolist(),
-                    "sigma_m": sig[k].round(4).tolist(), "normalised": round(float(z[k]), 3)}
-                   for k in range(len(ctl.ids))],
-    }
 
 
 def _covariance(m: NDArray[np.float64], information: bool = False) -> NDArray[np.float64] | None:

@@ -17,9 +17,9 @@ from pipeline.stages.georef import (
     CameraPriors,
     ScaleRule,
     estimate_similarity,
-    ground_plane,
     umeyama,
 )
+from pipeline.stages.ground import ground_plane
 from pipeline.stages.priors import track_information_share
 
 #: Monte Carlo against the Gauss-Newton predictive covariance: relative error of the sigmas
