@@ -98,7 +98,8 @@ def read_project(root: Path, option: str) -> ControlPoints | None:
         path = found
     pts = control_points.read(path)
     if not pts.points:
-        raise BadInputError("no control point could be read", path=str(path),
+        first = f" (row {pts.bad_rows[0][0]}: {pts.bad_rows[0][1]})" if pts.bad_rows else ""
+        raise BadInputError(f"no control point could be read{first}", path=str(path),
                             fix="see the format in fusemap run --help")
     return pts
 

@@ -65,6 +65,10 @@ def test_a_bad_header_names_the_file(tmp_path):
     with pytest.raises(BadInputError, match="control point file not found"):
         control.read_project(tmp_path, "missing.txt")
     assert control.read_project(tmp_path / "nowhere", "") is None
+    (tmp_path / "rows.txt").write_text("EPSG:32633\n1 2 3\n")
+    with pytest.raises(BadInputError, match=r"rows.txt: no control point could be read "
+                                            r"\(row 2: 3 fields"):
+        control.read_project(tmp_path, "rows.txt")
 
 
 def test_opensfm_file_of_the_real_berlin_set():
