@@ -1,5 +1,5 @@
 """Ground control points in the SfM model: each point's marks triangulated from the
-registered cameras, for the similarity fit (:class:`pipeline.stages.georef.ControlTargets`).
+registered cameras, for the similarity fit (:class:`pipeline.stages.control_fit.ControlTargets`).
 
 A point marked in k >= 2 registered photos is the weighted least-squares intersection of its k
 rays (camera centre c_i, unit direction d_i through the undistorted mark): it minimises
@@ -11,7 +11,8 @@ sigma_i^2)^-1 is its covariance in the SfM frame (large along the rays when they
 parallel), which the fit adds to the survey's own sigma.  A point is skipped, with its reason,
 when it has no position, fewer than two marks in registered photos, lies behind a camera, its
 rays meet at less than ``MIN_RAY_ANGLE_DEG``, or its marks disagree (a reprojection beyond
-``max_mark_residual_px``; with three marks or more the worst one is dropped first).
+``MARK_RESIDUAL_SIGMAS`` marking sigmas, or ``MARK_RESIDUAL_IMAGE_SHARE`` of the image; with
+three marks or more the worst one is dropped first).
 """
 
 from __future__ import annotations
@@ -125,12 +126,18 @@ def _by_basename(names: list[str]) -> dict[str, int]:
     return out
 
 
-def _triangulate(pt: ControlPoint, res: Any, index: dict[str, int], mark_px: float
-                 ) -> tuple[dict[str, Any] | None, str]:
-    """One point in the SfM frame: ({xyz, cov, marks, ...}, "") or (None, why)."""
+def _cameras(res: Any) -> dict[str, Any]:
+    """The registered images' pycolmap cameras by image name."""
     rec = res.reconstruction
-    cams = {img.name: rec.cameras[img.camera_id] for img in rec.images.values()
+    return {img.name: rec.cameras[img.camera_id] for img in rec.images.values()
             if img.has_pose}
+
+
+def _triangulate(pt: ControlPoint, res: Any, index: dict[str, int], mark_px: float,
+                 cams: dict[str, Any] | None = None) -> tuple[dict[str, Any] | None, str]:
+    """One point in the SfM frame: ({xyz, cov, marks, ...}, "") or (None, why); ``cams``
+    (:func:`_cameras`) when the caller has them."""
+    cams = cams if cams is not None else _cameras(res)
     rows = []
     for m in pt.marks:
         k = index.get(m.image, index.get(PurePath(m.image).name))
@@ -151,8 +158,7 @@ def _triangulate(pt: ControlPoint, res: Any, index: dict[str, int], mark_px: flo
     while True:
         c = res.centres[[r[0] for r in rows]]
         d = np.array([r[3] for r in rows])
-        f = np.array([float(np.mean(r[1].focal_length_x if hasattr(r[1], "focal_length_x")
-                                    else r[1].params[0])) for r in rows])
+        f = np.array([res.focal_px[res.names[r[0]]] for r in rows])
         X, _ = intersect_rays(c, d, np.ones(len(rows)))
         depth = np.einsum("ki,ki->k", X - c, d)
         if np.any(depth <= 0):
@@ -161,7 +167,8 @@ def _triangulate(pt: ControlPoint, res: Any, index: dict[str, int], mark_px: flo
         cos = np.clip(d @ d.T, -1.0, 1.0)
         angle = float(np.degrees(np.arccos(cos.min())))
         if angle < MIN_RAY_ANGLE_DEG:
-            return None, f"its rays meet at {angle:.2f} deg (< {MIN_RAY_ANGLE_DEG:g})"
+            return None, (f"its rays are too parallel (they meet at {angle:.2f} deg, < "
+                          f"{MIN_RAY_ANGLE_DEG:g})")
         resid = []
         for k, cam, uv, _ in rows:
             Xc = res.world_from_camera[k].T @ (X - res.centres[k])
@@ -184,12 +191,13 @@ def triangulate(points: ControlPoints, res: Any, origin: dict[str, float], *,
     """The control points of ``points`` in the SfM model ``res`` (an SfmResult with its
     reconstruction), their ENU positions about ``origin``, and every skipped point's reason."""
     index = _by_basename(list(res.names))
+    cams = _cameras(res)
     ids, xyz, cov, enu, used, skipped = [], [], [], [], [], []
     for pt in points.points:
         if not pt.has_position:
             skipped.append({"id": pt.id, "why": "no surveyed position (a tie point)"})
             continue
-        tri, why = _triangulate(pt, res, index, mark_px)
+        tri, why = _triangulate(pt, res, index, mark_px, cams)
         if tri is None:
             skipped.append({"id": pt.id, "why": why})
             continue

@@ -44,13 +44,17 @@ class ControlTargets:
     enu_m: NDArray[np.float64]  # (m, 3)
     sigma_m: NDArray[np.float64]  # (m, 3) the survey's one sigma (east, north, up)
 
-    def whitening(self, s: float, R: NDArray[np.float64]) -> NDArray[np.float64]:
-        """(m, 3, 3) L^T with L L^T = C^-1, C = diag(sigma^2) + s^2 R cov_sfm R^T: the
-        residual L^T (s R x + t - enu) has unit covariance."""
-        C = np.einsum("ij,mjk,lk->mil", R, self.cov_sfm, R) * s**2 + \
+    def covariance(self, s: float, R: NDArray[np.float64]) -> NDArray[np.float64]:
+        """(m, 3, 3) C = diag(sigma^2) + s^2 R cov_sfm R^T: each point's residual covariance
+        in ENU, the survey's and the triangulation's."""
+        return np.einsum("ij,mjk,lk->mil", R, self.cov_sfm, R) * s**2 + \
             np.einsum("mi,ij->mij", self.sigma_m**2, np.eye(3))
-        return np.transpose(np.linalg.cholesky(np.linalg.inv(C)), (0, 2, 1))
 
+    def whitening(self, s: float, R: NDArray[np.float64]) -> NDArray[np.float64]:
+        """(m, 3, 3) L^T with L L^T = C^-1 (:meth:`covariance`): the residual
+        L^T (s R x + t - enu) has unit covariance."""
+        C = self.covariance(s, R)
+        return np.transpose(np.linalg.cholesky(np.linalg.inv(C)), (0, 2, 1))
 
 
 def control_report(ctl: ControlTargets, s: float, R: NDArray[np.float64],
@@ -61,8 +65,7 @@ def control_report(ctl: ControlTargets, s: float, R: NDArray[np.float64],
     residual; control points beyond ``CONTROL_RESIDUAL_WARN`` of their sigma are warned about,
     in one line."""
     e = s * ctl.xyz_sfm @ R.T + t - ctl.enu_m
-    C = np.einsum("ij,mjk,lk->mil", R, ctl.cov_sfm, R) * s**2 + \
-        np.einsum("mi,ij->mij", ctl.sigma_m**2, np.eye(3))
+    C = ctl.covariance(s, R)
     z = np.sqrt(np.einsum("mi,mij,mj->m", e, np.linalg.inv(C), e))
     sig = np.sqrt(np.einsum("mii->mi", C))
     bad = [k for k in range(len(ctl.ids)) if z[k] > CONTROL_RESIDUAL_WARN]
