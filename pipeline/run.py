@@ -164,7 +164,7 @@ def run(project: Project, options: RunOptions | None = None, *, sfm_result: Any 
                                    sigma_v_m=options.control_sigma_v_m,
                                    mark_px=options.control_mark_px) if gcps else None
         if cset is not None:
-            log.info(f"control points: {cset.report()['used']} of {cset.listed} in the model")
+            log.info(f"control points: {cset.used} of {cset.listed} in the model")
             warnings += cset.warnings()
         log.info("georeferencing and levelling")
         geo, headings, fused = exchange.converge(

@@ -76,9 +76,14 @@ class ControlSet:
             out["points"] = [{**p, **by_id.get(p["id"], {})} for p in out["points"]]
         return out
 
+    @property
+    def used(self) -> int:
+        """The control points that join the fit."""
+        return 0 if self.targets is None else len(self.targets.ids)
+
     def _counts(self) -> dict[str, Any]:
         return {"file": self.file, "listed": self.listed, "bad_rows": len(self.bad_rows),
-                "used": 0 if self.targets is None else len(self.targets.ids),
+                "used": self.used,
                 "points": self.points, "skipped": self.skipped}
 
 
