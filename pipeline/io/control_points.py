@@ -179,16 +179,14 @@ def _read_odm(path: Path, text: str) -> ControlPoints:
 def write_odm(path: Path, points: list[ControlPoint], crs: str = "EPSG:4326") -> None:
     """Write ``points`` (with positions, COLMAP-pixel marks) as an OpenDroneMap
     ``gcp_list.txt`` in ``crs`` (``geo_x`` east / longitude first)."""
-    to_crs = pyproj.Transformer.from_crs(pyproj.CRS.from_epsg(4979),
-                                         pyproj.CRS.from_user_input(crs), always_xy=True)
-    geographic = pyproj.CRS.from_user_input(crs).is_geographic
+    target = pyproj.CRS.from_user_input(crs)
+    to_crs = pyproj.Transformer.from_crs(pyproj.CRS.from_epsg(4979), target, always_xy=True)
+    xy = 10 if target.is_geographic else 4  # decimals: 1e-10 deg or 0.1 mm
     rows = [crs]
     for p in points:
         if not p.has_position:
             raise ValueError(f"control point {p.id} has no position")
         x, y, z = to_crs.transform(p.lon_deg, p.lat_deg, p.h_m)
-        rows += [f"{x:.4f} {y:.4f} {z:.4f} {m.x:.3f} {m.y:.3f} {m.image} {p.id}"
-                 if not geographic else
-                 f"{x:.10f} {y:.10f} {z:.4f} {m.x:.3f} {m.y:.3f} {m.image} {p.id}"
+        rows += [f"{x:.{xy}f} {y:.{xy}f} {z:.4f} {m.x:.3f} {m.y:.3f} {m.image} {p.id}"
                  for m in p.marks]
     atomic_write(path, ("\n".join(rows) + "\n").encode())
