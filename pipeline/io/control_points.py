@@ -5,8 +5,9 @@ Two formats, the ones surveyors' photogrammetry tools read:
 * OpenDroneMap's ``gcp_list.txt``: the first line is the coordinates' CRS (``EPSG:32633``, a
   PROJ string such as ``+proj=utm +zone=33 +datum=WGS84``, or ODM's ``WGS84 UTM 33N``); then one
   line per mark, ``geo_x geo_y geo_z im_x im_y image_name [gcp_name] [extra ...]``, separated
-  by spaces or tabs.  Marks of one point share its name (or, unnamed, its coordinates).  The
-  pixel coordinates are the photo's as displayed (its EXIF orientation applied, as SfM sees
+  by spaces or tabs.  Marks of one point share its name (or, unnamed, its coordinates); a row
+  that places a named point elsewhere than its first row is skipped and counted.  The pixel
+  coordinates are the photo's as displayed (its EXIF orientation applied, as SfM sees
   it), from the top-left corner of the image.  In a geographic CRS ``geo_x`` is the longitude.
 * OpenSfM's ``ground_control_points.json``: ``{"points": [{"id", "position": {"latitude",
   "longitude", "altitude"}, "observations": [{"shot_id", "projection": [x, y]}]}]}`` with
@@ -26,11 +27,15 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+import pymap3d
 import pyproj
 
 from pipeline.errors import BadInputError
 from pipeline.outputs.atomic import atomic_write
 
+#: rows of one named point further apart than this are a mistake: the later ones are skipped
+SAME_POINT_TOLERANCE_M = 0.01
 #: the file names looked for in a project folder, in this order
 PROJECT_FILE_NAMES = ("gcp_list.txt", "ground_control_points.json")
 
@@ -155,6 +160,7 @@ def _read_odm(path: Path, text: str) -> ControlPoints:
     crs = _crs(header, path)
     to_geo = pyproj.Transformer.from_crs(crs, pyproj.CRS.from_epsg(4979), always_xy=True)
     points: dict[str, ControlPoint] = {}
+    first_row: dict[str, int] = {}
     bad: list[tuple[int, str]] = []
     for row, ln in lines[1:]:
         f = ln.split()
@@ -172,6 +178,14 @@ def _read_odm(path: Path, text: str) -> ControlPoints:
             continue
         name = f[6] if len(f) > 6 else f"{x:.3f},{y:.3f},{z:.3f}"
         pt = points.setdefault(name, ControlPoint(name, float(lat), float(lon), float(h)))
+        if pt.marks:  # a named point met before: the same place, or the row is a mistake
+            d = float(np.linalg.norm(pymap3d.geodetic2enu(lat, lon, h, pt.lat_deg, pt.lon_deg,
+                                                          pt.h_m)))
+            if d > SAME_POINT_TOLERANCE_M:
+                bad.append((row, f"point {name} placed {d:.2f} m from its row "
+                                 f"{first_row[name]}"))
+                continue
+        first_row.setdefault(name, row)
         pt.marks.append(ControlMark(f[5], u, v))
     return ControlPoints(path, crs.to_string(), list(points.values()), bad)
 

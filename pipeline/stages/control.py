@@ -217,6 +217,7 @@ def triangulate(points: ControlPoints, res: Any, origin: dict[str, float], *,
     targets = None
     if ids:
         targets = ControlTargets(ids, np.array(xyz), np.array(cov), np.array(enu, dtype=float),
-                                 np.tile([sigma_h_m, sigma_h_m, sigma_v_m], (len(ids), 1)))
+                                 np.tile([sigma_h_m, sigma_h_m, sigma_v_m], (len(ids), 1)),
+                                 points.path.name)
     return ControlSet(targets, len(points.points), used, skipped, points.path.name,
                       list(points.bad_rows))

@@ -43,6 +43,15 @@ class ControlTargets:
     cov_sfm: NDArray[np.float64]  # (m, 3, 3), SfM units^2
     enu_m: NDArray[np.float64]  # (m, 3)
     sigma_m: NDArray[np.float64]  # (m, 3) the survey's one sigma (east, north, up)
+    file: str = ""  # the control point file's name, for messages
+
+    @property
+    def spans_plane(self) -> bool:
+        """Three points or more, not on a line: enough to set a similarity alone."""
+        if len(self.ids) < 3:
+            return False
+        sv = np.linalg.svd(self.xyz_sfm - self.xyz_sfm.mean(0), compute_uv=False)
+        return bool(sv[1] > 1e-3 * sv[0])
 
     def covariance(self, s: float, R: NDArray[np.float64]) -> NDArray[np.float64]:
         """(m, 3, 3) C = diag(sigma^2) + s^2 R cov_sfm R^T: each point's residual covariance

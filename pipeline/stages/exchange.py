@@ -168,7 +168,7 @@ def converge(res: Any, by_name: dict[str, Any], fused: FuseResult | None, fuse: 
         cam, sources = camera_priors(res.names, by_name, fused, sync, origin, photo_t,
                                      default_geotag_accuracy_m=default_geotag_accuracy_m,
                                      compass_default_sigma_deg=compass_default_sigma_deg,
-                                     control_points=0 if control is None else len(control.ids))
+                                     control=control)
         geo = fit(res.centres, res.world_from_camera, res.points_xyz, cam, sources, control)
         warnings += [w for w in geo.warnings if w not in warnings]
         new = sfm_headings(res.world_from_camera, geo.similarity, sync, photo_t, fused,

@@ -310,9 +310,7 @@ def estimate_similarity(centres: NDArray[np.float64], world_from_camera: NDArray
     ctl = control if control is not None and len(control.ids) else None
     have_p = np.all(np.isfinite(priors.pos_enu_m), axis=1)
     have_u = np.all(np.isfinite(priors.up_cam), axis=1)
-    ctl_spread = (np.linalg.svd(ctl.xyz_sfm - ctl.xyz_sfm.mean(0), compute_uv=False)
-                  if ctl is not None and len(ctl.ids) >= 3 else None)
-    from_control = bool(ctl_spread is not None and ctl_spread[1] > 1e-3 * ctl_spread[0])
+    from_control = bool(ctl is not None and ctl.spans_plane)
     if have_p.sum() < 2 and not from_control:
         raise ValueError("georeferencing needs at least two camera positions (geotags or a "
                          "fused trajectory) or three ground control points not on a line")

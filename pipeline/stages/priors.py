@@ -24,6 +24,7 @@ from numpy.typing import NDArray
 from fusion_core.rotation import interpolate_rotations
 from pipeline.errors import BadInputError, FusemapError
 from pipeline.simulate.drone import dji_heading_axis_camera, dji_up_camera
+from pipeline.stages.control_fit import ControlTargets
 from pipeline.stages.fusion_inputs import HORIZONTAL_ACCURACY_PER_SIGMA
 from pipeline.stages.georef import CameraPriors
 from pipeline.stages.timesync import TimeSync
@@ -321,10 +322,10 @@ def _own_up(m: Any, sync: TimeSync) -> tuple[NDArray[np.float64] | None, float, 
 def camera_priors(names: list[str], by_name: dict[str, Any], fused: Any, sync: TimeSync,
                   origin: dict[str, float], photo_t: NDArray[np.float64], *,
                   default_geotag_accuracy_m: float, compass_default_sigma_deg: float,
-                  control_points: int = 0) -> tuple[CameraPriors, PriorSources]:
+                  control: ControlTargets | None = None) -> tuple[CameraPriors, PriorSources]:
     """Each registered camera's priors (see the module docstring) and how they were chosen;
-    ``control_points`` (triangulated ground control points) join the sources.  Raises
-    FusemapError when no camera has a position prior and fewer than three control points
+    ``control`` (triangulated ground control points) joins the sources.  Raises
+    FusemapError when no camera has a position prior and no three control points off a line
     stand in for them."""
     n = len(names)
     pos = np.full((n, 3), np.nan)
@@ -363,11 +364,16 @@ def camera_priors(names: list[str], by_name: dict[str, Any], fused: Any, sync: T
         up[i], up_sig[i] = vec, s
         own.add(src)
     sources.up += sorted(own)
-    if control_points:
+    if control is not None and len(control.ids):
         sources.positions.append(PositionSource.CONTROL)
-    if np.all(~np.isfinite(pos[:, 0])) and control_points < 3:
-        raise FusemapError("no camera has a position prior (no geotags, no log at the photo "
-                           "times) and there are fewer than three ground control points: "
+    if np.all(~np.isfinite(pos[:, 0])) and (control is None or not control.spans_plane):
+        no_pos = "no camera has a position prior (no geotags, no log at the photo times)"
+        if control is not None and len(control.ids) >= 3:
+            raise BadInputError(f"{no_pos} and the {len(control.ids)} control points used lie "
+                                "on a line: they cannot fix the rotation about it",
+                                path=control.file, fix="add a control point off that line, "
+                                "mark it in two photos or more, or record a log")
+        raise FusemapError(f"{no_pos} and there are fewer than three ground control points: "
                            "cannot georeference; add gcp_list.txt to the project (see fusemap "
                            "run --help) or record a log")
     compass = np.full(n, np.nan)

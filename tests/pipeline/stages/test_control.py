@@ -58,6 +58,18 @@ def test_odm_header_forms_and_bad_rows(tmp_path):
     assert abs(lon - 15.0) < 1e-9 and 52.3 < lat < 52.4  # the central meridian of zone 33
 
 
+def test_odm_rows_placing_one_named_point_twice(tmp_path):
+    """A later row that puts a named point 0.5 m from its first row is skipped and counted
+    (naming the point and that row), not silently merged; 5 mm apart (rounding) is the same
+    point."""
+    rows = ["500000 5800000 40 10 20 a.jpg gcp1", "500000.005 5800000 40 30 40 b.jpg gcp1",
+            "500000.5 5800000 40 50 60 c.jpg gcp1"]
+    (tmp_path / "g.txt").write_text("EPSG:32633\n" + "\n".join(rows) + "\n")
+    got = cp.read(tmp_path / "g.txt")
+    assert [len(p.marks) for p in got.points] == [2]
+    assert got.bad_rows == [(4, "point gcp1 placed 0.50 m from its row 2")]
+
+
 def test_a_bad_header_names_the_file(tmp_path):
     (tmp_path / "gcp_list.txt").write_text("not a crs\n1 2 3 4 5 a.jpg\n")
     with pytest.raises(BadInputError, match=r"gcp_list.txt, row 1: first line .* not a CRS"):

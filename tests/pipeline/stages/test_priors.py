@@ -9,6 +9,7 @@ import pytest
 
 from pipeline.errors import BadInputError, FusemapError
 from pipeline.photos import PhotoMeta
+from pipeline.stages.control_fit import ControlTargets
 from pipeline.stages.priors import (
     BARO_RELATIVE_SIGMA_M,
     FUSED_UP_SIGMA_RAD,
@@ -153,3 +154,31 @@ def test_absolute_altitude_stands_in_for_a_geotag_without_altitude() -> None:
     np.testing.assert_allclose(priors.pos_sigma_m[:, 2], [15.0, 15.0, 1e3])
     assert sources.report()["heights"].endswith(
         "their common offset from the EXIF geotags + XMP AbsoluteAltitude (2 photos)")
+
+
+def _targets(xyz_sfm) -> ControlTargets:
+    xyz = np.asarray(xyz_sfm, dtype=float)
+    m = len(xyz)
+    return ControlTargets([f"gcp{k}" for k in range(m)], xyz, np.tile(np.eye(3) * 1e-4, (m, 1, 1)),
+                          xyz * 10.0, np.tile([0.02, 0.02, 0.05], (m, 1)), "gcp_list.txt")
+
+
+def test_control_points_alone_must_span_a_plane() -> None:
+    """No geotags and no log: three control points off a line stand in for the cameras'
+    positions; the same points on a line are a bad input naming the control file (a
+    similarity cannot be fixed about that line), not a failure deep in the fit."""
+    names = ["P0.JPG", "P1.JPG"]
+    metas = dict(zip(names, [_meta(lat_deg=None, lon_deg=None, alt_m=None)] * 2, strict=True))
+
+    def priors(ctl):
+        return camera_priors(names, metas, None, _sync(None), ORIGIN, np.full(2, np.nan),
+                             default_geotag_accuracy_m=10.0, compass_default_sigma_deg=15.0,
+                             control=ctl)
+
+    _, sources = priors(_targets([[0, 0, 0], [1, 0, 0], [0, 1, 0]]))
+    assert PositionSource.CONTROL in sources.positions
+    with pytest.raises(BadInputError, match="lie on a line") as e:
+        priors(_targets([[0, 0, 0], [1, 1, 0], [2, 2, 0], [3, 3, 0]]))
+    assert str(e.value).startswith("gcp_list.txt")
+    with pytest.raises(FusemapError, match="fewer than three"):
+        priors(_targets([[0, 0, 0], [1, 0, 0]]))
