@@ -58,8 +58,11 @@ def read_photos(project: Project, timezone: str = "", with_log: bool = True) -> 
     whose time has no offset.  Without a sensor log (``with_log`` False) the photos' notes on
     their clock's zone are info notes, no warning: their times then meet nothing."""
     if not project.images_dir.is_dir():
+        only_log = project.sensors_dir.is_dir() and any(project.sensors_dir.iterdir())
         raise BadInputError("no images/ folder", path=str(project.root),
-                            fix="put the photos in PROJECT/images/")
+                            fix="put the photos in PROJECT/images/" + (
+                                ", or fuse the log alone with: fusemap fuse PROJECT"
+                                if only_log else ""))
     try:
         tz = parse_timezone(timezone) if timezone else None
     except ValueError as e:

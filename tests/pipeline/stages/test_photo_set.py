@@ -15,7 +15,12 @@ from pipeline.stages.photo_set import capture_date, read_photos, timezone_proble
 
 def test_no_images_folder_and_no_usable_photos(tmp_path: Path) -> None:
     project = Project(tmp_path / "p")
-    with pytest.raises(BadInputError, match="no images/ folder"):
+    with pytest.raises(BadInputError, match="no images/ folder") as e:
+        read_photos(project)
+    assert "fusemap fuse" not in str(e.value)
+    project.sensors_dir.mkdir(parents=True)  # a log alone: say how to fuse it
+    (project.sensors_dir / "Location.csv").write_text("time\n")
+    with pytest.raises(BadInputError, match="fuse the log alone with: fusemap fuse PROJECT"):
         read_photos(project)
     project.images_dir.mkdir(parents=True)
     (project.images_dir / "a.txt").write_text("x")
