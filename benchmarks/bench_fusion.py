@@ -92,6 +92,13 @@ SCENARIOS: list[tuple[str, dict[str, Any], tuple[int, ...] | None]] = [
     ("ellipse_bias_0.1", dict(scenario="ellipse", accel_bias_m_s2=(0.1, 0.0, 0.0),
                               gyro_bias_rad_s=(0.0, 0.0, 0.05 * _DEG)), None),
     ("walk_600s", dict(scenario="walk", duration_s=600.0), (0,)),
+    # a car around blocks at 10-15 m/s, slowing in the turns (the Galaxy drive's kind of log)
+    ("drive_180s", dict(scenario="drive"), None),
+    # the same at Galaxy rates, moving from the first sample, with drifting residual biases
+    ("drive_59hz_moving_drift", dict(scenario="drive", accel_hz=59.0, gyro_hz=59.0,
+                                     start_still_s=0.0, accel_bias_m_s2=_BIAS_A,
+                                     gyro_bias_rad_s=_BIAS_G, accel_bias_rw=PHONE_ACCEL_BIAS_RW,
+                                     gyro_bias_rw=PHONE_GYRO_BIAS_RW), None),
     # more outliers than the 10 % the fix check allows, no standing start, drifting biases:
     # the status must say "many fixes rejected", not "diverged", when the track is right
     ("walk_outliers15_moving_drift", dict(scenario="walk", outlier_fraction=0.15,

@@ -3,9 +3,10 @@
     python benchmarks/fusion_table.py benchmarks/results/fusion_latest.jsonl
 
 Bars (default mode, per row): ratio (default RMSE / better GTSAM) <= 1.1; RMSE <= raw GNSS;
-heading error at the end <= 3 deg where GTSAM's (the better of plain and Huber) is <= 3 deg
-(and, read by GTSAM's own marginal: where GTSAM's heading sigma at the end is <= 1.5 deg, so that
-its 2 sigma is within the 3 deg);
+heading error at the end <= 3 deg where GTSAM resolves the heading, read by GTSAM's own
+marginal: its heading sigma at the end (the better of plain and Huber) <= 1.5 deg, so that its 2
+sigma is within the 3 deg (rows where GTSAM's *error* is <= 3 deg but its sigma is wider, a draw
+inside its own uncertainty, are listed under "listed, not bars" with both sigmas);
 2-sigma coverage within [0.85, 0.99] on each axis pooled over the simulated runs; walk_600s
 under 10 s; accelerometer and gyro bias at the end within 20 % of a constant true bias.
 """
@@ -17,6 +18,9 @@ import json
 import math
 from pathlib import Path
 
+#: GTSAM resolves the heading where its marginal sigma at the end is within this: 2 sigma
+#: inside the 3-degree bar
+GTSAM_RESOLVED_SIGMA_DEG = 1.5
 #: the bias bar (a known simulated bias within 20 %) holds for a constant bias; a drifting bias
 #: at the last rigid body and the ellipse's (no rest, constant turning) are listed, not barred
 CONSTANT_BIAS_SCENARIOS = ("walk_bias_const",)
@@ -73,16 +77,9 @@ def failures(rows: list[dict]) -> list[str]:
                        f"{r.get('better_gtsam')})")
         if rm is not None and raw is not None and rm > raw:
             out.append(f"{tag}: RMSE {rm} > raw GNSS {raw}")
-        gh = [x for x in (r.get("gtsam_plain_heading_err_end_deg"),
-                          r.get("gtsam_huber_heading_err_end_deg")) if x is not None]
         he = r.get(D + "heading_err_end_deg")
-        if gh and min(gh) <= 3.0 and he is not None and he > 3.0:
-            out.append(f"{tag}: heading error at end {he} deg > 3 (GTSAM {min(gh)} deg; "
-                       f"reported sigma {r.get(D + 'heading_sigma_end_deg')}, resolved "
-                       f"{r.get(D + 'heading_resolved')})")
-        gs = [x for x in (r.get("gtsam_plain_heading_sigma_end_deg"),
-                          r.get("gtsam_huber_heading_sigma_end_deg")) if x is not None]
-        if gs and min(gs) <= 1.5 and he is not None and he > 3.0:
+        gs = _gtsam(r, "sigma")
+        if gs and min(gs) <= GTSAM_RESOLVED_SIGMA_DEG and he is not None and he > 3.0:
             out.append(f"{tag}: heading error at end {he} deg > 3 where GTSAM's own sigma is "
                        f"{min(gs)} deg")
         if r.get("scenario") == "walk_600s" and (r.get(D + "s") or 0) >= 10.0:
@@ -102,8 +99,9 @@ def failures(rows: list[dict]) -> list[str]:
 
 def notes(rows: list[dict]) -> list[str]:
     """Not bars, listed: single runs' coverage outside [0.85, 0.99] (one run's errors are
-    mostly its mean GNSS error, so its coverage is near 0 or 1), and the bias errors of the
-    drifting and ellipse scenarios."""
+    mostly its mean GNSS error, so its coverage is near 0 or 1), the bias errors of the
+    drifting and ellipse scenarios, and heading errors beyond 3 deg where GTSAM's error is
+    within 3 deg but its own sigma says it had not resolved the heading."""
     out = []
     for r in rows:
         tag = f"{r.get('scenario')} seed {r.get('seed')}"
@@ -115,7 +113,20 @@ def notes(rows: list[dict]) -> list[str]:
         if r.get("scenario") in BIAS_SCENARIOS and r.get("scenario") not in \
                 CONSTANT_BIAS_SCENARIOS:
             out += _bias_misses(r, tag)
+        ge, gs, he = _gtsam(r, "err"), _gtsam(r, "sigma"), r.get(D + "heading_err_end_deg")
+        if ge and min(ge) <= 3.0 and he is not None and he > 3.0 and not (
+                gs and min(gs) <= GTSAM_RESOLVED_SIGMA_DEG):
+            out.append(f"{tag}: heading error at end {he} deg (sigma "
+                       f"{r.get(D + 'heading_sigma_end_deg')}) where GTSAM's error is "
+                       f"{min(ge)} deg but its own sigma {min(gs) if gs else None} deg")
     return out
+
+
+def _gtsam(r: dict, what: str) -> list[float]:
+    """GTSAM's heading error or marginal sigma at the end (``what``: "err" or "sigma"),
+    plain and Huber, those present."""
+    return [x for x in (r.get(f"gtsam_plain_heading_{what}_end_deg"),
+                        r.get(f"gtsam_huber_heading_{what}_end_deg")) if x is not None]
 
 
 def _bias_misses(r: dict, tag: str) -> list[str]:
