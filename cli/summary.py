@@ -120,7 +120,8 @@ def print_run_summary(args: argparse.Namespace, rep: dict, project: Any) -> None
         ("georeferenced with", g["priors"]["positions"]),
         *[r for r in [control_row(rep)] if r is not None],
         ("levelled with", g["priors"]["up"]),
-        ("heading from", g["priors"].get("heading", "positions (and the log)")),
+        ("heading from", g["priors"].get("heading", "the camera positions' layout" + (
+            "" if lg is None else " and the log"))),
         ("camera residual", f"{g['position_residual_rms_m']:.2f} m RMS"
          if g.get("position_residual_rms_m") is not None else "n/a (no camera positions)"),
     ]

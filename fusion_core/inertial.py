@@ -39,7 +39,10 @@ Messages and where they are mixtures (paper eq. 5):
   at constant speed) the kernels keep equal weights and the heading stays unresolved, and once a
   turn, a compass or the photos resolve it one mode takes all the weight.  Heading constant
   nodes (compass, phone orientation stream, SfM cameras) are mixtures with a uniform part on
-  the circle, like the fixes.
+  the circle, like the fixes.  Each node's errors are taken as independent; a compass's are
+  not (a field that rides with the phone turns every reading alike), so the pipeline measures
+  the compass's offset against a fusion without it and hands this engine corrected, widened
+  nodes (``pipeline.stages.compass_check``).
 * **Motion between rigid bodies** (preintegrated IMU), zero-velocity updates and the bias
   random walk are Gaussian: their noise is white sensor noise, unimodal by physics; within one
   heading mode the local linearisation is accurate to second order in the angle errors

@@ -39,6 +39,12 @@ from pipeline.outputs.registry import outputs_of
 from pipeline.outputs.report_html import write_html_report
 from pipeline.outputs.report_inputs import fusion_inputs
 from pipeline.project import Project, remove_stale_temporaries
+from pipeline.stages.compass_check import (
+    as_one_reading,
+    compass_offset,
+    corrected,
+    unobservable_report,
+)
 from pipeline.stages.fix_check import FixAgreement, fix_agreement
 from pipeline.stages.fuse_blocks import fuse_blocks
 from pipeline.stages.fuse_inertial import fuse_inertial
@@ -133,21 +139,32 @@ def fuse_streams(streams: FusionInputs, options: FuseOptions) -> FuseResult:
     vel = gnss_velocities(gnss, t0) if options.gnss_velocity else None
     compass, compass_source = (compass_headings(streams, origin, t0) if options.compass
                                else (None, ""))
-    if compass is not None and compass.t_s.size:
-        if hd is None:
-            hd, headings = compass, {"source": compass_source}
+    own = headings.get("source", "external") if headings else ""
+    if compass is not None and compass.t_s.size and not options.compass_check:
+        res = fuse_local(fixes, accel, gyro, options, t0, origin, _merged(hd, compass),
+                         f"{own} + {compass_source}" if hd is not None else compass_source, vel)
+    elif compass is None or not compass.t_s.size:
+        res = fuse_local(fixes, accel, gyro, options, t0, origin, hd, own, vel)
+    else:
+        both = f"{own} + {compass_source}" if hd is not None else compass_source
+        # the compass against the motion's own heading (pipeline.stages.compass_check)
+        motion = fuse_local(fixes, accel, gyro, options, t0, origin, hd, own, vel)
+        off = compass_offset(motion, compass, t0)
+        if motion.engine is not FusionEngine.INERTIAL:
+            res = fuse_local(fixes, accel, gyro, options, t0, origin, _merged(hd, compass),
+                             both, vel)
+        elif off is None:  # no reference: the whole log's compass counts as one reading
+            res = fuse_local(fixes, accel, gyro, options, t0, origin,
+                             _merged(hd, as_one_reading(compass)), both, vel)
+            res.report["heading"]["compass_offset"] = unobservable_report(compass)
         else:
-            both = np.concatenate([hd.t_s, compass.t_s])
-            o = np.argsort(both, kind="stable")
-            hd = Headings(both[o], np.concatenate([hd.heading_rad, compass.heading_rad])[o],
-                          np.concatenate([np.broadcast_to(hd.sigma_rad, hd.t_s.shape),
-                                          np.broadcast_to(compass.sigma_rad,
-                                                          compass.t_s.shape)])[o],
-                          max(hd.outlier_prob, compass.outlier_prob))
-            headings = {**(headings or {}), "source": f"{(headings or {}).get('source', '')} "
-                        f"+ {compass_source}"}
-    res = fuse_local(fixes, accel, gyro, options, t0, origin, hd,
-                     headings.get("source", "external") if headings else "", vel)
+            res = fuse_local(fixes, accel, gyro, options, t0, origin,
+                             _merged(hd, corrected(compass, off)),
+                             f"{both}, its {np.degrees(off.offset_rad):+.1f} deg offset "
+                             "taken out" if off.significant else both, vel)
+            if off.significant:
+                res.report["warnings"].append(off.warning(compass_source.split(",")[0]))
+            res.report["heading"]["compass_offset"] = off.report()
     res.report["timings_s"]["total"] = round(time.perf_counter() - t_start, 4)
     if n_beyond:
         res.report["accelerometer_rows_beyond_1000g"] = n_beyond
@@ -158,6 +175,18 @@ def fuse_streams(streams: FusionInputs, options: FuseOptions) -> FuseResult:
         res.report["sensors"]["gnss_fixes"] = int(n_log_fixes)
         res.report["sensors"]["sfm_camera_positions"] = int(n_pos)
     return res
+
+
+def _merged(hd: Headings | None, compass: Headings) -> Headings:
+    """External heading nodes and the compass's, in time order."""
+    if hd is None:
+        return compass
+    both = np.concatenate([hd.t_s, compass.t_s])
+    o = np.argsort(both, kind="stable")
+    return Headings(both[o], np.concatenate([hd.heading_rad, compass.heading_rad])[o],
+                    np.concatenate([np.broadcast_to(hd.sigma_rad, hd.t_s.shape),
+                                    np.broadcast_to(compass.sigma_rad, compass.t_s.shape)])[o],
+                    max(hd.outlier_prob, compass.outlier_prob))
 
 
 def fuse_local(fixes: PositionFixes, accel: SpecificForce | None, gyro: AngularRate | None,

@@ -134,6 +134,10 @@ class FuseOptions:
         True, "default mode: the fixes' speed and bearing as velocity constraints")
     compass: bool = option(
         True, "default mode: headings from the phone's orientation stream or compass")
+    compass_check: bool = option(
+        True, "default mode: measure the compass's offset from the heading the motion gives "
+              "and take it out when it is beyond 3 sigma and 5 deg (a car's body, a magnetic "
+              "mount); without a reference, count the compass as one reading")
     steps: bool = option(
         True, "blocks engine, fixes too poor to bound the track (indoors): a walking phone's "
         "steps (accelerometer) and fused heading as velocity constraints (pedestrian dead "

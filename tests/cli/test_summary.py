@@ -34,7 +34,7 @@ def test_run_summary_rows_are_the_reports(tmp_path: Path, capsys) -> None:
     assert line["points"] == "1234 dense, 52 per m^2 (sparse: 99)"
     assert line["sensors used"] == "photos only (geotags + orientation)"
     assert line["georeferenced with"] == "EXIF geotags"
-    assert line["heading from"] == "positions (and the log)"
+    assert line["heading from"] == "the camera positions' layout"  # no log: not "and the log"
     assert line["camera residual"] == "1.23 m RMS"
     assert "camera clock - log clock" not in line  # no log, no offset
     assert line["warnings"] == "2" and line["cached stages reused"] == "sfm"
