@@ -17,22 +17,19 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import sys
 import tempfile
 from pathlib import Path
 
 import numpy as np
 import pymap3d
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from fusion_core.rotation import heading_of  # noqa: E402
-from pipeline.project import Project  # noqa: E402
-from pipeline.simulate.options import SimulationOptions  # noqa: E402
-from pipeline.simulate.orientation import rotation_vector  # noqa: E402
-from pipeline.simulate.walk import simulate  # noqa: E402
-from pipeline.simulate.write import write_project  # noqa: E402
-from pipeline.stages.fuse import FuseOptions, fuse_streams, load_log  # noqa: E402
+from fusion_core.rotation import heading_of
+from pipeline.project import Project
+from pipeline.simulate.options import SimulationOptions
+from pipeline.simulate.orientation import rotation_vector
+from pipeline.simulate.walk import simulate
+from pipeline.simulate.write import write_project
+from pipeline.stages.fuse import FuseOptions, fuse_streams, load_log
 
 NOISE_DEG = 3.0
 WANDER_DEG = 2.0

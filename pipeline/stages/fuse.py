@@ -140,31 +140,15 @@ def fuse_streams(streams: FusionInputs, options: FuseOptions) -> FuseResult:
     compass, compass_source = (compass_headings(streams, origin, t0) if options.compass
                                else (None, ""))
     own = headings.get("source", "external") if headings else ""
-    if compass is not None and compass.t_s.size and not options.compass_check:
+    if compass is None or not compass.t_s.size:
+        res = fuse_local(fixes, accel, gyro, options, t0, origin, hd, own, vel)
+    elif not (options.compass_check and inertial_applies(fixes, accel, gyro, options)):
+        # the per-axis blocks (or the check off) fuse the compass as it reads
         res = fuse_local(fixes, accel, gyro, options, t0, origin, _merged(hd, compass),
                          f"{own} + {compass_source}" if hd is not None else compass_source, vel)
-    elif compass is None or not compass.t_s.size:
-        res = fuse_local(fixes, accel, gyro, options, t0, origin, hd, own, vel)
     else:
-        both = f"{own} + {compass_source}" if hd is not None else compass_source
-        # the compass against the motion's own heading (pipeline.stages.compass_check)
-        motion = fuse_local(fixes, accel, gyro, options, t0, origin, hd, own, vel)
-        off = compass_offset(motion, compass, t0)
-        if motion.engine is not FusionEngine.INERTIAL:
-            res = fuse_local(fixes, accel, gyro, options, t0, origin, _merged(hd, compass),
-                             both, vel)
-        elif off is None:  # no reference: the whole log's compass counts as one reading
-            res = fuse_local(fixes, accel, gyro, options, t0, origin,
-                             _merged(hd, as_one_reading(compass)), both, vel)
-            res.report["heading"]["compass_offset"] = unobservable_report(compass)
-        else:
-            res = fuse_local(fixes, accel, gyro, options, t0, origin,
-                             _merged(hd, corrected(compass, off)),
-                             f"{both}, its {np.degrees(off.offset_rad):+.1f} deg offset "
-                             "taken out" if off.significant else both, vel)
-            if off.significant:
-                res.report["warnings"].append(off.warning(compass_source.split(",")[0]))
-            res.report["heading"]["compass_offset"] = off.report()
+        res = _fuse_checked_compass(fixes, accel, gyro, options, t0, origin, hd, own, vel,
+                                    compass, compass_source)
     res.report["timings_s"]["total"] = round(time.perf_counter() - t_start, 4)
     if n_beyond:
         res.report["accelerometer_rows_beyond_1000g"] = n_beyond
@@ -174,6 +158,32 @@ def fuse_streams(streams: FusionInputs, options: FuseOptions) -> FuseResult:
     if n_pos:
         res.report["sensors"]["gnss_fixes"] = int(n_log_fixes)
         res.report["sensors"]["sfm_camera_positions"] = int(n_pos)
+    return res
+
+
+def _fuse_checked_compass(fixes: PositionFixes, accel: SpecificForce | None,
+                          gyro: AngularRate | None, options: FuseOptions, t0: float,
+                          origin: dict[str, float], hd: Headings | None, own: str,
+                          vel: VelocityFixes | None, compass: Headings,
+                          compass_source: str) -> FuseResult:
+    """The inertial chain with the compass checked against the motion's own heading
+    (:mod:`pipeline.stages.compass_check`): a fusion without it, then one with its nodes
+    corrected (offset taken out, widened) or, without a reference, counted as one reading."""
+    both = f"{own} + {compass_source}" if hd is not None else compass_source
+    motion = fuse_local(fixes, accel, gyro, options, t0, origin, hd, own, vel)
+    off = compass_offset(motion, compass, t0)
+    if off is None:
+        res = fuse_local(fixes, accel, gyro, options, t0, origin,
+                         _merged(hd, as_one_reading(compass)), both, vel)
+        res.report["heading"]["compass_offset"] = unobservable_report(compass)
+        return res
+    source = (f"{both}, its {np.degrees(off.offset_rad):+.1f} deg offset taken out"
+              if off.significant else both)
+    res = fuse_local(fixes, accel, gyro, options, t0, origin, _merged(hd, corrected(compass, off)),
+                     source, vel)
+    if off.significant:
+        res.report["warnings"].append(off.warning(compass_source.split(",")[0]))
+    res.report["heading"]["compass_offset"] = off.report()
     return res
 
 
