@@ -66,7 +66,7 @@ def _simulate(args: argparse.Namespace) -> int:
             gyro_bias_rad_s=(0.0, 0.0, 0.0) if args.gyro_bias is None else tuple(args.gyro_bias),
             accel_bias_rw=simulate.PHONE_ACCEL_BIAS_RW if args.bias_drift else 0.0,
             gyro_bias_rw=simulate.PHONE_GYRO_BIAS_RW if args.bias_drift else 0.0,
-            accel_hz=args.accel_hz, gyro_hz=args.gyro_hz)
+            accel_hz=args.accel_hz, gyro_hz=args.gyro_hz, compass_turn_deg=args.compass_turn)
         if not 0.0 <= opts.outlier_fraction < 1.0:
             print("fusemap simulate: --outliers must be in [0, 1)", file=sys.stderr)
             return EXIT_USAGE

@@ -71,7 +71,9 @@ def build_parser() -> argparse.ArgumentParser:
                     "\n\nExamples:\n"
                     "  fusemap simulate walk --out projects/walk --seed 3 --outliers 0.1\n"
                     "  fusemap simulate ellipse --out projects/ellipse --bias-drift "
-                    "--accel-hz 59 --gyro-hz 59",
+                    "--accel-hz 59 --gyro-hz 59\n"
+                    "  fusemap simulate drive --out projects/car --start-still 0 "
+                    "--compass-turn 25",
         formatter_class=argparse.RawDescriptionHelpFormatter)
     sm.add_argument("scenario", choices=["stationary", "walk", "drive", "ellipse", "cruise",
                                          "calibration", "drone"])
@@ -111,6 +113,10 @@ def build_parser() -> argparse.ArgumentParser:
     sm.add_argument("--bias-drift", action="store_true",
                     help="add a phone's bias drift: random walks of 0.002 m/s^2 "
                          "(accelerometer) and 2e-5 rad/s (gyroscope) per sqrt(s)")
+    sm.add_argument("--compass-turn", type=float, default=None, metavar="DEG",
+                    help="also write the phone's rotation vector (Orientation.csv, 3 deg "
+                         "noise), its heading turned DEG from magnetic north as a car's body "
+                         "or a magnetic mount turns it (0: a good compass)")
     fu = sub.add_parser(
         "fuse", help="fuse a project's sensor log into a georeferenced trajectory",
         description="Read every log in PROJECT/sensors/ (Sensor Logger, phyphox, GnssLogger, "

@@ -63,6 +63,9 @@ class SimulationOptions:
     # ... plus a random walk starting at 0 on the first sample (m/s^2, rad/s per sqrt(s))
     accel_bias_rw: float = 0.0
     gyro_bias_rw: float = 0.0
+    # also write the phone's rotation vector (Orientation.csv), its heading turned by this from
+    # magnetic north (a car's body, a magnetic mount), degrees; None: no orientation stream
+    compass_turn_deg: float | None = None
 
     def resolved_duration(self) -> float:
         if self.duration_s is not None:

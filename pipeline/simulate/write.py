@@ -25,8 +25,14 @@ from pipeline.simulate.options import (
     SimulatedLog,
     SimulationOptions,
 )
+from pipeline.simulate.orientation import rotation_vector
 from pipeline.simulate.render import CAMERA_FROM_DEVICE, SceneOptions, build_scene, render_photos
 from pipeline.simulate.static import simulate_static_poses
+
+#: the simulated rotation vector's white heading noise, degrees, and its generator's seed
+#: offset (its own generator: a log with the stream keeps every other draw of its seed)
+ORIENTATION_NOISE_DEG = 3.0
+ORIENTATION_SEED_OFFSET = 7919
 
 
 def _write_bias_truth(path: Path, t_unix_s: NDArray[np.float64], bias: NDArray[np.float64],
@@ -51,7 +57,8 @@ def _write_bias_truth(path: Path, t_unix_s: NDArray[np.float64], bias: NDArray[n
 
 def write_project(sim: SimulatedLog, project: Project, sensors: bool = True) -> dict:
     """Write the simulated log as a real Sensor Logger export (Android: TotalAcceleration with
-    gravity, Accelerometer without, Gravity, Gyroscope, Location, Metadata) into
+    gravity, Accelerometer without, Gravity, Gyroscope, Location, Metadata; Orientation, the
+    phone's rotation vector, when ``compass_turn_deg`` is set) into
     ``PROJECT/sensors/`` and the truth beside the project (``PROJECT_truth/``): ``trajectory.csv``
     (100 Hz, the fused track's layout, :mod:`pipeline.outputs.trajectory`, with zero sigmas),
     ``truth.json`` (the summary, returned; ``imu_bias`` gives each sensor's residual bias: the
@@ -78,8 +85,11 @@ def write_project(sim: SimulatedLog, project: Project, sensors: bool = True) -> 
                         "simulated")
     gyr = Vector3Stream("gyroscope", sim.gyro.t_s + t0, sim.gyro.w_rad_s, "rad/s", "simulated")
     gra = Vector3Stream("gravity", sim.accel.t_s + t0, grav, "m/s^2", "simulated")
+    ori_t, ori_q = (None, None) if o.compass_turn_deg is None else rotation_vector(
+        sim, np.random.default_rng(o.seed + ORIENTATION_SEED_OFFSET),
+        turn_deg=o.compass_turn_deg, noise_deg=ORIENTATION_NOISE_DEG)
     log = SensorLog(format="sensorlogger", accelerometer=acc, gyroscope=gyr, magnetometer=None,
-                    gravity=gra, gnss=gnss, orientation_t_s=None, orientation_wxyz=None,
+                    gravity=gra, gnss=gnss, orientation_t_s=ori_t, orientation_wxyz=ori_q,
                     metadata={"device name": f"fusemap simulated phone ({o.scenario})",
                               "platform": "android", "recording timezone": "UTC"},
                     rejected={}, time_is_utc=True, source="simulated")
@@ -106,6 +116,8 @@ def write_project(sim: SimulatedLog, project: Project, sensors: bool = True) -> 
                   "gyro_sigma_rad_s": TABLE1_GYRO_SIGMA_RAD_S},
         "rates_hz": {"gnss": o.gnss_hz, "accelerometer": o.accel_hz, "gyroscope": o.gyro_hz},
         "start_still_s": None if o.scenario == "stationary" else o.resolved_start_still(),
+        "orientation_stream": None if o.compass_turn_deg is None else {
+            "turn_deg": o.compass_turn_deg, "noise_deg": ORIENTATION_NOISE_DEG},
     }
     summary["imu_bias"] = {
         "frame": "device", "added_to": "the calibrated measurement (before any Table 2 errors)",

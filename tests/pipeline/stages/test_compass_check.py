@@ -4,11 +4,13 @@ found against the motion's own heading, taken out, and said; a good compass is l
 from __future__ import annotations
 
 import dataclasses
+import json
 import re
 
 import numpy as np
 import pytest
 
+from cli.main import EXIT_OK, main
 from fusion_core.rotation import heading_of
 from pipeline.project import Project
 from pipeline.simulate.options import SimulationOptions
@@ -84,3 +86,25 @@ def test_a_still_phone_has_no_reference_for_its_compass(tmp_path):
     assert not [w for w in res.report["warnings"] if "motion gives" in w]
     assert abs(np.median(_heading_error_deg(res, sim)) - 25.0) < 5.0
     assert 7.0 < float(np.degrees(np.median(res.heading_sigma_rad))) < 15.0
+
+
+def test_simulate_writes_a_turned_compass_that_fuse_warns_about(tmp_path, capsys):
+    """End to end as a user meets it: `fusemap simulate drive --compass-turn 30` writes
+    Orientation.csv; `fusemap fuse` finds the turn, says so once, and the terminal's warning
+    count is report.json's."""
+    proj = tmp_path / "car"
+    assert main(["--quiet", "simulate", "drive", "--out", str(proj), "--duration", "120",
+                 "--start-still", "0", "--accel-hz", "59", "--gyro-hz", "59",
+                 "--compass-turn", "30"]) == EXIT_OK
+    assert (proj / "sensors" / "Orientation.csv").is_file()
+    truth = json.loads((tmp_path / "car_truth" / "truth.json").read_text())
+    assert truth["orientation_stream"] == {"turn_deg": 30.0, "noise_deg": 3.0}
+    capsys.readouterr()
+    assert main(["--log-json", "fuse", str(proj)]) == EXIT_OK
+    rep = json.loads((proj / "out" / "report.json").read_text())
+    off = rep["heading"]["compass_offset"]
+    assert off["removed"] is True and abs(off["offset_deg"] - 30.0) < 3.0
+    assert len([w for w in rep["warnings"] if "off the heading the motion gives" in w]) == 1
+    summary = [json.loads(ln) for ln in capsys.readouterr().out.splitlines()
+               if ln.startswith("{") and '"summary"' in ln][-1]
+    assert summary["warnings"] == str(len(rep["warnings"]))
