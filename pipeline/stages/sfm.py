@@ -35,7 +35,8 @@ from pipeline.progress import progress as report_progress
 from pipeline.stages import sfm_frontend
 
 # the options and the pairs are shared with the OpenCV front end; callers name them from here
-from pipeline.stages.sfm_options import EXTRACTORS, PAIRINGS, SfmOptions, image_pairs
+from pipeline.stages.sfm_options import EXTRACTORS, PAIRINGS, SfmOptions, pair_plan
+from pipeline.stages.sfm_options import image_pairs as image_pairs
 
 log = logging.getLogger(__name__)
 log.addHandler(logging.NullHandler())
@@ -200,12 +201,13 @@ def run(images_dir: Path, names: list[str], work_dir: Path, options: SfmOptions,
     if options.extractor not in EXTRACTORS or options.pairing not in PAIRINGS:
         raise ValueError(f"[sfm] extractor {options.extractor!r} / pairing "
                          f"{options.pairing!r}: expected one of {EXTRACTORS} / {PAIRINGS}")
-    matching, pairs = image_pairs(names, options, geotags)
+    plan = pair_plan(names, options, geotags)
+    matching = plan.how
     digests = tree_digest([images_dir / n for n in names], images_dir)
     k_feat = cache_key("features", pycolmap.__version__, list(names), digests,
                        options.max_image_size, options.max_num_features, options.single_camera,
                        sfm_frontend.cache_tag(options.extractor))
-    k_match = cache_key(k_feat, pairs, options.seed)  # the seed: RANSAC of the verification
+    k_match = cache_key(k_feat, plan.key(), options.seed)  # the seed: RANSAC of the verification
     k_map = cache_key(k_match, options.seed, options.threads, options.min_model_size,
                       options.init_max_forward_motion, options.init_min_tri_angle_deg,
                       options.init_min_num_inliers, options.mapping_attempts,
@@ -237,11 +239,12 @@ def run(images_dir: Path, names: list[str], work_dir: Path, options: SfmOptions,
         cache.put("features", k_feat, db)
     if have_matches is None:
         t0 = time.perf_counter()
-        say(f"SfM: matching {len(pairs)} pairs of photos ({matching})")
         if options.extractor == "opencv":
-            sfm_frontend.match(db, pairs, options, work_dir)
+            say(f"SfM: matching up to {len(plan.all_pairs())} pairs of photos ({matching})")
+            sfm_frontend.match(db, plan, options, work_dir)
         else:
-            _match(db, pairs, options, work_dir)
+            say(f"SfM: matching {len(plan.all_pairs())} pairs of photos ({matching})")
+            _match(db, plan.all_pairs(), options, work_dir)
         timings["match"] = time.perf_counter() - t0
         cache.put("matches", k_match, db)
     t0 = time.perf_counter()

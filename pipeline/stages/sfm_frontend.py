@@ -44,9 +44,7 @@ matches and two-view geometries are written to the database for pycolmap's mappe
 
 from __future__ import annotations
 
-import ctypes
 import logging
-import re
 from collections import OrderedDict, deque
 from collections.abc import Iterable, Iterator
 from concurrent.futures import ThreadPoolExecutor
@@ -67,7 +65,7 @@ from pipeline.stages.sfm_matching import (
     MAX_RATIO,
     match_block,
 )
-from pipeline.stages.sfm_options import SfmOptions
+from pipeline.stages.sfm_options import PairPlan, SfmOptions
 
 log = logging.getLogger(__name__)
 log.addHandler(logging.NullHandler())
@@ -374,50 +372,46 @@ def verification_options(seed: int) -> Any:
 
 @contextmanager
 def _blas_single_threaded() -> Iterator[None]:
-    """numpy's OpenBLAS on one thread while the matcher's own workers run (each a product at a
-    time: two BLAS threads per worker only spin against each other on a loaded machine).  A
-    no-op where the library or its symbol is not found."""
-    setter = getter = None
-    try:
-        with open("/proc/self/maps") as f:
-            libs = sorted(set(re.findall(r"(/\S*openblas\S*\.so\S*)", f.read())))
-        for lib in libs:
-            h = ctypes.CDLL(lib)
-            for suffix in ("", "64_"):
-                for prefix in ("openblas", "scipy_openblas"):
-                    if hasattr(h, f"{prefix}_set_num_threads{suffix}"):
-                        setter = getattr(h, f"{prefix}_set_num_threads{suffix}")
-                        getter = getattr(h, f"{prefix}_get_num_threads{suffix}")
-    except OSError:
-        setter = None
-    if setter is None or getter is None:
+    """Every BLAS loaded in the process (numpy's and scipy's OpenBLAS are two libraries) on one
+    thread while the matcher's own workers run, each a product at a time: two BLAS threads per
+    worker only spin against each other (on the walk, 2 workers: matching 6.5 s wall for 12.7
+    CPU s with numpy's BLAS left at 2 threads)."""
+    from threadpoolctl import threadpool_limits  # imported where it is used
+
+    with threadpool_limits(limits=1, user_api="blas"):
         yield
-        return
-    before = int(getter())
-    setter(1)
-    try:
-        yield
-    finally:
-        setter(before)
 
 
-def match(db_path: Path, name_pairs: list[tuple[str, str]], options: SfmOptions, work: Path
-          ) -> dict:
+def match(db_path: Path, plan: PairPlan | list[tuple[str, str]], options: SfmOptions,
+          work: Path) -> dict:
     """Match the pairs and verify them, on ``options.threads`` workers (inline on one): a task
     is one photo against its partners (:func:`match_block`), then each pair through pycolmap's
     ``estimate_two_view_geometry`` (the routine ``pycolmap.verify_matches`` runs, with its
     default options and a seeded RANSAC).  This thread reads the inputs and writes the matches
     and two-view geometries, in pair order.  Progress every :data:`VERIFY_BLOCK` pairs.
-    ``work`` is unused (the pycolmap matcher's pair lists go there).  Returns counts."""
+
+    ``plan``: the pairs, or a :class:`~pipeline.stages.sfm_options.PairPlan` whose sequential
+    pairs are matched in rounds, one step of offsets each, a photo's next step only while the
+    farthest pair of its last step was verified (a pair's result depends only on the pair, so
+    which pairs are matched does not depend on threads either).  ``work`` is unused (the
+    pycolmap matcher's pair lists go there).  Returns counts."""
     import pycolmap  # heavy: imported where it is used
 
     del work
+    if not isinstance(plan, PairPlan):
+        plan = PairPlan("given", list(plan))
     ids = {name: image_id for image_id, name, _, _ in _image_table(db_path)}
-    pairs = sorted({(min(ids[a], ids[b]), max(ids[a], ids[b]))
-                    for a, b in name_pairs if a in ids and b in ids and a != b})
-    report_progress("match photos", 0, len(pairs), "pairs")
+
+    def by_id(name_pairs: list[tuple[str, str]]) -> list[tuple[int, int]]:
+        return [(min(ids[a], ids[b]), max(ids[a], ids[b]))
+                for a, b in name_pairs if a in ids and b in ids and a != b]
+
+    upper = len(set(by_id(plan.all_pairs())))
+    report_progress("match photos", 0, upper, "pairs")
     vopt = verification_options(options.seed)
-    stats = {"pairs": len(pairs), "raw_matches": 0, "verified_pairs": 0, "inlier_matches": 0}
+    stats = {"pairs": 0, "raw_matches": 0, "verified_pairs": 0, "inlier_matches": 0,
+             "pairs_skipped": 0}
+    inliers: dict[tuple[int, int], int] = {}
     db = pycolmap.Database.open(str(db_path))
     try:
         cameras = {c.camera_id: c for c in db.read_all_cameras()}
@@ -425,7 +419,6 @@ def match(db_path: Path, name_pairs: list[tuple[str, str]], options: SfmOptions,
         sizes = {i: db.num_keypoints_for_image(i) for i in camera_of}
         descriptors = _PerImage(db, "descriptors")
         keypoints = _PerImage(db, "keypoints")
-        tasks = list(_tasks(pairs, sizes))
         workers = max(1, options.threads)
 
         def task(a: int, bs: list[int]) -> tuple[Any, ...]:
@@ -443,7 +436,8 @@ def match(db_path: Path, name_pairs: list[tuple[str, str]], options: SfmOptions,
                     for m, k_b, c_b in zip(found, k_bs, c_bs, strict=True)]
             return a, bs, found, tvgs
 
-        def results() -> Iterator[tuple[int, list[int], list[Any], list[Any]]]:
+        def results(tasks: list[tuple[int, list[int]]]
+                    ) -> Iterator[tuple[int, list[int], list[Any], list[Any]]]:
             if workers == 1:
                 for a, bs in tasks:
                     yield solve(task(a, bs))
@@ -452,20 +446,44 @@ def match(db_path: Path, name_pairs: list[tuple[str, str]], options: SfmOptions,
                 yield from _bounded_map(pool, solve, (task(a, bs) for a, bs in tasks),
                                         2 * workers + 2)
 
-        done = 0
-        with _blas_single_threaded():
-            for a, bs, found, tvgs in results():
+        def run_round(pairs: list[tuple[int, int]]) -> None:
+            pairs = sorted(set(pairs) - inliers.keys())
+            for a, bs, found, tvgs in results(list(_tasks(pairs, sizes))):
                 with pycolmap.DatabaseTransaction(db):
                     for b, m, tvg in zip(bs, found, tvgs, strict=True):
                         db.write_matches(a, b, m)
                         db.write_two_view_geometry(a, b, tvg)
                         n_in = len(tvg.inlier_matches)
+                        inliers[(a, b)] = n_in
                         stats["raw_matches"] += int(len(m))
                         stats["inlier_matches"] += n_in
                         stats["verified_pairs"] += int(n_in >= vopt.min_num_inliers)
-                before, done = done, done + len(bs)
-                if done // VERIFY_BLOCK > before // VERIFY_BLOCK or done == len(pairs):
-                    report_progress("match photos", done, len(pairs), "pairs")
+                before = stats["pairs"]
+                stats["pairs"] += len(bs)
+                if stats["pairs"] // VERIFY_BLOCK > before // VERIFY_BLOCK:
+                    report_progress("match photos", stats["pairs"], upper, "pairs")
+
+        def verified(i: int, d: int) -> bool:
+            if i + d >= len(plan.sequence):
+                return False
+            a, b = plan.sequence[i], plan.sequence[i + d]
+            if a not in ids or b not in ids:
+                return False
+            key = (min(ids[a], ids[b]), max(ids[a], ids[b]))
+            return inliers.get(key, 0) >= vopt.min_num_inliers
+
+        with _blas_single_threaded():
+            active = list(range(len(plan.sequence)))
+            first = True
+            for lo, hi in plan.steps():
+                step = [pr for i in active for pr in plan.sequential(i, lo, hi)]
+                run_round(by_id((plan.pairs if first else []) + step))
+                first = False
+                active = [i for i in active if verified(i, hi)]
+            if first:
+                run_round(by_id(plan.pairs))
+        stats["pairs_skipped"] = upper - stats["pairs"]
+        report_progress("match photos", stats["pairs"], stats["pairs"], "pairs")
     finally:
         db.close()
     return stats

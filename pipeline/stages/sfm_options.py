@@ -7,7 +7,7 @@ hands them to either.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -45,6 +45,15 @@ class SfmOptions:
     sequential_overlap: int = option(10, "longer sets: each photo against its next N", range=COUNT)
     spatial_neighbours: int = option(
         8, "longer geotagged sets: also each against its N nearest", range=NON_NEGATIVE)
+    # a geotagged walk's sequential pairs (OpenCV front end) nearest first, SEQUENTIAL_STEP
+    # photos at a time; a photo's next step is matched only if its step's farthest pair was
+    # verified.  On the sample walk the pairs 8-10 photos apart are 63 of 245 and 8 of them
+    # verify (15-16 inliers) while their RANSAC runs cost half the verification: 192 pairs
+    # matched, 157 of the 162 verified kept (benchmarks/bench_frontend.py)
+    sequential_stop: bool = option(
+        True,
+        "geotagged walks (OpenCV front end): each photo's next photos nearest first, "
+        "stopping after a pair that fails verification")
     threads: int = option(2, "pycolmap threads", range=THREADS)
     seed: int = option(0, "mapper random seed", range=NON_NEGATIVE)
     mapping_attempts: int = option(
@@ -83,9 +92,60 @@ class SfmOptions:
         "held at the EXIF value)")
 
 
+#: a walk's sequential partners are matched this many photos at a time, nearest first
+SEQUENTIAL_STEP = 2
+
+
+@dataclass(frozen=True)
+class PairPlan:
+    """The pairs of photos to match (:func:`pair_plan`): ``pairs`` every time; then, when
+    ``overlap`` > 0, each photo of ``sequence`` (the capture order) against its next
+    ``overlap`` photos, nearest first, :data:`SEQUENTIAL_STEP` at a time: a photo's next step
+    is matched only while the farthest pair of its previous step was verified.  With
+    ``overlap`` 0 every pair is in ``pairs``."""
+
+    how: str
+    pairs: list[tuple[str, str]]
+    sequence: list[str] = field(default_factory=list)
+    overlap: int = 0
+
+    def steps(self) -> list[tuple[int, int]]:
+        """The sequential steps: (nearest, farthest) offset of each, nearest first."""
+        return [(lo, min(lo + SEQUENTIAL_STEP - 1, self.overlap))
+                for lo in range(1, self.overlap + 1, SEQUENTIAL_STEP)]
+
+    def sequential(self, i: int, lo: int, hi: int) -> list[tuple[str, str]]:
+        """Photo ``i``'s sequential pairs at offsets ``lo``-``hi`` (those not in ``pairs``)."""
+        always = set(self.pairs)
+        out = []
+        for d in range(lo, hi + 1):
+            if i + d < len(self.sequence):
+                pair = (self.sequence[i], self.sequence[i + d])
+                if pair not in always:
+                    out.append(pair)
+        return out
+
+    def all_pairs(self) -> list[tuple[str, str]]:
+        """Every pair the plan may match: the upper bound, and what pycolmap's matcher gets."""
+        seq = [pr for i in range(len(self.sequence)) for pr in self.sequential(i, 1, self.overlap)]
+        return self.pairs + seq
+
+    def key(self) -> list[object]:
+        """What the matches depend on (for the cache)."""
+        return [self.pairs, self.sequence, self.overlap, SEQUENTIAL_STEP]
+
+
 def image_pairs(names: list[str], options: SfmOptions,
                 geotags: list[tuple[float, float] | None] | None = None
                 ) -> tuple[str, list[tuple[str, str]]]:
+    """Every pair :func:`pair_plan` may match, and how they were chosen."""
+    plan = pair_plan(names, options, geotags)
+    at = {name: k for k, name in enumerate(names)}
+    return plan.how, sorted(plan.all_pairs(), key=lambda p: (at[p[0]], at[p[1]]))
+
+
+def pair_plan(names: list[str], options: SfmOptions,
+              geotags: list[tuple[float, float] | None] | None = None) -> PairPlan:
     """The pairs of photos to match and how they were chosen (``options.pairing``).  The names'
     order is taken as the capture order (a phone numbers its photos so).
 
@@ -95,7 +155,8 @@ def image_pairs(names: list[str], options: SfmOptions,
     past a place).  ``"geotagged"`` (the OpenCV front end's ``"auto"``) takes fewer pairs for a
     geotagged set (at least half the photos tagged) longer than 2 x ``sequential_overlap``,
     whatever its size: the sequential pairs without the quadratic offsets plus the spatial
-    neighbours.  ``"exhaustive"``: every pair."""
+    neighbours, and with the OpenCV front end and ``sequential_stop`` the sequential pairs
+    staged nearest first (:class:`PairPlan`).  ``"exhaustive"``: every pair."""
     n = len(names)
     tagged = [i for i, g in enumerate(geotags or []) if g is not None]
     spatial = options.spatial_neighbours > 0 and len(tagged) > options.spatial_neighbours
@@ -103,14 +164,18 @@ def image_pairs(names: list[str], options: SfmOptions,
             or (options.pairing == "auto" and options.extractor == "opencv")) \
         and spatial and 2 * len(tagged) >= n and n > 2 * options.sequential_overlap
     if options.pairing == "exhaustive" or (not walk and n <= options.exhaustive_max_images):
-        return "exhaustive", [(names[i], names[j]) for i in range(n) for j in range(i + 1, n)]
+        return PairPlan("exhaustive",
+                        [(names[i], names[j]) for i in range(n) for j in range(i + 1, n)])
+    staged = walk and options.sequential_stop and options.extractor == "opencv"
     offs = set(range(1, options.sequential_overlap + 1))
     how = f"sequential (overlap {options.sequential_overlap}"
     if not walk:
         offs |= {1 << k for k in range(options.sequential_overlap)}  # quadratic overlap
         how += ", quadratic"
+    if staged:
+        how += f", nearest first {SEQUENTIAL_STEP} at a time while verified"
     how += ")"
-    pairs = {(i, i + d) for i in range(n) for d in offs if i + d < n}
+    pairs = set() if staged else {(i, i + d) for i in range(n) for d in offs if i + d < n}
     if spatial:
         assert geotags is not None
         ll = np.array([geotags[i] for i in tagged], dtype=np.float64)
@@ -119,12 +184,16 @@ def image_pairs(names: list[str], options: SfmOptions,
         xy *= 6.371e6
         k = options.spatial_neighbours + 1
         _, nb = cKDTree(xy).query(xy, k=k)
-        before = len(pairs)
+        seq = {(i, i + d) for i in range(n) for d in offs if i + d < n}
+        before = len(pairs | seq)
         for a_i, row in enumerate(nb):
             for b_i in row[1:]:
                 i, j = sorted((tagged[a_i], tagged[int(b_i)]))
                 if i != j:
                     pairs.add((i, j))
         how += f" + spatial ({options.spatial_neighbours} nearest geotags, " \
-               f"{len(pairs) - before} more pairs)"
-    return how, [(names[i], names[j]) for i, j in sorted(pairs)]
+               f"{len(pairs | seq) - before} more pairs)"
+    named = [(names[i], names[j]) for i, j in sorted(pairs)]
+    if staged:
+        return PairPlan(how, named, list(names), options.sequential_overlap)
+    return PairPlan(how, named)

@@ -322,12 +322,14 @@ def test_pairs_for_a_geotagged_sequence():
     # the OpenCV front end's "auto": overlap 10, 8 spatial neighbours, no quadratic offsets
     opt = sfm.SfmOptions(extractor="opencv")
     how, pairs = sfm.image_pairs(names, opt, tags)
-    assert how.startswith("sequential (overlap 10)") and "spatial" in how
+    assert how.startswith("sequential (overlap 10, nearest first") and "spatial" in how
     offsets = {int(b[:3]) - int(a[:3]) for a, b in pairs}
     assert offsets == set(range(1, 11))
     assert len(pairs) == sum(min(10, 29 - i) for i in range(30))
+    # pycolmap's matcher gets the same pairs, all at once (its matcher is not staged)
     assert sfm.image_pairs(names, sfm.SfmOptions(extractor="colmap", pairing="geotagged"),
-                           tags) == (how, pairs)
+                           tags) == ("sequential (overlap 10) + spatial (8 nearest geotags, "
+                                     "0 more pairs)", pairs)
     # pycolmap's front end as before: a set of up to 40 photos matched exhaustively; so is a set
     # without geotags, a short one (not beyond 2 x overlap) and with "exhaustive"
     assert sfm.image_pairs(names, sfm.SfmOptions(extractor="colmap"), tags)[0] == "exhaustive"
@@ -380,3 +382,59 @@ def test_sfm_with_the_opencv_front_end_registers_the_walk(tmp_path):
     assert np.array_equal(again.centres, res.centres)
     assert np.array_equal(again.points_xyz, res.points_xyz)
     shutil.rmtree(tmp_path / "a")
+
+
+def test_staged_sequential_pairs_are_a_prefix_that_stops_at_a_failed_step(tmp_path):
+    """A walk's sequential pairs matched nearest first: every pair matched has the result it
+    has when every pair is matched, and a photo's step is matched exactly when the farthest
+    pair of its previous step was verified (checked against matching every pair)."""
+    names = NAMES[::3]  # photos 3 apart: the farther steps fail
+    tags = [(m.lat_deg, m.lon_deg) for m in (read_photo_meta(WALK / n) for n in names)]
+    opt = sfm.SfmOptions(extractor="opencv", sequential_overlap=4, spatial_neighbours=1)
+    plan = sfm.pair_plan(names, opt, tags)
+    assert plan.overlap == 4 and plan.steps() == [(1, 2), (3, 4)] and plan.sequence == names
+    assert "nearest first" in plan.how
+    # the union is what image_pairs (and pycolmap's matcher) gets, and unstaged the same pairs
+    assert set(sfm.image_pairs(names, opt, tags)[1]) == set(plan.all_pairs())
+    unstaged = sfm.pair_plan(names, sfm.SfmOptions(extractor="opencv", sequential_overlap=4,
+                                                   spatial_neighbours=1, sequential_stop=False),
+                             tags)
+    assert unstaged.overlap == 0 and set(unstaged.pairs) == set(plan.all_pairs())
+    full_db, staged_db = tmp_path / "full.db", tmp_path / "staged.db"
+    sfm_frontend.extract(full_db, WALK, names, opt)
+    shutil.copyfile(full_db, staged_db)
+    full = sfm_frontend.match(full_db, plan.all_pairs(), opt, tmp_path)
+    staged = sfm_frontend.match(staged_db, plan, opt, tmp_path)
+    assert full["pairs"] == len(plan.all_pairs()) and full["pairs_skipped"] == 0
+    assert staged["pairs"] + staged["pairs_skipped"] == full["pairs"]
+    assert staged["pairs_skipped"] > 0
+    ids = _names_ids(full_db)
+
+    def inliers(path: Path) -> dict[tuple[str, str], int]:
+        d = _db(path)
+        try:
+            out = {}
+            for a, b in plan.all_pairs():
+                i, j = sorted((ids[a], ids[b]))
+                if d.exists_matches(i, j):
+                    out[(a, b)] = len(d.read_two_view_geometry(i, j).inlier_matches)
+            return out
+        finally:
+            d.close()
+
+    got, ref = inliers(staged_db), inliers(full_db)
+    assert len(ref) == full["pairs"] and len(got) == staged["pairs"]
+    assert all(ref[p] == n for p, n in got.items())  # a pair's result is its own
+    assert sum(n >= 15 for n in got.values()) == staged["verified_pairs"]
+    always = set(plan.pairs)
+    for i in range(len(names)):
+        reach = True  # the photo's next step is matched
+        for lo, hi in plan.steps():
+            for d in range(lo, hi + 1):
+                if i + d < len(names) and (names[i], names[i + d]) not in always:
+                    assert ((names[i], names[i + d]) in got) == reach, (i, d)
+            far = (names[i], names[i + hi]) if i + hi < len(names) else None
+            reach = reach and far is not None and ref[far] >= 15
+    # what it saves: the pairs skipped are (nearly all) pairs that fail
+    skipped = [p for p in ref if p not in got]
+    assert sum(ref[p] >= 15 for p in skipped) <= len(skipped) // 4
