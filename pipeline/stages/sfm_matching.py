@@ -42,18 +42,19 @@ def _top2(S, offsets, r_best, r_second, r_idx, c_best, c_second, c_idx):  # prag
     nseg = offsets.shape[0] - 1
     lb = np.empty(_LANES, np.float32)
     ls = np.empty(_LANES, np.float32)
-    li = np.empty(_LANES, np.int64)
+    li = np.empty(_LANES, np.int32)  # int32 indices: the lanes vectorise as the float32 scores
     for j in range(n2):
         c_best[j] = -1.0
         c_second[j] = -1.0
         c_idx[j] = -1
     for i in range(n1):
         row = S[i]
+        ii = np.int32(i)
         for j in range(n2):
             v = row[j]
             cb = c_best[j]
             c_second[j] = max(c_second[j], min(v, cb))
-            c_idx[j] = i if v > cb else c_idx[j]
+            c_idx[j] = ii if v > cb else c_idx[j]
             c_best[j] = max(cb, v)
         for k in range(nseg):
             lo = offsets[k]
@@ -68,7 +69,7 @@ def _top2(S, offsets, r_best, r_second, r_idx, c_best, c_second, c_idx):  # prag
                     v = row[j0 + lane]
                     b = lb[lane]
                     ls[lane] = max(ls[lane], min(v, b))
-                    li[lane] = j0 + lane if v > b else li[lane]
+                    li[lane] = np.int32(j0 + lane) if v > b else li[lane]
                     lb[lane] = max(b, v)
             b = np.float32(-1.0)
             s = np.float32(-1.0)
@@ -132,7 +133,7 @@ def match_block(d1: NDArray[np.float32], partners: list[NDArray[np.float32]]
     r_idx = np.empty((nseg, n1), np.int64)
     c_best = np.empty(S.shape[1], np.float32)
     c_second = np.empty(S.shape[1], np.float32)
-    c_idx = np.empty(S.shape[1], np.int64)
+    c_idx = np.empty(S.shape[1], np.int32)
     _top2(S, offsets, r_best, r_second, r_idx, c_best, c_second, c_idx)
     col_ok = _passes(c_best, c_second)
     out = []
