@@ -32,8 +32,9 @@ once (one matrix product per block of up to ``MAX_BLOCK_CELLS`` descriptor pairs
 nearest neighbours on the uint8 descriptors with COLMAP's SIFT matching rules (angle
 ``acos(d1 . d2 / 512^2)`` at most 0.7, Lowe's ratio 0.8 both ways, mutual check).  The integer
 dot products are exact in float32 (sums below 2^24), so the matches do not depend on the BLAS,
-its threads or the order.  The pairs come from :func:`pipeline.stages.sfm_options.image_pairs`
-(for a geotagged walk: sequential plus spatial neighbours).
+its threads or the order.  The pairs come from :func:`pipeline.stages.sfm_options.pair_plan`
+(for a geotagged walk: spatial neighbours, and the sequential pairs nearest first, a photo's
+farther partners only while its nearer ones verify).
 
 Verification: every pair's matches go through pycolmap's ``estimate_two_view_geometry`` with
 COLMAP's default ``TwoViewGeometryOptions`` (the routine ``pycolmap.verify_matches`` and the
@@ -57,7 +58,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from pipeline.progress import progress as report_progress
-from pipeline.stages import sfm_sift
+from pipeline.stages import sfm_detect, sfm_sift
 from pipeline.stages.sfm_matching import (
     DESCRIPTOR_SCALE,
     MAX_BLOCK_CELLS,
@@ -75,6 +76,10 @@ log.addHandler(logging.NullHandler())
 SIFT_CONTRAST_THRESHOLD = 0.02
 SIFT_EDGE_THRESHOLD = 10.0
 SIFT_OCTAVE_LAYERS = 3
+#: the keypoints: "colmap" as COLMAP's SIFT (VLFeat) finds them (pipeline.stages.sfm_detect:
+#: on the sample walk 0.5-1 % more than COLMAP's where OpenCV's detect finds 14 % fewer, and
+#: 93-94 % of COLMAP's within 0.5 px against 80-83 %), or "opencv": OpenCV's SIFT.detect
+DETECTOR = "colmap"
 #: orientations kept per detection (SiftExtractionOptions.max_num_orientations)
 MAX_NUM_ORIENTATIONS = 2
 #: OpenCV's "precise upscale" doubles the first octave mapping pixel x to 2x, as VLFeat (COLMAP's
@@ -96,8 +101,13 @@ VERIFY_BLOCK = 64
 #: descriptors of this many photos are kept in memory while matching
 DESCRIPTOR_CACHE = 64
 #: (reduction factor, OpenCV flag name), largest first
-_REDUCED = ((8, "IMREAD_REDUCED_GRAYSCALE_8"), (4, "IMREAD_REDUCED_GRAYSCALE_4"),
-            (2, "IMREAD_REDUCED_GRAYSCALE_2"), (1, "IMREAD_GRAYSCALE"))
+_REDUCED = ((8, "IMREAD_REDUCED_COLOR_8"), (4, "IMREAD_REDUCED_COLOR_4"),
+            (2, "IMREAD_REDUCED_COLOR_2"), (1, "IMREAD_COLOR"))
+#: COLMAP's grey levels from RGB (Bitmap's grey conversion, Rec. 709 luma), as OpenCV's
+#: B, G, R weights.  libjpeg's own grey decode is the JPEG's Y (Rec. 601): on the sample walk
+#: the keypoints found on it agree with COLMAP's within 0.01 px for 50 % of them, on these
+#: grey levels for 93 %
+GREY_WEIGHTS_BGR = (0.0722, 0.7152, 0.2126)
 
 
 @dataclass
@@ -148,6 +158,9 @@ def read_gray(path: Path, width: int, height: int, max_image_size: int
     h, w = img.shape[:2]
     if abs(w * height - h * width) > 0.01 * width * height:
         return None  # not the shape of the camera COLMAP made for the photo
+    if img.ndim == 3:
+        img = cv2.transform(img, np.array([GREY_WEIGHTS_BGR], np.float32))
+        img = img.reshape(h, w)
     if (w, h) != target:
         img = cv2.resize(img, target, interpolation=cv2.INTER_AREA)
     return np.ascontiguousarray(img), f
@@ -199,17 +212,20 @@ def sift_features(gray: NDArray[np.uint8], scale_xy: tuple[float, float],
     (camera pixels per decoded pixel) and uint8 descriptors (:data:`DESCRIPTOR_NORMALIZATION`)
     of OpenCV's descriptors computed unrounded (:func:`pipeline.stages.sfm_sift.descriptors`;
     OpenCV's compute is not run)."""
-    import cv2  # heavy: imported where it is used
+    if DETECTOR == "colmap":
+        a, octave = sfm_detect.detect(gray)
+    else:
+        import cv2  # heavy: imported where it is used
 
-    sift = cv2.SIFT_create(  # type: ignore[attr-defined]
-        nfeatures=0, nOctaveLayers=SIFT_OCTAVE_LAYERS,
-        contrastThreshold=SIFT_CONTRAST_THRESHOLD, edgeThreshold=SIFT_EDGE_THRESHOLD,
-        enable_precise_upscale=SIFT_PRECISE_UPSCALE)
-    kps = sift.detect(gray, None)
-    if not kps:
+        sift = cv2.SIFT_create(  # type: ignore[attr-defined]
+            nfeatures=0, nOctaveLayers=SIFT_OCTAVE_LAYERS,
+            contrastThreshold=SIFT_CONTRAST_THRESHOLD, edgeThreshold=SIFT_EDGE_THRESHOLD,
+            enable_precise_upscale=SIFT_PRECISE_UPSCALE)
+        kps = sift.detect(gray, None)
+        a = np.array([(k.pt[0], k.pt[1], k.size, k.angle) for k in kps], np.float64)
+        octave = np.array([k.octave for k in kps], np.int64)
+    if not len(a):
         return np.zeros((0, 6), np.float32), np.zeros((0, 128), np.uint8)
-    a = np.array([(k.pt[0], k.pt[1], k.size, k.angle) for k in kps], np.float64)
-    octave = np.array([k.octave for k in kps], np.int64)
     keep = colmap_selection(octave, a[:, :2], a[:, 3], max_num_features)
     a, octave = a[keep], octave[keep]
     # OpenCV's descriptors of the kept keypoints, unrounded (its compute rounds to integers)
@@ -490,7 +506,7 @@ def match(db_path: Path, plan: PairPlan | list[tuple[str, str]], options: SfmOpt
 
 
 #: bump when the OpenCV front end's features or matches change for the same inputs
-FRONTEND_VERSION = 5
+FRONTEND_VERSION = 6
 
 
 def cache_tag(extractor: str) -> list[Any]:
@@ -501,4 +517,4 @@ def cache_tag(extractor: str) -> list[Any]:
 
     return [extractor, FRONTEND_VERSION, cv2.__version__, SIFT_CONTRAST_THRESHOLD,
             SIFT_EDGE_THRESHOLD, SIFT_PRECISE_UPSCALE, MAX_NUM_ORIENTATIONS,
-            DESCRIPTOR_NORMALIZATION, MAX_DISTANCE, MAX_RATIO]
+            DESCRIPTOR_NORMALIZATION, MAX_DISTANCE, MAX_RATIO, DETECTOR]

@@ -438,3 +438,42 @@ def test_staged_sequential_pairs_are_a_prefix_that_stops_at_a_failed_step(tmp_pa
     # what it saves: the pairs skipped are (nearly all) pairs that fail
     skipped = [p for p in ref if p not in got]
     assert sum(ref[p] >= 15 for p in skipped) <= len(skipped) // 4
+
+
+def test_keypoints_are_where_colmaps_sift_finds_them(tmp_path):
+    """The front end's keypoints against pycolmap's own SIFT on the same photos: as many
+    (within 3 %), nearly all at the same place and scale, at the same orientation; OpenCV's
+    detect, for contrast, finds 14 % fewer and misses a quarter of COLMAP's places."""
+    from scipy.spatial import cKDTree
+
+    names = NAMES[5:7]
+    ref_db = _colmap_features(WALK, names, tmp_path)
+    r = _db(ref_db)
+    try:
+        ref = {im.name: np.asarray(r.read_keypoints(im.image_id)) for im in r.read_all_images()}
+    finally:
+        r.close()
+    for name in names:
+        gray, _ = sfm_frontend.read_gray(WALK / name, 640, 480, 1024)
+        kp, _ = sfm_frontend.sift_features(gray, (1.0, 1.0), 4096)
+        k = ref[name]
+        assert abs(len(kp) / len(k) - 1) < 0.03, (len(kp), len(k))
+        d, i = cKDTree(kp[:, :2]).query(k[:, :2])
+        assert np.mean(d < 0.01) > 0.85 and np.mean(d < 0.5) > 0.92
+        near = d < 0.01
+        s_ref, s_got = np.hypot(k[:, 2], k[:, 4]), np.hypot(kp[:, 2], kp[:, 4])
+        assert np.median(np.abs(s_got[i[near]] / s_ref[near] - 1)) < 1e-3
+        # orientation: the angle of the first affine column (COLMAP's convention)
+        t_ref = np.arctan2(k[near, 2 + 2], k[near, 2])
+        t_got = np.arctan2(kp[i[near], 4], kp[i[near], 2])
+        dt = np.degrees(np.abs(np.angle(np.exp(1j * (t_got - t_ref)))))
+        # a detection with two orientations pairs with either: the nearest of them counts
+        assert np.median(dt) < 0.5
+        # OpenCV's own detect on the same grey levels, for contrast
+        import cv2
+
+        sift = cv2.SIFT_create(nfeatures=0, nOctaveLayers=3, contrastThreshold=0.02,
+                               edgeThreshold=10, enable_precise_upscale=True)
+        pts = np.array([kq.pt for kq in sift.detect(gray, None)]) + 0.5
+        d_cv, _ = cKDTree(pts).query(k[:, :2])
+        assert len(pts) < 0.9 * len(k) and np.mean(d_cv < 0.01) < np.mean(d < 0.01) - 0.1
