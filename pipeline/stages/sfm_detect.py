@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterator
+from typing import Any
 
 import numpy as np
 from numba import njit
@@ -55,7 +56,7 @@ MAX_OFFSET = 1.5
 
 
 def octaves(gray: NDArray[np.uint8], n_octaves: int = NUM_OCTAVES, layers: int = LAYERS
-            ) -> Iterator[tuple[int, list[NDArray[np.float32]]]]:
+            ) -> Iterator[tuple[int, list[Any]]]:
     """The Gaussian scale space, one octave at a time: (octave, its ``layers + 3`` levels as
     float32 grey levels 0-255), octave -1 the doubled image.  Built as
     :func:`pipeline.stages.sfm_sift.gaussian_levels` builds its levels (the same blurs), with
@@ -70,7 +71,7 @@ def octaves(gray: NDArray[np.uint8], n_octaves: int = NUM_OCTAVES, layers: int =
                           borderMode=cv2.BORDER_REFLECT)
     del img
     sig_diff = math.sqrt(max(SIGMA * SIGMA - 4 * INIT_SIGMA * INIT_SIGMA, 0.01))
-    level = cv2.GaussianBlur(base, (0, 0), sig_diff, sigmaY=sig_diff)
+    level: Any = cv2.GaussianBlur(base, (0, 0), sig_diff, sigmaY=sig_diff)
     del base
     k = 2.0 ** (1.0 / layers)
     sig = [SIGMA] + [math.sqrt((SIGMA * k ** i) ** 2 - (SIGMA * k ** (i - 1)) ** 2)
@@ -78,7 +79,7 @@ def octaves(gray: NDArray[np.uint8], n_octaves: int = NUM_OCTAVES, layers: int =
     for o in range(n_octaves):
         if level.shape[0] < 8 or level.shape[1] < 8:
             return
-        levels = [level]
+        levels: list[Any] = [level]
         for i in range(1, layers + 3):
             levels.append(cv2.GaussianBlur(levels[-1], (0, 0), sig[i], sigmaY=sig[i]))
         yield o - 1, levels
