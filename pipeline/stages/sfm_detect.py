@@ -297,14 +297,28 @@ def _orientations_all(img, xs, ys, sigmas, out):  # pragma: no cover
     return counts
 
 
-def detect(gray: NDArray[np.uint8], n_octaves: int = NUM_OCTAVES
+#: the Gaussian levels keypoints sit on are kept for the descriptors up to this many pixels
+#: in the doubled image (a 1024 px photo: 3.1 M, about 50 MB of levels); larger images have
+#: them made again (:func:`pipeline.stages.sfm_sift.gaussian_levels`)
+KEEP_LEVELS_MAX_PIXELS = 4_200_000
+
+
+def detect(gray: NDArray[np.uint8], n_octaves: int = NUM_OCTAVES,
+           levels_out: dict[tuple[int, int], Any] | None = None
            ) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
     """Keypoints of ``gray`` as OpenCV keypoints: rows (x, y, size, angle) in the image's
     pixels (OpenCV's ``pt``, ``size`` = 2 sigma, ``angle`` in degrees) and their packed
-    ``octave`` (octave & 255 | layer << 8), one row per orientation."""
+    ``octave`` (octave & 255 | layer << 8), one row per orientation.  ``levels_out``, when
+    given and the doubled image has at most :data:`KEEP_LEVELS_MAX_PIXELS`, receives the
+    Gaussian levels keypoints sit on, by (octave, layer)."""
     rows: list[NDArray[np.float64]] = []
     packed: list[NDArray[np.int64]] = []
+    keep = levels_out is not None and 4 * gray.size <= KEEP_LEVELS_MAX_PIXELS
     for o, levels in octaves(gray, n_octaves):
+        if keep:
+            assert levels_out is not None
+            for layer in range(1, LAYERS + 1):
+                levels_out[(o, layer)] = levels[layer]
         dog = np.empty((len(levels) - 1, *levels[0].shape), np.float32)
         for i in range(len(levels) - 1):
             np.subtract(levels[i + 1], levels[i], out=dog[i])

@@ -58,7 +58,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from pipeline.progress import progress as report_progress
-from pipeline.stages import sfm_detect, sfm_sift
+from pipeline.stages import sfm_detect, sfm_options, sfm_sift
 from pipeline.stages.sfm_matching import (
     DESCRIPTOR_SCALE,
     MAX_BLOCK_CELLS,
@@ -212,8 +212,9 @@ def sift_features(gray: NDArray[np.uint8], scale_xy: tuple[float, float],
     (camera pixels per decoded pixel) and uint8 descriptors (:data:`DESCRIPTOR_NORMALIZATION`)
     of OpenCV's descriptors computed unrounded (:func:`pipeline.stages.sfm_sift.descriptors`;
     OpenCV's compute is not run)."""
+    levels: dict[tuple[int, int], Any] = {}
     if DETECTOR == "colmap":
-        a, octave = sfm_detect.detect(gray)
+        a, octave = sfm_detect.detect(gray, levels_out=levels)
     else:
         import cv2  # heavy: imported where it is used
 
@@ -230,7 +231,7 @@ def sift_features(gray: NDArray[np.uint8], scale_xy: tuple[float, float],
     a, octave = a[keep], octave[keep]
     # OpenCV's descriptors of the kept keypoints, unrounded (its compute rounds to integers)
     desc = sfm_sift.descriptors(gray, octave, a[:, :2], a[:, 2], a[:, 3], SIFT_OCTAVE_LAYERS,
-                                SIFT_PRECISE_UPSCALE)
+                                SIFT_PRECISE_UPSCALE, levels or None)
     sx, sy = scale_xy
     x = (a[:, 0] + KEYPOINT_OFFSET_PX) * sx  # COLMAP's convention, rescaled as COLMAP does
     y = (a[:, 1] + KEYPOINT_OFFSET_PX) * sy
@@ -486,7 +487,8 @@ def match(db_path: Path, plan: PairPlan | list[tuple[str, str]], options: SfmOpt
             if a not in ids or b not in ids:
                 return False
             key = (min(ids[a], ids[b]), max(ids[a], ids[b]))
-            return inliers.get(key, 0) >= vopt.min_num_inliers
+            return inliers.get(key, 0) >= max(vopt.min_num_inliers,
+                                              sfm_options.SEQUENTIAL_GO_ON_INLIERS)
 
         with _blas_single_threaded():
             active = list(range(len(plan.sequence)))

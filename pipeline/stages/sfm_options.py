@@ -45,15 +45,16 @@ class SfmOptions:
     sequential_overlap: int = option(10, "longer sets: each photo against its next N", range=COUNT)
     spatial_neighbours: int = option(
         8, "longer geotagged sets: also each against its N nearest", range=NON_NEGATIVE)
-    # a geotagged walk's sequential pairs (OpenCV front end) nearest first, SEQUENTIAL_STEP
-    # photos at a time; a photo's next step is matched only if its step's farthest pair was
-    # verified.  On the sample walk the pairs 8-10 photos apart are 63 of 245 and 8 of them
-    # verify (15-16 inliers) while their RANSAC runs cost half the verification: 192 pairs
-    # matched, 157 of the 162 verified kept (benchmarks/bench_frontend.py)
+    # a geotagged walk's sequential pairs (OpenCV front end) nearest first: a photo is matched
+    # with its next partner only while its last pair had SEQUENTIAL_GO_ON_INLIERS inliers.
+    # Inliers fall with the distance along the walk (sample walk, medians: 273, 127, 81, 59,
+    # 45, 31, 24, 17 at 1-8 photos apart) and a pair that fails verification costs its RANSAC
+    # the most (about 30 ms against 7): 224 -> 173 pairs, matching 4.8 -> 3.4 s, camera RMSE
+    # 0.054 -> 0.063 m (pycolmap's own front end 0.078; benchmarks/bench_frontend.py)
     sequential_stop: bool = option(
         True,
         "geotagged walks (OpenCV front end): each photo's next photos nearest first, "
-        "stopping after a pair that fails verification")
+        "stopping after a weak pair (under 30 inliers)")
     threads: int = option(2, "pycolmap threads", range=THREADS)
     seed: int = option(0, "mapper random seed", range=NON_NEGATIVE)
     mapping_attempts: int = option(
@@ -93,7 +94,10 @@ class SfmOptions:
 
 
 #: a walk's sequential partners are matched this many photos at a time, nearest first
-SEQUENTIAL_STEP = 2
+SEQUENTIAL_STEP = 1
+#: a photo goes on to its next step while its last step's farthest pair has this many inliers
+#: (twice COLMAP's least for a verified pair: the next pair would be about 0.7 times as strong)
+SEQUENTIAL_GO_ON_INLIERS = 30
 
 
 @dataclass(frozen=True)
@@ -111,8 +115,8 @@ class PairPlan:
 
     def steps(self) -> list[tuple[int, int]]:
         """The sequential steps: (nearest, farthest) offset of each, nearest first."""
-        return [(lo, min(lo + SEQUENTIAL_STEP - 1, self.overlap))
-                for lo in range(1, self.overlap + 1, SEQUENTIAL_STEP)]
+        step = SEQUENTIAL_STEP
+        return [(lo, min(lo + step - 1, self.overlap)) for lo in range(1, self.overlap + 1, step)]
 
     def sequential(self, i: int, lo: int, hi: int) -> list[tuple[str, str]]:
         """Photo ``i``'s sequential pairs at offsets ``lo``-``hi`` (those not in ``pairs``)."""
@@ -132,7 +136,8 @@ class PairPlan:
 
     def key(self) -> list[object]:
         """What the matches depend on (for the cache)."""
-        return [self.pairs, self.sequence, self.overlap, SEQUENTIAL_STEP]
+        return [self.pairs, self.sequence, self.overlap, SEQUENTIAL_STEP,
+                SEQUENTIAL_GO_ON_INLIERS]
 
 
 def image_pairs(names: list[str], options: SfmOptions,
@@ -173,7 +178,10 @@ def pair_plan(names: list[str], options: SfmOptions,
         offs |= {1 << k for k in range(options.sequential_overlap)}  # quadratic overlap
         how += ", quadratic"
     if staged:
-        how += f", nearest first {SEQUENTIAL_STEP} at a time while verified"
+        how += (f", nearest first while the last has {SEQUENTIAL_GO_ON_INLIERS} inliers"
+                if SEQUENTIAL_STEP == 1 else
+                f", nearest first {SEQUENTIAL_STEP} at a time while the farthest has "
+                f"{SEQUENTIAL_GO_ON_INLIERS} inliers")
     how += ")"
     pairs = set() if staged else {(i, i + d) for i in range(n) for d in offs if i + d < n}
     if spatial:

@@ -98,10 +98,29 @@ def _atan2_deg(y, x):  # pragma: no cover
 
 
 @njit(cache=True, nogil=True, fastmath=True)
-def _describe(img, pts, oris, scls, out):  # pragma: no cover
+def _gradients(img, mag, ang):  # pragma: no cover
+    """The gradient's modulus and angle (degrees) of every inner pixel of ``img``, as
+    :func:`_describe` computes them."""
+    rows, cols = img.shape
+    for r in range(1, rows - 1):
+        for c in range(1, cols - 1):
+            dx = img[r, c + 1] - img[r, c - 1]
+            dy = img[r - 1, c] - img[r + 1, c]
+            mag[r, c] = math.sqrt(dx * dx + dy * dy)
+            ang[r, c] = _atan2_deg(dy, dx)
+
+
+#: a level's gradients are computed once for all its keypoints when it has at least one
+#: keypoint per this many pixels (else each keypoint's window computes its own)
+GRADIENT_MAP_PIXELS_PER_KEYPOINT = 4000
+
+
+@njit(cache=True, nogil=True, fastmath=True)
+def _describe(img, mag_map, ang_map, use_maps, pts, oris, scls, out):  # pragma: no cover
     """OpenCV's calcSIFTDescriptor for each keypoint (position ``pts`` in the level's pixels,
     orientation ``oris`` in degrees as the descriptor takes it, ``scls`` = size / 2 in the
-    level's pixels) into ``out`` rows: unit L2 float32, not rounded."""
+    level's pixels) into ``out`` rows: unit L2 float32, not rounded.  With ``use_maps`` the
+    gradients are read from ``mag_map`` and ``ang_map`` (:func:`_gradients` of ``img``)."""
     d = DESCR_WIDTH
     n = DESCR_HIST_BINS
     rows, cols = img.shape
@@ -153,10 +172,14 @@ def _describe(img, pts, oris, scls, out):  # pragma: no cover
                 cbin = c_rot + d / 2 - 0.5
                 if not (rbin > -1 and rbin < d and cbin > -1 and cbin < d):
                     continue
-                dx = img[r, c + 1] - img[r, c - 1]
-                dy = img[r - 1, c] - img[r + 1, c]
-                mag = math.sqrt(dx * dx + dy * dy) * wgt[i + radius] * wgt[j + radius]
-                o = _atan2_deg(dy, dx)
+                if use_maps:
+                    mag = mag_map[r, c] * wgt[i + radius] * wgt[j + radius]
+                    o = ang_map[r, c]
+                else:
+                    dx = img[r, c + 1] - img[r, c - 1]
+                    dy = img[r - 1, c] - img[r + 1, c]
+                    mag = math.sqrt(dx * dx + dy * dy) * wgt[i + radius] * wgt[j + radius]
+                    o = _atan2_deg(dy, dx)
                 obin = (o - ori) * bins_per_deg
                 r0 = math.floor(rbin)
                 c0 = math.floor(cbin)
@@ -203,9 +226,12 @@ def _describe(img, pts, oris, scls, out):  # pragma: no cover
 
 def descriptors(gray: NDArray[np.uint8], octave: NDArray[np.int64], xy: NDArray[np.float64],
                 size: NDArray[np.float64], angle: NDArray[np.float64], layers: int,
-                precise_upscale: bool = True) -> NDArray[np.float32]:
+                precise_upscale: bool = True,
+                levels: dict[tuple[int, int], Any] | None = None) -> NDArray[np.float32]:
     """Unit-L2 float32 SIFT descriptors (n, 128) of OpenCV's keypoints on ``gray`` (their
-    packed ``octave``, ``pt``, ``size`` and ``angle``), as OpenCV computes them, unrounded."""
+    packed ``octave``, ``pt``, ``size`` and ``angle``), as OpenCV computes them, unrounded.
+    ``levels``: the Gaussian levels by (octave, layer) when already made (the same levels:
+    :func:`pipeline.stages.sfm_detect.octaves`), else they are made here."""
     out = np.zeros((len(xy), DESCR_WIDTH * DESCR_WIDTH * DESCR_HIST_BINS), np.float32)
     if not len(xy):
         return out
@@ -215,12 +241,22 @@ def descriptors(gray: NDArray[np.uint8], octave: NDArray[np.int64], xy: NDArray[
     ori = 360.0 - angle
     ori[np.abs(ori - 360.0) < 1.1920929e-07] = 0.0
     key = o * 16 + layer
-    for oc, ly, img in gaussian_levels(gray, int(o.max()) + 2, layers, precise_upscale):
+    made: Any = ((oc, ly, img) for (oc, ly), img in sorted(levels.items())) if levels else \
+        gaussian_levels(gray, int(o.max()) + 2, layers, precise_upscale)
+    for oc, ly, img in made:
         sel = np.flatnonzero(key == oc * 16 + ly)
         if not len(sel):
             continue
         res = np.empty((len(sel), out.shape[1]), np.float32)
-        _describe(img, np.ascontiguousarray(xy[sel] * scale[sel, None]),
+        use_maps = len(sel) * GRADIENT_MAP_PIXELS_PER_KEYPOINT >= img.size
+        if use_maps:
+            mag = np.zeros(img.shape, np.float32)
+            ang = np.zeros(img.shape, np.float64)
+            _gradients(img, mag, ang)
+        else:
+            mag = ang = np.zeros((1, 1), np.float32)
+        _describe(img, mag, ang.astype(np.float64, copy=False), use_maps,
+                  np.ascontiguousarray(xy[sel] * scale[sel, None]),
                   np.ascontiguousarray(ori[sel]), np.ascontiguousarray(size[sel] * scale[sel] / 2),
                   res)
         out[sel] = res

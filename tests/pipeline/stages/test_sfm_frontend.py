@@ -17,7 +17,7 @@ import pytest
 
 from pipeline.options import apply_section
 from pipeline.photos import read_photo_meta, write_photo_exif
-from pipeline.stages import sfm, sfm_frontend, sfm_matching, sfm_sift
+from pipeline.stages import sfm, sfm_frontend, sfm_matching, sfm_options, sfm_sift
 
 pycolmap = pytest.importorskip("pycolmap")
 
@@ -387,12 +387,16 @@ def test_sfm_with_the_opencv_front_end_registers_the_walk(tmp_path):
 def test_staged_sequential_pairs_are_a_prefix_that_stops_at_a_failed_step(tmp_path):
     """A walk's sequential pairs matched nearest first: every pair matched has the result it
     has when every pair is matched, and a photo's step is matched exactly when the farthest
-    pair of its previous step was verified (checked against matching every pair)."""
+    pair of its previous step had enough inliers to go on (checked against matching every
+    pair)."""
     names = NAMES[::3]  # photos 3 apart: the farther steps fail
     tags = [(m.lat_deg, m.lon_deg) for m in (read_photo_meta(WALK / n) for n in names)]
     opt = sfm.SfmOptions(extractor="opencv", sequential_overlap=4, spatial_neighbours=1)
     plan = sfm.pair_plan(names, opt, tags)
-    assert plan.overlap == 4 and plan.steps() == [(1, 2), (3, 4)] and plan.sequence == names
+    step = sfm_options.SEQUENTIAL_STEP
+    go_on = max(15, sfm_options.SEQUENTIAL_GO_ON_INLIERS)
+    assert plan.overlap == 4 and plan.sequence == names
+    assert plan.steps() == [(lo, min(lo + step - 1, 4)) for lo in range(1, 5, step)]
     assert "nearest first" in plan.how
     # the union is what image_pairs (and pycolmap's matcher) gets, and unstaged the same pairs
     assert set(sfm.image_pairs(names, opt, tags)[1]) == set(plan.all_pairs())
@@ -434,10 +438,10 @@ def test_staged_sequential_pairs_are_a_prefix_that_stops_at_a_failed_step(tmp_pa
                 if i + d < len(names) and (names[i], names[i + d]) not in always:
                     assert ((names[i], names[i + d]) in got) == reach, (i, d)
             far = (names[i], names[i + hi]) if i + hi < len(names) else None
-            reach = reach and far is not None and ref[far] >= 15
-    # what it saves: the pairs skipped are (nearly all) pairs that fail
+            reach = reach and far is not None and ref[far] >= go_on
+    # what it saves: the pairs skipped are (nearly all) pairs too weak to go on from
     skipped = [p for p in ref if p not in got]
-    assert sum(ref[p] >= 15 for p in skipped) <= len(skipped) // 4
+    assert sum(ref[p] >= go_on for p in skipped) <= len(skipped) // 4
 
 
 def test_keypoints_are_where_colmaps_sift_finds_them(tmp_path):
