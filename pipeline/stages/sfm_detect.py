@@ -7,8 +7,10 @@ within 0.5 px in five steps or the extremum is dropped, and every octave loses a
 VLFeat moves the extremum at most five times too, but keeps it whenever the final offset is
 below 1.5 px.  Measured on the sample walk with COLMAP's keypoints and fusemap's descriptors
 and matcher, camera RMSE 0.053-0.057 m; with OpenCV's keypoints 0.078-0.094 m (pycolmap's
-own front end 0.074-0.077 m; benchmarks/bench_frontend.py).  No OpenCV setting changes either
-rule, so this module finds the keypoints itself:
+own front end 0.070-0.077 m; benchmarks/bench_frontend.py); with this module's, on COLMAP's
+grey levels (:func:`pipeline.stages.sfm_frontend.read_gray`), 0.047-0.067 m (0.045-0.059 m
+with every verifying sequential pair matched: ``sfm_options.SEQUENTIAL_GO_ON_INLIERS``).  No
+OpenCV setting changes either rule, so this module finds the keypoints itself:
 
 * the Gaussian scale space as OpenCV and VLFeat both build it (the image doubled with the
   "precise" upscale, sigma 1.6 at the base, :data:`LAYERS` layers per octave, each octave's
@@ -37,7 +39,7 @@ import numpy as np
 from numba import njit
 from numpy.typing import NDArray
 
-from pipeline.stages.sfm_sift import INIT_SIGMA, SIGMA, _atan2_deg
+from pipeline.stages.sfm_sift import INIT_SIGMA, SIGMA, atan2_deg
 
 #: COLMAP's SiftExtractionOptions: octaves from the doubled image, layers per octave,
 #: the peak threshold (grey levels 0-1) and the edge threshold
@@ -232,7 +234,7 @@ def _gradient(img, r, c):  # pragma: no cover
         gy = img[r, c] - img[r - 1, c]
     else:
         gy = 0.5 * (img[r + 1, c] - img[r - 1, c])
-    return math.sqrt(gx * gx + gy * gy), _atan2_deg(gy, gx) * (math.pi / 180.0)
+    return math.sqrt(gx * gx + gy * gy), atan2_deg(gy, gx) * (math.pi / 180.0)
 
 
 @njit(cache=True, nogil=True, fastmath=True)

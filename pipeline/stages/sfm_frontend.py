@@ -56,6 +56,7 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
+from threadpoolctl import threadpool_limits
 
 from pipeline.progress import progress as report_progress
 from pipeline.stages import sfm_detect, sfm_options, sfm_sift
@@ -393,8 +394,6 @@ def _blas_single_threaded() -> Iterator[None]:
     thread while the matcher's own workers run, each a product at a time: two BLAS threads per
     worker only spin against each other (on the walk, 2 workers: matching 6.5 s wall for 12.7
     CPU s with numpy's BLAS left at 2 threads)."""
-    from threadpoolctl import threadpool_limits  # imported where it is used
-
     with threadpool_limits(limits=1, user_api="blas"):
         yield
 

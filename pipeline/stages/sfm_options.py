@@ -29,9 +29,10 @@ class SfmOptions:
     # the front end: "opencv" (OpenCV SIFT on a reduced JPEG decode, RootSIFT, an exact block
     # matcher; pipeline.stages.sfm_frontend) or "colmap" (pycolmap's own extraction and
     # matcher); both write a COLMAP database that pycolmap's geometric verification and mapper
-    # use.  "colmap" stays the default: the OpenCV front end is 2-2.5x faster (CPU) but
-    # registers fewer real photos (Lund: 21 of 29 against 28) and its camera RMSE on the sample
-    # walk is 12-19 % worse (benchmarks/bench_frontend.py)
+    # use.  "colmap" stays the default: the OpenCV front end (COLMAP's keypoints found as
+    # VLFeat finds them) is 3.3x faster on the sample walk with a 17 % lower camera RMSE, 2.7x
+    # on 12 MP photos, but registers fewer real photos (Lund: 26 of 29 against 28;
+    # benchmarks/bench_frontend.py)
     extractor: str = option(
         "colmap", 'feature extractor: "colmap" (pycolmap SIFT) or "opencv"', choices=EXTRACTORS)
     # the pairs matched (image_pairs): "auto" is "geotagged" for the OpenCV front end (a

@@ -78,7 +78,7 @@ _P7 = -0.04432655554792128 * 57.29577951308232
 
 
 @njit(cache=True, nogil=True, fastmath=True, inline="always")
-def _atan2_deg(y, x):  # pragma: no cover
+def atan2_deg(y, x):  # pragma: no cover
     """atan2(y, x) in degrees, 0-360, as OpenCV's fastAtan2 (its polynomial)."""
     ax = abs(x)
     ay = abs(y)
@@ -107,7 +107,7 @@ def _gradients(img, mag, ang):  # pragma: no cover
             dx = img[r, c + 1] - img[r, c - 1]
             dy = img[r - 1, c] - img[r + 1, c]
             mag[r, c] = math.sqrt(dx * dx + dy * dy)
-            ang[r, c] = _atan2_deg(dy, dx)
+            ang[r, c] = atan2_deg(dy, dx)
 
 
 #: a level's gradients are computed once for all its keypoints when it has at least one
@@ -179,7 +179,7 @@ def _describe(img, mag_map, ang_map, use_maps, pts, oris, scls, out):  # pragma:
                     dx = img[r, c + 1] - img[r, c - 1]
                     dy = img[r - 1, c] - img[r + 1, c]
                     mag = math.sqrt(dx * dx + dy * dy) * wgt[i + radius] * wgt[j + radius]
-                    o = _atan2_deg(dy, dx)
+                    o = atan2_deg(dy, dx)
                 obin = (o - ori) * bins_per_deg
                 r0 = math.floor(rbin)
                 c0 = math.floor(cbin)
