@@ -80,6 +80,19 @@ def quiet_pycolmap() -> None:
         pass
 
 
+def _pair_counts(db: Path) -> tuple[int, int]:
+    """Pairs of photos matched, and those verified (enough inliers for the mapper)."""
+    import pycolmap  # heavy: imported where it is used
+
+    d = pycolmap.Database.open(str(db))
+    try:
+        _, inliers = d.read_two_view_geometry_num_inliers()
+        least = pycolmap.TwoViewGeometryOptions().min_num_inliers
+        return int(d.num_matched_image_pairs()), int(sum(1 for n in inliers if n >= least))
+    finally:
+        d.close()
+
+
 def _match(db: Path, pairs: list[tuple[str, str]], options: SfmOptions, work: Path) -> None:
     """Match and verify the pairs, a block at a time (progress between blocks)."""
     import pycolmap  # heavy: imported where it is used
@@ -218,7 +231,7 @@ def run(images_dir: Path, names: list[str], work_dir: Path, options: SfmOptions,
         meta = json.loads((hit / "meta.json").read_text())
         rec = pycolmap.Reconstruction(str(hit / "model"))
         return result_from_reconstruction(rec, names, meta["other_models"], meta["timings_s"],
-                                          matching, meta["mapping"])
+                                          meta.get("matching", matching), meta["mapping"])
     timings: dict[str, float] = {}
     # pycolmap cannot read HEIC: from here on the photos are read from a folder where each
     # HEIC is a JPEG copy under its own name (so the model's image names are the photos')
@@ -247,6 +260,9 @@ def run(images_dir: Path, names: list[str], work_dir: Path, options: SfmOptions,
             _match(db, plan.all_pairs(), options, work_dir)
         timings["match"] = time.perf_counter() - t0
         cache.put("matches", k_match, db)
+    matched, verified = _pair_counts(db)
+    matching = f"{plan.how}; {matched} pairs matched, {verified} verified"
+    say(f"SfM: {matched} pairs matched, {verified} verified")
     t0 = time.perf_counter()
     say("SfM: incremental mapping")
     # the mapper's choices are random, and an unlucky start can fold a model (seed 2 of the
@@ -294,7 +310,7 @@ def run(images_dir: Path, names: list[str], work_dir: Path, options: SfmOptions,
     mapping = (f"mapper {best_start}, the best of {attempts} starts (most photos, then the "
                f"lowest mean reprojection error: {best_err:.3f} px)")
     (entry / "meta.json").write_text(json.dumps({"other_models": others, "mapping": mapping,
-                                                 "timings_s": timings}))
+                                                 "timings_s": timings, "matching": matching}))
     cache.put("sfm", k_map, entry)
     return result_from_reconstruction(rec, names, others, timings, matching, mapping)
 

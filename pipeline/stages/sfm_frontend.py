@@ -45,29 +45,32 @@ matches and two-view geometries are written to the database for pycolmap's mappe
 
 from __future__ import annotations
 
+import json
 import logging
-from collections import OrderedDict, deque
-from collections.abc import Iterable, Iterator
+import os
+import subprocess
+import sys
+import tempfile
 from concurrent.futures import ThreadPoolExecutor
-from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
-from threadpoolctl import threadpool_limits
 
 from pipeline.progress import progress as report_progress
-from pipeline.stages import sfm_detect, sfm_options, sfm_sift
+from pipeline.stages import sfm_detect, sfm_sift
 from pipeline.stages.sfm_matching import (
     DESCRIPTOR_SCALE,
-    MAX_BLOCK_CELLS,
     MAX_DISTANCE,
     MAX_RATIO,
-    match_block,
+    bounded_map,
+    image_table,
 )
-from pipeline.stages.sfm_options import PairPlan, SfmOptions
+from pipeline.stages.sfm_matching import match as match
+from pipeline.stages.sfm_matching import verification_options as verification_options
+from pipeline.stages.sfm_options import SfmOptions
 
 log = logging.getLogger(__name__)
 log.addHandler(logging.NullHandler())
@@ -97,10 +100,6 @@ KEYPOINT_OFFSET_PX = 0.5
 #: against 84 %, 26 raw matches against 18 in the pairs that fail verification) and the
 #: verification's RANSAC runs longer: matching + verification 20 CPU s against 12
 DESCRIPTOR_NORMALIZATION = "l1_root"
-#: pairs matched and verified between progress reports
-VERIFY_BLOCK = 64
-#: descriptors of this many photos are kept in memory while matching
-DESCRIPTOR_CACHE = 64
 #: (reduction factor, OpenCV flag name), largest first
 _REDUCED = ((8, "IMREAD_REDUCED_COLOR_8"), (4, "IMREAD_REDUCED_COLOR_4"),
             (2, "IMREAD_REDUCED_COLOR_2"), (1, "IMREAD_COLOR"))
@@ -257,252 +256,167 @@ def photo_features(path: Path, width: int, height: int, options: SfmOptions) -> 
     return Features(kp, desc, (w, h), f)
 
 
-def _bounded_map(pool: ThreadPoolExecutor, fn: Any, items: Iterable[Any], ahead: int
-                 ) -> Iterator[Any]:
-    """``pool.map(fn, items)`` in order, taking the next item only when at most ``ahead``
-    results wait (memory stays bounded when the consumer is slower than the workers)."""
-    pending: deque[Any] = deque()
-    for item in items:
-        pending.append(pool.submit(fn, item))
-        if len(pending) > ahead:
-            yield pending.popleft().result()
-    while pending:
-        yield pending.popleft().result()
+#: photos of this many pixels in all have their cameras made in a second process while the
+#: features are computed (``pycolmap.import_images`` decodes every photo whole on one thread,
+#: holding the GIL: 3.3 s of the 12 MP walk's 12 s of extraction); smaller sets in line
+CONCURRENT_IMPORT_MIN_PIXELS = 60_000_000
+#: features computed ahead of the cameras' import are held for at most this many photos
+IMPORT_AHEAD = 64
 
 
-def _image_table(db_path: Path) -> list[tuple[int, str, int, int]]:
-    """(image id, name, camera width, camera height) of every image in the database."""
+def import_cameras(db_path: str, images_dir: str, names: list[str], single_camera: bool
+                   ) -> None:
+    """Cameras, images, frames and pose priors into a new database, as
+    ``pycolmap.extract_features`` makes them (``pycolmap.import_images``)."""
     import pycolmap  # heavy: imported where it is used
 
-    db = pycolmap.Database.open(str(db_path))
     try:
-        cams = {c.camera_id: c for c in db.read_all_cameras()}
-        rows = [(int(im.image_id), im.name, int(cams[im.camera_id].width),
-                 int(cams[im.camera_id].height)) for im in db.read_all_images()]
-    finally:
-        db.close()
-    return sorted(rows)
+        pycolmap.logging.minloglevel = 2
+    except AttributeError:  # pragma: no cover - older pycolmap
+        pass
+    pycolmap.Database.open(db_path).close()  # import_images needs the file to exist
+    pycolmap.import_images(db_path, images_dir,
+                           camera_mode=pycolmap.CameraMode.SINGLE if single_camera
+                           else pycolmap.CameraMode.PER_IMAGE,
+                           image_names=list(names), options=pycolmap.ImageReaderOptions())
+
+
+class _CameraImport:
+    """:func:`import_cameras` in a fresh Python process (its own GIL), started at once."""
+
+    def __init__(self, db_path: str, images_dir: str, names: list[str], single_camera: bool
+                 ) -> None:
+        root = str(Path(__file__).resolve().parents[2])  # the package's checkout
+        env = dict(os.environ, PYTHONPATH=os.pathsep.join(
+            [root, *filter(None, [os.environ.get("PYTHONPATH")])]))
+        code = ("import json, sys; from pipeline.stages.sfm_frontend import import_cameras; "
+                "import_cameras(*json.load(sys.stdin))")
+        self.db_path = db_path
+        self.err = tempfile.TemporaryFile(mode="w+")
+        self.proc = subprocess.Popen([sys.executable, "-c", code], stdin=subprocess.PIPE,
+                                     stdout=subprocess.DEVNULL, stderr=self.err, text=True,
+                                     env=env)
+        assert self.proc.stdin is not None
+        self.proc.stdin.write(json.dumps([db_path, images_dir, names, single_camera]))
+        self.proc.stdin.close()
+
+    def done(self) -> bool:
+        return self.proc.poll() is not None
+
+    def wait(self) -> None:
+        """Until the cameras are in; raises if the import failed."""
+        if self.proc.wait() != 0:
+            self.err.seek(0)
+            last = (self.err.read().strip().splitlines() or ["no message"])[-1]
+            raise RuntimeError(f"importing the photos into {self.db_path} failed: {last}")
+
+    def stop(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait()
+        self.err.close()
+
+
+def _stored_size(path: Path) -> tuple[int, int] | None:
+    """A photo's stored pixel grid (width, height) from its header (EXIF orientation not
+    applied, as COLMAP's camera); None if unreadable."""
+    from PIL import Image  # heavy: imported where it is used
+
+    try:
+        with Image.open(path) as im:
+            return int(im.size[0]), int(im.size[1])
+    except (OSError, ValueError):
+        return None
 
 
 def extract(db_path: Path, images_dir: Path, names: list[str], options: SfmOptions) -> dict:
     """Cameras, images and pose priors as ``pycolmap.extract_features`` makes them, and OpenCV
     SIFT features (keypoints, descriptors) for each photo, written into a new database.
-    Returns counts: photos, features, the decode factors used, photos OpenCV could not read."""
+    Returns counts: photos, features, the decode factors used, photos OpenCV could not read.
+
+    For large photos (:data:`CONCURRENT_IMPORT_MIN_PIXELS` in all) the cameras are made in a
+    second process while this one computes the features at the photos' header sizes; a photo
+    whose camera comes out another size has its features computed again."""
     import cv2  # heavy: imported where they are used
     import pycolmap
 
     report_progress("extract features", 0, len(names), "photos")
-    pycolmap.Database.open(str(db_path)).close()  # import_images needs the file to exist
-    reader = pycolmap.ImageReaderOptions()
-    pycolmap.import_images(str(db_path), str(images_dir),
-                           camera_mode=pycolmap.CameraMode.SINGLE if options.single_camera
-                           else pycolmap.CameraMode.PER_IMAGE,
-                           image_names=list(names), options=reader)
-    table = _image_table(db_path)
+    sizes = {n: _stored_size(images_dir / n) for n in names}
+    total_px = sum(w * h for w, h in (v for v in sizes.values() if v is not None))
+    concurrent = total_px >= CONCURRENT_IMPORT_MIN_PIXELS and None not in sizes.values()
+    args = (str(db_path), str(images_dir), list(names), options.single_camera)
+    imported = _CameraImport(*args) if concurrent else None
+    if imported is None:
+        import_cameras(*args)
     threads_before = cv2.getNumThreads()
     cv2.setNumThreads(1)  # one photo per thread: OpenCV's own threads only add overhead
-    stats: dict[str, Any] = {"photos": len(table), "features": 0, "decode_factors": {},
-                             "unreadable": []}
-    db = pycolmap.Database.open(str(db_path))
+    stats: dict[str, Any] = {"photos": 0, "features": 0, "decode_factors": {},
+                             "unreadable": [], "concurrent_import": concurrent}
+    db: Any = None
+    table: dict[str, tuple[int, int, int]] = {}
+
+    def open_db() -> Any:
+        """The database once the cameras are in: its image table by name."""
+        if imported is not None:
+            imported.wait()
+        rows = image_table(db_path)
+        table.update({name: (image_id, w, h) for image_id, name, w, h in rows})
+        stats["photos"] = len(rows)
+        return pycolmap.Database.open(str(db_path))
+
     try:
-        with ThreadPoolExecutor(max_workers=max(1, options.threads)) as pool:
-            jobs = _bounded_map(pool, lambda r: photo_features(images_dir / r[1], r[2], r[3],
-                                                                options), table,
-                                2 * options.threads + 2)
-            for done, (row, feats) in enumerate(zip(table, jobs, strict=True), start=1):
-                image_id = row[0]
-                if feats is None:
-                    log.warning("SfM: OpenCV cannot decode %s: no features", row[1])
-                    stats["unreadable"].append(row[1])
-                    kp, desc = np.zeros((0, 6), np.float32), np.zeros((0, 128), np.uint8)
+        if db is None and not concurrent:
+            db = open_db()
+        work = [(n, table[n][1], table[n][2]) for n in names if n in table] if not concurrent \
+            else [(n, *size) for n in names if (size := sizes[n]) is not None]
+        held: list[tuple[tuple[str, int, int], Features | None]] = []
+        done = 0
+
+        def flush() -> None:
+            """Write the features held, once the cameras are in."""
+            nonlocal db, done
+            if db is None:
+                db = open_db()
+            for (name, w, h), got in held:
+                if name not in table:
+                    continue  # pycolmap could not read it: no image to give features to
+                image_id, cw, ch = table[name]
+                if (cw, ch) != (w, h):  # the camera is not the header's size
+                    got = photo_features(images_dir / name, cw, ch, options)
+                if got is None:
+                    log.warning("SfM: OpenCV cannot decode %s: no features", name)
+                    stats["unreadable"].append(name)
+                    kp = np.zeros((0, 6), np.float32)
+                    desc = np.zeros((0, 128), np.uint8)
                 else:
-                    kp, desc = feats.keypoints, feats.descriptors
-                    key = str(feats.factor)
+                    kp, desc = got.keypoints, got.descriptors
+                    key = str(got.factor)
                     stats["decode_factors"][key] = stats["decode_factors"].get(key, 0) + 1
                 db.write_keypoints(image_id, kp)
                 db.write_descriptors(image_id, pycolmap.FeatureDescriptors(
                     pycolmap.FeatureExtractorType.SIFT, desc))
                 stats["features"] += int(len(kp))
+                done += 1
                 report_progress("extract features", done, len(names), "photos")
+            held.clear()
+
+        with ThreadPoolExecutor(max_workers=max(1, options.threads)) as pool:
+            jobs = bounded_map(pool, lambda r: photo_features(images_dir / r[0], r[1], r[2],
+                                                                options), work,
+                                2 * options.threads + 2)
+            for row, feats in zip(work, jobs, strict=True):
+                held.append((row, feats))
+                if db is None and (len(held) < IMPORT_AHEAD and imported is not None
+                                   and not imported.done()):
+                    continue  # the cameras are not in yet: hold the features
+                flush()
+        flush()  # what is still held (and the database opened even with no photo)
     finally:
-        db.close()
+        if db is not None:
+            db.close()
+        if imported is not None:
+            imported.stop()
         cv2.setNumThreads(threads_before)
-    return stats
-
-
-class _PerImage:
-    """Per image arrays read from the database as needed, the most recent ``capacity`` kept:
-    descriptors as float32 (n, 128), keypoint positions as float64 (n, 2)."""
-
-    def __init__(self, db: Any, what: str, capacity: int = DESCRIPTOR_CACHE) -> None:
-        self.db = db
-        self.what = what
-        self.capacity = capacity
-        self.items: OrderedDict[int, NDArray[Any]] = OrderedDict()
-
-    def get(self, image_id: int) -> NDArray[Any]:
-        if image_id in self.items:
-            self.items.move_to_end(image_id)
-            return self.items[image_id]
-        if self.what == "descriptors":
-            d = np.ascontiguousarray(self.db.read_descriptors(image_id).data, dtype=np.float32)
-            if d.ndim != 2 or d.shape[0] == 0 or d.shape[1] != 128:
-                d = np.zeros((0, 128), np.float32)
-        else:
-            k = np.asarray(self.db.read_keypoints(image_id))
-            d = (np.ascontiguousarray(k[:, :2], dtype=np.float64) if k.ndim == 2 and len(k)
-                 else np.zeros((0, 2), np.float64))
-        self.items[image_id] = d
-        while len(self.items) > self.capacity:
-            self.items.popitem(last=False)
-        return d
-
-
-def _tasks(pairs: list[tuple[int, int]], sizes: dict[int, int]
-           ) -> Iterator[tuple[int, list[int]]]:
-    """The pairs grouped by their first photo, in order, each group cut so that one matrix
-    product stays within MAX_BLOCK_CELLS."""
-    i = 0
-    while i < len(pairs):
-        a = pairs[i][0]
-        group: list[int] = []
-        cells = 0
-        while i < len(pairs) and pairs[i][0] == a:
-            b = pairs[i][1]
-            c = sizes[a] * sizes[b]
-            if group and cells + c > MAX_BLOCK_CELLS:
-                break
-            group.append(b)
-            cells += c
-            i += 1
-        yield a, group
-
-
-def verification_options(seed: int) -> Any:
-    """COLMAP's two-view geometry options (its defaults), RANSAC seeded: the verification of a
-    pair does not depend on threads or on the other pairs."""
-    import pycolmap  # heavy: imported where it is used
-
-    opt = pycolmap.TwoViewGeometryOptions()
-    opt.ransac.random_seed = int(seed)
-    return opt
-
-
-@contextmanager
-def _blas_single_threaded() -> Iterator[None]:
-    """Every BLAS loaded in the process (numpy's and scipy's OpenBLAS are two libraries) on one
-    thread while the matcher's own workers run, each a product at a time: two BLAS threads per
-    worker only spin against each other (on the walk, 2 workers: matching 6.5 s wall for 12.7
-    CPU s with numpy's BLAS left at 2 threads)."""
-    with threadpool_limits(limits=1, user_api="blas"):
-        yield
-
-
-def match(db_path: Path, plan: PairPlan | list[tuple[str, str]], options: SfmOptions,
-          work: Path) -> dict:
-    """Match the pairs and verify them, on ``options.threads`` workers (inline on one): a task
-    is one photo against its partners (:func:`match_block`), then each pair through pycolmap's
-    ``estimate_two_view_geometry`` (the routine ``pycolmap.verify_matches`` runs, with its
-    default options and a seeded RANSAC).  This thread reads the inputs and writes the matches
-    and two-view geometries, in pair order.  Progress every :data:`VERIFY_BLOCK` pairs.
-
-    ``plan``: the pairs, or a :class:`~pipeline.stages.sfm_options.PairPlan` whose sequential
-    pairs are matched in rounds, one step of offsets each, a photo's next step only while the
-    farthest pair of its last step was verified (a pair's result depends only on the pair, so
-    which pairs are matched does not depend on threads either).  ``work`` is unused (the
-    pycolmap matcher's pair lists go there).  Returns counts."""
-    import pycolmap  # heavy: imported where it is used
-
-    del work
-    if not isinstance(plan, PairPlan):
-        plan = PairPlan("given", list(plan))
-    ids = {name: image_id for image_id, name, _, _ in _image_table(db_path)}
-
-    def by_id(name_pairs: list[tuple[str, str]]) -> list[tuple[int, int]]:
-        return [(min(ids[a], ids[b]), max(ids[a], ids[b]))
-                for a, b in name_pairs if a in ids and b in ids and a != b]
-
-    upper = len(set(by_id(plan.all_pairs())))
-    report_progress("match photos", 0, upper, "pairs")
-    vopt = verification_options(options.seed)
-    stats = {"pairs": 0, "raw_matches": 0, "verified_pairs": 0, "inlier_matches": 0,
-             "pairs_skipped": 0}
-    inliers: dict[tuple[int, int], int] = {}
-    db = pycolmap.Database.open(str(db_path))
-    try:
-        cameras = {c.camera_id: c for c in db.read_all_cameras()}
-        camera_of = {im.image_id: cameras[im.camera_id] for im in db.read_all_images()}
-        sizes = {i: db.num_keypoints_for_image(i) for i in camera_of}
-        descriptors = _PerImage(db, "descriptors")
-        keypoints = _PerImage(db, "keypoints")
-        workers = max(1, options.threads)
-
-        def task(a: int, bs: list[int]) -> tuple[Any, ...]:
-            """A task's inputs, read here (one thread uses the database)."""
-            return (a, bs, descriptors.get(a), [descriptors.get(b) for b in bs],
-                    keypoints.get(a), [keypoints.get(b) for b in bs],
-                    camera_of[a], [camera_of[b] for b in bs])
-
-        def solve(t: tuple[Any, ...]) -> tuple[int, list[int], list[Any], list[Any]]:
-            """Match one photo against its partners, then verify each pair (pycolmap releases
-            the GIL while it estimates, so the workers verify in parallel)."""
-            a, bs, d_a, d_bs, k_a, k_bs, c_a, c_bs = t
-            found = match_block(d_a, d_bs)
-            tvgs = [pycolmap.estimate_two_view_geometry(c_a, k_a, c_b, k_b, m, vopt)
-                    for m, k_b, c_b in zip(found, k_bs, c_bs, strict=True)]
-            return a, bs, found, tvgs
-
-        def results(tasks: list[tuple[int, list[int]]]
-                    ) -> Iterator[tuple[int, list[int], list[Any], list[Any]]]:
-            if workers == 1:
-                for a, bs in tasks:
-                    yield solve(task(a, bs))
-                return
-            with ThreadPoolExecutor(max_workers=workers) as pool:
-                yield from _bounded_map(pool, solve, (task(a, bs) for a, bs in tasks),
-                                        2 * workers + 2)
-
-        def run_round(pairs: list[tuple[int, int]]) -> None:
-            pairs = sorted(set(pairs) - inliers.keys())
-            for a, bs, found, tvgs in results(list(_tasks(pairs, sizes))):
-                with pycolmap.DatabaseTransaction(db):
-                    for b, m, tvg in zip(bs, found, tvgs, strict=True):
-                        db.write_matches(a, b, m)
-                        db.write_two_view_geometry(a, b, tvg)
-                        n_in = len(tvg.inlier_matches)
-                        inliers[(a, b)] = n_in
-                        stats["raw_matches"] += int(len(m))
-                        stats["inlier_matches"] += n_in
-                        stats["verified_pairs"] += int(n_in >= vopt.min_num_inliers)
-                before = stats["pairs"]
-                stats["pairs"] += len(bs)
-                if stats["pairs"] // VERIFY_BLOCK > before // VERIFY_BLOCK:
-                    report_progress("match photos", stats["pairs"], upper, "pairs")
-
-        def verified(i: int, d: int) -> bool:
-            if i + d >= len(plan.sequence):
-                return False
-            a, b = plan.sequence[i], plan.sequence[i + d]
-            if a not in ids or b not in ids:
-                return False
-            key = (min(ids[a], ids[b]), max(ids[a], ids[b]))
-            return inliers.get(key, 0) >= max(vopt.min_num_inliers,
-                                              sfm_options.SEQUENTIAL_GO_ON_INLIERS)
-
-        with _blas_single_threaded():
-            active = list(range(len(plan.sequence)))
-            first = True
-            for lo, hi in plan.steps():
-                step = [pr for i in active for pr in plan.sequential(i, lo, hi)]
-                run_round(by_id((plan.pairs if first else []) + step))
-                first = False
-                active = [i for i in active if verified(i, hi)]
-            if first:
-                run_round(by_id(plan.pairs))
-        stats["pairs_skipped"] = upper - stats["pairs"]
-        report_progress("match photos", stats["pairs"], stats["pairs"], "pairs")
-    finally:
-        db.close()
     return stats
 
 

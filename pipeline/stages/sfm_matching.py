@@ -1,5 +1,7 @@
-"""Exact nearest-neighbour matching of SIFT descriptors with COLMAP's rules, for the OpenCV
-front end (:mod:`pipeline.stages.sfm_frontend`).
+"""Matching for the OpenCV front end (:mod:`pipeline.stages.sfm_frontend`): exact
+nearest-neighbour matching of SIFT descriptors with COLMAP's rules, and :func:`match`, which
+matches the pairs of a :class:`~pipeline.stages.sfm_options.PairPlan` and verifies them with
+pycolmap.
 
 One photo against its partners at once: one matrix product of the uint8 descriptors (as
 float32) per block of up to :data:`MAX_BLOCK_CELLS` descriptor pairs, then per row and column
@@ -12,10 +14,21 @@ the angle ``acos(d1 . d2 / 512^2)`` at most :data:`MAX_DISTANCE`, Lowe's ratio
 from __future__ import annotations
 
 import threading
+from collections import OrderedDict, deque
+from collections.abc import Iterable, Iterator
+from concurrent.futures import ThreadPoolExecutor
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 from numba import njit
 from numpy.typing import NDArray
+from threadpoolctl import threadpool_limits
+
+from pipeline.progress import progress as report_progress
+from pipeline.stages import sfm_options
+from pipeline.stages.sfm_options import PairPlan, SfmOptions
 
 #: COLMAP's SIFT matching defaults (SiftMatchingOptions): angle between descriptors, ratio
 MAX_DISTANCE = 0.7
@@ -27,6 +40,10 @@ DESCRIPTOR_SCALE = 512.0
 #: descriptor pairs (rows x columns) of one matrix product; 16 M float32 = 64 MB per worker
 MAX_BLOCK_CELLS = 1 << 24
 
+#: pairs matched and verified between progress reports
+VERIFY_BLOCK = 64
+#: descriptors of this many photos are kept in memory while matching
+DESCRIPTOR_CACHE = 64
 #: lanes of the row search in :func:`_top2` (one AVX-512 register of float32)
 _LANES = 16
 
@@ -149,3 +166,206 @@ def match_block(d1: NDArray[np.float32], partners: list[NDArray[np.float32]]
         m = np.column_stack([rows[mutual], cols[mutual]]).astype(np.uint32)
         out.append(m[:MAX_NUM_MATCHES])
     return out
+
+
+def bounded_map(pool: ThreadPoolExecutor, fn: Any, items: Iterable[Any], ahead: int
+                 ) -> Iterator[Any]:
+    """``pool.map(fn, items)`` in order, taking the next item only when at most ``ahead``
+    results wait (memory stays bounded when the consumer is slower than the workers)."""
+    pending: deque[Any] = deque()
+    for item in items:
+        pending.append(pool.submit(fn, item))
+        if len(pending) > ahead:
+            yield pending.popleft().result()
+    while pending:
+        yield pending.popleft().result()
+
+
+def image_table(db_path: Path) -> list[tuple[int, str, int, int]]:
+    """(image id, name, camera width, camera height) of every image in the database."""
+    import pycolmap  # heavy: imported where it is used
+
+    db = pycolmap.Database.open(str(db_path))
+    try:
+        cams = {c.camera_id: c for c in db.read_all_cameras()}
+        rows = [(int(im.image_id), im.name, int(cams[im.camera_id].width),
+                 int(cams[im.camera_id].height)) for im in db.read_all_images()]
+    finally:
+        db.close()
+    return sorted(rows)
+
+
+class _PerImage:
+    """Per image arrays read from the database as needed, the most recent ``capacity`` kept:
+    descriptors as float32 (n, 128), keypoint positions as float64 (n, 2)."""
+
+    def __init__(self, db: Any, what: str, capacity: int = DESCRIPTOR_CACHE) -> None:
+        self.db = db
+        self.what = what
+        self.capacity = capacity
+        self.items: OrderedDict[int, NDArray[Any]] = OrderedDict()
+
+    def get(self, image_id: int) -> NDArray[Any]:
+        if image_id in self.items:
+            self.items.move_to_end(image_id)
+            return self.items[image_id]
+        if self.what == "descriptors":
+            d = np.ascontiguousarray(self.db.read_descriptors(image_id).data, dtype=np.float32)
+            if d.ndim != 2 or d.shape[0] == 0 or d.shape[1] != 128:
+                d = np.zeros((0, 128), np.float32)
+        else:
+            k = np.asarray(self.db.read_keypoints(image_id))
+            d = (np.ascontiguousarray(k[:, :2], dtype=np.float64) if k.ndim == 2 and len(k)
+                 else np.zeros((0, 2), np.float64))
+        self.items[image_id] = d
+        while len(self.items) > self.capacity:
+            self.items.popitem(last=False)
+        return d
+
+
+def _tasks(pairs: list[tuple[int, int]], sizes: dict[int, int]
+           ) -> Iterator[tuple[int, list[int]]]:
+    """The pairs grouped by their first photo, in order, each group cut so that one matrix
+    product stays within MAX_BLOCK_CELLS."""
+    i = 0
+    while i < len(pairs):
+        a = pairs[i][0]
+        group: list[int] = []
+        cells = 0
+        while i < len(pairs) and pairs[i][0] == a:
+            b = pairs[i][1]
+            c = sizes[a] * sizes[b]
+            if group and cells + c > MAX_BLOCK_CELLS:
+                break
+            group.append(b)
+            cells += c
+            i += 1
+        yield a, group
+
+
+def verification_options(seed: int) -> Any:
+    """COLMAP's two-view geometry options (its defaults), RANSAC seeded: the verification of a
+    pair does not depend on threads or on the other pairs."""
+    import pycolmap  # heavy: imported where it is used
+
+    opt = pycolmap.TwoViewGeometryOptions()
+    opt.ransac.random_seed = int(seed)
+    return opt
+
+
+@contextmanager
+def _blas_single_threaded() -> Iterator[None]:
+    """Every BLAS loaded in the process (numpy's and scipy's OpenBLAS are two libraries) on one
+    thread while the matcher's own workers run, each a product at a time: two BLAS threads per
+    worker only spin against each other (on the walk, 2 workers: matching 6.5 s wall for 12.7
+    CPU s with numpy's BLAS left at 2 threads)."""
+    with threadpool_limits(limits=1, user_api="blas"):
+        yield
+
+
+def match(db_path: Path, plan: PairPlan | list[tuple[str, str]], options: SfmOptions,
+          work: Path) -> dict:
+    """Match the pairs and verify them, on ``options.threads`` workers (inline on one): a task
+    is one photo against its partners (:func:`match_block`), then each pair through pycolmap's
+    ``estimate_two_view_geometry`` (the routine ``pycolmap.verify_matches`` runs, with its
+    default options and a seeded RANSAC).  This thread reads the inputs and writes the matches
+    and two-view geometries, in pair order.  Progress every :data:`VERIFY_BLOCK` pairs.
+
+    ``plan``: the pairs, or a :class:`~pipeline.stages.sfm_options.PairPlan` whose sequential
+    pairs are matched in rounds, one step of offsets each, a photo's next step only while the
+    farthest pair of its last step was verified (a pair's result depends only on the pair, so
+    which pairs are matched does not depend on threads either).  ``work`` is unused (the
+    pycolmap matcher's pair lists go there).  Returns counts."""
+    import pycolmap  # heavy: imported where it is used
+
+    del work
+    if not isinstance(plan, PairPlan):
+        plan = PairPlan("given", list(plan))
+    ids = {name: image_id for image_id, name, _, _ in image_table(db_path)}
+
+    def by_id(name_pairs: list[tuple[str, str]]) -> list[tuple[int, int]]:
+        return [(min(ids[a], ids[b]), max(ids[a], ids[b]))
+                for a, b in name_pairs if a in ids and b in ids and a != b]
+
+    upper = len(set(by_id(plan.all_pairs())))
+    report_progress("match photos", 0, upper, "pairs")
+    vopt = verification_options(options.seed)
+    stats = {"pairs": 0, "raw_matches": 0, "verified_pairs": 0, "inlier_matches": 0,
+             "pairs_skipped": 0}
+    inliers: dict[tuple[int, int], int] = {}
+    db = pycolmap.Database.open(str(db_path))
+    try:
+        cameras = {c.camera_id: c for c in db.read_all_cameras()}
+        camera_of = {im.image_id: cameras[im.camera_id] for im in db.read_all_images()}
+        sizes = {i: db.num_keypoints_for_image(i) for i in camera_of}
+        descriptors = _PerImage(db, "descriptors")
+        keypoints = _PerImage(db, "keypoints")
+        workers = max(1, options.threads)
+
+        def task(a: int, bs: list[int]) -> tuple[Any, ...]:
+            """A task's inputs, read here (one thread uses the database)."""
+            return (a, bs, descriptors.get(a), [descriptors.get(b) for b in bs],
+                    keypoints.get(a), [keypoints.get(b) for b in bs],
+                    camera_of[a], [camera_of[b] for b in bs])
+
+        def solve(t: tuple[Any, ...]) -> tuple[int, list[int], list[Any], list[Any]]:
+            """Match one photo against its partners, then verify each pair (pycolmap releases
+            the GIL while it estimates, so the workers verify in parallel)."""
+            a, bs, d_a, d_bs, k_a, k_bs, c_a, c_bs = t
+            found = match_block(d_a, d_bs)
+            tvgs = [pycolmap.estimate_two_view_geometry(c_a, k_a, c_b, k_b, m, vopt)
+                    for m, k_b, c_b in zip(found, k_bs, c_bs, strict=True)]
+            return a, bs, found, tvgs
+
+        def results(tasks: list[tuple[int, list[int]]]
+                    ) -> Iterator[tuple[int, list[int], list[Any], list[Any]]]:
+            if workers == 1:
+                for a, bs in tasks:
+                    yield solve(task(a, bs))
+                return
+            with ThreadPoolExecutor(max_workers=workers) as pool:
+                yield from bounded_map(pool, solve, (task(a, bs) for a, bs in tasks),
+                                        2 * workers + 2)
+
+        def run_round(pairs: list[tuple[int, int]]) -> None:
+            pairs = sorted(set(pairs) - inliers.keys())
+            for a, bs, found, tvgs in results(list(_tasks(pairs, sizes))):
+                with pycolmap.DatabaseTransaction(db):
+                    for b, m, tvg in zip(bs, found, tvgs, strict=True):
+                        db.write_matches(a, b, m)
+                        db.write_two_view_geometry(a, b, tvg)
+                        n_in = len(tvg.inlier_matches)
+                        inliers[(a, b)] = n_in
+                        stats["raw_matches"] += int(len(m))
+                        stats["inlier_matches"] += n_in
+                        stats["verified_pairs"] += int(n_in >= vopt.min_num_inliers)
+                before = stats["pairs"]
+                stats["pairs"] += len(bs)
+                if stats["pairs"] // VERIFY_BLOCK > before // VERIFY_BLOCK:
+                    report_progress("match photos", stats["pairs"], upper, "pairs")
+
+        def verified(i: int, d: int) -> bool:
+            if i + d >= len(plan.sequence):
+                return False
+            a, b = plan.sequence[i], plan.sequence[i + d]
+            if a not in ids or b not in ids:
+                return False
+            key = (min(ids[a], ids[b]), max(ids[a], ids[b]))
+            return inliers.get(key, 0) >= max(vopt.min_num_inliers,
+                                              sfm_options.SEQUENTIAL_GO_ON_INLIERS)
+
+        with _blas_single_threaded():
+            active = list(range(len(plan.sequence)))
+            first = True
+            for lo, hi in plan.steps():
+                step = [pr for i in active for pr in plan.sequential(i, lo, hi)]
+                run_round(by_id((plan.pairs if first else []) + step))
+                first = False
+                active = [i for i in active if verified(i, hi)]
+            if first:
+                run_round(by_id(plan.pairs))
+        stats["pairs_skipped"] = upper - stats["pairs"]
+        report_progress("match photos", stats["pairs"], stats["pairs"], "pairs")
+    finally:
+        db.close()
+    return stats

@@ -373,12 +373,16 @@ def test_sfm_with_the_opencv_front_end_registers_the_walk(tmp_path):
     res = sfm.run(WALK, names, tmp_path / "a", opt, geotags=geotags)
     assert res.names == names and not res.unregistered
     assert set(res.timings_s) == {"extract", "match", "map"}
+    # the pairs matched and verified, counted in the database (10 photos: every pair)
+    n_pairs = int(res.matching.split("; ")[1].split()[0])
+    assert res.matching.startswith("exhaustive; ") and n_pairs == 45, res.matching
     truth = {c["image"]: c["centre_enu_m"] for c in json.loads(TRUTH.read_text())["cameras"]}
     dst = np.array([truth[n] for n in res.names])
     s, R, t = umeyama(res.centres, dst)
     rmse = float(np.sqrt(np.mean(np.sum((s * res.centres @ R.T + t - dst) ** 2, axis=1))))
     assert rmse < 0.25, rmse  # metres, over a 25 m stretch (0.013 m when written)
     again = sfm.run(WALK, names, tmp_path / "b", opt, geotags=geotags)
+    assert again.matching == res.matching
     assert np.array_equal(again.centres, res.centres)
     assert np.array_equal(again.points_xyz, res.points_xyz)
     shutil.rmtree(tmp_path / "a")
@@ -481,3 +485,27 @@ def test_keypoints_are_where_colmaps_sift_finds_them(tmp_path):
         pts = np.array([kq.pt for kq in sift.detect(gray, None)]) + 0.5
         d_cv, _ = cKDTree(pts).query(k[:, :2])
         assert len(pts) < 0.9 * len(k) and np.mean(d_cv < 0.01) < np.mean(d < 0.01) - 0.1
+
+
+def test_cameras_imported_beside_the_features_make_the_same_database(tmp_path, monkeypatch):
+    """Large photos have their cameras made by pycolmap in a second process while the
+    features are computed: the database is the one made in line."""
+    names = NAMES[:3]
+    opt = sfm.SfmOptions(threads=2)
+    got = {}
+    for mode, least in (("inline", 10**15), ("beside", 0)):
+        monkeypatch.setattr(sfm_frontend, "CONCURRENT_IMPORT_MIN_PIXELS", least)
+        db = tmp_path / f"{mode}.db"
+        stats = sfm_frontend.extract(db, WALK, names, opt)
+        assert stats["concurrent_import"] == (mode == "beside") and stats["photos"] == 3
+        d = _db(db)
+        try:
+            got[mode] = ([_camera(c) for c in d.read_all_cameras()],
+                         {im.name: (im.image_id,
+                                    np.asarray(d.read_keypoints(im.image_id)).tobytes(),
+                                    d.read_descriptors(im.image_id).data.tobytes())
+                          for im in d.read_all_images()},
+                         len(d.read_all_pose_priors()))
+        finally:
+            d.close()
+    assert got["beside"] == got["inline"]
