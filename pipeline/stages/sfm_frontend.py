@@ -5,18 +5,21 @@ Extraction, per photo:
 
 * the cameras, images, frames and pose priors (EXIF GPS, gravity from the orientation flag) are
   made by ``pycolmap.import_images``, the same reader ``pycolmap.extract_features`` uses, so the
-  intrinsics (EXIF focal length, one camera per model/size) are COLMAP's own;
-* the JPEG is decoded reduced (``cv2.IMREAD_REDUCED_GRAYSCALE_2/4/8``: libjpeg scales the DCT,
+  intrinsics (EXIF focal length, one camera per model/size) are COLMAP's own (for large photos
+  in a second process, beside the features: it decodes every photo whole);
+* the JPEG is decoded reduced (``cv2.IMREAD_REDUCED_COLOR_2/4/8``: libjpeg scales the DCT,
   so a 12 MP photo is never decoded whole) by the largest factor that still gives at least the
   size COLMAP would extract at (``max_image_size`` on the long side, ``int(side * scale)`` as
-  COLMAP rounds), then area-resized to exactly that size;
+  COLMAP rounds), turned grey as COLMAP turns it (Rec. 709 luma), then area-resized to exactly
+  that size;
 * the EXIF orientation is ignored (``IMREAD_IGNORE_ORIENTATION``), as COLMAP does: its camera is
   the stored pixel grid (an Orientation 6 photo stored 3024x4032 has a 3024x4032 camera, its
   keypoints in stored pixels) and the flag only sets the pose prior's gravity direction;
-* ``cv2.SIFT_create`` with COLMAP's thresholds (peak 0.02/3, edge 10), capped at
-  ``max_num_features`` as COLMAP caps its own SIFT (:func:`colmap_selection`: detections, the
-  coarsest DoG levels first, two orientations each; OpenCV's ``nfeatures`` would cap
-  descriptors by response instead, 4,096 where COLMAP keeps ~6,300 on the Lund photos),
+* keypoints found as COLMAP's SIFT (VLFeat) finds them (:mod:`pipeline.stages.sfm_detect`,
+  :data:`DETECTOR`; OpenCV's ``SIFT.detect`` drops the extrema whose refinement does not settle
+  within 0.5 px), capped at ``max_num_features`` as COLMAP caps its own SIFT
+  (:func:`colmap_selection`: detections, the coarsest DoG levels first, two orientations each;
+  OpenCV's ``nfeatures`` would cap descriptors by response instead),
   descriptors computed unrounded (:mod:`pipeline.stages.sfm_sift`: OpenCV's own descriptor
   at the same keypoints, bit for bit once rounded, but OpenCV rounds it to integers before
   handing it out), then RootSIFT (L1-normalised, square root) quantised as COLMAP quantises its

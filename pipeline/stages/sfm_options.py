@@ -30,7 +30,7 @@ class SfmOptions:
     # matcher; pipeline.stages.sfm_frontend) or "colmap" (pycolmap's own extraction and
     # matcher); both write a COLMAP database that pycolmap's geometric verification and mapper
     # use.  "colmap" stays the default: the OpenCV front end (COLMAP's keypoints found as
-    # VLFeat finds them) is 3.3x faster on the sample walk with a 17 % lower camera RMSE, 2.7x
+    # VLFeat finds them) is 3.3x faster on the sample walk with a 15 % lower camera RMSE, 3.0x
     # on 12 MP photos, but registers fewer real photos (Lund: 26 of 29 against 28;
     # benchmarks/bench_frontend.py)
     extractor: str = option(
