@@ -252,12 +252,13 @@ def run(images_dir: Path, names: list[str], work_dir: Path, options: SfmOptions,
         cache.put("features", k_feat, db)
     if have_matches is None:
         t0 = time.perf_counter()
+        to_match = plan.all_pairs()
+        staged = " up to" if plan.overlap else ""
+        say(f"SfM: matching{staged} {len(to_match)} pairs of photos ({matching})")
         if options.extractor == "opencv":
-            say(f"SfM: matching up to {len(plan.all_pairs())} pairs of photos ({matching})")
             sfm_frontend.match(db, plan, options, work_dir)
         else:
-            say(f"SfM: matching {len(plan.all_pairs())} pairs of photos ({matching})")
-            _match(db, plan.all_pairs(), options, work_dir)
+            _match(db, to_match, options, work_dir)
         timings["match"] = time.perf_counter() - t0
         cache.put("matches", k_match, db)
     matched, verified = _pair_counts(db)

@@ -14,16 +14,17 @@ OpenCV setting changes either rule, so this module finds the keypoints itself:
 
 * the Gaussian scale space as OpenCV and VLFeat both build it (the image doubled with the
   "precise" upscale, sigma 1.6 at the base, :data:`LAYERS` layers per octave, each octave's
-  base every second pixel of the previous octave's layer ``LAYERS``; :mod:`pipeline.stages.
-  sfm_sift`), COLMAP's :data:`NUM_OCTAVES` octaves from the doubled one;
+  base every second pixel of the previous octave's layer ``LAYERS``:
+  :func:`pipeline.stages.sfm_sift.gaussian_levels`), COLMAP's :data:`NUM_OCTAVES` octaves from
+  the doubled one;
 * extrema of the difference of Gaussians over their 26 neighbours, at least 0.8 x the peak
   threshold (VLFeat's ``vl_sift_detect``), refined as VLFeat refines them (a 3 x 3 Newton step
   in x, y and scale; a move of one pixel while the offset exceeds 0.6, at most five; kept when
   the contrast exceeds the peak threshold, the edge score is below (r + 1)^2 / r and every
   offset is below 1.5);
-* orientations as OpenCV assigns them (36 bins, window 1.5 sigma, peaks within 80 % of the
-  highest), so that the keypoints are OpenCV keypoints in every convention the rest of the
-  front end uses (``pt``, ``size``, ``angle``, packed ``octave``).
+* orientations as VLFeat assigns them (36 bins filled bilinearly over a window of 1.5 sigma,
+  smoothed six times, peaks above 80 % of the highest), returned as OpenCV keypoints in every
+  convention the rest of the front end uses (``pt``, ``size``, ``angle``, packed ``octave``).
 
 The thresholds are COLMAP's (``SiftExtractionOptions``: peak 0.02 / 3 on grey levels 0-1,
 edge 10).
@@ -39,7 +40,7 @@ import numpy as np
 from numba import njit
 from numpy.typing import NDArray
 
-from pipeline.stages.sfm_sift import INIT_SIGMA, SIGMA, atan2_deg
+from pipeline.stages.sfm_sift import SIGMA, atan2_deg, gaussian_levels
 
 #: COLMAP's SiftExtractionOptions: octaves from the doubled image, layers per octave,
 #: the peak threshold (grey levels 0-1) and the edge threshold
@@ -60,40 +61,24 @@ MAX_OFFSET = 1.5
 def octaves(gray: NDArray[np.uint8], n_octaves: int = NUM_OCTAVES, layers: int = LAYERS
             ) -> Iterator[tuple[int, list[Any]]]:
     """The Gaussian scale space, one octave at a time: (octave, its ``layers + 3`` levels as
-    float32 grey levels 0-255), octave -1 the doubled image.  Built as
-    :func:`pipeline.stages.sfm_sift.gaussian_levels` builds its levels (the same blurs), with
-    the two extra levels per octave the difference of Gaussians needs; only one octave is held
-    (a 3200 px photo's doubled level is 120 MB)."""
-    import cv2  # heavy: imported where it is used
-
-    img = gray.astype(np.float32)
-    h, w = img.shape
-    m = np.array([[0.5, 0, 0], [0, 0.5, 0]], np.float32)
-    base = cv2.warpAffine(img, m, (2 * w, 2 * h), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
-                          borderMode=cv2.BORDER_REFLECT)
-    del img
-    sig_diff = math.sqrt(max(SIGMA * SIGMA - 4 * INIT_SIGMA * INIT_SIGMA, 0.01))
-    level: Any = cv2.GaussianBlur(base, (0, 0), sig_diff, sigmaY=sig_diff)
-    del base
-    k = 2.0 ** (1.0 / layers)
-    sig = [SIGMA] + [math.sqrt((SIGMA * k ** i) ** 2 - (SIGMA * k ** (i - 1)) ** 2)
-                     for i in range(1, layers + 3)]
-    for o in range(n_octaves):
-        if level.shape[0] < 8 or level.shape[1] < 8:
-            return
-        levels: list[Any] = [level]
-        for i in range(1, layers + 3):
-            levels.append(cv2.GaussianBlur(levels[-1], (0, 0), sig[i], sigmaY=sig[i]))
-        yield o - 1, levels
-        ph, pw = levels[layers].shape  # the next octave's base
-        level = np.ascontiguousarray(levels[layers][:ph // 2 * 2:2, :pw // 2 * 2:2])
-        del levels
+    float32 grey levels 0-255), octave -1 the doubled image, octaves of at least 8 px: the
+    levels of :func:`pipeline.stages.sfm_sift.gaussian_levels` with the two extra levels per
+    octave the difference of Gaussians needs.  Only one octave is held (a 3200 px photo's
+    doubled level is 120 MB)."""
+    side = 2 * min(gray.shape)  # the doubled image's; each octave halves it (rounding down)
+    n = sum(1 for o in range(n_octaves) if side >> o >= 8)
+    levels: list[Any] = []
+    for o, i, level in gaussian_levels(gray, n, layers, True, top=layers + 2):
+        levels.append(level)
+        if i == layers + 2:
+            yield o, levels
+            levels = []
 
 
 @njit(cache=True, nogil=True, fastmath=False)
 def _solve3(a, g):  # pragma: no cover
     """x with a x = -g (3 x 3, Gaussian elimination with partial pivoting, as VLFeat); zeros
-    when a is singular."""
+    when a is singular (no step)."""
     m = np.empty((3, 4))
     for i in range(3):
         for j in range(3):
@@ -107,7 +92,7 @@ def _solve3(a, g):  # pragma: no cover
                 best = abs(m[i, j])
                 p = i
         if best < 1e-10:
-            return np.zeros(3), False
+            return np.zeros(3)
         if p != j:
             for c in range(4):
                 t = m[j, c]
@@ -123,7 +108,7 @@ def _solve3(a, g):  # pragma: no cover
         for c in range(i + 1, 3):
             s -= m[i, c] * x[c]
         x[i] = s / m[i, i]
-    return x, True
+    return x
 
 
 @njit(cache=True, nogil=True, inline="always")
@@ -178,7 +163,7 @@ def _extrema(dog, threshold, edge, out):  # pragma: no cover
                                                 - dog[s - 1, y, x + 1] - dog[s + 1, y, x - 1])
                     a[1, 2] = a[2, 1] = 0.25 * (dog[s + 1, y + 1, x] + dog[s - 1, y - 1, x]
                                                 - dog[s - 1, y + 1, x] - dog[s + 1, y - 1, x])
-                    b, _ok = _solve3(a, g)
+                    b = _solve3(a, g)
                     mx = 0
                     if b[0] > MOVE_OFFSET and x < w - 2:
                         mx = 1

@@ -368,7 +368,7 @@ def extract(db_path: Path, images_dir: Path, names: list[str], options: SfmOptio
         return pycolmap.Database.open(str(db_path))
 
     try:
-        if db is None and not concurrent:
+        if not concurrent:
             db = open_db()
         work = [(n, table[n][1], table[n][2]) for n in names if n in table] if not concurrent \
             else [(n, *size) for n in names if (size := sizes[n]) is not None]

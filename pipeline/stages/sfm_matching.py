@@ -17,7 +17,6 @@ import threading
 from collections import OrderedDict, deque
 from collections.abc import Iterable, Iterator
 from concurrent.futures import ThreadPoolExecutor
-from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -253,16 +252,6 @@ def verification_options(seed: int) -> Any:
     return opt
 
 
-@contextmanager
-def _blas_single_threaded() -> Iterator[None]:
-    """Every BLAS loaded in the process (numpy's and scipy's OpenBLAS are two libraries) on one
-    thread while the matcher's own workers run, each a product at a time: two BLAS threads per
-    worker only spin against each other (on the walk, 2 workers: matching 6.5 s wall for 12.7
-    CPU s with numpy's BLAS left at 2 threads)."""
-    with threadpool_limits(limits=1, user_api="blas"):
-        yield
-
-
 def match(db_path: Path, plan: PairPlan | list[tuple[str, str]], options: SfmOptions,
           work: Path) -> dict:
     """Match the pairs and verify them, on ``options.threads`` workers (inline on one): a task
@@ -273,9 +262,9 @@ def match(db_path: Path, plan: PairPlan | list[tuple[str, str]], options: SfmOpt
 
     ``plan``: the pairs, or a :class:`~pipeline.stages.sfm_options.PairPlan` whose sequential
     pairs are matched in rounds, one step of offsets each, a photo's next step only while the
-    farthest pair of its last step was verified (a pair's result depends only on the pair, so
-    which pairs are matched does not depend on threads either).  ``work`` is unused (the
-    pycolmap matcher's pair lists go there).  Returns counts."""
+    farthest pair of its last step had ``SEQUENTIAL_GO_ON_INLIERS`` inliers (a pair's result
+    depends only on the pair, so which pairs are matched does not depend on threads either).
+    ``work`` is unused (the pycolmap matcher's pair lists go there).  Returns counts."""
     import pycolmap  # heavy: imported where it is used
 
     del work
@@ -344,26 +333,27 @@ def match(db_path: Path, plan: PairPlan | list[tuple[str, str]], options: SfmOpt
                 if stats["pairs"] // VERIFY_BLOCK > before // VERIFY_BLOCK:
                     report_progress("match photos", stats["pairs"], upper, "pairs")
 
-        def verified(i: int, d: int) -> bool:
+        go_on_inliers = max(vopt.min_num_inliers, sfm_options.SEQUENTIAL_GO_ON_INLIERS)
+
+        def goes_on(i: int, d: int) -> bool:
+            """Whether photo ``i``'s pair ``d`` photos on was matched with enough inliers."""
             if i + d >= len(plan.sequence):
                 return False
-            a, b = plan.sequence[i], plan.sequence[i + d]
-            if a not in ids or b not in ids:
-                return False
-            key = (min(ids[a], ids[b]), max(ids[a], ids[b]))
-            return inliers.get(key, 0) >= max(vopt.min_num_inliers,
-                                              sfm_options.SEQUENTIAL_GO_ON_INLIERS)
+            pair = by_id([(plan.sequence[i], plan.sequence[i + d])])
+            return bool(pair) and inliers.get(pair[0], 0) >= go_on_inliers
 
-        with _blas_single_threaded():
+        # one BLAS thread per worker (each runs one product at a time); every BLAS in the
+        # process, numpy's and scipy's being two: otherwise 2 workers ran 4 threads on 2 cores
+        with threadpool_limits(limits=1, user_api="blas"):
             active = list(range(len(plan.sequence)))
-            first = True
+            pending = plan.pairs  # the pairs matched whatever happens go with the first round
             for lo, hi in plan.steps():
-                step = [pr for i in active for pr in plan.sequential(i, lo, hi)]
-                run_round(by_id((plan.pairs if first else []) + step))
-                first = False
-                active = [i for i in active if verified(i, hi)]
-            if first:
-                run_round(by_id(plan.pairs))
+                run_round(by_id(pending + [pr for i in active
+                                           for pr in plan.sequential(i, lo, hi)]))
+                pending = []
+                active = [i for i in active if goes_on(i, hi)]
+            if pending:  # no sequential steps
+                run_round(by_id(pending))
         stats["pairs_skipped"] = upper - stats["pairs"]
         report_progress("match photos", stats["pairs"], stats["pairs"], "pairs")
     finally:

@@ -8,6 +8,7 @@ hands them to either.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import cached_property
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -106,8 +107,9 @@ class PairPlan:
     """The pairs of photos to match (:func:`pair_plan`): ``pairs`` every time; then, when
     ``overlap`` > 0, each photo of ``sequence`` (the capture order) against its next
     ``overlap`` photos, nearest first, :data:`SEQUENTIAL_STEP` at a time: a photo's next step
-    is matched only while the farthest pair of its previous step was verified.  With
-    ``overlap`` 0 every pair is in ``pairs``."""
+    is matched only while the farthest pair of its previous step had
+    :data:`SEQUENTIAL_GO_ON_INLIERS` inliers.  With ``overlap`` 0 every pair is in
+    ``pairs``."""
 
     how: str
     pairs: list[tuple[str, str]]
@@ -119,9 +121,13 @@ class PairPlan:
         step = SEQUENTIAL_STEP
         return [(lo, min(lo + step - 1, self.overlap)) for lo in range(1, self.overlap + 1, step)]
 
+    @cached_property
+    def _always(self) -> frozenset[tuple[str, str]]:
+        return frozenset(self.pairs)
+
     def sequential(self, i: int, lo: int, hi: int) -> list[tuple[str, str]]:
         """Photo ``i``'s sequential pairs at offsets ``lo``-``hi`` (those not in ``pairs``)."""
-        always = set(self.pairs)
+        always = self._always
         out = []
         for d in range(lo, hi + 1):
             if i + d < len(self.sequence):
@@ -184,7 +190,8 @@ def pair_plan(names: list[str], options: SfmOptions,
                 f", nearest first {SEQUENTIAL_STEP} at a time while the farthest has "
                 f"{SEQUENTIAL_GO_ON_INLIERS} inliers")
     how += ")"
-    pairs = set() if staged else {(i, i + d) for i in range(n) for d in offs if i + d < n}
+    seq = {(i, i + d) for i in range(n) for d in offs if i + d < n}
+    pairs = set() if staged else set(seq)
     if spatial:
         assert geotags is not None
         ll = np.array([geotags[i] for i in tagged], dtype=np.float64)
@@ -193,7 +200,6 @@ def pair_plan(names: list[str], options: SfmOptions,
         xy *= 6.371e6
         k = options.spatial_neighbours + 1
         _, nb = cKDTree(xy).query(xy, k=k)
-        seq = {(i, i + d) for i in range(n) for d in offs if i + d < n}
         before = len(pairs | seq)
         for a_i, row in enumerate(nb):
             for b_i in row[1:]:

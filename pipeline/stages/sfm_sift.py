@@ -36,13 +36,17 @@ DESCR_MAG_THR = 0.2
 
 
 def gaussian_levels(gray: NDArray[np.uint8], n_octaves: int, layers: int,
-                    precise_upscale: bool = True) -> Iterator[tuple[int, int, Any]]:
+                    precise_upscale: bool = True, top: int | None = None
+                    ) -> Iterator[tuple[int, int, Any]]:
     """OpenCV's Gaussian pyramid from the doubled image (octave -1), level by level:
-    (octave, layer, float32 grey levels 0-255) for layers 0 to ``layers`` of octaves -1 to
-    ``n_octaves - 2``.  Only the level being made and its predecessor are kept (a 12 MP photo's
+    (octave, layer, float32 grey levels 0-255) for layers 0 to ``top`` (default ``layers``;
+    the difference of Gaussians needs ``layers + 2``) of octaves -1 to ``n_octaves - 2``, each
+    octave's base every second pixel of the previous octave's layer ``layers``.  Only the
+    levels being made, their predecessor and the next octave's base are kept (a 12 MP photo's
     doubled level is 120 MB)."""
     import cv2  # heavy: imported where it is used
 
+    top = layers if top is None else top
     img = gray.astype(np.float32)
     h, w = img.shape
     base: Any
@@ -59,15 +63,19 @@ def gaussian_levels(gray: NDArray[np.uint8], n_octaves: int, layers: int,
     del base
     k = 2.0 ** (1.0 / layers)
     sig = [SIGMA] + [math.sqrt((SIGMA * k ** i) ** 2 - (SIGMA * k ** (i - 1)) ** 2)
-                     for i in range(1, layers + 1)]
+                     for i in range(1, top + 1)]
+    nxt = level
     for o in range(n_octaves):
         if o:  # the next octave's base: every second pixel of the previous layer ``layers``
-            ph, pw = level.shape
-            level = np.ascontiguousarray(level[:ph // 2 * 2:2, :pw // 2 * 2:2])
+            ph, pw = nxt.shape
+            level = np.ascontiguousarray(nxt[:ph // 2 * 2:2, :pw // 2 * 2:2])
         yield o - 1, 0, level
-        for i in range(1, layers + 1):
+        nxt = level
+        for i in range(1, top + 1):
             level = cv2.GaussianBlur(level, (0, 0), sig[i], sigmaY=sig[i])
             yield o - 1, i, level
+            if i == layers:
+                nxt = level
 
 
 #: OpenCV's fastAtan2 polynomial (degrees, error below 0.01 degrees)
@@ -249,13 +257,11 @@ def descriptors(gray: NDArray[np.uint8], octave: NDArray[np.int64], xy: NDArray[
             continue
         res = np.empty((len(sel), out.shape[1]), np.float32)
         use_maps = len(sel) * GRADIENT_MAP_PIXELS_PER_KEYPOINT >= img.size
+        shape = img.shape if use_maps else (1, 1)  # the maps, or stand-ins never read
+        mag, ang = np.zeros(shape, np.float32), np.zeros(shape, np.float64)
         if use_maps:
-            mag = np.zeros(img.shape, np.float32)
-            ang = np.zeros(img.shape, np.float64)
             _gradients(img, mag, ang)
-        else:
-            mag = ang = np.zeros((1, 1), np.float32)
-        _describe(img, mag, ang.astype(np.float64, copy=False), use_maps,
+        _describe(img, mag, ang, use_maps,
                   np.ascontiguousarray(xy[sel] * scale[sel, None]),
                   np.ascontiguousarray(ori[sel]), np.ascontiguousarray(size[sel] * scale[sel] / 2),
                   res)
