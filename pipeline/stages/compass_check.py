@@ -34,7 +34,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from fusion_core import Headings
-from fusion_core.rotation import heading_of
+from fusion_core.rotation import heading_of, wrap_angle
+from pipeline.stages.fix_check import CORRELATION_SIGNIFICANCE
 from pipeline.stages.fuse_types import FuseResult, FusionEngine
 
 #: the motion's heading is a reference for the compass where its sigma is within this, degrees
@@ -62,10 +63,11 @@ class CompassOffset:
     def sigma_factor(self) -> float:
         """How much wider each compass node's sigma must be for readings that are not
         independent: sqrt((1 + rho) / (1 - rho)) where the residuals' lag-1 autocorrelation
-        rho exceeds 2 / sqrt(n), at most sqrt(n) (the whole log one reading); else 1."""
+        rho exceeds 2 / sqrt(n) (as the fixes' check counts it), at most sqrt(n) (the whole
+        log one reading); else 1."""
         n = max(self.samples, 1)
         rho = self.correlation
-        if rho <= 2.0 / math.sqrt(n):
+        if rho <= CORRELATION_SIGNIFICANCE / math.sqrt(n):
             return 1.0
         return min(math.sqrt((1.0 + rho) / max(1.0 - rho, 1e-12)), math.sqrt(n))
 
@@ -92,10 +94,6 @@ class CompassOffset:
                 "a magnetic mount or case); its mean offset was taken out")
 
 
-def _wrap(a: np.ndarray) -> np.ndarray:
-    return (a + np.pi) % (2.0 * np.pi) - np.pi
-
-
 def compass_offset(motion: FuseResult, compass: Headings, t0: float) -> CompassOffset | None:
     """The compass's offset from ``motion`` (a fusion without the compass; compass times are
     seconds after ``t0``), or None where the motion's heading cannot serve as the reference
@@ -112,11 +110,11 @@ def compass_offset(motion: FuseResult, compass: Headings, t0: float) -> CompassO
     keep = inside & (sig <= math.radians(CHECK_MAX_SIGMA_DEG))
     if keep.sum() < CHECK_MIN_SAMPLES:
         return None
-    r = _wrap(np.asarray(compass.heading_rad, dtype=float)[keep] - ref[keep])
+    r = wrap_angle(np.asarray(compass.heading_rad, dtype=float)[keep] - ref[keep])
     centre = float(np.angle(np.mean(np.exp(1j * r))))
-    d = _wrap(r - centre)
-    off = _wrap(np.array(centre + float(np.median(d))))[()]
-    d = _wrap(r - off)
+    d = wrap_angle(r - centre)
+    off = wrap_angle(np.array(centre + float(np.median(d))))[()]
+    d = wrap_angle(r - off)
     # the residuals' spread without their outliers (a robust sigma), and their lag-1
     # autocorrelation: consecutive readings of a slowly changing field count as fewer
     spread = 1.4826 * float(np.median(np.abs(d)))
@@ -133,7 +131,7 @@ def corrected(compass: Headings, offset: CompassOffset) -> Headings:
     """The compass headings with their offset taken out where it is significant, and their
     sigmas widened for the readings' correlation (:attr:`CompassOffset.sigma_factor`)."""
     shift = offset.offset_rad if offset.significant else 0.0
-    return Headings(compass.t_s, _wrap(np.asarray(compass.heading_rad) - shift),
+    return Headings(compass.t_s, wrap_angle(np.asarray(compass.heading_rad) - shift),
                     np.asarray(compass.sigma_rad) * offset.sigma_factor, compass.outlier_prob)
 
 
