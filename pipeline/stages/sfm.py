@@ -19,7 +19,8 @@ import json
 import logging
 import shutil
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager, nullcontext
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -78,6 +79,24 @@ def quiet_pycolmap() -> None:
         pycolmap.logging.minloglevel = 2
     except AttributeError:  # pragma: no cover - older pycolmap
         pass
+
+
+@contextmanager
+def pycolmap_errors_silenced() -> Iterator[None]:
+    """pycolmap logs nothing below FATAL inside the block: for attempts whose failure fusemap
+    expects and reports itself (a spread initial pair the mapper cannot start from)."""
+    import pycolmap  # heavy: imported where it is used
+
+    try:
+        before = pycolmap.logging.minloglevel
+    except AttributeError:  # pragma: no cover - older pycolmap
+        yield
+        return
+    pycolmap.logging.minloglevel = 3
+    try:
+        yield
+    finally:
+        pycolmap.logging.minloglevel = before
 
 
 def _pair_counts(db: Path) -> tuple[int, int]:
@@ -379,8 +398,11 @@ def _map(db: Path, images_dir: Path, out: Path, options: SfmOptions, seed: int,
 
     report_progress("register photos", 0, n, "photos")
     try:
-        return pycolmap.incremental_mapping(db, images_dir, out, options=iopt,
-                                            next_image_callback=next_image)
+        # from a given pair, "Failed to create any sparse model" is one start fewer, which
+        # the caller reports: COLMAP's own error line would read as a failure of the run
+        with pycolmap_errors_silenced() if init_pair is not None else nullcontext():
+            return pycolmap.incremental_mapping(db, images_dir, out, options=iopt,
+                                                next_image_callback=next_image)
     except (RuntimeError, ValueError) as e:
         if init_pair is None:
             raise

@@ -815,3 +815,28 @@ def test_the_mapper_also_starts_from_initial_pairs_spread_over_the_photos(handhe
     assert sfm.spread_initial_pairs(db, names, 0, 30) == []
     assert sfm.spread_initial_pairs(db, names, 2, 10**6) == []  # none verified that well
     assert "the best of 3 starts" in res.mapping  # one seed + the two spread pairs
+
+
+def test_a_spread_initial_pair_that_cannot_start_leaves_no_colmap_error_line(handheld_set,
+                                                                              tmp_path, capfd):
+    """The mapper's "Failed to create any sparse model" from a given pair is a start fewer,
+    which sfm reports itself: COLMAP's own error line (glog, on fd 2) stays out of the
+    terminal, and the log level is restored after."""
+    import pycolmap
+
+    from pipeline.stages import sfm
+
+    _, _, res, folder, _ = handheld_set
+    db = folder / "work" / "database.db"
+    d = pycolmap.Database.open(str(db))
+    ids = sorted(im.image_id for im in d.read_all_images())
+    d.close()
+    sfm.quiet_pycolmap()
+    capfd.readouterr()
+    # a pair asked to have more inliers than any pair has: no model from it
+    opts = sfm.SfmOptions(threads=1, init_min_num_inliers=10**6)
+    models = sfm._map(db, folder / "sfm" / "images", tmp_path / "map", opts, 0, len(ids),
+                      (ids[0], ids[1]))
+    assert models == {}
+    assert "Failed to create" not in capfd.readouterr().err
+    assert pycolmap.logging.minloglevel == 2
