@@ -383,9 +383,9 @@ def residual_stats(residuals: Mapping[str, Mapping[str, Any]]) -> list[list[str]
 
 # --- cloud views ---------------------------------------------------------------------------------
 
-def view_images(out_dir: Path) -> tuple[list[tuple[str, str]], list[str]]:
-    """[(view, html)] of the top and side views of cloud.ply, and the warnings."""
-    images: list[tuple[str, str]] = []
+def view_images(out_dir: Path) -> tuple[list[tuple[str, str, str]], list[str]]:
+    """[(view, caption, html)] of the top and side views of cloud.ply, and the warnings."""
+    images: list[tuple[str, str, str]] = []
     notes: list[str] = []
     try:
         scene = view_scene.load_scene(out_dir)
@@ -406,7 +406,8 @@ def view_images(out_dir: Path) -> tuple[list[tuple[str, str]], list[str]]:
                 with contextlib.suppress(Exception):
                     extent = _view_extent(scene, name, w, h)
             try:
-                images.append((name, _view_html(name, data, extent, used)))
+                images.append((name, _view_caption(name, scene),
+                               _view_html(name, data, extent, used, _view_xlabel(name, scene))))
             except Exception as e:  # noqa: BLE001
                 notes.append(f"cloud {name} view not embedded: {e}")
     return images, notes
@@ -417,15 +418,32 @@ def _view_extent(scene: Any, name: str, w: int, h: int) -> tuple[float, float, f
     :func:`pipeline.outputs.view_scene.view_setup` places open3d's camera."""
     lo, hi = scene.bounds()
     shift = (lo + hi) / 2
-    setup = view_scene.view_setup(scene.fit_points() - shift, name, w / h)
+    bearing = scene.side_bearing_deg()
+    setup = view_scene.view_setup(scene.fit_points() - shift, name, w / h, bearing)
     c = setup.centre + shift
     half_w = setup.half_h * w / h
-    a, b = (0, 1) if name == "top" else (0, 2)
-    return (float(c[a] - half_w), float(c[a] + half_w), float(c[b] - setup.half_h),
-            float(c[b] + setup.half_h))
+    # the image's right: east, or the side view's right; its up: north, or up
+    right = view_scene.side_axes(bearing)[1] if name == "side" else np.array([1.0, 0.0, 0.0])
+    x, y = float(c @ right), float(c[1] if name == "top" else c[2])
+    return (x - half_w, x + half_w, y - setup.half_h, y + setup.half_h)
 
 
-def _view_html(name: str, png: bytes, extent, used: str) -> str:
+def _view_xlabel(name: str, scene: Any) -> str:
+    """The horizontal axis of an orthographic view: east, or the side view's right."""
+    if name != "side":
+        return "east (m)"
+    return view_scene.axis_words(scene.side_bearing_deg() + 90.0)
+
+
+def _view_caption(name: str, scene: Any) -> str:
+    if name == "top":
+        return "Top view, orthographic, north up."
+    b = scene.side_bearing_deg()
+    return (f"Side view, orthographic, looking {view_scene.bearing_words(b)} (across the "
+            f"cameras' long axis; {view_scene.bearing_words(b + 90.0)} to the right).")
+
+
+def _view_html(name: str, png: bytes, extent, used: str, xlabel: str = "east (m)") -> str:
     from matplotlib.image import imread  # heavy: only when a view is embedded
 
     data, mime = png, "image/png"
@@ -447,7 +465,7 @@ def _view_html(name: str, png: bytes, extent, used: str) -> str:
         ax.imshow(img, extent=extent, interpolation="none", origin="upper")
         ax.set_aspect("equal")
         ax.grid(False)
-        ax.set_xlabel("east (m)")
+        ax.set_xlabel(xlabel)
         ax.set_ylabel("north (m)" if name == "top" else "up (m)")
         svg = svg_element(fig, f"view-{name}", f"{name} view of the point cloud")
     if mime != "image/png":  # the same pixels, smaller: swap the embedded image's data

@@ -458,11 +458,9 @@ def render_report_html(out_dir: Path | str, report: Mapping[str, Any], *,
         imgs, vnotes = view_images(out_dir)
         notes.extend(vnotes)
         if imgs:
-            caps = {"top": "Top view, orthographic, north up.",
-                    "side": "Side view, orthographic, looking north (east to the right)."}
-            body = "".join(f"<h3>{_esc(name)}</h3><p class=\"caption\">{caps.get(name, '')} "
+            body = "".join(f"<h3>{_esc(name)}</h3><p class=\"caption\">{_esc(cap)} "
                            "Cloud points in their colours, cameras as red frusta joined in time "
-                           f"order.</p>\n{h}" for name, h in imgs)
+                           f"order.</p>\n{h}" for name, cap, h in imgs)
             add("cloud", "Point cloud", body)
         else:
             add("cloud", "Point cloud",

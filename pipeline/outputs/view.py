@@ -3,7 +3,8 @@
 
 ``view.png`` (``render_png(..., view="panels")``) is one image of three panels
 (`panel_layout`): the perspective view (from the south-west, above) on the left, the top view
-(orthographic, north up) on its right and the side view (orthographic, looking north) along the
+(orthographic, north up) on its right and the side view (orthographic, looking across the
+cameras' long horizontal axis, north when they have none, `Scene.side_bearing_deg`) along the
 bottom, each labelled, the orthographic ones with a scale bar.  The frusta are sized to the scene
 (`Scene.frustum_depth_m`): a fraction of the cloud's robust extent, of the cameras' spread and
 of the spacing between neighbouring cameras, so that they never swamp the cloud, whether it is
@@ -38,9 +39,12 @@ from pipeline.outputs.atomic import atomic_write
 from pipeline.outputs.view_scene import (
     VIEW_MARGIN,
     Scene,
+    axis_words,
+    bearing_words,
     frustum_lines,
     load_scene,
     point_colours,
+    side_axes,
     view_setup,
 )
 
@@ -62,7 +66,7 @@ MIN_PANELS_PX = 64
 #: colour of the panels' labels and scale bars
 LABEL_RGB = (0.2, 0.2, 0.2)
 PANEL_LABELS = {"perspective": "perspective (from the south-west)", "top": "top (north up)",
-                "side": "side (looking north)"}
+                "side": "side (looking {bearing})"}
 BACKENDS = ("auto", "open3d", "matplotlib")
 #: width of the frustum and track lines, pixels
 LINE_WIDTH_PX = 2.0
@@ -109,7 +113,8 @@ def _render_open3d(scene: Scene, width: int, height: int, view: str,
 
     lo, hi = scene.bounds()
     shift = (lo + hi) / 2
-    setup = view_setup(scene.fit_points() - shift, view, width / height)
+    setup = view_setup(scene.fit_points() - shift, view, width / height,
+                       scene.side_bearing_deg())
 
     previous = o3d.utility.get_verbosity_level()
     o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
@@ -182,19 +187,26 @@ def _render_matplotlib(scene: Scene, width: int, height: int, view: str,
         ax.set_ylabel("north (m)")
         ax.set_zlabel("up (m)")
     else:
-        a, b = (0, 1) if view == "top" else (0, 2)
+        # image axes: east and north, or (side view) its right and up
+        bearing = scene.side_bearing_deg()
+        right = side_axes(bearing)[1] if view == "side" else np.array([1.0, 0.0, 0.0])
+        vert = np.array([0.0, 1.0, 0.0] if view == "top" else [0.0, 0.0, 1.0])
+        basis = np.column_stack([right, vert])
+        p2, c2, f2 = xyz @ basis, cam @ basis, pts @ basis
         ax = fig.add_subplot()
-        ax.scatter(xyz[:, a], xyz[:, b], c=colours, s=s, linewidths=0)
-        ax.plot(cam[:, a], cam[:, b], "^-", color=CAMERA_RGB, ms=5)
+        ax.scatter(p2[:, 0], p2[:, 1], c=colours, s=s, linewidths=0)
+        ax.plot(c2[:, 0], c2[:, 1], "^-", color=CAMERA_RGB, ms=5)
         if len(cam):  # optical axes
             k = scene.frustum_depth_m()
-            z = scene.world_from_camera[:, :, 2]
-            ax.quiver(cam[:, a], cam[:, b], z[:, a] * k, z[:, b] * k, color=CAMERA_RGB,
+            z = scene.world_from_camera[:, :, 2] @ basis
+            ax.quiver(c2[:, 0], c2[:, 1], z[:, 0] * k, z[:, 1] * k, color=CAMERA_RGB,
                       angles="xy", scale_units="xy", scale=1.0)
-        ax.set_xlim(lo[a], hi[a])
-        ax.set_ylim(lo[b], hi[b])
+        lo2, hi2 = f2.min(axis=0), f2.max(axis=0)
+        pad2 = np.maximum(hi2 - lo2, 1e-3) * VIEW_MARGIN / 2
+        ax.set_xlim(lo2[0] - pad2[0], hi2[0] + pad2[0])
+        ax.set_ylim(lo2[1] - pad2[1], hi2[1] + pad2[1])
         ax.set_aspect("equal", adjustable="box")
-        ax.set_xlabel("east (m)")
+        ax.set_xlabel(axis_words(bearing + 90.0) if view == "side" else "east (m)")
         ax.set_ylabel("north (m)" if view == "top" else "up (m)")
     ax.set_title(f"fusemap {view} view (matplotlib fallback)")
     canvas.draw()
@@ -248,6 +260,11 @@ def _font(size: int) -> Any:
         return ImageFont.load_default()
 
 
+def panel_label(view: str, scene: Scene) -> str:
+    """A panel's label: the side view's names where it looks (`Scene.side_bearing_deg`)."""
+    return PANEL_LABELS[view].format(bearing=bearing_words(scene.side_bearing_deg()))
+
+
 def _annotate(image: NDArray[np.uint8], view: str, scene: Scene) -> NDArray[np.uint8]:
     """The panel's label (top left) and, on an orthographic view, a scale bar (bottom left)."""
     from PIL import Image, ImageDraw  # heavy: only when a panel is labelled
@@ -266,10 +283,11 @@ def _annotate(image: NDArray[np.uint8], view: str, scene: Scene) -> NDArray[np.u
         draw.rectangle((box[0] - 3, box[1] - 2, box[2] + 3, box[3] + 2), fill=paper)
         draw.text(xy, words, fill=ink, font=font)
 
-    text((pad, pad), PANEL_LABELS[view])
+    text((pad, pad), panel_label(view, scene))
     if view != "perspective":
         lo, hi = scene.bounds()
-        setup = view_setup(scene.fit_points() - (lo + hi) / 2, view, w / h)
+        setup = view_setup(scene.fit_points() - (lo + hi) / 2, view, w / h,
+                           scene.side_bearing_deg())
         m_per_px = 2.0 * setup.half_h / h
         length = _nice_length(0.2 * w * m_per_px)
         bar = length / m_per_px
@@ -327,7 +345,8 @@ def render_png(source: Path | str | Sequence[Path | str], png_path: Path | str, 
             ``PANELS_SIZE_PX`` for the panels, ``SINGLE_VIEW_SIZE_PX`` for one view.
         view: ``"panels"`` (the three views below in one image, `panel_layout`: view.png),
             ``"perspective"`` (from the south-west, above), ``"top"`` (orthographic, north up)
-            or ``"side"`` (orthographic, looking north, east to the right).
+            or ``"side"`` (orthographic, looking across the cameras' long horizontal axis,
+            `Scene.side_bearing_deg`; north when they have none).
         point_size_px: point diameter in pixels.
         backend: ``"open3d"`` (OffscreenRenderer; FusemapError if it cannot start),
             ``"matplotlib"``, or ``"auto"`` (open3d, else matplotlib with a warning).

@@ -32,6 +32,10 @@ BOUNDS_PERCENTILE = 2.0
 BOUNDS_MIN_POINTS = 200
 #: the view is fitted to at most this many cloud points
 MAX_FIT_POINTS = 100_000
+#: the side view looks across the cameras' long horizontal axis (`Scene.side_bearing_deg`) once
+#: their spread along it is this many times that across it; else (or without two cameras) it
+#: looks north
+SIDE_AXIS_MIN_RATIO = 1.5
 #: camera frustum depth (`Scene.frustum_depth_m`): at most these fractions of the cloud's
 #: robust extent (the diagonal of its FRUSTUM_CLOUD_PERCENTILE..100-FRUSTUM_CLOUD_PERCENTILE
 #: box) and of the cameras' spread (the diagonal of their centres' box) ...
@@ -118,6 +122,27 @@ class Scene:
         if not terms:  # one camera and no cloud: nothing to compare it with
             return 1.0
         return max(min(terms), FRUSTUM_MIN_FRACTION * max(cloud, spread))
+
+    def side_bearing_deg(self) -> float:
+        """Where the side view looks, degrees clockwise from north in (-90, 90]: across the
+        camera centres' long horizontal axis (their principal axis, once their spread along
+        it is ``SIDE_AXIS_MIN_RATIO`` times that across), the northward of the two ways; 0
+        (north) when the cameras have no long axis.  A street walked north-south is seen along
+        its length, not end on.  Whole degrees, so that the label and the view agree."""
+        cam = self.camera_enu_m[:, :2]
+        if len(cam) < 2:
+            return 0.0
+        evals, evecs = np.linalg.eigh(np.cov((cam - cam.mean(axis=0)).T))
+        if evals[0] <= 0 and evals[1] <= 0:
+            return 0.0
+        if evals[1] < SIDE_AXIS_MIN_RATIO**2 * max(evals[0], 0.0):
+            return 0.0
+        a_e, a_n = evecs[:, 1]  # the long axis (east, north)
+        look_e, look_n = -a_n, a_e  # across it
+        if look_n < 0 or (look_n == 0 and look_e < 0):
+            look_e, look_n = -look_e, -look_n
+        b = float(round(math.degrees(math.atan2(look_e, look_n))))
+        return 90.0 if b <= -90.0 else b + 0.0
 
     def fit_points(self) -> NDArray[np.float64]:
         """What the view must show: cloud points within ``bounds()`` (at most ``MAX_FIT_POINTS``,
@@ -210,6 +235,32 @@ def point_colours(scene: Scene) -> NDArray[np.float64]:
     return colormaps["viridis"](t)[:, :3]
 
 
+def bearing_words(bearing_deg: float) -> str:
+    """A bearing (degrees clockwise from north) as a surveyor writes it: "north", "east",
+    "N 25° W", "S 40° E"."""
+    b = (float(bearing_deg) + 180.0) % 360.0 - 180.0  # (-180, 180]
+    b = 180.0 if b == -180.0 else b
+    named = {0.0: "north", 90.0: "east", 180.0: "south", -90.0: "west"}
+    if round(b) in named:
+        return named[round(b)]
+    ns, off = ("N", b) if abs(b) < 90 else ("S", 180.0 - b if b > 0 else -180.0 - b)
+    return f"{ns} {abs(off):.0f}° {'E' if (b > 0) else 'W'}"
+
+
+def axis_words(bearing_deg: float) -> str:
+    """A horizontal plot axis pointing toward a bearing: "east (m)", "toward N 65° E (m)"."""
+    w = bearing_words(bearing_deg)
+    return f"{w} (m)" if " " not in w else f"toward {w} (m)"
+
+
+def side_axes(bearing_deg: float) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """The side view's look direction and its image's right (ENU unit vectors) for a look
+    bearing in degrees clockwise from north: right = look x up (east when looking north)."""
+    b = math.radians(bearing_deg)
+    look = np.array([math.sin(b), math.cos(b), 0.0])
+    return look, np.cross(look, [0.0, 0.0, 1.0])
+
+
 @dataclass
 class ViewSetup:
     """A camera for the scene: ``eye`` looks at ``centre`` with ``up``; perspective with
@@ -231,12 +282,14 @@ class ViewSetup:
         return px * 2.0 * self.half_h  # P11 = 1 / half_h
 
 
-def view_setup(points: NDArray[np.float64], view: str, aspect: float) -> ViewSetup:
+def view_setup(points: NDArray[np.float64], view: str, aspect: float,
+               side_bearing_deg: float = 0.0) -> ViewSetup:
     """Camera placement for ``points`` (k, 3) (the scene, already shifted near the origin).
 
     "perspective" looks at the centre of their box from ``PERSPECTIVE_FROM`` and comes as close
     as it can with every point in the frame; "top" and "side" are orthographic and fit the box's
-    footprint. ``VIEW_MARGIN`` is left free around it."""
+    footprint, the side view looking toward ``side_bearing_deg`` (degrees clockwise from north;
+    `Scene.side_bearing_deg`). ``VIEW_MARGIN`` is left free around it."""
     lo, hi = points.min(axis=0), points.max(axis=0)
     centre = (lo + hi) / 2
     half = np.maximum((hi - lo) / 2, 1e-3) * (1 + VIEW_MARGIN)
@@ -265,9 +318,16 @@ def view_setup(points: NDArray[np.float64], view: str, aspect: float) -> ViewSet
     if view == "top":  # looking down, north up the image
         across, along, depth = half[0], half[1], half[2]
         toward_eye, up = np.array([0.0, 0.0, 1.0]), np.array([0.0, 1.0, 0.0])
-    else:  # "side": looking north from the south, up up the image
-        across, along, depth = half[0], half[2], half[1]
-        toward_eye, up = np.array([0.0, -1.0, 0.0]), np.array([0.0, 0.0, 1.0])
+    else:  # "side": looking toward the bearing, up up the image
+        look, right = side_axes(side_bearing_deg)
+        x, y = points @ right, points @ look
+        m = 1 + VIEW_MARGIN
+        across = max(float(np.ptp(x)) / 2, 1e-3) * m
+        along = half[2]
+        depth = max(float(np.ptp(y)) / 2, 1e-3) * m
+        centre = ((x.max() + x.min()) / 2 * right + (y.max() + y.min()) / 2 * look
+                  + np.array([0.0, 0.0, centre[2]]))
+        toward_eye, up = -look, np.array([0.0, 0.0, 1.0])
     dist = 2 * depth + 1.0
     return ViewSetup(centre, centre + dist * toward_eye, up, 0.0, max(along, across / aspect),
                       dist - depth - 0.5, dist + depth + 0.5)

@@ -319,3 +319,48 @@ def test_view_png_matplotlib_panels(out_dir, tmp_path, monkeypatch, caplog):
         assert view.render_png(out_dir, png, width=900, height=600) == "matplotlib"
     assert caplog.text.count("falling back") == 1  # once, not once a panel
     _check_image(png, 900, 600)
+
+
+def _street(tmp_path, bearing_deg: float):
+    """A street 100 m long toward ``bearing_deg`` (clockwise from north): a facade on each
+    side 6 m off, cameras every 5 m along its middle looking along it."""
+    rng = np.random.default_rng(5)
+    b = np.radians(bearing_deg)
+    along, across = np.array([np.sin(b), np.cos(b), 0.0]), np.array([np.cos(b), -np.sin(b), 0.0])
+    s = rng.uniform(0.0, 100.0, 20000)
+    side = rng.choice([-6.0, 6.0], s.size)
+    xyz = (s[:, None] * along + side[:, None] * across
+           + rng.uniform(0.0, 8.0, s.size)[:, None] * [0.0, 0.0, 1.0])
+    rgb = np.column_stack([np.full(s.size, 20), np.full(s.size, 120), np.full(s.size, 200)])
+    t = np.arange(0.0, 100.0, 5.0)
+    centres = t[:, None] * along + [0.0, 0.0, 1.5]
+    z = along
+    x = np.cross(z, [0.0, 0.0, 1.0])
+    R = np.tile(np.column_stack([x, np.cross(z, x), z]), (len(t), 1, 1))
+    return _write_scene(tmp_path, xyz, rgb.astype(np.uint8), centres, R)
+
+
+def test_side_view_looks_across_the_cameras_long_axis(tmp_path, out_dir, monkeypatch):
+    """A street walked toward N 20 W is seen from the side along its length (looking N 70 E,
+    the label says so), not end on as a view looking north would; cameras on a ring have no
+    long axis and the side view looks north."""
+    assert view_scene.load_scene(out_dir).side_bearing_deg() == 0.0
+    assert view.panel_label("side", view_scene.load_scene(out_dir)) == "side (looking north)"
+    for walk, look in ((-20.0, 70.0), (0.0, 90.0), (90.0, 0.0), (45.0, -45.0)):
+        scene = view_scene.load_scene(_street(tmp_path / f"s{walk:g}", walk))
+        assert scene.side_bearing_deg() == look, walk
+    folder = tmp_path / "s-20"
+    assert view.panel_label("side", view_scene.load_scene(folder)) == "side (looking N 70° E)"
+    # the cameras' 95 m lie across the image, not in its depth; looking north, 32 m would
+    scene = view_scene.load_scene(folder)
+    for bearing, spread in ((scene.side_bearing_deg(), 95.0), (0.0, 95.0 * np.sin(np.radians(20)))):
+        look, right = view_scene.side_axes(bearing)
+        assert np.ptp(scene.camera_enu_m @ right) == pytest.approx(spread, abs=0.5)
+        assert np.ptp(scene.camera_enu_m @ look) == pytest.approx(
+            np.sqrt(95.0**2 - spread**2), abs=0.5)
+        setup = view_scene.view_setup(scene.fit_points(), "side", 3.0, bearing)
+        assert setup.half_h * 3.0 >= spread / 2  # the panel holds them
+    _open3d_or_skip()
+    png = tmp_path / "street.png"
+    view.render_png(folder, png, width=1200, height=750, backend="open3d")
+    _check_image(png, 1200, 750)
