@@ -122,7 +122,7 @@ log = logging.getLogger(__name__)
 log.addHandler(logging.NullHandler())
 
 #: bump when the depth maps or the fused cloud change for the same inputs and options
-DENSE_VERSION = 1
+DENSE_VERSION = 2
 #: the undistorted workspace photos' longest side, in depth-map sizes
 UNDISTORT_SIZE_FACTOR = 2
 #: prepared photos (grey, on the map's grid) kept for the next photos' sources

@@ -58,8 +58,13 @@ MIN_TEXTURE = 0.01
 MAX_SCALE = 3.0
 #: pixels this many window radii from a textureless one (sky, fog) are dropped
 TEXTURELESS_MARGIN = 2.0
-#: a pixel needs at least this many usable source views
-MIN_VALID_VIEWS = 2
+#: a pixel needs at least this many usable source views: one.  A surface that only one source
+#: sees (walking forward, the near side of the street has left
+#: the frames ahead) is matched on it, and the fusion's check that other photos' maps agree
+#: (min_consistent_views) is what keeps a bad match out.  Against 2: the real Lund street
+#: 30,274 -> 43,811 points; the rendered walks 1.2-1.4x the points, 16-31 % more of the surface
+#: within 5 cm, the same median error and share within 3x of it (benchmarks/bench_dense.py)
+MIN_VALID_VIEWS = 1
 #: the geometric pass: cost weight per pixel of reprojection error, and its cap (COLMAP's
 #: geom_consistency_regularizer and geom_consistency_max_cost)
 GEOM_WEIGHT = 0.3
