@@ -24,8 +24,6 @@ COMPASS_DISAGREE_DEG = 45.0
 POSITION_RESIDUAL_WARN_FACTOR = 3.0
 #: the least prior sigma (m) of that test
 POSITION_RESIDUAL_MIN_SIGMA_M = 0.1
-#: an accelerometer vector shorter than this (g) is not compared
-MIN_ACCEL_G = 0.5
 
 
 @dataclass
@@ -131,9 +129,8 @@ def agreement(names: list[str], by_name: dict[str, Any], centres: NDArray[np.flo
     acc_deg, d_h, d_v = [], [], []
     for i, name in enumerate(names):
         m = by_name[name]
-        if m.accel_device_g is not None and np.linalg.norm(m.accel_device_g) > MIN_ACCEL_G:
-            a = sync.camera_from_device_for(m) @ np.asarray(m.accel_device_g, dtype=float)
-            a /= np.linalg.norm(a)
+        a = sync.up_from_accelerometer(m)
+        if a is not None:
             acc_deg.append(np.degrees(np.arccos(np.clip(a @ up_cam[i], -1.0, 1.0))))
         if m.lat_deg is not None and m.lon_deg is not None:
             e, n, u = pymap3d.geodetic2enu(m.lat_deg, m.lon_deg, m.alt_m or origin["h_m"],

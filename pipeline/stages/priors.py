@@ -27,7 +27,7 @@ from pipeline.simulate.drone import dji_heading_axis_camera, dji_up_camera
 from pipeline.stages.control_fit import ControlTargets
 from pipeline.stages.fusion_inputs import HORIZONTAL_ACCURACY_PER_SIGMA
 from pipeline.stages.georef import CameraPriors
-from pipeline.stages.timesync import TimeSync
+from pipeline.stages.timesync import FLAG_UP_CAMERA, TimeSync
 
 #: the paper's sigma of an orientation flag's up vector
 ORIENTATION_FLAG_SIGMA_RAD = float(np.radians(45.0))
@@ -44,15 +44,10 @@ GIMBAL_YAW_FLIGHT_SIGMA_DEG = 7.0
 #: attitude (gimbal pitch) or accelerometer vector puts its optical axis further than this
 #: from the horizon
 FLAG_MAX_PITCH_DEG = 45.0
-#: up in COLMAP camera axes for EXIF orientation flags (COLMAP's gravity prior, negated)
-FLAG_UP_CAMERA = {1: (0.0, -1.0, 0.0), 3: (0.0, 1.0, 0.0), 6: (-1.0, 0.0, 0.0),
-                  8: (1.0, 0.0, 0.0)}
 #: the lever arm phone centre -> camera, unmodelled: a floor on a fused position's sigma, m
 LEVER_ARM_SIGMA_M = 0.05
 #: a fused up vector's one sigma
 FUSED_UP_SIGMA_RAD = float(np.radians(0.1))
-#: an accelerometer vector shorter than this (g) says nothing of the up
-MIN_ACCEL_G = 0.5
 #: the sigma of a prior that is not there (a NaN in the fit's arrays)
 UNKNOWN_POSITION_SIGMA_M = 1e3
 #: a DJI photo's RelativeAltitude (XMP, the barometer's height above the take-off point): one
@@ -208,9 +203,9 @@ def photo_pitch_deg(m: Any, sync: TimeSync) -> float | None:
     Drone XMP angles in another convention count as pitched (drone photos are seldom level)."""
     if m.gimbal_pitch_deg is not None:
         return float(m.gimbal_pitch_deg) if dji_attitude(m) else -90.0
-    if m.accel_device_g is not None and np.linalg.norm(m.accel_device_g) > MIN_ACCEL_G:
-        a = sync.camera_from_device_for(m) @ np.asarray(m.accel_device_g, dtype=float)
-        return float(np.degrees(np.arcsin(np.clip(a[2] / np.linalg.norm(a), -1.0, 1.0))))
+    up = sync.up_from_accelerometer(m)
+    if up is not None:  # up's component along the optical axis: the axis's elevation
+        return float(np.degrees(np.arcsin(np.clip(up[2], -1.0, 1.0))))
     return None
 
 
@@ -304,14 +299,9 @@ def _own_up(m: Any, sync: TimeSync) -> tuple[NDArray[np.float64] | None, float, 
     gimbal = gimbal_up(m)
     if gimbal is not None:
         return gimbal, GIMBAL_UP_SIGMA_RAD, UpSource.GIMBAL
-    if m.accel_device_g is not None:
-        a = np.asarray(m.accel_device_g, dtype=float)
-        if np.linalg.norm(a) > MIN_ACCEL_G:
-            # the vector points up in the device frame (a level landscape iPhone shot,
-            # Orientation 1, reads (+1, 0, 0)); which way the pixels lie follows from
-            # their aspect unless the log gave camera_from_device
-            return (sync.camera_from_device_for(m) @ (a / np.linalg.norm(a)),
-                    PHOTO_ACCEL_SIGMA_RAD, UpSource.ACCELEROMETER)
+    up = sync.up_from_accelerometer(m)
+    if up is not None:
+        return up, PHOTO_ACCEL_SIGMA_RAD, UpSource.ACCELEROMETER
     pitch = photo_pitch_deg(m, sync)
     if pitch is not None and abs(pitch) > FLAG_MAX_PITCH_DEG:
         return None, float("nan"), None  # not taken level: the flag says nothing of its up

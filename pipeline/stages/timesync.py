@@ -42,9 +42,18 @@ MAX_RESIDUAL_DEG = 2.0
 MIN_PHOTOS = 4
 #: the phone's rear camera: camera x = device x, y = -device y, z = -device z
 PHONE_CAMERA_FROM_DEVICE = np.diag([1.0, -1.0, -1.0])
-#: a phone whose stored pixels are landscape with the device's +x up (the sensor's native
-#: orientation on iPhones, EXIF Orientation 1): camera x = -device y, y = -device x, z = -device z
-LANDSCAPE_CAMERA_FROM_DEVICE = np.array([[0.0, -1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
+#: up in COLMAP camera axes of a photo taken level, per EXIF orientation flag (COLMAP's gravity
+#: prior, negated)
+FLAG_UP_CAMERA = {1: (0.0, -1.0, 0.0), 3: (0.0, 1.0, 0.0), 6: (-1.0, 0.0, 0.0),
+                  8: (1.0, 0.0, 0.0)}
+#: an accelerometer vector shorter than this (g) says nothing of the up
+MIN_ACCEL_G = 0.5
+
+
+def _quarter_turn(k: int) -> NDArray[np.float64]:
+    """k quarter turns about the device's z axis (the screen normal)."""
+    c, s = ((1, 0), (0, 1), (-1, 0), (0, -1))[k % 4]
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]], dtype=float)
 
 
 class OffsetSource(enum.StrEnum):
@@ -186,13 +195,32 @@ class TimeSync:
         """Photo times (camera clock) on the log's clock (unchanged without an offset)."""
         return photo_t - (self.time_offset_s or 0.0)
 
-    def camera_from_device_for(self, meta: Any) -> NDArray[np.float64]:
-        """The camera_from_device that reads a photo's own accelerometer vector: the estimated
-        or calibrated one, else the phone default for the pixels' aspect."""
+    def up_from_accelerometer(self, meta: Any) -> NDArray[np.float64] | None:
+        """World up in a photo's camera axes from its own accelerometer vector, or None
+        without one (or one shorter than ``MIN_ACCEL_G``).
+
+        The vector (``meta.accel_device_g``, Mapillary's MAPAccelerometerVector) is iOS
+        CoreMotion's reading: g, device axes, gravity pointing down (a phone lying face up
+        reads (0, 0, -1)), so the device's up is minus it.  An estimated or calibrated
+        camera_from_device maps it to the camera.  Else the rear camera looks along -device z
+        and the question is how the phone was turned about its screen normal against the
+        stored pixels (camera apps store them upright and flag the rest): the quarter turn
+        that puts the up nearest the EXIF orientation flag's up.  The turn never changes the
+        pitch, which is the reading's own (checked against the vertical vanishing points of
+        real street photos: tests/pipeline/stages/test_priors.py)."""
+        a = meta.accel_device_g
+        if a is None:
+            return None
+        a = np.asarray(a, dtype=float)
+        norm = float(np.linalg.norm(a))
+        if not norm > MIN_ACCEL_G:
+            return None
+        up_device = -a / norm
         if self.cfd_source is not CameraFromDeviceSource.PHONE_DEFAULT:
-            return np.asarray(self.camera_from_device, dtype=float)
-        return LANDSCAPE_CAMERA_FROM_DEVICE if (meta.width or 0) > (meta.height or 0) \
-            else PHONE_CAMERA_FROM_DEVICE
+            return np.asarray(self.camera_from_device, dtype=float) @ up_device
+        flag_up = np.asarray(FLAG_UP_CAMERA.get(meta.orientation, FLAG_UP_CAMERA[1]))
+        turns = [PHONE_CAMERA_FROM_DEVICE @ _quarter_turn(k) @ up_device for k in range(4)]
+        return max(turns, key=lambda u: float(u @ flag_up))
 
 
 def synchronise(photo_t: NDArray[np.float64], world_from_camera: NDArray[np.float64],

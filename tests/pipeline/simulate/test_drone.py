@@ -260,9 +260,9 @@ def test_the_flag_prior_only_for_photos_taken_level():
 
 
 def test_a_photo_accelerometer_pitched_down_gets_no_flag_either():
-    # Mapillary's vector on a level portrait phone reads +y up in the device frame; a phone
-    # looking straight down reads +z (screen up): the accelerometer prior is used, not the flag
-    down = _meta(accel_device_g=(0.0, 0.0, 1.0))
+    # Mapillary's vector is CoreMotion's (gravity down): a phone lying face up, its camera
+    # looking straight down, reads (0, 0, -1): the accelerometer prior is used, not the flag
+    down = _meta(accel_device_g=(0.0, 0.0, -1.0))
     priors, how = _priors([down])
     assert how["up"] == "photo accelerometer vector (Mapillary)"
     np.testing.assert_allclose(priors.up_cam[0], [0.0, 0.0, -1.0])

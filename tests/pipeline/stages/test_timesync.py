@@ -11,7 +11,6 @@ from fusion_core.rotation import exp_so3, log_so3
 from pipeline.simulate.walk import SimulationOptions, simulate
 from pipeline.stages.calibration import Calibration, write_calibration
 from pipeline.stages.timesync import (
-    LANDSCAPE_CAMERA_FROM_DEVICE,
     PHONE_CAMERA_FROM_DEVICE,
     CameraFromDeviceSource,
     OffsetSource,
@@ -94,15 +93,37 @@ def test_synchronise_estimates_from_the_gyro(rng, tmp_path: Path) -> None:
         sync.cfd_method
 
 
-def test_camera_from_device_for_a_photo_follows_its_aspect() -> None:
+def test_up_from_a_photos_accelerometer_vector() -> None:
+    """CoreMotion's reading (gravity down, g, device axes) to world up in camera axes: the
+    pitch is the reading's whichever way the phone was turned; the turn about the screen
+    normal is the one that matches the stored pixels' orientation flag."""
     default = TimeSync(None, OffsetSource.NOT_NEEDED, PHONE_CAMERA_FROM_DEVICE,
                        CameraFromDeviceSource.PHONE_DEFAULT)
-    landscape = SimpleNamespace(width=4032, height=3024)
-    portrait = SimpleNamespace(width=3024, height=4032)
-    np.testing.assert_array_equal(default.camera_from_device_for(landscape),
-                                  LANDSCAPE_CAMERA_FROM_DEVICE)
-    np.testing.assert_array_equal(default.camera_from_device_for(portrait),
-                                  PHONE_CAMERA_FROM_DEVICE)
+
+    def up(a, orientation=1):
+        return default.up_from_accelerometer(SimpleNamespace(accel_device_g=a,
+                                                             orientation=orientation))
+
+    tilt = np.sin(np.radians(10.0))
+    # a phone lying face up reads (0, 0, -1): the rear camera looks straight down
+    np.testing.assert_allclose(up((0.0, 0.0, -1.0)), [0.0, 0.0, -1.0], atol=1e-12)
+    # held upright (portrait, top up: gravity along -y), its top tipped 10 degrees away from
+    # the user (the screen toward the sky: gravity has a -z part): the camera looks 10
+    # degrees down
+    a = np.array([0.0, -np.cos(np.radians(10.0)), -tilt])
+    np.testing.assert_allclose(up(a), [0.0, -np.cos(np.radians(10.0)), -tilt], atol=1e-12)
+    # landscape either way round, the pixels stored upright (flag 1), the camera looking
+    # 10 degrees up (screen toward the ground: gravity has a +z part): up has a +z part
+    for x in (1.0, -1.0):
+        u = up((x * np.cos(np.radians(10.0)), 0.0, tilt))
+        np.testing.assert_allclose(u, [0.0, -np.cos(np.radians(10.0)), tilt], atol=1e-12)
+    # the pixels stored sideways (flag 6: the image's up is the camera's -x)
+    np.testing.assert_allclose(up((0.0, -1.0, 0.0), 6), [-1.0, 0.0, 0.0], atol=1e-12)
+    assert up(None) is None and up((0.1, 0.0, 0.0)) is None  # none, or too short to say
+    # an estimated or calibrated camera_from_device maps the device's up (minus the reading)
     C = exp_so3(np.radians([0.0, 0.0, 30.0]))
     cal = TimeSync(0.0, OffsetSource.CALIBRATION, C, CameraFromDeviceSource.CALIBRATION)
-    np.testing.assert_array_equal(cal.camera_from_device_for(landscape), C)
+    np.testing.assert_allclose(
+        cal.up_from_accelerometer(SimpleNamespace(accel_device_g=(0.0, -1.0, 0.0),
+                                                  orientation=1)), C @ [0.0, 1.0, 0.0])
+
