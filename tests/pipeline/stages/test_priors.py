@@ -192,40 +192,6 @@ REAL = Path(__file__).resolve().parents[2] / "data" / "real"
 max_accel_vs_lines_deg = 4.0
 
 
-def _vertical_vanishing_direction(path: Path, focal_px: float) -> np.ndarray:
-    """World up in camera axes from the near-vertical line segments of a photo of buildings:
-    the direction of their vanishing point (RANSAC on segment pairs, then the least-squares
-    point of the inliers, each weighted by its length), pointing to the image's top."""
-    import cv2
-
-    grey = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
-    h, w = grey.shape
-    seg = cv2.createLineSegmentDetector().detect(grey)[0].reshape(-1, 4)
-    d = seg[:, 2:] - seg[:, :2]
-    length = np.hypot(d[:, 0], d[:, 1])
-    keep = (length > 0.04 * w) & (np.degrees(np.arctan2(np.abs(d[:, 0]), np.abs(d[:, 1]))) < 25)
-    seg, length = seg[keep], length[keep]
-    k_inv = np.linalg.inv([[focal_px, 0.0, w / 2], [0.0, focal_px, h / 2], [0.0, 0.0, 1.0]])
-    a = np.column_stack([seg[:, :2], np.ones(len(seg))]) @ k_inv.T
-    b = np.column_stack([seg[:, 2:], np.ones(len(seg))]) @ k_inv.T
-    lines = np.cross(a, b)
-    lines /= np.linalg.norm(lines, axis=1)[:, None]
-    mid, along = (a + b) / 2, (b - a)[:, :2]
-    along /= np.linalg.norm(along, axis=1)[:, None]
-    rng = np.random.default_rng(0)
-    best = np.zeros(len(seg), bool)
-    for _ in range(300):
-        i, j = rng.choice(len(seg), 2, replace=False)
-        v = np.cross(lines[i], lines[j])
-        toward = v[:2] - mid[:, :2] * v[2]  # from each midpoint toward the point
-        toward /= np.linalg.norm(toward, axis=1)[:, None] + 1e-30
-        inl = np.abs(np.sum(toward * along, axis=1)) > np.cos(np.radians(1.0))
-        if (inl * length).sum() > (best * length).sum():
-            best = inl
-    v = np.linalg.svd(lines[best] * length[best][:, None])[2][-1]
-    return v / np.linalg.norm(v) * (-1.0 if v[1] > 0 else 1.0)
-
-
 @pytest.mark.parametrize("photo", ["mapillary_berlin/01.jpg", "mapillary_berlin/02.jpg",
                                    "mapillary_berlin/03.jpg", "mapillary_lund/12.jpg",
                                    "mapillary_lund/13.jpg"])
@@ -234,12 +200,16 @@ def test_a_real_photos_accelerometer_up_agrees_with_its_buildings_verticals(phot
     the vertical edges of the buildings in the photo meet.  The Berlin photos look up at the
     cathedral 12-27 degrees (the columns converge upward): reading the vector with the
     opposite sign of its z, as fusemap once did, puts those cameras 25-50 degrees off."""
+    import cv2
+
     from pipeline.photos.exif import read_photo_meta
+    from pipeline.photos.vertical import vertical_up
 
     meta = read_photo_meta(REAL / photo)
     up = _sync(None).up_from_accelerometer(meta)
-    lines = _vertical_vanishing_direction(REAL / photo, meta.focal_px)
-    off = np.degrees(np.arccos(np.clip(up @ lines, -1.0, 1.0)))
+    lines = vertical_up(cv2.imread(str(REAL / photo), cv2.IMREAD_GRAYSCALE), meta.focal_px)
+    assert lines is not None and lines.inliers >= 40, photo
+    off = np.degrees(np.arccos(np.clip(up @ lines.up, -1.0, 1.0)))
     assert off < max_accel_vs_lines_deg, (photo, off)
     if photo.startswith("mapillary_berlin"):
-        assert np.degrees(np.arcsin(lines[2])) > 10.0  # looking up at the building
+        assert np.degrees(np.arcsin(lines.up[2])) > 10.0  # looking up at the building

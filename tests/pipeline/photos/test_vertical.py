@@ -1,0 +1,48 @@
+"""pipeline.photos.vertical: the up of a photo's vertical lines, on a rendered box of known
+pose, and None where there are no lines."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from fusion_core.rotation import exp_so3
+from pipeline.photos.vertical import vertical_up
+
+#: the vanishing point's direction from rendered edges, degrees
+max_error_deg = 0.5
+
+
+def _render_posts(pitch_deg: float, roll_deg: float, f: float = 500.0, w: int = 640,
+                  h: int = 480) -> tuple[np.ndarray, np.ndarray]:
+    """Vertical posts (white on grey) seen by a camera pitched and rolled: the image and the
+    true world up in camera axes."""
+    import cv2
+
+    # world: x east, y north, z up; camera looking north, then pitched up and rolled
+    base = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])  # rows: cam axes
+    R = exp_so3(np.radians([pitch_deg, 0.0, 0.0])).T @ base
+    R = exp_so3(np.radians([0.0, 0.0, roll_deg])).T @ R  # cam_from_world
+    img = np.full((h, w), 90, np.uint8)
+    for x in np.linspace(-6.0, 6.0, 13):
+        for y in (8.0, 12.0):
+            p = np.array([[x, y, -3.0], [x, y, 6.0]]) @ R.T
+            uv = p[:, :2] / p[:, 2:] * f + [w / 2, h / 2]
+            cv2.line(img, tuple(np.rint(uv[0]).astype(int)), tuple(np.rint(uv[1]).astype(int)),
+                     230, 3, cv2.LINE_AA)
+    return img, R @ [0.0, 0.0, 1.0]
+
+
+@pytest.mark.parametrize(("pitch", "roll"), [(0.0, 0.0), (15.0, 0.0), (-8.0, 5.0), (25.0, -10.0)])
+def test_vertical_up_of_rendered_posts(pitch, roll):
+    img, up = _render_posts(pitch, roll)
+    got = vertical_up(img, 500.0)
+    assert got is not None and got.inliers >= 10
+    assert np.degrees(np.arccos(np.clip(got.up @ up, -1, 1))) < max_error_deg
+
+
+def test_no_lines_no_answer():
+    rng = np.random.default_rng(1)
+    assert vertical_up(np.full((240, 320), 128, np.uint8), 300.0) is None
+    noise = rng.integers(0, 255, (240, 320)).astype(np.uint8)
+    assert vertical_up(noise, 300.0) is None
