@@ -35,6 +35,7 @@ from pipeline.outputs.registry import REPORTS
 from pipeline.outputs.report_html import write_html_report
 from pipeline.outputs.report_inputs import fusion_inputs, geotags_from_photos
 from pipeline.photos import check_focal
+from pipeline.photos.vertical import photo_lines_up
 from pipeline.project import Project, remove_stale_temporaries
 from pipeline.stages import alignment, control, exchange, priors, products, sfm
 from pipeline.stages.dense import DenseOptions
@@ -166,6 +167,7 @@ def run(project: Project, options: RunOptions | None = None, *, sfm_result: Any 
         if cset is not None:
             log.info(f"control points: {cset.used} of {cset.listed} in the model")
             warnings += cset.warnings()
+        lines_up = photo_lines(res, photos.by_name, sync) if streams is None else None
         log.info("georeferencing and levelling")
         geo, headings, fused = exchange.converge(
             res, photos.by_name, fused, fuse, sync, origin, photo_t, warnings,
@@ -174,7 +176,7 @@ def run(project: Project, options: RunOptions | None = None, *, sfm_result: Any 
             use_sfm_headings=options.sfm_headings,
             min_sigma_deg=options.sfm_heading_min_sigma_deg,
             photo_sigma_deg=options.sfm_heading_photo_sigma_deg,
-            control=cset.targets if cset is not None else None)
+            control=cset.targets if cset is not None else None, lines_up=lines_up)
         track = fused
         if fused is not None and options.sfm_positions_in_trajectory and \
                 geo.similarity.cov is not None:
@@ -248,6 +250,24 @@ def run(project: Project, options: RunOptions | None = None, *, sfm_result: Any 
         if track is not None and streams is not None else {},
         geotags=geotags_from_photos(photos.by_name, origin, sync.time_offset_s))
     return report
+
+
+def photo_lines(res: Any, by_name: dict[str, Any], sync: Any) -> dict[str, Any]:
+    """The up of the vertical lines (pipeline.photos.vertical) of the registered photos that
+    have no up of their own (no gimbal attitude, no accelerometer vector), by name."""
+    need = [n for n in res.names if priors.needs_lines(by_name[n], sync)]
+    if not need or res.reconstruction is None:
+        return {}
+    camera_of = {im.name: res.reconstruction.cameras[im.camera_id]
+                 for im in res.reconstruction.images.values()}
+    out = {}
+    for n in need:
+        up = photo_lines_up(by_name[n].path, camera_of[n], priors.flag_up(by_name[n]))
+        if up is not None:
+            out[n] = up
+    log.info("levelling: vertical lines in %d of the %d photos without their own up",
+             len(out), len(need))
+    return out
 
 
 def _log_part(log_part: dict[str, Any], track: FuseResult, warnings: list[str]

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -47,13 +48,44 @@ class VerticalLines:
 
 def vertical_up(grey: NDArray[np.uint8], focal_px: float,
                 cam_from_img: Callable[[NDArray[np.float64]], NDArray[np.float64]] | None = None,
-                seed: int = 0) -> VerticalLines | None:
-    """The world's up in camera axes from the vertical lines of ``grey`` (an upright photo:
-    its verticals run along the image's columns), or None with fewer than ``MIN_INLIERS``.
+                seed: int = 0, up_hint: tuple[float, float, float] = (0.0, -1.0, 0.0)
+                ) -> VerticalLines | None:
+    """The world's up in camera axes from the vertical lines of ``grey``, or None with fewer
+    than ``MIN_INLIERS``.
 
-    ``cam_from_img`` maps (n, 2) pixels to (n, 2) normalised camera coordinates (undistorted,
-    e.g. a pycolmap camera's ``cam_from_img`` at the image's size); without it a pinhole of
-    ``focal_px`` about the image centre."""
+    ``up_hint`` is roughly where up lies in the camera's axes (an orientation flag's up: the
+    default, the image's top, is an upright photo's, whose verticals run along its columns;
+    (+-1, 0, 0), a photo stored sideways, whose verticals run along its rows); the answer
+    points its way.  ``cam_from_img`` maps (n, 2) pixels to (n, 2) normalised camera
+    coordinates (undistorted, e.g. a pycolmap camera's ``cam_from_img`` at the image's size);
+    without it a pinhole of ``focal_px`` about the image centre."""
+    if abs(up_hint[0]) > abs(up_hint[1]):  # sideways: find the rows' lines on the transpose
+        inner = cam_from_img
+        h0, w0 = grey.shape[:2]
+
+        def swapped(px: NDArray[np.float64]) -> NDArray[np.float64]:
+            xy = inner(px[:, ::-1]) if inner is not None else \
+                (px[:, ::-1] - [w0 / 2.0, h0 / 2.0]) / focal_px
+            return np.asarray(xy)[:, ::-1]
+
+        got = _vertical_up(np.ascontiguousarray(grey.T), focal_px, swapped, seed)
+        if got is None:
+            return None
+        got.up = got.up[[1, 0, 2]]
+    else:
+        got = _vertical_up(grey, focal_px, cam_from_img, seed)
+        if got is None:
+            return None
+    if got.up @ np.asarray(up_hint) < 0:
+        got.up = -got.up
+    return got
+
+
+def _vertical_up(grey: NDArray[np.uint8], focal_px: float,
+                 cam_from_img: Callable[[NDArray[np.float64]], NDArray[np.float64]] | None,
+                 seed: int) -> VerticalLines | None:
+    """vertical_up on an image whose verticals run along its columns (the sign: toward the
+    image's top)."""
     import cv2  # heavy: imported where it is used
 
     h, w = grey.shape[:2]
@@ -93,3 +125,48 @@ def vertical_up(grey: NDArray[np.uint8], focal_px: float,
     v = np.linalg.svd(lines[best] * length[best][:, None])[2][-1]
     v = v / np.linalg.norm(v) * (-1.0 if v[1] > 0 else 1.0)  # toward the image's top
     return VerticalLines(v, int(best.sum()), int(len(seg)))
+
+
+#: a photo's lines make an up prior (pipeline.stages.priors) with at least this many inlier
+#: segments ...
+PRIOR_MIN_INLIERS = 12
+#: ... when they put its optical axis within this of the horizon (beyond it, toward the
+#: ground or the sky, image columns are no longer near the verticals' images), degrees ...
+PRIOR_MAX_PITCH_DEG = 40.0
+#: ... and within this of the orientation flag's up, degrees
+PRIOR_MAX_FROM_FLAG_DEG = 60.0
+#: the photos are read at most this large (long side, px) for their lines
+PRIOR_MAX_SIDE_PX = 1024
+
+
+def photo_lines_up(path: str, camera: Any, up_hint: tuple[float, float, float]
+                   ) -> NDArray[np.float64] | None:
+    """The up prior of a photo's vertical lines (:func:`vertical_up` through its SfM camera,
+    a pycolmap ``Camera``, at a reduced size), or None when the photo has too few of them, or
+    they would put it pitched beyond ``PRIOR_MAX_PITCH_DEG`` or turned beyond
+    ``PRIOR_MAX_FROM_FLAG_DEG`` from its orientation flag."""
+    import cv2  # heavy: imported where it is used
+
+    grey = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE | cv2.IMREAD_IGNORE_ORIENTATION)
+    if grey is None:
+        return None
+    long_side = max(grey.shape[:2])
+    if long_side > PRIOR_MAX_SIDE_PX:
+        k = PRIOR_MAX_SIDE_PX / long_side
+        grey = cv2.resize(grey, (round(grey.shape[1] * k), round(grey.shape[0] * k)),
+                          interpolation=cv2.INTER_AREA)
+    s = float(camera.width) / grey.shape[1]
+
+    def to_cam(px: NDArray[np.float64]) -> NDArray[np.float64]:
+        return np.asarray(camera.cam_from_img(np.asarray(px, dtype=float) * s))
+
+    got = vertical_up(np.asarray(grey, dtype=np.uint8), float(camera.params[0]) / s, to_cam,
+                      up_hint=up_hint)
+    if got is None or got.inliers < PRIOR_MIN_INLIERS:
+        return None
+    if abs(np.degrees(np.arcsin(np.clip(got.up[2], -1.0, 1.0)))) > PRIOR_MAX_PITCH_DEG:
+        return None
+    if np.degrees(np.arccos(np.clip(got.up @ np.asarray(up_hint), -1.0, 1.0))) > \
+            PRIOR_MAX_FROM_FLAG_DEG:
+        return None
+    return got.up

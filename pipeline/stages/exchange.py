@@ -154,21 +154,23 @@ def converge(res: Any, by_name: dict[str, Any], fused: FuseResult | None, fuse: 
              sync: TimeSync, origin: dict[str, float], photo_t: NDArray[np.float64],
              warnings: list[str], *, default_geotag_accuracy_m: float,
              compass_default_sigma_deg: float, use_sfm_headings: bool, min_sigma_deg: float,
-             photo_sigma_deg: float, control: ControlTargets | None = None
+             photo_sigma_deg: float, control: ControlTargets | None = None,
+             lines_up: dict[str, NDArray[np.float64]] | None = None
              ) -> tuple[Georeference, SfmHeadings | None, FuseResult | None]:
     """The fit and the graph exchange messages until they agree: the fused poses at the photo
     times are the fit's priors (:func:`pipeline.stages.priors.camera_priors`); the
     georeferenced SfM cameras give the device's heading at every photo, constant nodes of the
     next fusion (the IMU's horizontal force then counts in ENU) when they are known better than
     the log's own heading (``use_sfm_headings``); ``control`` (ground control points) joins
-    every fit.  Returns the final fit, the headings the last
+    every fit, ``lines_up`` (the up of photos' vertical lines) the priors.  Returns the final
+    fit, the headings the last
     fusion had, and that fusion; the fits' warnings are added to ``warnings`` (each once)."""
     headings = None
     for round_ in range(1, MAX_EXCHANGE_ROUNDS + 1):
         cam, sources = camera_priors(res.names, by_name, fused, sync, origin, photo_t,
                                      default_geotag_accuracy_m=default_geotag_accuracy_m,
                                      compass_default_sigma_deg=compass_default_sigma_deg,
-                                     control=control)
+                                     control=control, lines_up=lines_up)
         geo = fit(res.centres, res.world_from_camera, res.points_xyz, cam, sources, control)
         warnings += [w for w in geo.warnings if w not in warnings]
         new = sfm_headings(res.world_from_camera, geo.similarity, sync, photo_t, fused,

@@ -5,8 +5,10 @@ Positions: the fused trajectory at the photo's time (log clock), else the photo'
 RelativeAltitude (barometric, above the take-off point), the heights of the photos relative to
 one another (the fit profiles their common offset out: the absolute height stays the positions').
 Up: the fused device orientation times camera_from_device, else the photo's own attitude (a
-DJI gimbal's pitch and roll, a Mapillary accelerometer vector), else its EXIF orientation flag
-(the paper's 45 degrees; none for a photo pitched beyond ``FLAG_MAX_PITCH_DEG``).  Headings: the
+DJI gimbal's pitch and roll, a Mapillary accelerometer vector), else the vanishing point of its
+vertical lines (:mod:`pipeline.photos.vertical`, found by the run for photos without a log),
+else its EXIF orientation flag (the paper's 45 degrees; none for a photo pitched beyond
+``FLAG_MAX_PITCH_DEG``).  Headings: the
 photo's compass, a DJI gimbal's yaw.  :class:`PriorSources` records which were used (the
 report's ``georeference.priors``).
 """
@@ -33,6 +35,10 @@ from pipeline.stages.timesync import FLAG_UP_CAMERA, TimeSync
 ORIENTATION_FLAG_SIGMA_RAD = float(np.radians(45.0))
 #: a Mapillary accelerometer vector (gravity at the shot, hand-held): one sigma
 PHOTO_ACCEL_SIGMA_RAD = float(np.radians(3.0))
+#: the up of a photo's vertical lines (pipeline.photos.vertical): one sigma (rendered walk:
+#: 0.5 degrees at the median, 2.2 at most; real streets: 2.2-2.9 degrees from the photos'
+#: accelerometer vectors, whose own error is of that size)
+LINES_UP_SIGMA_RAD = float(np.radians(2.0))
 #: a drone gimbal's attitude (DJI XMP): one sigma of the up vector from its pitch and roll
 GIMBAL_UP_SIGMA_RAD = float(np.radians(2.0))
 #: ... and of its yaw: a photo's own error, and the flight's common one (a drone compass errs
@@ -73,6 +79,7 @@ class UpSource(enum.StrEnum):
     FUSED = "fused device orientation x camera_from_device"
     GIMBAL = "drone gimbal attitude (XMP)"
     ACCELEROMETER = "photo accelerometer vector (Mapillary)"
+    LINES = "the photo's vertical lines (vanishing point)"
     FLAG = "EXIF orientation flag (45 degrees)"
 
 
@@ -293,28 +300,44 @@ def _fused_priors(fused: Any, sync: TimeSync, photo_t: NDArray[np.float64],
     return sig
 
 
-def _own_up(m: Any, sync: TimeSync) -> tuple[NDArray[np.float64] | None, float, UpSource | None]:
-    """A photo's up prior from its own metadata: (up, sigma, source); (None, nan, None) for a
-    photo pitched beyond FLAG_MAX_PITCH_DEG."""
+def needs_lines(m: Any, sync: TimeSync) -> bool:
+    """Whether a photo's own up would come from its orientation flag (no gimbal attitude, no
+    accelerometer vector): then its vertical lines are worth reading."""
+    return gimbal_up(m) is None and sync.up_from_accelerometer(m) is None
+
+
+def flag_up(m: Any) -> tuple[float, float, float]:
+    """The up of a photo's EXIF orientation flag, in camera axes (flag 1 when it has none)."""
+    return FLAG_UP_CAMERA[m.orientation if m.orientation in FLAG_UP_CAMERA else 1]
+
+
+def _own_up(m: Any, sync: TimeSync, lines: NDArray[np.float64] | None = None
+            ) -> tuple[NDArray[np.float64] | None, float, UpSource | None]:
+    """A photo's up prior from its own metadata, else from its vertical lines (``lines``):
+    (up, sigma, source); (None, nan, None) for a photo pitched beyond FLAG_MAX_PITCH_DEG."""
     gimbal = gimbal_up(m)
     if gimbal is not None:
         return gimbal, GIMBAL_UP_SIGMA_RAD, UpSource.GIMBAL
     up = sync.up_from_accelerometer(m)
     if up is not None:
         return up, PHOTO_ACCEL_SIGMA_RAD, UpSource.ACCELEROMETER
+    if lines is not None:
+        return np.asarray(lines, dtype=float), LINES_UP_SIGMA_RAD, UpSource.LINES
     pitch = photo_pitch_deg(m, sync)
     if pitch is not None and abs(pitch) > FLAG_MAX_PITCH_DEG:
         return None, float("nan"), None  # not taken level: the flag says nothing of its up
-    flag = m.orientation if m.orientation in FLAG_UP_CAMERA else 1
-    return np.asarray(FLAG_UP_CAMERA[flag]), ORIENTATION_FLAG_SIGMA_RAD, UpSource.FLAG
+    return np.asarray(flag_up(m)), ORIENTATION_FLAG_SIGMA_RAD, UpSource.FLAG
 
 
 def camera_priors(names: list[str], by_name: dict[str, Any], fused: Any, sync: TimeSync,
                   origin: dict[str, float], photo_t: NDArray[np.float64], *,
                   default_geotag_accuracy_m: float, compass_default_sigma_deg: float,
-                  control: ControlTargets | None = None) -> tuple[CameraPriors, PriorSources]:
+                  control: ControlTargets | None = None,
+                  lines_up: dict[str, NDArray[np.float64]] | None = None
+                  ) -> tuple[CameraPriors, PriorSources]:
     """Each registered camera's priors (see the module docstring) and how they were chosen;
-    ``control`` (triangulated ground control points) joins the sources.  Raises
+    ``control`` (triangulated ground control points) joins the sources; ``lines_up`` holds
+    the up of photos' vertical lines (camera axes, by name), for photos without their own.  Raises
     FusemapError when no camera has a position prior and no three control points off a line
     stand in for them."""
     n = len(names)
@@ -347,7 +370,7 @@ def camera_priors(names: list[str], by_name: dict[str, Any], fused: Any, sync: T
         sources.positions.append(PositionSource.GEOTAGS)
     own: set[UpSource] = set()
     for i in np.nonzero(~np.all(np.isfinite(up), axis=1))[0]:
-        vec, s, src = _own_up(by_name[names[i]], sync)
+        vec, s, src = _own_up(by_name[names[i]], sync, (lines_up or {}).get(names[i]))
         if src is None:
             sources.pitched += 1
             continue

@@ -50,12 +50,12 @@ def _meta(**kw) -> PhotoMeta:
     return PhotoMeta(**{**base, **kw})
 
 
-def _priors(metas, fused=None, photo_t=None, offset=None):
+def _priors(metas, fused=None, photo_t=None, offset=None, lines_up=None):
     names = [f"P{k}.JPG" for k in range(len(metas))]
     t = np.full(len(metas), np.nan) if photo_t is None else photo_t
     return camera_priors(names, dict(zip(names, metas, strict=True)), fused, _sync(offset),
                          ORIGIN, t, default_geotag_accuracy_m=10.0,
-                         compass_default_sigma_deg=15.0)
+                         compass_default_sigma_deg=15.0, lines_up=lines_up)
 
 
 def test_prior_sources_report_is_the_former_strings() -> None:
@@ -81,6 +81,25 @@ def test_geotags_alone_give_positions_and_flags() -> None:
     assert np.all(np.isfinite(priors.pos_enu_m))
     assert priors.pos_sigma_m[1, 0] < priors.pos_sigma_m[0, 0]  # 4 m against the default 10
     np.testing.assert_allclose(priors.up_sigma_rad, ORIENTATION_FLAG_SIGMA_RAD)
+
+
+def test_vertical_lines_stand_in_for_the_flag_not_for_the_photos_own_up() -> None:
+    """A photo without an accelerometer vector or a gimbal attitude is levelled by its
+    vertical lines (2 degrees) where they were found, by its flag where not; a photo with an
+    accelerometer vector keeps it."""
+    from pipeline.stages.priors import LINES_UP_SIGMA_RAD, needs_lines
+
+    lines = np.array([0.0, -np.cos(0.1), np.sin(0.1)])
+    metas = [_meta(), _meta(), _meta(accel_device_g=(0.0, -1.0, 0.0))]
+    priors, sources = _priors(metas, lines_up={"P0.JPG": lines, "P2.JPG": -lines})
+    assert set(sources.up) == {UpSource.ACCELEROMETER, UpSource.LINES, UpSource.FLAG}
+    np.testing.assert_allclose(priors.up_cam[0], lines)
+    np.testing.assert_allclose(priors.up_cam[1], [0.0, -1.0, 0.0])
+    np.testing.assert_allclose(priors.up_cam[2], [0.0, -1.0, 0.0], atol=1e-12)
+    np.testing.assert_allclose(priors.up_sigma_rad, [LINES_UP_SIGMA_RAD,
+                                                     ORIENTATION_FLAG_SIGMA_RAD,
+                                                     np.radians(3.0)])
+    assert [needs_lines(m, _sync(None)) for m in metas] == [True, True, False]
 
 
 def test_no_position_prior_is_an_error() -> None:
