@@ -146,8 +146,17 @@ def photo_lines_up(path: str, camera: Any, up_hint: tuple[float, float, float]
     they would put it pitched beyond ``PRIOR_MAX_PITCH_DEG`` or turned beyond
     ``PRIOR_MAX_FROM_FLAG_DEG`` from its orientation flag."""
     import cv2  # heavy: imported where it is used
+    from PIL import Image  # heavy: as cv2
 
-    grey = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE | cv2.IMREAD_IGNORE_ORIENTATION)
+    try:
+        with Image.open(path) as im:  # the header only: how much the decode may reduce
+            long_side = max(im.size)
+    except (OSError, ValueError):
+        return None
+    reduce = max((f for f in (1, 2, 4, 8) if long_side / f >= PRIOR_MAX_SIDE_PX), default=1)
+    flag = {1: cv2.IMREAD_GRAYSCALE, 2: cv2.IMREAD_REDUCED_GRAYSCALE_2,
+            4: cv2.IMREAD_REDUCED_GRAYSCALE_4, 8: cv2.IMREAD_REDUCED_GRAYSCALE_8}[reduce]
+    grey = cv2.imread(str(path), flag | cv2.IMREAD_IGNORE_ORIENTATION)
     if grey is None:
         return None
     long_side = max(grey.shape[:2])
