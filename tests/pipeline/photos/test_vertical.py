@@ -46,3 +46,15 @@ def test_no_lines_no_answer():
     assert vertical_up(np.full((240, 320), 128, np.uint8), 300.0) is None
     noise = rng.integers(0, 255, (240, 320)).astype(np.uint8)
     assert vertical_up(noise, 300.0) is None
+
+
+@pytest.mark.parametrize(("pitch", "roll"), [(10.0, 3.0), (-5.0, -4.0)])
+def test_vertical_up_of_a_photo_stored_sideways(pitch, roll):
+    """Pixels stored a quarter turn round (EXIF orientation 6: up is the camera's -x): the
+    verticals run along the rows, found with the flag's up as the hint."""
+    img, up = _render_posts(pitch, roll)
+    stored = np.ascontiguousarray(np.rot90(img))  # upright (x, y) -> stored (y, -x)
+    got = vertical_up(stored, 500.0, up_hint=(-1.0, 0.0, 0.0))
+    assert got is not None
+    truth = np.array([up[1], -up[0], up[2]])
+    assert np.degrees(np.arccos(np.clip(got.up @ truth, -1, 1))) < max_error_deg
