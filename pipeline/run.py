@@ -191,6 +191,14 @@ def run(project: Project, options: RunOptions | None = None, *, sfm_result: Any 
         distorted = alignment.distortion_warning(geo)
         if distorted:
             warnings.append(distorted)
+        # the levelling against the photos' own verticals (those not levelled by them)
+        W_enu = geo.similarity.R @ res.world_from_camera
+        by_lines = set(lines_up or {})
+        checked = photo_lines(res, photos.by_name, sync, check=True, skip=by_lines)
+        lines_check, lines_warning = alignment.lines_agreement(
+            res.names, {**checked, **(lines_up or {})}, W_enu, by_lines)
+        if lines_warning:
+            warnings.append(lines_warning)
         timings["georeference"] = round(time.perf_counter() - t0, 3)
         # the dense cloud (pipeline.stages.dense), georeferenced by the same similarity; the
         # sparse points when it is off or fails
@@ -218,9 +226,10 @@ def run(project: Project, options: RunOptions | None = None, *, sfm_result: Any 
         "sfm": sfm_part,
         "georeference": geo_report,
         "control_points": control_part,
-        "agreement": alignment.agreement(res.names, photos.by_name,
-                                         geo.similarity.apply(res.centres),
-                                         geo.similarity.R @ res.world_from_camera, origin, sync),
+        "agreement": {**alignment.agreement(res.names, photos.by_name,
+                                            geo.similarity.apply(res.centres), W_enu, origin,
+                                            sync),
+                      "up_vs_vertical_lines_deg": lines_check},
         "time_offset_s": sync.time_offset_s,
         "time_offset_method": sync.method,
         "camera_from_device": np.asarray(sync.camera_from_device).round(6).tolist(),
@@ -252,10 +261,22 @@ def run(project: Project, options: RunOptions | None = None, *, sfm_result: Any 
     return report
 
 
-def photo_lines(res: Any, by_name: dict[str, Any], sync: Any) -> dict[str, Any]:
-    """The up of the vertical lines (pipeline.photos.vertical) of the registered photos that
-    have no up of their own (no gimbal attitude, no accelerometer vector), by name."""
-    need = [n for n in res.names if priors.needs_lines(by_name[n], sync)]
+#: the levelling's check against the photos' vertical lines reads at most this many photos
+#: (evenly spread over the registered ones)
+LINES_CHECK_PHOTOS = 30
+
+
+def photo_lines(res: Any, by_name: dict[str, Any], sync: Any, *, check: bool = False,
+                skip: set[str] | None = None) -> dict[str, Any]:
+    """The up of the vertical lines (pipeline.photos.vertical), by name: of the registered
+    photos that have no up of their own (no gimbal attitude, no accelerometer vector); with
+    ``check``, of up to ``LINES_CHECK_PHOTOS`` registered photos not in ``skip`` instead (the
+    levelling's check)."""
+    if check:
+        rest = [n for n in res.names if n not in (skip or set())]
+        need = rest[::max(1, -(-len(rest) // LINES_CHECK_PHOTOS))]
+    else:
+        need = [n for n in res.names if priors.needs_lines(by_name[n], sync)]
     if not need or res.reconstruction is None:
         return {}
     camera_of = {im.name: res.reconstruction.cameras[im.camera_id]
@@ -265,8 +286,8 @@ def photo_lines(res: Any, by_name: dict[str, Any], sync: Any) -> dict[str, Any]:
         up = photo_lines_up(by_name[n].path, camera_of[n], priors.flag_up(by_name[n]))
         if up is not None:
             out[n] = up
-    log.info("levelling: vertical lines in %d of the %d photos without their own up",
-             len(out), len(need))
+    log.info("levelling: vertical lines in %d of the %d photos %s", len(out), len(need),
+             "checked" if check else "without their own up")
     return out
 
 

@@ -119,6 +119,32 @@ def stats(x: Any) -> dict[str, Any]:
             "rms": round(float(np.sqrt(np.mean(x**2))), 4), "max": round(float(x.max()), 4)}
 
 
+#: the levelled cameras disagreeing with their photos' vertical lines by more than this at
+#: the median (degrees) ...
+LINES_DISAGREE_DEG = 5.0
+#: ... over at least this many photos, is warned about
+LINES_DISAGREE_MIN_PHOTOS = 5
+
+
+def lines_agreement(names: list[str], lines_up: dict[str, NDArray[np.float64]],
+                    W_enu: NDArray[np.float64], levelled_by_lines: set[str]
+                    ) -> tuple[dict[str, Any], str | None]:
+    """The angle between each levelled camera's up and the up of its photo's vertical lines
+    (:mod:`pipeline.photos.vertical`; photos whose prior those lines were are left out: that
+    would be the fit against itself): the stats, and a warning when the median is beyond
+    ``LINES_DISAGREE_DEG`` over ``LINES_DISAGREE_MIN_PHOTOS`` photos or more."""
+    deg = [float(np.degrees(np.arccos(np.clip(lines_up[n] @ W_enu[i, 2, :], -1.0, 1.0))))
+           for i, n in enumerate(names) if n in lines_up and n not in levelled_by_lines]
+    out = stats(deg)
+    if len(deg) >= LINES_DISAGREE_MIN_PHOTOS and out["median"] > LINES_DISAGREE_DEG:
+        return out, (f"the levelled cameras' up disagrees with the vertical lines in their "
+                     f"photos (walls, posts) by {out['median']:.1f} deg at the median over "
+                     f"{len(deg)} photos: the levelling may be off (check camera_from_device "
+                     "in calibration.toml, the log's orientation, or the photos' "
+                     "accelerometer vectors)")
+    return out, None
+
+
 def agreement(names: list[str], by_name: dict[str, Any], centres: NDArray[np.float64],
               W_enu: NDArray[np.float64], origin: dict[str, float], sync: TimeSync
               ) -> dict[str, Any]:

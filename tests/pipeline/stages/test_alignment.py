@@ -6,6 +6,7 @@ from __future__ import annotations
 from types import SimpleNamespace
 
 import numpy as np
+import pytest
 
 from fusion_core.rotation import exp_so3
 from pipeline.stages.alignment import (
@@ -79,3 +80,22 @@ def test_stats_and_agreement() -> None:
     assert part["centre_vs_geotag_horizontal_m"]["median"] == 5.0
     assert part["centre_vs_geotag_vertical_m"]["max"] < 1e-3
     assert part["up_vs_photo_accelerometer_deg"] == {"n": 0}
+
+
+def test_the_levelling_is_checked_against_the_photos_vertical_lines():
+    """Cameras levelled 8 degrees off their photos' verticals are warned about; 2 degrees
+    (the real streets' figure) is not; photos levelled by their own lines are left out."""
+    from fusion_core.rotation import exp_so3
+    from pipeline.stages.alignment import LINES_DISAGREE_DEG, lines_agreement
+
+    names = [f"P{k}.JPG" for k in range(6)]
+    W = np.tile(np.eye(3), (6, 1, 1))  # each camera's ENU up in its axes: W[i, 2, :] = e_z
+    for tilt, warned in ((8.0, True), (2.0, False)):
+        lines = {n: exp_so3(np.radians([tilt, 0.0, 0.0])) @ [0.0, 0.0, 1.0] for n in names}
+        out, warning = lines_agreement(names, lines, W, set())
+        assert out["n"] == 6 and out["median"] == pytest.approx(tilt)
+        assert (warning is not None) == warned and (tilt > LINES_DISAGREE_DEG) == warned
+    out, warning = lines_agreement(names, lines, W, set(names[:2]))  # levelled by them
+    assert out["n"] == 4 and warning is None
+    lines8 = {n: exp_so3(np.radians([8.0, 0.0, 0.0])) @ [0.0, 0.0, 1.0] for n in names[:4]}
+    assert lines_agreement(names, lines8, W, set())[1] is None  # 4 photos: too few to say
