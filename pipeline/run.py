@@ -42,7 +42,7 @@ from pipeline.stages.dense import DenseOptions
 from pipeline.stages.fuse import FuseOptions, FuseResult, load_log
 from pipeline.stages.photo_set import read_photos, timezone_problem
 from pipeline.stages.sfm import SfmOptions
-from pipeline.stages.timesync import synchronise
+from pipeline.stages.timesync import flag_up, synchronise
 
 log = logging.getLogger(__name__)
 log.addHandler(logging.NullHandler())
@@ -167,7 +167,12 @@ def run(project: Project, options: RunOptions | None = None, *, sfm_result: Any 
         if cset is not None:
             log.info(f"control points: {cset.used} of {cset.listed} in the model")
             warnings += cset.warnings()
-        lines_up = photo_lines(res, photos.by_name, sync) if streams is None else None
+        # without a log, photos with no up of their own (no gimbal, no accelerometer) are
+        # levelled by their vertical lines
+        lined = [n for n in res.names if priors.needs_lines(photos.by_name[n], sync)] \
+            if streams is None else []
+        lines_up = photo_lines(res, photos.by_name, lined, "without their own up")
+        lines_read = set(lined)
         log.info("georeferencing and levelling")
         geo, headings, fused = exchange.converge(
             res, photos.by_name, fused, fuse, sync, origin, photo_t, warnings,
@@ -191,12 +196,14 @@ def run(project: Project, options: RunOptions | None = None, *, sfm_result: Any 
         distorted = alignment.distortion_warning(geo)
         if distorted:
             warnings.append(distorted)
-        # the levelling against the photos' own verticals (those not levelled by them)
+        # the levelling against the verticals of up to LINES_CHECK_PHOTOS photos, evenly
+        # spread over those whose lines were not read for their prior
         W_enu = geo.similarity.R @ res.world_from_camera
-        by_lines = set(lines_up or {})
-        checked = photo_lines(res, photos.by_name, sync, check=True, skip=by_lines)
-        lines_check, lines_warning = alignment.lines_agreement(
-            res.names, {**checked, **(lines_up or {})}, W_enu, by_lines)
+        rest = [n for n in res.names if n not in lines_read]
+        checked = photo_lines(res, photos.by_name,
+                              rest[::max(1, -(-len(rest) // LINES_CHECK_PHOTOS))], "checked")
+        lines_check, lines_warning = alignment.lines_agreement(res.names, checked, W_enu,
+                                                               set(lines_up))
         if lines_warning:
             warnings.append(lines_warning)
         timings["georeference"] = round(time.perf_counter() - t0, 3)
@@ -266,28 +273,20 @@ def run(project: Project, options: RunOptions | None = None, *, sfm_result: Any 
 LINES_CHECK_PHOTOS = 30
 
 
-def photo_lines(res: Any, by_name: dict[str, Any], sync: Any, *, check: bool = False,
-                skip: set[str] | None = None) -> dict[str, Any]:
-    """The up of the vertical lines (pipeline.photos.vertical), by name: of the registered
-    photos that have no up of their own (no gimbal attitude, no accelerometer vector); with
-    ``check``, of up to ``LINES_CHECK_PHOTOS`` registered photos not in ``skip`` instead (the
-    levelling's check)."""
-    if check:
-        rest = [n for n in res.names if n not in (skip or set())]
-        need = rest[::max(1, -(-len(rest) // LINES_CHECK_PHOTOS))]
-    else:
-        need = [n for n in res.names if priors.needs_lines(by_name[n], sync)]
-    if not need or res.reconstruction is None:
+def photo_lines(res: Any, by_name: dict[str, Any], names: list[str], what: str
+                ) -> dict[str, Any]:
+    """The up of the vertical lines (pipeline.photos.vertical) of the registered photos
+    ``names``, by name, for those where they were found (``what``: for the log line)."""
+    if not names or res.reconstruction is None:
         return {}
     camera_of = {im.name: res.reconstruction.cameras[im.camera_id]
                  for im in res.reconstruction.images.values()}
     out = {}
-    for n in need:
-        up = photo_lines_up(by_name[n].path, camera_of[n], priors.flag_up(by_name[n]))
+    for n in names:
+        up = photo_lines_up(by_name[n].path, camera_of[n], flag_up(by_name[n]))
         if up is not None:
             out[n] = up
-    log.info("levelling: vertical lines in %d of the %d photos %s", len(out), len(need),
-             "checked" if check else "without their own up")
+    log.info("levelling: vertical lines in %d of the %d photos %s", len(out), len(names), what)
     return out
 
 

@@ -422,9 +422,8 @@ def _view_extent(scene: Any, name: str, w: int, h: int) -> tuple[float, float, f
     setup = view_scene.view_setup(scene.fit_points() - shift, name, w / h, bearing)
     c = setup.centre + shift
     half_w = setup.half_h * w / h
-    # the image's right: east, or the side view's right; its up: north, or up
-    right = view_scene.side_axes(bearing)[1] if name == "side" else np.array([1.0, 0.0, 0.0])
-    x, y = float(c @ right), float(c[1] if name == "top" else c[2])
+    right, up = view_scene.view_axes(name, bearing)
+    x, y = float(c @ right), float(c @ up)
     return (x - half_w, x + half_w, y - setup.half_h, y + setup.half_h)
 
 

@@ -44,7 +44,7 @@ from pipeline.outputs.view_scene import (
     frustum_lines,
     load_scene,
     point_colours,
-    side_axes,
+    view_axes,
     view_setup,
 )
 
@@ -189,9 +189,7 @@ def _render_matplotlib(scene: Scene, width: int, height: int, view: str,
     else:
         # image axes: east and north, or (side view) its right and up
         bearing = scene.side_bearing_deg()
-        right = side_axes(bearing)[1] if view == "side" else np.array([1.0, 0.0, 0.0])
-        vert = np.array([0.0, 1.0, 0.0] if view == "top" else [0.0, 0.0, 1.0])
-        basis = np.column_stack([right, vert])
+        basis = np.column_stack(view_axes(view, bearing))
         p2, c2, f2 = xyz @ basis, cam @ basis, pts @ basis
         ax = fig.add_subplot()
         ax.scatter(p2[:, 0], p2[:, 1], c=colours, s=s, linewidths=0)

@@ -261,6 +261,15 @@ def side_axes(bearing_deg: float) -> tuple[NDArray[np.float64], NDArray[np.float
     return look, np.cross(look, [0.0, 0.0, 1.0])
 
 
+def view_axes(view: str, side_bearing_deg: float = 0.0
+              ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """An orthographic view's image right and up (ENU unit vectors): east and north for
+    "top", the side view's right (`side_axes`) and up for "side"."""
+    if view == "top":
+        return np.array([1.0, 0.0, 0.0]), np.array([0.0, 1.0, 0.0])
+    return side_axes(side_bearing_deg)[1], np.array([0.0, 0.0, 1.0])
+
+
 @dataclass
 class ViewSetup:
     """A camera for the scene: ``eye`` looks at ``centre`` with ``up``; perspective with

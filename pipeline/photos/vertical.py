@@ -59,36 +59,29 @@ def vertical_up(grey: NDArray[np.uint8], focal_px: float,
     points its way.  ``cam_from_img`` maps (n, 2) pixels to (n, 2) normalised camera
     coordinates (undistorted, e.g. a pycolmap camera's ``cam_from_img`` at the image's size);
     without it a pinhole of ``focal_px`` about the image centre."""
+    h, w = grey.shape[:2]
+    to_cam = cam_from_img if cam_from_img is not None else \
+        (lambda px: (px - [w / 2.0, h / 2.0]) / focal_px)
     if abs(up_hint[0]) > abs(up_hint[1]):  # sideways: find the rows' lines on the transpose
-        inner = cam_from_img
-        h0, w0 = grey.shape[:2]
-
-        def swapped(px: NDArray[np.float64]) -> NDArray[np.float64]:
-            xy = inner(px[:, ::-1]) if inner is not None else \
-                (px[:, ::-1] - [w0 / 2.0, h0 / 2.0]) / focal_px
-            return np.asarray(xy)[:, ::-1]
-
-        got = _vertical_up(np.ascontiguousarray(grey.T), focal_px, swapped, seed)
-        if got is None:
-            return None
-        got.up = got.up[[1, 0, 2]]
+        got = _vertical_up(np.ascontiguousarray(grey.T),
+                           lambda px: np.asarray(to_cam(px[:, ::-1]))[:, ::-1], seed)
+        if got is not None:
+            got.up = got.up[[1, 0, 2]]
     else:
-        got = _vertical_up(grey, focal_px, cam_from_img, seed)
-        if got is None:
-            return None
-    if got.up @ np.asarray(up_hint) < 0:
+        got = _vertical_up(grey, to_cam, seed)
+    if got is not None and got.up @ np.asarray(up_hint) < 0:
         got.up = -got.up
     return got
 
 
-def _vertical_up(grey: NDArray[np.uint8], focal_px: float,
-                 cam_from_img: Callable[[NDArray[np.float64]], NDArray[np.float64]] | None,
+def _vertical_up(grey: NDArray[np.uint8],
+                 cam_from_img: Callable[[NDArray[np.float64]], NDArray[np.float64]],
                  seed: int) -> VerticalLines | None:
-    """vertical_up on an image whose verticals run along its columns (the sign: toward the
-    image's top)."""
+    """vertical_up on an image whose verticals run along its columns (unsigned: the caller
+    points it up)."""
     import cv2  # heavy: imported where it is used
 
-    h, w = grey.shape[:2]
+    w = grey.shape[1]
     found = cv2.createLineSegmentDetector().detect(grey)[0]
     if found is None:
         return None
@@ -100,9 +93,6 @@ def _vertical_up(grey: NDArray[np.uint8], focal_px: float,
     seg, length = seg[keep], length[keep]
     if len(seg) < MIN_INLIERS:
         return None
-    if cam_from_img is None:
-        def cam_from_img(px: NDArray[np.float64]) -> NDArray[np.float64]:
-            return (px - [w / 2.0, h / 2.0]) / focal_px
     a = np.column_stack([cam_from_img(seg[:, :2]), np.ones(len(seg))])
     b = np.column_stack([cam_from_img(seg[:, 2:]), np.ones(len(seg))])
     lines = np.cross(a, b)
@@ -123,8 +113,7 @@ def _vertical_up(grey: NDArray[np.uint8], focal_px: float,
     if best.sum() < MIN_INLIERS:
         return None
     v = np.linalg.svd(lines[best] * length[best][:, None])[2][-1]
-    v = v / np.linalg.norm(v) * (-1.0 if v[1] > 0 else 1.0)  # toward the image's top
-    return VerticalLines(v, int(best.sum()), int(len(seg)))
+    return VerticalLines(v / np.linalg.norm(v), int(best.sum()), int(len(seg)))
 
 
 #: a photo's lines make an up prior (pipeline.stages.priors) with at least this many inlier

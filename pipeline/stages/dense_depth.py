@@ -59,9 +59,9 @@ MAX_SCALE = 3.0
 #: pixels this many window radii from a textureless one (sky, fog) are dropped
 TEXTURELESS_MARGIN = 2.0
 #: a pixel needs at least this many usable source views: one.  A surface that only one source
-#: sees (walking forward, the near side of the street has left
-#: the frames ahead) is matched on it, and the fusion's check that other photos' maps agree
-#: (min_consistent_views) is what keeps a bad match out.  Against 2: the real Lund street
+#: sees (walking forward, the near side of the street has left the frames ahead) is matched on
+#: it, and the fusion's check that other photos' maps agree (min_consistent_views) is what
+#: keeps a bad match out.  Against 2: the real Lund street
 #: 30,274 -> 43,811 points; the rendered walks 1.2-1.4x the points, 16-31 % more of the surface
 #: within 5 cm, the same median error and share within 3x of it (benchmarks/bench_dense.py)
 MIN_VALID_VIEWS = 1

@@ -29,7 +29,7 @@ from pipeline.simulate.drone import dji_heading_axis_camera, dji_up_camera
 from pipeline.stages.control_fit import ControlTargets
 from pipeline.stages.fusion_inputs import HORIZONTAL_ACCURACY_PER_SIGMA
 from pipeline.stages.georef import CameraPriors
-from pipeline.stages.timesync import FLAG_UP_CAMERA, TimeSync
+from pipeline.stages.timesync import TimeSync, flag_up
 
 #: the paper's sigma of an orientation flag's up vector
 ORIENTATION_FLAG_SIGMA_RAD = float(np.radians(45.0))
@@ -304,11 +304,6 @@ def needs_lines(m: Any, sync: TimeSync) -> bool:
     """Whether a photo's own up would come from its orientation flag (no gimbal attitude, no
     accelerometer vector): then its vertical lines are worth reading."""
     return gimbal_up(m) is None and sync.up_from_accelerometer(m) is None
-
-
-def flag_up(m: Any) -> tuple[float, float, float]:
-    """The up of a photo's EXIF orientation flag, in camera axes (flag 1 when it has none)."""
-    return FLAG_UP_CAMERA[m.orientation if m.orientation in FLAG_UP_CAMERA else 1]
 
 
 def _own_up(m: Any, sync: TimeSync, lines: NDArray[np.float64] | None = None

@@ -50,6 +50,11 @@ FLAG_UP_CAMERA = {1: (0.0, -1.0, 0.0), 3: (0.0, 1.0, 0.0), 6: (-1.0, 0.0, 0.0),
 MIN_ACCEL_G = 0.5
 
 
+def flag_up(meta: Any) -> tuple[float, float, float]:
+    """The up of a photo's EXIF orientation flag, in camera axes (flag 1 when it has none)."""
+    return FLAG_UP_CAMERA.get(meta.orientation, FLAG_UP_CAMERA[1])
+
+
 def _quarter_turn(k: int) -> NDArray[np.float64]:
     """k quarter turns about the device's z axis (the screen normal)."""
     c, s = ((1, 0), (0, 1), (-1, 0), (0, -1))[k % 4]
@@ -218,9 +223,9 @@ class TimeSync:
         up_device = -a / norm
         if self.cfd_source is not CameraFromDeviceSource.PHONE_DEFAULT:
             return np.asarray(self.camera_from_device, dtype=float) @ up_device
-        flag_up = np.asarray(FLAG_UP_CAMERA.get(meta.orientation, FLAG_UP_CAMERA[1]))
+        hint = np.asarray(flag_up(meta))
         turns = [PHONE_CAMERA_FROM_DEVICE @ _quarter_turn(k) @ up_device for k in range(4)]
-        return max(turns, key=lambda u: float(u @ flag_up))
+        return max(turns, key=lambda u: float(u @ hint))
 
 
 def synchronise(photo_t: NDArray[np.float64], world_from_camera: NDArray[np.float64],
