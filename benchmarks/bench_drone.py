@@ -11,6 +11,8 @@ error, a 4 degree common and 2 degree per-photo yaw error), pycolmap SfM once, t
   RelativeAltitude (``heights_from``; the absolute height from the geotags);
 * ``no_xmp``: the same JPEGs with the XMP removed, so that only EXIF is left: levelled by the
   EXIF orientation flag with the paper's 45 degrees (what fusemap did before issue 11);
+* ``radial_0``: the ``gimbal`` route with ``[sfm] refine_radial = false`` (the lens's radial
+  term held at 0, right for a pinhole, wrong for a distorted lens: ``--radial-k1``);
 * ``gcp``: the photos as written plus ``CONTROL_POINTS`` ground control points on open ground
   (``gcp_list.txt`` in UTM, 2 cm survey noise, marks to 1 px in every photo that sees them):
   what a surveyor adds when the geotags cannot fix a level flight's scale.
@@ -24,7 +26,10 @@ focal length against the truth.  Bars: |flying height error| <= 1 m, up error <=
 ``--flat N`` adds N sets without buildings (``scene: flat``): nadir photos of flat ground, where
 the focal length and the flying height are confounded (field facts: ODM's FC300S set).
 
-    python benchmarks/bench_drone.py [--seeds 3] [--flat 0] [--threads 1]
+``--radial-k1 K`` renders every set through a lens with that radial distortion (COLMAP
+SIMPLE_RADIAL k; the simulator's default is a pinhole).
+
+    python benchmarks/bench_drone.py [--seeds 3] [--flat 0] [--radial-k1 0] [--threads 1]
 """
 
 from __future__ import annotations
@@ -75,16 +80,18 @@ def bench_seed(seed: int, threads: int = 1, options: DroneOptions | None = None,
         bare = Project(Path(tmp) / "drone_no_xmp")
         _strip_xmp(proj.images_dir, bare.images_dir)
         shutil.copytree(proj.truth_dir(), bare.truth_dir())
-        for route, p in (("gimbal", proj), ("no_xmp", bare), ("gcp", proj)):
+        for route, p in (("gimbal", proj), ("no_xmp", bare), ("gcp", proj),
+                         ("radial_0", proj)):
             out = Project(p.root, Path(tmp) / f"out_{route}")
             t0 = time.perf_counter()
             ro = run_stage.RunOptions(render_view=False,
                                       control_points=str(gcp_file) if route == "gcp" else "")
+            ro.sfm.refine_radial = route != "radial_0"
             rep = run_stage.run(out, ro, sfm_result=res, use_log=False, use_cache=False)
             t_rest = time.perf_counter() - t0
             score = score_run(out.out_dir, p.truth_dir())
             g = rep["georeference"]
-            row = {"seed": seed, "scene": scene, "route": route,
+            row = {"seed": seed, "scene": scene, "route": route, "radial_k1_true": opts.radial_k1,
                    **{k: _round(v) for k, v in score.items()},
                    "scale_observable": g.get("scale_observable"),
                    # the scale's own one sigma, and the flying height's it implies
@@ -92,7 +99,8 @@ def bench_seed(seed: int, threads: int = 1, options: DroneOptions | None = None,
                    "flying_height_sigma_m": _round(g["scale_sigma_rel"] * abs(
                        score["flying_height_error_m"] + opts.altitude_m)),
                    **{f"sfm_{k}": rep.get("sfm", {}).get(k)
-                      for k in ("focal_held", "focal_rule", "scene_relief")},
+                      for k in ("focal_held", "focal_rule", "scene_relief", "radial",
+                                "radial_rule")},
                    "levelled_with": g["priors"]["up"],
                    "heading_from": g["priors"].get("heading"),
                    "heights_from": g["priors"].get("heights"),
@@ -122,21 +130,25 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, default=3)
     ap.add_argument("--flat", type=int, default=0,
                     help="also this many seeds of flat ground without buildings")
+    ap.add_argument("--radial-k1", type=float, default=0.0,
+                    help="the lens's radial distortion (SIMPLE_RADIAL k; default 0, a pinhole)")
     ap.add_argument("--threads", type=int, default=1,
                     help="pycolmap threads (1: bit-exact, the table can be reproduced)")
     a = ap.parse_args()
     rows = []
     for seed in range(a.seeds):
-        for row in bench_seed(seed, a.threads):
+        for row in bench_seed(seed, a.threads, DroneOptions(seed=seed, radial_k1=a.radial_k1)):
             rows.append(row)
             print(json.dumps(row), flush=True)
     for seed in range(a.flat):
-        for row in bench_seed(seed, a.threads, DroneOptions(seed=seed, buildings=0), "flat"):
+        for row in bench_seed(seed, a.threads, DroneOptions(seed=seed, buildings=0,
+                                                            radial_k1=a.radial_k1), "flat"):
             rows.append(row)
             print(json.dumps(row), flush=True)
-    summary: dict = {"summary": True, "seeds": a.seeds, "flat": a.flat}
-    for scene, route in (("buildings", "gimbal"), ("buildings", "no_xmp"), ("buildings", "gcp"),
-                         ("flat", "gimbal"), ("flat", "no_xmp"), ("flat", "gcp")):
+    summary: dict = {"summary": True, "seeds": a.seeds, "flat": a.flat,
+                     "radial_k1": a.radial_k1}
+    for scene, route in ((sc, r) for sc in ("buildings", "flat")
+                         for r in ("gimbal", "no_xmp", "gcp", "radial_0")):
         r = [x for x in rows if x["route"] == route and x["scene"] == scene]
         if not r:
             continue

@@ -96,7 +96,11 @@ def _simulate_drone(args: argparse.Namespace, project: Project) -> int:
     if args.control_points < 0:
         print("fusemap simulate: --control-points must be >= 0", file=sys.stderr)
         return EXIT_USAGE
-    opts = simulate_drone.DroneOptions(seed=args.seed, control_points=args.control_points)
+    opts = simulate_drone.DroneOptions(seed=args.seed, control_points=args.control_points,
+                                       radial_k1=args.radial_k1)
+    if not abs(opts.radial_k1) <= 0.2:
+        print("fusemap simulate: --radial-k1 must lie within -0.2 .. 0.2", file=sys.stderr)
+        return EXIT_USAGE
     if args.gnss_sigma is not None:
         if not all(v >= 0 for v in args.gnss_sigma):
             print("fusemap simulate: --gnss-sigma must be >= 0", file=sys.stderr)

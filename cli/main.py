@@ -94,6 +94,9 @@ def build_parser() -> argparse.ArgumentParser:
     sm.add_argument("--control-points", type=int, default=0, metavar="N",
                     help="drone: also write N ground control points (2 cm survey, marks to "
                          "1 px) as PROJECT/gcp_list.txt (default 0)")
+    sm.add_argument("--radial-k1", type=float, default=0.0, metavar="K",
+                    help="drone: the lens's radial distortion (COLMAP SIMPLE_RADIAL k, e.g. "
+                         "-0.05 barrel; default 0, a pinhole)")
     sm.add_argument("--photos", action="store_true",
                     help="also render rear-camera photos (640x480, one every 2 s) into images/")
     sm.add_argument("--no-log", action="store_true",

@@ -134,7 +134,8 @@ def run(project: Project, options: RunOptions | None = None, *, sfm_result: Any 
         # the focal length against the photos' EXIF, held where the images cannot separate
         # it from the distance (pipeline.photos.intrinsics)
         held, sfm_part, focal_warnings = check_focal(res.reconstruction, photos.by_name,
-                                                     options.sfm.refine_focal, options.sfm.threads)
+                                                     options.sfm.refine_focal, options.sfm.threads,
+                                                     options.sfm.refine_radial)
         if held is not None:  # a focal length held: the result of the held copy of the model
             res = sfm.result_from_reconstruction(
                 held, list(res.names) + list(res.unregistered), res.other_models,

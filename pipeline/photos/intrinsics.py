@@ -42,6 +42,20 @@ So the rule, per camera of the model (``check_focal``):
   determine it either, so the prior wins;
 * otherwise the refined focal stays; a departure beyond 5 % from the prior is warned about
   either way (report.json ``sfm.focal_px``, ``focal_exif_px``, ``focal_change_rel``).
+
+The radial term (SIMPLE_RADIAL's k) has the same kind of valley over flat ground: in parallel
+nadir strips a wrong k is taken up by a dome or a bowl in the model (James & Robson 2014), which
+moves the cameras' height above the ground.  Measured on rendered FC300S flights (a pinhole:
+the truth is k = 0), 20 photos at 640x480, focal held, flat seeds 0-2: the refined k came out
++0.0035 / +0.0043 / +0.003 and the flying height -0.68 / -1.16 / +0.44 m off; held at 0,
+-0.45 / -0.89 / +0.60 m (the 12-photo 320x240 test flight: +0.0107, -0.67 m -> +0.42 m).
+Holding it costs a pinhole 0.01 % of RMS reprojection error, but a barrel lens of
+k = -0.02 only 0.3 % and one of -0.05 5.6 % (refined to -0.0478 and -0.0486): the dome takes
+most of a real lens's distortion up too, so the reprojection error cannot tell a lens the
+camera undistorted from one it did not.  So the radial term stays refined; in a near-planar
+scene the cost of holding it at 0 is measured and named in ``sfm.radial_rule``, and
+``[sfm] refine_radial = false`` holds it at 0 (in the mapper and in the held model) for photos
+the camera undistorted itself (report.json ``sfm.radial``: the value used).
 """
 
 from __future__ import annotations
@@ -122,9 +136,10 @@ def _rms_error(rec) -> float:
     return float(np.sqrt(np.mean(e**2))) if e.size else float("nan")
 
 
-def _held(rec, focal: dict[int, float], threads: int):
+def _held(rec, focal: dict[int, float], threads: int, no_radial: frozenset[int] = frozenset()):
     """A copy of ``rec`` with these cameras' focal lengths set and held through a global bundle
-    adjustment (points, poses and the other intrinsics refined; principal point constant)."""
+    adjustment (points, poses and the other intrinsics refined; principal point constant);
+    those of them in ``no_radial`` also have their radial terms set to 0 and held."""
     import pycolmap  # heavy (COLMAP): only when a focal length is held
 
     out = pycolmap.Reconstruction(rec)
@@ -132,6 +147,8 @@ def _held(rec, focal: dict[int, float], threads: int):
         cam = out.cameras[cid]
         p = np.array(cam.params, dtype=float)
         p[list(cam.focal_length_idxs())] = f
+        if cid in no_radial:
+            p[list(cam.extra_params_idxs())] = 0.0
         cam.params = p.tolist()
     opts = pycolmap.BundleAdjustmentOptions()
     opts.refine_focal_length = False
@@ -142,6 +159,8 @@ def _held(rec, focal: dict[int, float], threads: int):
     cfg = pycolmap.BundleAdjustmentConfig()
     for i in out.reg_image_ids():
         cfg.add_image(i)
+    for cid in no_radial & focal.keys():  # focal and principal point held: the radial too
+        cfg.set_constant_cam_intrinsics(cid)
     cfg.fix_gauge(pycolmap.BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD)
     # the low-level adjuster: pycolmap.bundle_adjustment resets the log level (it logs)
     pycolmap.create_default_bundle_adjuster(opts, cfg, out).solve()
@@ -150,7 +169,8 @@ def _held(rec, focal: dict[int, float], threads: int):
 
 
 def check_focal(rec, metas_by_name: dict[str, Any], refine_focal: bool = True,
-                threads: int = 1) -> tuple[Any, dict[str, Any], list[str]]:
+                threads: int = 1, refine_radial: bool = True
+                ) -> tuple[Any, dict[str, Any], list[str]]:
     """The focal-length rule of the module docstring on an SfM model (a
     ``pycolmap.Reconstruction``, or None): returns the held model (a copy of ``rec`` with the
     held focal lengths, bundle-adjusted; None when no focal is held: ``rec`` is never
@@ -163,6 +183,7 @@ def check_focal(rec, metas_by_name: dict[str, Any], refine_focal: bool = True,
     hold: dict[int, float] = {}  # camera id -> the focal it is held at
     why: dict[int, str] = {}  # camera id -> the rule that decided
     trial: set[int] = set()
+    relief_of: dict[int, float] = {}
     for cid, cam in sorted(rec.cameras.items()):
         imgs = [im for im in rec.images.values() if im.camera_id == cid and im.has_pose]
         if not imgs:
@@ -180,7 +201,7 @@ def check_focal(rec, metas_by_name: dict[str, Any], refine_focal: bool = True,
         f_prior = float(np.median([p.focal_px for p in known])) if known else None
         trusted = bool(f_prior is not None and len(known) == len(priors)
                        and max(abs(p.focal_px / f_prior - 1.0) for p in known) <= PRIOR_AGREE)
-        relief = scene_relief(rec, cid)
+        relief = relief_of[cid] = scene_relief(rec, cid)
         change = f_ref / f_prior - 1.0 if f_prior else None
         rows.append({
             "camera_id": int(cid), "images": len(imgs), "model": cam.model_name,
@@ -216,11 +237,14 @@ def check_focal(rec, metas_by_name: dict[str, Any], refine_focal: bool = True,
     # a focal already at its prior (refine_focal = false with COLMAP's own EXIF value) needs
     # no adjustment
     move = {c: f for c, f in hold.items() if abs(_focal_of(rec.cameras[c]) / f - 1.0) > 1e-4}
+    # [sfm] refine_radial = false: the held cameras' radial terms at 0 too (the mapper kept
+    # every camera's there)
+    no_radial = frozenset(() if refine_radial else hold)
     held = None
     errors: dict[str, float] = {}
     if move:
         errors["refined"] = round(_rms_error(rec), 4)
-        held = _held(rec, move, threads)
+        held = _held(rec, move, threads, no_radial)
         increase = _rms_error(held) / _rms_error(rec) - 1.0
         for c in sorted(trial):
             if increase > FOCAL_HOLD_MAX_RMS_INCREASE:  # the images do determine it
@@ -232,11 +256,33 @@ def check_focal(rec, metas_by_name: dict[str, Any], refine_focal: bool = True,
                 why[c] = (f"holding it raises the RMS reprojection error only {increase:.1%}: "
                           "the images do not determine the focal length")
         if trial and increase > FOCAL_HOLD_MAX_RMS_INCREASE:
-            held = _held(rec, move, threads) if move else None
+            held = _held(rec, move, threads, no_radial) if move else None
         if held is not None:
             errors["held"] = round(_rms_error(held), 4)
+    # the radial term, in a near-planar scene: the cost of holding it at 0 is measured and
+    # reported (the dome of the module docstring), not imposed: a distorted lens costs
+    # little more there
+    planar = frozenset(c for c in hold if relief_of[c] < NEAR_PLANAR_RELIEF)
+    radial_cost = None
+    if refine_radial and planar:
+        base = held if held is not None else rec
+        radial_cost = _rms_error(_held(rec, dict(hold), threads, planar)) / _rms_error(base) - 1
     for r in rows:
         cid = r["camera_id"]
+        final = held if held is not None else rec
+        cam = final.cameras[cid]
+        r["radial"] = [round(float(v), 6) for v in np.asarray(cam.params)[
+            list(cam.extra_params_idxs())]]
+        if not refine_radial:
+            r["radial_rule"] = "held at 0 ([sfm] refine_radial = false)"
+        elif cid in planar and radial_cost is not None:
+            r["radial_rule"] = (
+                "refined; a near-planar scene cannot separate it well from a curvature of the "
+                f"surface (holding it at 0 raises the RMS reprojection error {radial_cost:.2%}):"
+                " set [sfm] refine_radial = false if the camera removes its lens distortion, "
+                "or add ground control points")
+        else:
+            r["radial_rule"] = "refined"
         r["focal_held"] = cid in hold
         r["focal_px"] = round(hold[cid], 3) if cid in hold else r["focal_refined_px"]
         r["focal_rule"] = (f"held at the EXIF prior ({why[cid]})" if cid in hold
@@ -255,8 +301,10 @@ def check_focal(rec, metas_by_name: dict[str, Any], refine_focal: bool = True,
     main = max(rows, key=lambda r: r["images"])
     part = {k: main[k] for k in ("focal_px", "focal_exif_px", "focal_change_rel",
                                  "focal_refined_px", "focal_exif_source", "focal_exif_trusted",
-                                 "focal_held", "focal_rule", "scene_relief")}
+                                 "focal_held", "focal_rule", "scene_relief", "radial",
+                                 "radial_rule")}
     part["refine_focal"] = bool(refine_focal)
+    part["refine_radial"] = bool(refine_radial)
     if errors:
         part["rms_reprojection_error_px"] = errors
     if len(rows) > 1:

@@ -40,12 +40,13 @@ def mark_points(candidates_enu_m: NDArray[np.float64], names: Sequence[str],
                 world_from_camera: NDArray[np.float64], centres_enu_m: NDArray[np.float64],
                 K: NDArray[np.float64], size_px: tuple[int, int], planes: Sequence[Plane],
                 origin: tuple[float, float, float], *, count: int, mark_px: float,
-                rng: np.random.Generator, min_photos: int = 2, survey_sigma_m: float = 0.0
-                ) -> list[ControlPoint]:
+                rng: np.random.Generator, min_photos: int = 2, survey_sigma_m: float = 0.0,
+                radial_k1: float = 0.0) -> list[ControlPoint]:
     """Up to ``count`` of the candidate points (ENU about ``origin`` = lat, lon, h) that at
     least ``min_photos`` photos see (in front, inside the image, not behind a facade), spread
     over the candidates in their order, each with its true geodetic position and its marks:
-    the pinhole projection (``K``, COLMAP pixels) plus ``mark_px`` Gaussian noise; the
+    the projection (``K``, COLMAP pixels, through the radial distortion ``radial_k1`` of
+    COLMAP's SIMPLE_RADIAL model) plus ``mark_px`` Gaussian noise; the
     surveyed position is the truth plus ``survey_sigma_m`` Gaussian noise per axis."""
     w, h = size_px
     seen = []
@@ -55,7 +56,9 @@ def mark_points(candidates_enu_m: NDArray[np.float64], names: Sequence[str],
             xc = R.T @ (x - c)
             if xc[2] <= 0.1:
                 continue
-            u, v = (K @ (xc / xc[2]))[:2]
+            xn = xc / xc[2]
+            xn[:2] *= 1.0 + radial_k1 * float(xn[0] ** 2 + xn[1] ** 2)
+            u, v = (K @ xn)[:2]
             if not (MARGIN_PX <= u <= w - MARGIN_PX and MARGIN_PX <= v <= h - MARGIN_PX):
                 continue
             if _occluded(c, x, planes):

@@ -78,7 +78,7 @@ from pipeline.photos.write import write_photo_exif
 from pipeline.project import Project, atomic_write
 from pipeline.simulate.control import mark_points
 from pipeline.simulate.dji_xmp import DJI_MAKE, DJI_MODEL, dji_xmp_packet, insert_xmp
-from pipeline.simulate.render import Plane, Scene, SceneOptions, render
+from pipeline.simulate.render import Plane, Scene, SceneOptions, render_radial
 
 #: the DJI Phantom 3 Advanced / Professional camera (FC300S): 1/2.3" sensor, 3.61 mm lens
 DJI_FOCAL_MM = 3.61
@@ -172,6 +172,7 @@ class DroneOptions:
     start_unix_s: float = 1780000000.0  # take-off, UTC
     timezone_h: float = 8.0  # the camera clock's zone (local time, no offset written)
     noise_sigma_dn: float = 1.5  # sensor noise, 8-bit DN
+    radial_k1: float = 0.0  # lens distortion (COLMAP SIMPLE_RADIAL k); 0: a pinhole
     fog_m: float = 3000.0  # clear air: 40 m keeps 99 % of the contrast
     control_points: int = 0  # ground control points written to PROJECT/gcp_list.txt
     control_survey_sigma_m: float = 0.02  # their surveyed positions' noise, per axis
@@ -342,7 +343,8 @@ def _write_control_points(project: Project, opts: DroneOptions, centres: NDArray
                       np.array([c["world_from_camera"] for c in cameras]), centres,
                       sopt.intrinsics(), (opts.width, opts.height), scene.planes, opts.origin,
                       count=opts.control_points, mark_px=opts.control_mark_px, rng=rng,
-                      min_photos=3, survey_sigma_m=opts.control_survey_sigma_m)
+                      min_photos=3, survey_sigma_m=opts.control_survey_sigma_m,
+                      radial_k1=opts.radial_k1)
     write_odm(project.root / "gcp_list.txt", pts, utm_epsg(opts.origin[0], opts.origin[1]))
     truth = {f"gcp{k}": cand[k] for k in range(len(cand))}
     return [{"id": p.id, "enu_true_m": truth[p.id].tolist(), "marks": len(p.marks)}
@@ -377,7 +379,8 @@ def write_drone_project(project: Project, opts: DroneOptions | None = None) -> d
                                                  strict=True)):
             name = f"DJI_{k + 1:04d}.JPG"
             R = world_from_camera_dji(*att)
-            image = render(scene, R, c, sopt, rng=np.random.default_rng((opts.seed, 77, k)))
+            image = render_radial(scene, R, c, sopt, opts.radial_k1,
+                                  rng=np.random.default_rng((opts.seed, 77, k)))
             ok, buf = cv2.imencode(".jpg", cv2.cvtColor(image, cv2.COLOR_RGB2BGR),
                                    [cv2.IMWRITE_JPEG_QUALITY, 92])
             if not ok:  # pragma: no cover - cv2 encodes any uint8 image
@@ -415,7 +418,7 @@ def write_drone_project(project: Project, opts: DroneOptions | None = None) -> d
         "scenario": "drone", "photos": len(cameras), "focal_px": opts.focal_px,
         "focal_mm": DJI_FOCAL_MM, "sensor_width_mm": DJI_SENSOR_WIDTH_MM,
         "focal_35mm": DJI_FOCAL_35MM, "width": opts.width, "height": opts.height,
-        "camera_from_device": None, "time_offset_s": 0.0,
+        "radial_k1": opts.radial_k1, "camera_from_device": None, "time_offset_s": 0.0,
         "geotag_sigma_m": list(opts.gps_sigma_m),
         "ground_plane": {"normal_enu": [0.0, 0.0, 1.0], "u_m": 0.0},
         "buildings": [{"centre_en_m": list(b.centre_en_m), "half_size_m": list(b.half_size_m),

@@ -14,7 +14,7 @@ rear camera is ``CAMERA_FROM_DEVICE``: camera x = device x, camera y = -device y
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -380,6 +380,46 @@ def render(scene: Scene, world_from_camera: ArrayLike, centre_enu_m: ArrayLike,
         img += np.float32(options.noise_sigma_dn) * rng.standard_normal(img.shape,
                                                                           dtype=np.float32)
     return np.clip(np.rint(img), 0, 255).astype(np.uint8)
+
+
+def undistort_normalized(xd: ArrayLike, yd: ArrayLike, k1: float,
+                         iterations: int = 30) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """The undistorted normalised coordinates of distorted ones under COLMAP's SIMPLE_RADIAL
+    model (x_d = x (1 + k1 r^2), r^2 = x^2 + y^2 undistorted), by fixed-point iteration
+    (converges for |k1| r^2 well below 1/3, any real lens's range)."""
+    xd, yd = np.asarray(xd, dtype=float), np.asarray(yd, dtype=float)
+    x, y = xd.copy(), yd.copy()
+    for _ in range(iterations):
+        s = 1.0 + k1 * (x * x + y * y)
+        x, y = xd / s, yd / s
+    return x, y
+
+
+def render_radial(scene: Scene, world_from_camera: ArrayLike, centre_enu_m: ArrayLike,
+                  options: SceneOptions, k1: float = 0.0,
+                  rng: np.random.Generator | None = None) -> NDArray[np.uint8]:
+    """:func:`render` through a lens with radial distortion ``k1`` (COLMAP SIMPLE_RADIAL, the
+    principal point at the centre): a pinhole image on a canvas large enough for the
+    undistorted rays of every pixel, resampled (bilinear) onto the distorted grid.  k1 = 0 is
+    :func:`render` itself."""
+    if k1 == 0.0:
+        return render(scene, world_from_camera, centre_enu_m, options, rng)
+    import cv2  # heavy (OpenCV): only for a distorted lens
+
+    W, H, f = options.width, options.height, options.focal_px
+    xd = (np.arange(W) + 0.5 - W / 2.0) / f
+    yd = (np.arange(H) + 0.5 - H / 2.0) / f
+    gx, gy = np.meshgrid(xd, yd)
+    xu, yu = undistort_normalized(gx, gy, k1)
+    # the canvas: the undistorted extent plus a margin for the bilinear taps
+    wc = 2 * int(np.ceil(np.abs(xu).max() * f)) + 4
+    hc = 2 * int(np.ceil(np.abs(yu).max() * f)) + 4
+    canvas = render(scene, world_from_camera, centre_enu_m,
+                    replace(options, width=wc, height=hc), rng)
+    map_x = (xu * f + wc / 2.0 - 0.5).astype(np.float32)
+    map_y = (yu * f + hc / 2.0 - 0.5).astype(np.float32)
+    out = cv2.remap(canvas, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    return np.asarray(out, dtype=np.uint8)
 
 
 # ---------------------------------------------------------------------------- photo sequence

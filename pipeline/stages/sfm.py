@@ -244,7 +244,8 @@ def run(images_dir: Path, names: list[str], work_dir: Path, options: SfmOptions,
                       options.init_max_forward_motion, options.init_min_tri_angle_deg,
                       options.init_min_num_inliers, options.mapping_attempts,
                       options.init_pair_attempts,
-                      *(() if options.refine_focal else ("focal held",)))
+                      *(() if options.refine_focal else ("focal held",)),
+                      *(() if options.refine_radial else ("radial held",)))
     hit = cache.get("sfm", k_map)
     if hit is not None:
         meta = json.loads((hit / "meta.json").read_text())
@@ -385,11 +386,11 @@ def _map(db: Path, images_dir: Path, out: Path, options: SfmOptions, seed: int,
     iopt.mapper.init_max_forward_motion = options.init_max_forward_motion
     iopt.mapper.init_min_tri_angle = options.init_min_tri_angle_deg
     iopt.mapper.init_min_num_inliers = options.init_min_num_inliers
-    # intrinsics: the focal as asked, the principal point held (COLMAP's default), the
-    # radial term refined
+    # intrinsics: the focal and the radial term as asked, the principal point held (COLMAP's
+    # default); the radial term starts at 0
     iopt.ba_refine_focal_length = options.refine_focal
     iopt.ba_refine_principal_point = False
-    iopt.ba_refine_extra_params = True
+    iopt.ba_refine_extra_params = options.refine_radial
     registered = [0]
 
     def next_image() -> None:

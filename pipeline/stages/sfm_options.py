@@ -93,6 +93,14 @@ class SfmOptions:
         True,
         "refine the focal length where the images can tell it from the distance (else "
         "held at the EXIF value)")
+    # the lens's radial distortion (COLMAP's SIMPLE_RADIAL k): refined in bundle adjustment;
+    # false: held at 0, for photos whose camera removed its distortion (most phones, many
+    # drones); in nadir photos of flat ground the refined term trades off against a dome
+    # (pipeline.photos.intrinsics)
+    refine_radial: bool = option(
+        True,
+        "refine the lens's radial distortion (false: hold it at 0, for photos the camera "
+        "already undistorted)")
 
 
 #: a walk's sequential partners are matched this many photos at a time, nearest first

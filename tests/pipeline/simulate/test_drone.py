@@ -400,3 +400,8 @@ def test_simulate_drone_command(tmp_path):
     assert cams["photos"] == 20 and len(cams["buildings"]) == 5
     # a second run into the same folder would mix two flights
     assert main(["--quiet", "simulate", "drone", "--out", str(out)]) == EXIT_USAGE
+    assert info["options"]["radial_k1"] == 0.0 and cams["radial_k1"] == 0.0
+    # a lens with radial distortion; an impossible one is refused before anything is written
+    assert main(["--quiet", "simulate", "drone", "--out", str(tmp_path / "bad"),
+                 "--radial-k1", "0.5"]) == EXIT_USAGE
+    assert not (tmp_path / "bad").exists()

@@ -16,6 +16,8 @@ from pipeline.simulate.render import (
     photo_times,
     render,
     render_photos,
+    render_radial,
+    undistort_normalized,
 )
 from pipeline.simulate.walk import SimulationOptions, simulate
 from pipeline.stages.georef import umeyama
@@ -126,6 +128,42 @@ def test_marker_lands_where_the_pinhole_model_puts_it(yaw_deg, roll_deg, lift_m)
     centroid = np.array([cols.mean(), rows.mean()]) + 0.5  # pixel (i, j) is centred at +0.5
     predicted = _project(options.intrinsics(), R, centre, p)
     assert np.linalg.norm(centroid - predicted) < max_marker_error_px
+
+
+def test_a_distorted_lens_puts_the_marker_where_colmaps_simple_radial_model_does():
+    """render_radial against pycolmap's own SIMPLE_RADIAL camera: a marker off the image
+    centre (where k1 = -0.1 moves it ~8 px) lands where COLMAP projects it; k1 = 0 is the
+    pinhole renderer to the byte."""
+    pycolmap = pytest.importorskip("pycolmap")
+    options = SceneOptions(seed=2)
+    scene = build_scene(_street(), options)
+    facade = min(scene.facades, key=lambda f: abs(f.origin_enu_m[0] + f.size_a_m / 2 - 30.0))
+    n = facade.normal * np.sign(-facade.origin_enu_m[1] * facade.normal[1])
+    p = facade.origin_enu_m + facade.axis_a * facade.size_a_m * 2 / 3 + facade.axis_b * 2.2
+    scene.markers.append(Marker(p, radius_m=0.06))
+    centre = p + 3.5 * n + np.array([-1.0, 0.0, 0.3])
+    R = _look_at(centre, p, 27.0, 14.0)  # the marker towards a corner
+    k1 = -0.1
+    cam = pycolmap.Camera(model="SIMPLE_RADIAL", width=options.width, height=options.height,
+                          params=[options.focal_px, options.width / 2, options.height / 2, k1])
+    xc = R.T @ (p - centre)
+    predicted = cam.img_from_cam(xc[None, :] / xc[2])[0]
+    pinhole = _project(options.intrinsics(), R, centre, p)
+    assert np.linalg.norm(predicted - pinhole) > 5.0  # the distortion matters here
+    image = render_radial(scene, R, centre, options, k1).astype(int)
+    magenta = (image[..., 0] > 200) & (image[..., 1] < 60) & (image[..., 2] > 200)
+    assert magenta.sum() > 30
+    rows, cols = np.nonzero(magenta)
+    centroid = np.array([cols.mean(), rows.mean()]) + 0.5
+    assert np.linalg.norm(centroid - predicted) < max_marker_error_px
+    # the inverse model against COLMAP's, and k1 = 0 is render itself
+    xy = np.array([[0.41, -0.3], [-0.2, 0.35], [0.0, 0.0]])
+    xd, yd = undistort_normalized(xy[:, 0], xy[:, 1], k1)
+    img = np.column_stack([xy[:, 0] * options.focal_px + options.width / 2,
+                           xy[:, 1] * options.focal_px + options.height / 2])
+    assert np.allclose(np.column_stack([xd, yd]), cam.cam_from_img(img), atol=1e-9)
+    assert render_radial(scene, R, centre, options, 0.0).tobytes() == render(
+        scene, R, centre, options).tobytes()
 
 
 def test_render_photos_follow_the_truth_through_the_rear_camera():

@@ -743,6 +743,63 @@ def test_flat_nadir_flight_holds_the_focal_at_the_exif_prior(tmp_path):
     assert abs(score2["flying_height_error_m"]) <= 0.5
     assert rep2["georeference"]["scale_sigma_rel"] < 0.5 * rep["georeference"]["scale_sigma_rel"]
     assert not [w for w in rep2["warnings"] if "control point" in w]
+    # the radial term: refined by default, with the cost of holding it reported (a pinhole:
+    # nearly nothing); [sfm] refine_radial = false holds it at 0 in the held model
+    assert s["refine_radial"] is True and "near-planar" in s["radial_rule"]
+    assert "refine_radial = false" in s["radial_rule"]
+    ro = run_stage.RunOptions(render_view=False)
+    ro.sfm.refine_radial = False
+    out3 = Project(proj.root, tmp_path / "out_radial_0")
+    rep3 = run_stage.run(out3, ro, sfm_result=res, use_log=False, use_cache=False)
+    assert rep3["sfm"]["radial"] == [0.0] and rep3["sfm"]["radial_rule"].startswith("held at 0")
+    k_model = pycolmap_camera_params(out3.out_dir / "sparse")[-1]
+    assert k_model == 0.0
+    score3 = score_run(out3.out_dir, proj.truth_dir())
+    print(f"radial held at 0 (the pinhole's truth): flying height error "
+          f"{score3['flying_height_error_m']:+.2f} m (refined {s['radial'][0]:+.4f}: "
+          f"{score['flying_height_error_m']:+.2f} m)")
+    assert abs(score3["flying_height_error_m"]) <= 1.0
+
+
+def pycolmap_camera_params(sparse):
+    """The first camera's parameters of a written model (``OUT/sparse``)."""
+    import pycolmap
+
+    rec = pycolmap.Reconstruction(str(sparse))
+    return list(rec.cameras[next(iter(rec.cameras))].params)
+
+
+def test_a_distorted_lens_keeps_its_refined_radial_term_over_flat_ground(tmp_path):
+    """The same flight through a barrel lens (k1 = -0.05, COLMAP SIMPLE_RADIAL): the radial
+    term is refined to the lens's (the dome it can trade against costs the reprojection error
+    more than a pinhole's), the rule names the cost, and the control points' marks (projected
+    through the lens) fit."""
+    pytest.importorskip("pycolmap")
+    from pipeline import run as run_stage
+    from pipeline.project import Project
+    from pipeline.simulate.drone import DroneOptions, score_run, write_drone_project
+    from pipeline.stages import sfm
+
+    proj = Project(tmp_path / "flat")
+    k1 = -0.05
+    write_drone_project(proj, DroneOptions(seed=0, width=320, height=240, lines=3,
+                                           photos_per_line=4, buildings=0, control_points=4,
+                                           radial_k1=k1))
+    names = sorted(p.name for p in proj.images_dir.iterdir())
+    res = sfm.run(proj.images_dir, names, tmp_path / "work",
+                  sfm.SfmOptions(threads=1, mapping_attempts=1))
+    rep = run_stage.run(proj, run_stage.RunOptions(render_view=False), sfm_result=res,
+                        use_log=False, use_cache=False)
+    s = rep["sfm"]
+    print(f"lens k1 {k1}: refined {s['radial'][0]:+.4f}; {s['radial_rule']}")
+    assert s["focal_held"] is True
+    assert s["radial"][0] == pytest.approx(k1, abs=0.01)
+    cost = float(s["radial_rule"].split("error ")[1].split("%")[0])
+    assert cost > 1.0  # percent: a pinhole's is ~0.01 % (the test above)
+    cp = rep["control_points"]
+    assert cp["used"] == 4 and all(p["normalised"] < 4 for p in cp["points"])
+    score = score_run(proj.out_dir, proj.truth_dir())
+    assert abs(score["flying_height_error_m"]) <= 0.5
 
 
 def test_a_street_keeps_its_refined_focal_and_warns_when_exif_disagrees(handheld_set):
