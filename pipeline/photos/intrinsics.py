@@ -138,29 +138,31 @@ def _rms_error(rec) -> float:
 
 def _held(rec, focal: dict[int, float], threads: int, no_radial: frozenset[int] = frozenset()):
     """A copy of ``rec`` with these cameras' focal lengths set and held through a global bundle
-    adjustment (points, poses and the other intrinsics refined; principal point constant);
-    those of them in ``no_radial`` also have their radial terms set to 0 and held."""
+    adjustment (points, poses and the radial terms refined; principal points and the other
+    cameras' focal lengths constant); the cameras in ``no_radial`` have their radial terms
+    set to 0 and held (every camera, or cameras whose focal is held)."""
     import pycolmap  # heavy (COLMAP): only when a focal length is held
 
     out = pycolmap.Reconstruction(rec)
-    for cid, f in focal.items():
-        cam = out.cameras[cid]
+    for cid, cam in out.cameras.items():
         p = np.array(cam.params, dtype=float)
-        p[list(cam.focal_length_idxs())] = f
+        if cid in focal:
+            p[list(cam.focal_length_idxs())] = focal[cid]
         if cid in no_radial:
             p[list(cam.extra_params_idxs())] = 0.0
         cam.params = p.tolist()
     opts = pycolmap.BundleAdjustmentOptions()
     opts.refine_focal_length = False
     opts.refine_principal_point = False
-    opts.refine_extra_params = True
+    opts.refine_extra_params = not no_radial >= {c for c, _ in out.cameras.items()}
     opts.print_summary = False
     opts.ceres.solver_options.num_threads = max(1, threads)
     cfg = pycolmap.BundleAdjustmentConfig()
     for i in out.reg_image_ids():
         cfg.add_image(i)
-    for cid in no_radial & focal.keys():  # focal and principal point held: the radial too
-        cfg.set_constant_cam_intrinsics(cid)
+    if opts.refine_extra_params:  # some radial terms refined: hold the others camera by camera
+        for cid in no_radial & focal.keys():  # (focal and principal point are held anyway)
+            cfg.set_constant_cam_intrinsics(cid)
     cfg.fix_gauge(pycolmap.BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD)
     # the low-level adjuster: pycolmap.bundle_adjustment resets the log level (it logs)
     pycolmap.create_default_bundle_adjuster(opts, cfg, out).solve()
@@ -237,9 +239,8 @@ def check_focal(rec, metas_by_name: dict[str, Any], refine_focal: bool = True,
     # a focal already at its prior (refine_focal = false with COLMAP's own EXIF value) needs
     # no adjustment
     move = {c: f for c, f in hold.items() if abs(_focal_of(rec.cameras[c]) / f - 1.0) > 1e-4}
-    # [sfm] refine_radial = false: the held cameras' radial terms at 0 too (the mapper kept
-    # every camera's there)
-    no_radial = frozenset(() if refine_radial else hold)
+    # [sfm] refine_radial = false: every camera's radial term at 0 (where the mapper kept it)
+    no_radial = frozenset(() if refine_radial else (c for c, _ in rec.cameras.items()))
     held = None
     errors: dict[str, float] = {}
     if move:
@@ -259,6 +260,11 @@ def check_focal(rec, metas_by_name: dict[str, Any], refine_focal: bool = True,
             held = _held(rec, move, threads, no_radial) if move else None
         if held is not None:
             errors["held"] = round(_rms_error(held), 4)
+    if no_radial and held is None and any(
+            np.any(np.asarray(rec.cameras[c].params)[list(rec.cameras[c].extra_params_idxs())])
+            for c in no_radial):  # a model mapped with its radial terms refined
+        held = _held(rec, dict(hold), threads, no_radial)
+        errors["held"] = round(_rms_error(held), 4)
     # the radial term, in a near-planar scene: the cost of holding it at 0 is measured and
     # reported (the dome of the module docstring), not imposed: a distorted lens costs
     # little more there

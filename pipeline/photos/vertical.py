@@ -128,15 +128,24 @@ PRIOR_MAX_FROM_FLAG_DEG = 60.0
 PRIOR_MAX_SIDE_PX = 1024
 
 
-def photo_lines_up(path: str, camera: Any, up_hint: tuple[float, float, float]
-                   ) -> NDArray[np.float64] | None:
-    """The up prior of a photo's vertical lines (:func:`vertical_up` through its SfM camera,
-    a pycolmap ``Camera``, at a reduced size), or None when the photo has too few of them, or
-    they would put it pitched beyond ``PRIOR_MAX_PITCH_DEG`` or turned beyond
-    ``PRIOR_MAX_FROM_FLAG_DEG`` from its orientation flag."""
+def _stored_grey(path: str) -> NDArray[np.uint8] | None:
+    """The photo's stored pixel grid (before its orientation flag: SfM's grid) in grey, decoded
+    towards ``PRIOR_MAX_SIDE_PX`` where the JPEG decoder can reduce; HEIC/HEIF through
+    pillow-heif; None when it cannot be decoded."""
     import cv2  # heavy: imported where it is used
     from PIL import Image  # heavy: as cv2
 
+    from pipeline.errors import BadInputError
+    from pipeline.photos.heic import is_heif
+    from pipeline.photos.write import heif_stored_pixels
+
+    if is_heif(path):
+        try:
+            stored = heif_stored_pixels(path)[0]
+        except BadInputError:
+            return None
+        return np.asarray(cv2.cvtColor(stored, cv2.COLOR_RGB2GRAY) if stored.ndim == 3
+                          else stored, dtype=np.uint8)
     try:
         with Image.open(path) as im:  # the header only: how much the decode may reduce
             long_side = max(im.size)
@@ -146,13 +155,25 @@ def photo_lines_up(path: str, camera: Any, up_hint: tuple[float, float, float]
     flag = {1: cv2.IMREAD_GRAYSCALE, 2: cv2.IMREAD_REDUCED_GRAYSCALE_2,
             4: cv2.IMREAD_REDUCED_GRAYSCALE_4, 8: cv2.IMREAD_REDUCED_GRAYSCALE_8}[reduce]
     grey = cv2.imread(str(path), flag | cv2.IMREAD_IGNORE_ORIENTATION)
+    return None if grey is None else np.asarray(grey, dtype=np.uint8)
+
+
+def photo_lines_up(path: str, camera: Any, up_hint: tuple[float, float, float]
+                   ) -> NDArray[np.float64] | None:
+    """The up prior of a photo's vertical lines (:func:`vertical_up` through its SfM camera,
+    a pycolmap ``Camera``, at a reduced size), or None when the photo has too few of them, or
+    they would put it pitched beyond ``PRIOR_MAX_PITCH_DEG`` or turned beyond
+    ``PRIOR_MAX_FROM_FLAG_DEG`` from its orientation flag."""
+    import cv2  # heavy: imported where it is used
+
+    grey = _stored_grey(path)
     if grey is None:
         return None
     long_side = max(grey.shape[:2])
     if long_side > PRIOR_MAX_SIDE_PX:
         k = PRIOR_MAX_SIDE_PX / long_side
-        grey = cv2.resize(grey, (round(grey.shape[1] * k), round(grey.shape[0] * k)),
-                          interpolation=cv2.INTER_AREA)
+        grey = np.asarray(cv2.resize(grey, (round(grey.shape[1] * k), round(grey.shape[0] * k)),
+                                     interpolation=cv2.INTER_AREA), dtype=np.uint8)
     s = float(camera.width) / grey.shape[1]
 
     def to_cam(px: NDArray[np.float64]) -> NDArray[np.float64]:

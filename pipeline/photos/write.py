@@ -26,7 +26,8 @@ from pipeline.photos.meta import FIX_DAMAGED, Notes, PhotoMeta
 from pipeline.photos.tags import sanitize_tiff
 from pipeline.project import atomic_write
 
-__all__ = ["HEIF_COPY_VERSION", "HEIF_JPEG_QUALITY", "heif_to_jpeg", "write_photo_exif"]
+__all__ = ["HEIF_COPY_VERSION", "HEIF_JPEG_QUALITY", "heif_stored_pixels", "heif_to_jpeg",
+           "write_photo_exif"]
 
 # EXIF tag numbers used here (piexif.ImageIFD / ExifIFD / GPSIFD)
 _IMG, _EXF, _GPS = piexif.ImageIFD, piexif.ExifIFD, piexif.GPSIFD
@@ -81,15 +82,10 @@ def _exif_for_copy(tiff: bytes | None, orientation: int | None) -> bytes | None:
     return None
 
 
-def heif_to_jpeg(src: str | os.PathLike[str], dst: str | os.PathLike[str], *,
-                 quality: int = HEIF_JPEG_QUALITY) -> PhotoMeta:
-    """Write a HEIC/HEIF photo as the JPEG pycolmap reads in its place (atomically).
-
-    The JPEG holds the pixel grid before the HEIF's rotation (the grid `read_photo_meta`
-    reports as ``width`` x ``height``) and the photo's EXIF with ``Orientation`` = its
-    ``orientation``, so COLMAP rotates it and sets its gravity prior as for a phone's JPEG, and
-    reads the same focal length and GPS. Returns the photo's `PhotoMeta`; a note is added when
-    the EXIF could not be carried over.
+def heif_stored_pixels(src: str | os.PathLike[str]) -> tuple[np.ndarray, PhotoMeta, Any]:
+    """A HEIC/HEIF photo's pixels in its stored grid (before its rotation: the grid
+    `read_photo_meta` reports as ``width`` x ``height``), uint8 RGB or grey, with its
+    `PhotoMeta` and pillow-heif's file.
 
     Raises
     ------
@@ -116,6 +112,26 @@ def heif_to_jpeg(src: str | os.PathLike[str], dst: str | os.PathLike[str], *,
     if pixels.ndim == 3 and pixels.shape[2] in (2, 4):  # an alpha channel: dropped
         pixels = pixels[..., :-1]
     stored = np.ascontiguousarray(stored_from_display(pixels, meta.orientation or 1))
+    return stored, meta, heif
+
+
+def heif_to_jpeg(src: str | os.PathLike[str], dst: str | os.PathLike[str], *,
+                 quality: int = HEIF_JPEG_QUALITY) -> PhotoMeta:
+    """Write a HEIC/HEIF photo as the JPEG pycolmap reads in its place (atomically).
+
+    The JPEG holds the pixel grid before the HEIF's rotation (the grid `read_photo_meta`
+    reports as ``width`` x ``height``) and the photo's EXIF with ``Orientation`` = its
+    ``orientation``, so COLMAP rotates it and sets its gravity prior as for a phone's JPEG, and
+    reads the same focal length and GPS. Returns the photo's `PhotoMeta`; a note is added when
+    the EXIF could not be carried over.
+
+    Raises
+    ------
+    BadInputError
+        ``src`` is not a HEIC/HEIF photo, or libheif cannot decode its pixels.
+    """
+    p = str(src)
+    stored, meta, heif = heif_stored_pixels(src)
     if stored.ndim == 3 and stored.shape[2] == 3:
         stored = cv2.cvtColor(stored, cv2.COLOR_RGB2BGR)
     elif stored.ndim == 3:

@@ -58,3 +58,39 @@ def test_vertical_up_of_a_photo_stored_sideways(pitch, roll):
     assert got is not None
     truth = np.array([up[1], -up[0], up[2]])
     assert np.degrees(np.arccos(np.clip(got.up @ truth, -1, 1))) < max_error_deg
+
+
+def test_a_heic_photo_gives_the_lines_of_its_jpeg(tmp_path):
+    """A real street photo (Lund, iPhone 4S) re-encoded as HEIC with its EXIF, as an iPhone
+    writes one: photo_lines_up decodes it through pillow-heif in the stored grid (OpenCV
+    cannot read HEIC) and finds the up of the JPEG."""
+    from pathlib import Path
+
+    import cv2
+    import piexif
+    pillow_heif = pytest.importorskip("pillow_heif")
+    pycolmap = pytest.importorskip("pycolmap")
+
+    from pipeline.photos.exif import read_photo_meta
+    from pipeline.photos.vertical import photo_lines_up
+    from pipeline.stages.timesync import flag_up
+
+    src = Path(__file__).resolve().parents[2] / "data" / "real" / "mapillary_lund" / "12.jpg"
+    if not src.exists():
+        pytest.skip(f"real photo {src} not available")
+    stored = cv2.imread(str(src), cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION)[..., ::-1]
+    heif = pillow_heif.from_bytes("RGB", (stored.shape[1], stored.shape[0]),
+                                  np.ascontiguousarray(stored).tobytes())
+    heif.info["exif"] = piexif.dump({k: v for k, v in piexif.load(str(src)).items()
+                                     if k != "thumbnail"})
+    heic = tmp_path / "12.HEIC"
+    heif.save(heic, quality=90)
+    meta = read_photo_meta(src)
+    assert read_photo_meta(heic).orientation == meta.orientation
+    cam = pycolmap.Camera(model="SIMPLE_PINHOLE", width=meta.width, height=meta.height,
+                          params=[meta.focal_px, meta.width / 2, meta.height / 2])
+    hint = flag_up(meta)
+    up_jpeg = photo_lines_up(str(src), cam, hint)
+    up_heic = photo_lines_up(str(heic), cam, hint)
+    assert up_jpeg is not None and up_heic is not None
+    assert np.degrees(np.arccos(np.clip(up_jpeg @ up_heic, -1.0, 1.0))) < 0.5

@@ -826,6 +826,32 @@ def test_a_street_keeps_its_refined_focal_and_warns_when_exif_disagrees(handheld
             assert part["focal_rule"].startswith("refined: holding the EXIF prior raises")
 
 
+def test_refine_radial_false_holds_every_radial_term_at_0(handheld_set):
+    """On a street model mapped with its radial term refined, [sfm] refine_radial = false
+    gives a held copy with the term at 0 and the focal still the refined one; the input
+    model is untouched."""
+    from types import SimpleNamespace
+
+    from pipeline.photos import check_focal
+
+    res = handheld_set[2]
+    rec = res.reconstruction
+    cid = next(iter(rec.cameras))
+    before = list(rec.cameras[cid].params)
+    metas = {n: SimpleNamespace(width=320, height=240, focal_length_mm=None, make=None,
+                                model=None, focal_px=250.0, focal_length_35mm=27.0)
+             for n in res.names}
+    held, part, _ = check_focal(rec, metas, True, 1, False)
+    assert held is not None and part["radial"] == [0.0] and part["refine_radial"] is False
+    assert part["radial_rule"] == "held at 0 ([sfm] refine_radial = false)"
+    assert held.cameras[cid].params[3] == 0.0 and part["focal_held"] is False
+    assert held.cameras[cid].params[0] == pytest.approx(before[0])
+    assert list(rec.cameras[cid].params) == before
+    assert part["rms_reprojection_error_px"]["held"] > 0
+    _, default, _ = check_focal(rec, metas)
+    assert default["radial"] == [round(before[3], 6)] and default["radial_rule"] == "refined"
+
+
 def test_refine_focal_false_holds_the_focal_in_the_mapper(tmp_path, monkeypatch):
     from pipeline.options import apply_section
     from pipeline.stages import sfm
@@ -846,6 +872,9 @@ def test_refine_focal_false_holds_the_focal_in_the_mapper(tmp_path, monkeypatch)
         sfm._map(tmp_path / "db", tmp_path, tmp_path / f"out{refine}",
                  sfm.SfmOptions(refine_focal=refine), 0, 1)
         assert seen == {"focal": refine, "pp": False, "extra": True}
+    sfm._map(tmp_path / "db", tmp_path, tmp_path / "out_radial",
+             sfm.SfmOptions(refine_radial=False), 0, 1)
+    assert seen == {"focal": True, "pp": False, "extra": False}
 
 
 def test_the_mapper_also_starts_from_initial_pairs_spread_over_the_photos(handheld_set):
