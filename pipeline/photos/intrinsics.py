@@ -69,7 +69,8 @@ import numpy as np
 from pipeline.photos.cameras import sensor_width_mm
 
 __all__ = ["FOCAL_HOLD_MAX_RMS_INCREASE", "FOCAL_WARN_CHANGE", "NEAR_PLANAR_RELIEF",
-           "PRIOR_AGREE", "FocalPrior", "check_focal", "focal_prior", "scene_relief"]
+           "PRIOR_AGREE", "RADIAL_HELD_WARN_COST", "FocalPrior", "check_focal", "focal_prior",
+           "scene_relief"]
 
 log = logging.getLogger(__name__)
 log.addHandler(logging.NullHandler())
@@ -81,6 +82,10 @@ NEAR_PLANAR_RELIEF = 0.1
 #: holding the focal at the prior may raise the RMS reprojection error this much (relative)
 #: before the images count as determining it
 FOCAL_HOLD_MAX_RMS_INCREASE = 0.02
+#: with [sfm] refine_radial = false, refining the radial term may lower the RMS reprojection
+#: error this much (relative) before the photos count as distorted (a warning): rendered
+#: nadir flights, a pinhole 0.01 %, lenses of k = -0.02 0.3 % and k = -0.05 5.6 %
+RADIAL_HELD_WARN_COST = 0.001
 #: the photos of one camera agree on the prior within this (relative)
 PRIOR_AGREE = 0.01
 
@@ -267,12 +272,21 @@ def check_focal(rec, metas_by_name: dict[str, Any], refine_focal: bool = True,
         errors["held"] = round(_rms_error(held), 4)
     # the radial term, in a near-planar scene: the cost of holding it at 0 is measured and
     # reported (the dome of the module docstring), not imposed: a distorted lens costs
-    # little more there
+    # little more there; held at 0 by the options: what refining it would gain, and a
+    # warning when that says the lens is distorted
     planar = frozenset(c for c in hold if relief_of[c] < NEAR_PLANAR_RELIEF)
     radial_cost = None
+    base = held if held is not None else rec
     if refine_radial and planar:
-        base = held if held is not None else rec
         radial_cost = _rms_error(_held(rec, dict(hold), threads, planar)) / _rms_error(base) - 1
+    elif not refine_radial:
+        radial_cost = _rms_error(base) / _rms_error(_held(base, dict(hold), threads)) - 1
+        if radial_cost > RADIAL_HELD_WARN_COST:
+            warnings.append(
+                f"[sfm] refine_radial = false held the lens's radial distortion at 0, but "
+                f"refining it lowers the RMS reprojection error {radial_cost:.2%}: the photos "
+                "are not undistorted (a held term bends the model: metres of height over flat "
+                "ground); set refine_radial = true")
     for r in rows:
         cid = r["camera_id"]
         final = held if held is not None else rec
@@ -280,7 +294,8 @@ def check_focal(rec, metas_by_name: dict[str, Any], refine_focal: bool = True,
         r["radial"] = [round(float(v), 6) for v in np.asarray(cam.params)[
             list(cam.extra_params_idxs())]]
         if not refine_radial:
-            r["radial_rule"] = "held at 0 ([sfm] refine_radial = false)"
+            r["radial_rule"] = (f"held at 0 ([sfm] refine_radial = false; refining it would "
+                                f"lower the RMS reprojection error {radial_cost:.2%})")
         elif cid in planar and radial_cost is not None:
             r["radial_rule"] = (
                 "refined; a near-planar scene cannot separate it well from a curvature of the "

@@ -124,6 +124,9 @@ def stats(x: Any) -> dict[str, Any]:
 LINES_DISAGREE_DEG = 5.0
 #: ... over at least this many photos, is warned about
 LINES_DISAGREE_MIN_PHOTOS = 5
+#: fewer photos (2 or more) are warned about when every one of them disagrees by more than
+#: this (degrees): lines and accelerometers agree to 1-3 on real streets, a sign error is 25-50
+LINES_FEW_DISAGREE_DEG = 10.0
 
 
 def lines_agreement(names: list[str], lines_up: dict[str, NDArray[np.float64]],
@@ -132,17 +135,22 @@ def lines_agreement(names: list[str], lines_up: dict[str, NDArray[np.float64]],
     """The angle between each levelled camera's up and the up of its photo's vertical lines
     (:mod:`pipeline.photos.vertical`; photos whose prior those lines were are left out: that
     would be the fit against itself): the stats, and a warning when the median is beyond
-    ``LINES_DISAGREE_DEG`` over ``LINES_DISAGREE_MIN_PHOTOS`` photos or more."""
+    ``LINES_DISAGREE_DEG`` over ``LINES_DISAGREE_MIN_PHOTOS`` photos or more, or, over 2 to
+    ``LINES_DISAGREE_MIN_PHOTOS`` - 1 photos, when every one of them is beyond
+    ``LINES_FEW_DISAGREE_DEG``."""
     deg = [float(np.degrees(np.arccos(np.clip(lines_up[n] @ W_enu[i, 2, :], -1.0, 1.0))))
            for i, n in enumerate(names) if n in lines_up and n not in levelled_by_lines]
     out = stats(deg)
     if len(deg) >= LINES_DISAGREE_MIN_PHOTOS and out["median"] > LINES_DISAGREE_DEG:
-        return out, (f"the levelled cameras' up disagrees with the vertical lines in their "
-                     f"photos (walls, posts) by {out['median']:.1f} deg at the median over "
-                     f"{len(deg)} photos: the levelling may be off (check camera_from_device "
-                     "in calibration.toml, the log's orientation, or the photos' "
-                     "accelerometer vectors)")
-    return out, None
+        by = f"by {out['median']:.1f} deg at the median over {len(deg)} photos"
+    elif len(deg) >= 2 and min(deg) > LINES_FEW_DISAGREE_DEG:
+        by = f"by {min(deg):.1f} deg or more in every one of its {len(deg)} photos"
+    else:
+        return out, None
+    return out, (f"the levelled cameras' up disagrees with the vertical lines in their photos "
+                 f"(walls, posts) {by}: the levelling may be off (check camera_from_device in "
+                 "calibration.toml, the log's orientation, or the photos' accelerometer "
+                 "vectors)")
 
 
 def agreement(names: list[str], by_name: dict[str, Any], centres: NDArray[np.float64],

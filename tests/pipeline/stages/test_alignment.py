@@ -99,3 +99,12 @@ def test_the_levelling_is_checked_against_the_photos_vertical_lines():
     assert out["n"] == 4 and warning is None
     lines8 = {n: exp_so3(np.radians([8.0, 0.0, 0.0])) @ [0.0, 0.0, 1.0] for n in names[:4]}
     assert lines_agreement(names, lines8, W, set())[1] is None  # 4 photos: too few to say
+    # ... unless every one of them is beyond 10 degrees (a sign error: 25-50 on Berlin)
+    for tilts, warned in (((12.0, 30.0, 45.0), True), ((12.0, 3.0, 40.0), False),
+                          ((30.0,), False)):
+        few = {n: exp_so3(np.radians([t, 0.0, 0.0])) @ [0.0, 0.0, 1.0]
+               for n, t in zip(names, tilts, strict=False)}
+        out, warning = lines_agreement(names, few, W, set())
+        assert (warning is not None) == warned, tilts
+        if warned:
+            assert "12.0 deg or more in every one of its 3 photos" in warning

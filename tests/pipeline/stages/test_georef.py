@@ -752,6 +752,7 @@ def test_flat_nadir_flight_holds_the_focal_at_the_exif_prior(tmp_path):
     out3 = Project(proj.root, tmp_path / "out_radial_0")
     rep3 = run_stage.run(out3, ro, sfm_result=res, use_log=False, use_cache=False)
     assert rep3["sfm"]["radial"] == [0.0] and rep3["sfm"]["radial_rule"].startswith("held at 0")
+    assert not [w for w in rep3["warnings"] if "refine_radial" in w]  # a pinhole: no warning
     k_model = pycolmap_camera_params(out3.out_dir / "sparse")[-1]
     assert k_model == 0.0
     score3 = score_run(out3.out_dir, proj.truth_dir())
@@ -800,6 +801,19 @@ def test_a_distorted_lens_keeps_its_refined_radial_term_over_flat_ground(tmp_pat
     assert cp["used"] == 4 and all(p["normalised"] < 4 for p in cp["points"])
     score = score_run(proj.out_dir, proj.truth_dir())
     assert abs(score["flying_height_error_m"]) <= 0.5
+    # held at 0 regardless ([sfm] refine_radial = false, wrong for this lens): the model bends
+    # (bench_drone without control points: -6.5 m) and the run says so
+    ro = run_stage.RunOptions(render_view=False)
+    ro.sfm.refine_radial = False
+    out = Project(proj.root, tmp_path / "out_radial_0")
+    rep2 = run_stage.run(out, ro, sfm_result=res, use_log=False, use_cache=False)
+    score2 = score_run(out.out_dir, proj.truth_dir())
+    warned = [w for w in rep2["warnings"] if "refine_radial = false held" in w]
+    print(f"held at 0: flying height error {score2['flying_height_error_m']:+.2f} m (refined "
+          f"{score['flying_height_error_m']:+.2f} m); {warned}")
+    assert len(warned) == 1 and "set refine_radial = true" in warned[0]
+    # (the control points fit both; the bent model leaves the cameras' height the further off)
+    assert abs(score2["flying_height_error_m"]) > abs(score["flying_height_error_m"]) + 0.2
 
 
 def test_a_street_keeps_its_refined_focal_and_warns_when_exif_disagrees(handheld_set):
@@ -843,7 +857,7 @@ def test_refine_radial_false_holds_every_radial_term_at_0(handheld_set):
              for n in res.names}
     held, part, _ = check_focal(rec, metas, True, 1, False)
     assert held is not None and part["radial"] == [0.0] and part["refine_radial"] is False
-    assert part["radial_rule"] == "held at 0 ([sfm] refine_radial = false)"
+    assert part["radial_rule"].startswith("held at 0 ([sfm] refine_radial = false; refining it")
     assert held.cameras[cid].params[3] == 0.0 and part["focal_held"] is False
     assert held.cameras[cid].params[0] == pytest.approx(before[0])
     assert list(rec.cameras[cid].params) == before
