@@ -31,7 +31,14 @@ For every registered photo of a pycolmap ``Reconstruction`` (the SfM frame):
    (``max_depth_error``), reprojection (``max_reproj_error_px``) and normal
    (``max_normal_error_deg``); points that fewer than ``min_consistent_views`` photos support,
    or whose photos' rays meet at less than ``min_triangulation_deg``, are dropped (from
-   ``fused.ply.vis``).  Colours come from the photos.
+   ``fused.ply.vis``).  Colours come from the photos;
+5. the fused points are checked against every photo's map
+   (:func:`pipeline.stages.dense_workspace.occluded_points`): a point that lies more than 10 %
+   behind what a photo's map sees there is occluded in that photo, one within 10 % of the map
+   is seen; points occluded in more than twice the photos that see them are dropped (wrong far
+   depths that two photos agreed on: points under the street, inside walls).  On the rendered
+   walks (cached SfM models, seeds 0-3) this drops 38-59 % of the points more than 1 m off
+   and 0.2-5.8 % of those within 3x the median error.
 
 One photo is processed at a time (its sources are read again through a small cache of
 prepared photos; the geometric pass reads the sources' maps back from the workspace), so the
@@ -106,13 +113,18 @@ from pipeline.stages.dense_views import (
     depth_range,
     map_size,
     read_views,
+    scaled_K,
     select_sources,
 )
 from pipeline.stages.dense_workspace import (
     FUSION_CHECK_IMAGES,
+    OCCLUDED_PER_SEEN,
+    VISIBILITY_DEPTH_TOL,
     DenseFailed,
     fuse,
+    occluded_points,
     read_mat,
+    read_mat_size,
     write_depth_map,
     write_normal_map,
 )
@@ -122,7 +134,7 @@ log = logging.getLogger(__name__)
 log.addHandler(logging.NullHandler())
 
 #: bump when the depth maps or the fused cloud change for the same inputs and options
-DENSE_VERSION = 2
+DENSE_VERSION = 3
 #: the undistorted workspace photos' longest side, in depth-map sizes
 UNDISTORT_SIZE_FACTOR = 2
 #: prepared photos (grey, on the map's grid) kept for the next photos' sources
@@ -210,11 +222,12 @@ class DenseResult:
     sources: dict[str, list[str]] = field(default_factory=dict)  # per photo: its source views
     timings_s: dict[str, float] = field(default_factory=dict)
     settings: dict[str, Any] = field(default_factory=dict)
+    occluded_dropped: int = 0  # fused points that the other photos' maps see through
 
     def summary(self) -> dict[str, Any]:
         return {"points": int(len(self.points_xyz)), "method": self.method,
                 "photos": self.photos, "depth_map_size": list(self.depth_map_size),
-                "settings": self.settings}
+                "occluded_dropped": self.occluded_dropped, "settings": self.settings}
 
 
 # ------------------------------------------------------------------------------ the stage
@@ -223,7 +236,7 @@ def _constants() -> list[float]:
     return [MIN_SOURCE_ANGLE_DEG, GOOD_SOURCE_ANGLE_DEG, MIN_TRIANGULATION_DEG,
             MAX_TRIANGULATION_DEG, MAX_INCIDENCE_DEG, MIN_TEXTURE, MAX_SCALE, *DEPTH_RANGE_WIDEN,
             TEXTURELESS_MARGIN, MIN_VALID_VIEWS, GEOM_WEIGHT, GEOM_MAX_PX, FUSION_CHECK_IMAGES,
-            UNDISTORT_SIZE_FACTOR]
+            UNDISTORT_SIZE_FACTOR, VISIBILITY_DEPTH_TOL, OCCLUDED_PER_SEEN]
 
 
 def _model_digest(folder: Path) -> list[tuple[str, str]]:
@@ -309,11 +322,15 @@ def run(reconstruction, images_dir: Path, work_dir: Path, options: DenseOptions,
     xyz, rgb, nrm = fuse(ws, options)
     report_progress("fuse depth maps", len(with_maps), len(with_maps), "photos")
     timings["fusion"] = round(time.perf_counter() - t0, 3)
+    t0 = time.perf_counter()
+    drop = _occluded(stereo, xyz, [views[i] for i in order if views[i].name in valid])
+    xyz, rgb, nrm = xyz[~drop], rgb[~drop], nrm[~drop]
+    timings["visibility"] = round(time.perf_counter() - t0, 3)
     timings["total"] = round(time.perf_counter() - t_all, 3)
     first = sizes.get(with_maps[0], map_size(views[order[0]], preset["max_image_size"]))
     result = DenseResult(xyz, rgb, nrm, method, len(with_maps), first, valid,
                          {views[i].name: [views[j].name for j in sources[i]] for i in order},
-                         timings, settings)
+                         timings, settings, int(drop.sum()))
     _store(result, work_dir / "dense-entry", cache, k)
     return result
 
@@ -376,6 +393,18 @@ def _cpu_depth_maps(ws: Path, views: dict[int, View], points: dict[int, NDArray]
             del depth, nrm
         report_progress(task, done, n, "photos")
     return valid, sizes
+
+
+def _occluded(stereo: Path, xyz: NDArray, views: list[View]) -> NDArray[np.bool_]:
+    """The fused points that the photos' depth maps see behind a surface
+    (:func:`pipeline.stages.dense_workspace.occluded_points`)."""
+    maps = []
+    for v in views:
+        path = stereo / "depth_maps" / f"{v.name}.geometric.bin"
+        if path.exists():
+            h, w = read_mat_size(path)
+            maps.append((v.name, scaled_K(v, (w, h)), v.R, v.t))
+    return occluded_points(stereo, xyz, maps)[0]
 
 
 def _set_threads(n: int) -> None:

@@ -76,6 +76,14 @@ def read_mat(path: Path) -> NDArray[np.float32]:
     return arr[..., 0].copy() if ch == 1 else arr.copy()
 
 
+def read_mat_size(path: Path) -> tuple[int, int]:
+    """(height, width) of a COLMAP map file, from its header."""
+    with open(path, "rb") as fh:
+        head = fh.read(64)
+    w, h, _ = (int(v) for v in head.split(b"&")[:3])
+    return h, w
+
+
 def read_fused_ply(path: Path) -> tuple[NDArray, NDArray, NDArray]:
     """COLMAP's fused.ply (binary little-endian: x y z nx ny nz float, red green blue uchar)."""
     raw = Path(path).read_bytes()
@@ -193,3 +201,54 @@ def fuse(ws: Path, options: FusionOptions) -> tuple[NDArray, NDArray, NDArray]:
             angle >= options.min_triangulation_deg)
         xyz, rgb, nrm = xyz[keep], rgb[keep], nrm[keep]
     return xyz, rgb, nrm
+
+
+# ------------------------------------------------------------------- visibility of the points
+#: a fused point is *occluded* in a photo when it lies beyond this (relative) behind the
+#: farthest depth of that photo's map around it (3x3 pixels), *seen* when within it of the map
+VISIBILITY_DEPTH_TOL = 0.1
+#: a point occluded in more than this many times the photos that see it is dropped
+OCCLUDED_PER_SEEN = 2
+
+
+def occluded_points(stereo: Path, xyz: NDArray,
+                    views: list[tuple[str, NDArray, NDArray, NDArray]]
+                    ) -> tuple[NDArray[np.bool_], NDArray[np.int32], NDArray[np.int32]]:
+    """The visibility check of the fused points ``xyz`` (SfM frame) against every photo's
+    geometric depth map in ``stereo/depth_maps`` (one map in memory at a time).
+
+    COLMAP's fusion keeps a point that a few photos agree on, and never asks the other photos
+    that look at the same place: a wrong depth far behind the surface (a point under the
+    street, inside a wall) can be agreed on by two photos while every other photo's map sees
+    the surface in front of it (the stability idea of Merrell et al. 2007).  ``views``: per
+    photo its name, its intrinsics scaled to its map's size and its cam_from_world R, t.
+    Returns the points to drop (occluded in more than ``OCCLUDED_PER_SEEN`` x the photos that
+    see them) and, per point, the photos that see it and those in which it is occluded."""
+    import cv2  # heavy: imported where it is used
+
+    n = len(xyz)
+    seen = np.zeros(n, np.int32)
+    occluded = np.zeros(n, np.int32)
+    kernel = np.ones((3, 3), np.uint8)
+    for name, K, R, t in views:
+        path = Path(stereo) / "depth_maps" / f"{name}.geometric.bin"
+        if not path.exists() or n == 0:
+            continue
+        D = read_mat(path).astype(np.float32)
+        h, w = D.shape
+        far = cv2.dilate(D, kernel)
+        Xc = xyz @ R.T + t
+        z = Xc[:, 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            u = K[0, 0] * Xc[:, 0] / z + K[0, 1] * Xc[:, 1] / z + K[0, 2]
+            v = K[1, 1] * Xc[:, 1] / z + K[1, 2]
+        inside = (z > 0) & (u >= -0.5) & (u < w - 0.5) & (v >= -0.5) & (v < h - 0.5)
+        idx = np.flatnonzero(inside)
+        # pixel (row, col) of a map is the point (col, row) of its camera
+        col = np.clip(np.rint(u[idx]).astype(np.int64), 0, w - 1)
+        row = np.clip(np.rint(v[idx]).astype(np.int64), 0, h - 1)
+        d, zz = D[row, col], z[idx]
+        valid = d > 0
+        seen[idx[valid & (np.abs(zz - d) <= VISIBILITY_DEPTH_TOL * d)]] += 1
+        occluded[idx[valid & (zz > far[row, col] * (1.0 + VISIBILITY_DEPTH_TOL))]] += 1
+    return occluded > OCCLUDED_PER_SEEN * seen, seen, occluded
