@@ -116,6 +116,7 @@ def bench_seed(seed: int, threads: int = 1, options: DroneOptions | None = None,
                    "control_residual_rms_m": _round((rep.get("control_points") or {}).get(
                        "residual_rms_m")),
                    "warnings": len(rep["warnings"]),
+                   "warning_texts": [w[:200] for w in rep["warnings"]],
                    "seconds_after_sfm": round(t_rest, 3), "sfm_seconds": round(t_sfm, 3)}
             rows.append(row)
     return rows
