@@ -22,10 +22,13 @@ Metrics (JSON lines):
   thinned to one sample per 5 cm voxel), also per range from the nearest camera;
 - ``dense_s`` against ``sfm_s`` (bar dense <= 1.5x SfM), ``cpu_s`` (process time, the measure that
   load from other processes does not inflate);
-- ``--e2e``: ``fusemap run sample_projects/walk`` end to end, wall-clock (bar < 180 s).
+- ``--e2e``: ``fusemap run sample_projects/walk`` end to end, wall-clock (bar < 180 s);
+- ``--without-visibility``: a second row per seed, the same SfM model's cloud with nothing
+  dropped by the visibility check (``visibility_check: false``), side by side.
 
     python benchmarks/bench_dense.py [--methods patchmatch,planesweep] [--qualities default]
                                      [--true-cameras] [--e2e] [--sgbm-epipoles]
+                                     [--without-visibility]
 """
 
 from __future__ import annotations
@@ -45,7 +48,7 @@ from pipeline.project import Project
 from pipeline.simulate.render import SceneOptions, build_scene
 from pipeline.simulate.walk import SimulationOptions, simulate
 from pipeline.simulate.write import write_photos, write_project
-from pipeline.stages import dense, sfm
+from pipeline.stages import dense, dense_workspace, sfm
 
 #: the checkout (its sample projects); the package itself is imported as installed
 ROOT = Path(__file__).resolve().parents[1]
@@ -366,6 +369,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--max-range", type=float, default=30.0,
                     help="true surface farther than this from every camera is not counted, m")
     ap.add_argument("--e2e", action="store_true", help="also time fusemap run end to end")
+    ap.add_argument("--without-visibility", action="store_true",
+                    help="also the same model's cloud without the visibility check")
     ap.add_argument("--true-cameras", action="store_true",
                     help="also run each method on the true cameras (no SfM error)")
     ap.add_argument("--sgbm-epipoles", action="store_true",
@@ -425,6 +430,19 @@ def bench_seed(seed: int, args: argparse.Namespace) -> None:
                        "stages_s": out.timings_s, "map_size": list(out.depth_map_size),
                        **evaluate(scene, truth, rec, out.points_xyz, surface)}
                 print(json.dumps(row), flush=True)
+                if args.without_visibility:  # the same model and maps, nothing dropped
+                    saved = dense_workspace.OCCLUDED_PER_SEEN
+                    dense_workspace.OCCLUDED_PER_SEEN = 1000  # more than any photo count
+                    try:
+                        out, wall, cpu = run_dense(res, work / f"{method}-{q}-all", opts,
+                                                   method, images)
+                    finally:
+                        dense_workspace.OCCLUDED_PER_SEEN = saved
+                    print(json.dumps({"bench": "dense", "seed": seed, "method": method,
+                                      "quality": q, "cameras": "sfm",
+                                      "visibility_check": False, "dense_s": round(wall, 1),
+                                      **evaluate(scene, truth, rec, out.points_xyz, surface)}),
+                          flush=True)
                 if true_rec is not None:
                     class _Res:
                         reconstruction = true_rec

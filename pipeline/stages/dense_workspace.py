@@ -251,4 +251,4 @@ def occluded_points(stereo: Path, xyz: NDArray,
         valid = d > 0
         seen[idx[valid & (np.abs(zz - d) <= VISIBILITY_DEPTH_TOL * d)]] += 1
         occluded[idx[valid & (zz > far[row, col] * (1.0 + VISIBILITY_DEPTH_TOL))]] += 1
-    return occluded > OCCLUDED_PER_SEEN * seen, seen, occluded
+    return occluded > OCCLUDED_PER_SEEN * seen.astype(np.int64), seen, occluded
