@@ -105,7 +105,10 @@ def summary(name: str, rows: list[dict], report: dict) -> dict:
            "focal": {k: report["sfm"].get(k) for k in ("focal_px", "focal_exif_px",
                                                         "focal_rule")},
            "up_residual_rms_deg": report["georeference"].get("up_residual_rms_deg"),
-           "camera_residual_rms_m": report["georeference"].get("position_residual_rms_m")}
+           "camera_residual_rms_m": report["georeference"].get("position_residual_rms_m"),
+           "radial": report["sfm"].get("radial"),
+           "lines_check_deg": report.get("agreement", {}).get("up_vs_vertical_lines_deg"),
+           "warnings": [w[:200] for w in report.get("warnings", [])]}
     for what in ("fused", "accelerometer", "accelerometer_z_flipped"):
         got = [r[what] for r in rows if what in r]
         if got:
