@@ -23,6 +23,10 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from pipeline.errors import BadInputError
+from pipeline.photos.heic import is_heif
+from pipeline.photos.write import heif_stored_pixels
+
 #: segments at least this share of the image width long ...
 MIN_SEGMENT_SHARE = 0.04
 #: ... and within this of the image's vertical, degrees
@@ -134,10 +138,6 @@ def _stored_grey(path: str) -> NDArray[np.uint8] | None:
     pillow-heif; None when it cannot be decoded."""
     import cv2  # heavy: imported where it is used
     from PIL import Image  # heavy: as cv2
-
-    from pipeline.errors import BadInputError
-    from pipeline.photos.heic import is_heif
-    from pipeline.photos.write import heif_stored_pixels
 
     if is_heif(path):
         try:
