@@ -76,7 +76,7 @@ import json
 import logging
 import shutil
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -124,7 +124,6 @@ from pipeline.stages.dense_workspace import (
     fuse,
     occluded_points,
     read_mat,
-    read_mat_size,
     write_depth_map,
     write_normal_map,
 )
@@ -396,15 +395,16 @@ def _cpu_depth_maps(ws: Path, views: dict[int, View], points: dict[int, NDArray]
 
 
 def _occluded(stereo: Path, xyz: NDArray, views: list[View]) -> NDArray[np.bool_]:
-    """The fused points that the photos' depth maps see behind a surface
-    (:func:`pipeline.stages.dense_workspace.occluded_points`)."""
-    maps = []
-    for v in views:
-        path = stereo / "depth_maps" / f"{v.name}.geometric.bin"
-        if path.exists():
-            h, w = read_mat_size(path)
-            maps.append((v.name, scaled_K(v, (w, h)), v.R, v.t))
-    return occluded_points(stereo, xyz, maps)[0]
+    """The fused points that the photos' geometric depth maps see behind a surface
+    (:func:`pipeline.stages.dense_workspace.occluded_points`), the maps read one at a time."""
+    def maps() -> Iterator[tuple[NDArray, NDArray, NDArray, NDArray]]:
+        for v in views:
+            path = stereo / "depth_maps" / f"{v.name}.geometric.bin"
+            if path.exists():
+                D = read_mat(path)
+                yield D, scaled_K(v, (D.shape[1], D.shape[0])), v.R, v.t
+
+    return occluded_points(xyz, maps())[0]
 
 
 def _set_threads(n: int) -> None:

@@ -8,6 +8,7 @@ interleaved bytes into COLMAP's planar layout (:func:`write_normal_map`).
 from __future__ import annotations
 
 import math
+from collections.abc import Iterable
 from pathlib import Path
 from typing import Protocol
 
@@ -74,14 +75,6 @@ def read_mat(path: Path) -> NDArray[np.float32]:
     arr = np.frombuffer(data, dtype="<f4", offset=head, count=w * h * ch)
     arr = arr.reshape(ch, h, w).transpose(1, 2, 0)
     return arr[..., 0].copy() if ch == 1 else arr.copy()
-
-
-def read_mat_size(path: Path) -> tuple[int, int]:
-    """(height, width) of a COLMAP map file, from its header."""
-    with open(path, "rb") as fh:
-        head = fh.read(64)
-    w, h, _ = (int(v) for v in head.split(b"&")[:3])
-    return h, w
 
 
 def read_fused_ply(path: Path) -> tuple[NDArray, NDArray, NDArray]:
@@ -211,30 +204,26 @@ VISIBILITY_DEPTH_TOL = 0.1
 OCCLUDED_PER_SEEN = 2
 
 
-def occluded_points(stereo: Path, xyz: NDArray,
-                    views: list[tuple[str, NDArray, NDArray, NDArray]]
+def occluded_points(xyz: NDArray, maps: Iterable[tuple[NDArray, NDArray, NDArray, NDArray]]
                     ) -> tuple[NDArray[np.bool_], NDArray[np.int32], NDArray[np.int32]]:
-    """The visibility check of the fused points ``xyz`` (SfM frame) against every photo's
-    geometric depth map in ``stereo/depth_maps`` (one map in memory at a time).
+    """The visibility check of the fused points ``xyz`` (SfM frame) against photos' depth maps.
 
     COLMAP's fusion keeps a point that a few photos agree on, and never asks the other photos
     that look at the same place: a wrong depth far behind the surface (a point under the
     street, inside a wall) can be agreed on by two photos while every other photo's map sees
-    the surface in front of it (the stability idea of Merrell et al. 2007).  ``views``: per
-    photo its name, its intrinsics scaled to its map's size and its cam_from_world R, t.
-    Returns the points to drop (occluded in more than ``OCCLUDED_PER_SEEN`` x the photos that
-    see them) and, per point, the photos that see it and those in which it is occluded."""
+    the surface in front of it (the stability idea of Merrell et al. 2007).  ``maps``: per
+    photo its depth map (H, W; 0 where empty), its intrinsics scaled to the map and its
+    cam_from_world R, t (an iterable: one map need be in memory at a time).  Returns the points
+    to drop (occluded in more than ``OCCLUDED_PER_SEEN`` x the photos that see them) and, per
+    point, the photos that see it and those in which it is occluded."""
     import cv2  # heavy: imported where it is used
 
     n = len(xyz)
     seen = np.zeros(n, np.int32)
     occluded = np.zeros(n, np.int32)
     kernel = np.ones((3, 3), np.uint8)
-    for name, K, R, t in views:
-        path = Path(stereo) / "depth_maps" / f"{name}.geometric.bin"
-        if not path.exists() or n == 0:
-            continue
-        D = read_mat(path).astype(np.float32)
+    for D, K, R, t in maps:
+        D = np.asarray(D, dtype=np.float32)
         h, w = D.shape
         far = cv2.dilate(D, kernel)
         Xc = xyz @ R.T + t

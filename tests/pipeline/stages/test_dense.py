@@ -346,7 +346,7 @@ def test_gpu_patch_match_on_the_rendered_planes(project, tmp_path):  # pragma: n
     assert np.median(d) <= max_fused_median_m
 
 
-def test_points_the_other_photos_see_through_are_dropped(tmp_path):
+def test_points_the_other_photos_see_through_are_dropped():
     """Three photos over a flat floor 4 m below them (their depth maps: the floor).  A point on
     the floor is seen by all three and kept; a point 1 m under the floor (what a wrong far
     depth fuses into) is occluded in all three and dropped; a point in the air above the floor
@@ -356,21 +356,18 @@ def test_points_the_other_photos_see_through_are_dropped(tmp_path):
     K = np.array([[f, 0.0, w / 2], [0.0, f, h / 2], [0.0, 0.0, 1.0]])
     R = np.eye(3)  # cameras look along +z (the floor is z = 4 in the SfM frame)
     centres = [np.array([x, 0.0, 0.0]) for x in (-0.5, 0.0, 0.5)]
-    stereo = tmp_path / "stereo"
-    (stereo / "depth_maps").mkdir(parents=True)
-    views = []
+    maps = []
     for k, c in enumerate(centres):
         D = np.full((h, w), 4.0, np.float32)  # the floor: depth 4 at every pixel
         if k == 0:
             D[:, : w // 2] = 0.0  # no depth on this photo's left half
             D[20:31, 58:67] = 2.0  # a post 2 m away
-        dense_workspace.write_depth_map(stereo / "depth_maps" / f"p{k}.jpg.geometric.bin", D)
-        views.append((f"p{k}.jpg", K, R, -R @ c))
+        maps.append((D, K, R, -R @ c))
     xyz = np.array([[0.1, 0.2, 4.0],     # on the floor
                     [0.1, 0.2, 5.0],     # under it
                     [0.1, 0.2, 2.0],     # in the air
                     [1.0, -0.3, 4.0]])   # on the floor, behind the post in p0
-    drop, seen, occluded = dense_workspace.occluded_points(stereo, xyz, views)
+    drop, seen, occluded = dense_workspace.occluded_points(xyz, maps)
     assert seen.tolist()[:3] == [3, 0, 0] and occluded.tolist()[:3] == [0, 3, 0]
     assert drop.tolist()[:3] == [False, True, False]
     assert (seen[3], occluded[3], drop[3]) == (2, 1, False)
