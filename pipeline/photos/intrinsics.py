@@ -116,6 +116,10 @@ def _focal_of(cam) -> float:
     return float(np.mean([cam.params[i] for i in cam.focal_length_idxs()]))
 
 
+def _radial_of(cam) -> list[float]:
+    return [float(cam.params[i]) for i in cam.extra_params_idxs()]
+
+
 def scene_relief(rec, camera_id: int | None = None) -> float:
     """Median over the registered photos (of ``camera_id``, or all) of the 5-95 % spread of
     their observed points' depths divided by the median depth."""
@@ -266,8 +270,7 @@ def check_focal(rec, metas_by_name: dict[str, Any], refine_focal: bool = True,
         if held is not None:
             errors["held"] = round(_rms_error(held), 4)
     if no_radial and held is None and any(
-            np.any(np.asarray(rec.cameras[c].params)[list(rec.cameras[c].extra_params_idxs())])
-            for c in no_radial):  # a model mapped with its radial terms refined
+            any(_radial_of(rec.cameras[c])) for c in no_radial):  # mapped with them refined
         held = _held(rec, dict(hold), threads, no_radial)
         errors["held"] = round(_rms_error(held), 4)
     # the radial term, in a near-planar scene: the cost of holding it at 0 is measured and
@@ -289,10 +292,7 @@ def check_focal(rec, metas_by_name: dict[str, Any], refine_focal: bool = True,
                 "ground); set refine_radial = true")
     for r in rows:
         cid = r["camera_id"]
-        final = held if held is not None else rec
-        cam = final.cameras[cid]
-        r["radial"] = [round(float(v), 6) for v in np.asarray(cam.params)[
-            list(cam.extra_params_idxs())]]
+        r["radial"] = [round(v, 6) for v in _radial_of(base.cameras[cid])]
         if not refine_radial:
             r["radial_rule"] = (f"held at 0 ([sfm] refine_radial = false; refining it would "
                                 f"lower the RMS reprojection error {radial_cost:.2%})")

@@ -179,8 +179,7 @@ def photo_lines_up(path: str, camera: Any, up_hint: tuple[float, float, float]
     def to_cam(px: NDArray[np.float64]) -> NDArray[np.float64]:
         return np.asarray(camera.cam_from_img(np.asarray(px, dtype=float) * s))
 
-    got = vertical_up(np.asarray(grey, dtype=np.uint8), float(camera.params[0]) / s, to_cam,
-                      up_hint=up_hint)
+    got = vertical_up(grey, float(camera.params[0]) / s, to_cam, up_hint=up_hint)
     if got is None or got.inliers < PRIOR_MIN_INLIERS:
         return None
     if abs(np.degrees(np.arcsin(np.clip(got.up[2], -1.0, 1.0)))) > PRIOR_MAX_PITCH_DEG:

@@ -11,7 +11,7 @@ import pymap3d
 from numpy.typing import NDArray
 
 from pipeline.io.control_points import ControlMark, ControlPoint
-from pipeline.simulate.render import Plane
+from pipeline.simulate.render import Plane, distort_normalized
 
 #: a mark lies at least this far inside the image, px
 MARGIN_PX = 8.0
@@ -56,9 +56,8 @@ def mark_points(candidates_enu_m: NDArray[np.float64], names: Sequence[str],
             xc = R.T @ (x - c)
             if xc[2] <= 0.1:
                 continue
-            xn = xc / xc[2]
-            xn[:2] *= 1.0 + radial_k1 * float(xn[0] ** 2 + xn[1] ** 2)
-            u, v = (K @ xn)[:2]
+            xd, yd = distort_normalized(xc[0] / xc[2], xc[1] / xc[2], radial_k1)
+            u, v = (K @ [float(xd), float(yd), 1.0])[:2]
             if not (MARGIN_PX <= u <= w - MARGIN_PX and MARGIN_PX <= v <= h - MARGIN_PX):
                 continue
             if _occluded(c, x, planes):

@@ -382,10 +382,18 @@ def render(scene: Scene, world_from_camera: ArrayLike, centre_enu_m: ArrayLike,
     return np.clip(np.rint(img), 0, 255).astype(np.uint8)
 
 
+def distort_normalized(x: ArrayLike, y: ArrayLike, k1: float
+                       ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """COLMAP's SIMPLE_RADIAL model: the distorted normalised coordinates of undistorted
+    ones, x (1 + k1 r^2), r^2 = x^2 + y^2."""
+    x, y = np.asarray(x, dtype=float), np.asarray(y, dtype=float)
+    s = 1.0 + k1 * (x * x + y * y)
+    return x * s, y * s
+
+
 def undistort_normalized(xd: ArrayLike, yd: ArrayLike, k1: float,
                          iterations: int = 30) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """The undistorted normalised coordinates of distorted ones under COLMAP's SIMPLE_RADIAL
-    model (x_d = x (1 + k1 r^2), r^2 = x^2 + y^2 undistorted), by fixed-point iteration
+    """The inverse of :func:`distort_normalized`, by fixed-point iteration
     (converges for |k1| r^2 well below 1/3, any real lens's range)."""
     xd, yd = np.asarray(xd, dtype=float), np.asarray(yd, dtype=float)
     x, y = xd.copy(), yd.copy()

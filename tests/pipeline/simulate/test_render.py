@@ -13,6 +13,7 @@ from pipeline.simulate.render import (
     Marker,
     SceneOptions,
     build_scene,
+    distort_normalized,
     photo_times,
     render,
     render_photos,
@@ -162,6 +163,7 @@ def test_a_distorted_lens_puts_the_marker_where_colmaps_simple_radial_model_does
     img = np.column_stack([xy[:, 0] * options.focal_px + options.width / 2,
                            xy[:, 1] * options.focal_px + options.height / 2])
     assert np.allclose(np.column_stack([xd, yd]), cam.cam_from_img(img), atol=1e-9)
+    assert np.allclose(np.column_stack(distort_normalized(xd, yd, k1)), xy, atol=1e-9)
     assert render_radial(scene, R, centre, options, 0.0).tobytes() == render(
         scene, R, centre, options).tobytes()
 

@@ -688,6 +688,29 @@ def test_focal_prior_from_the_camera_table_then_the_35mm_tag():
     assert focal_prior(bare) is None
 
 
+def _flat_flight(tmp_path, gcp_aside=None, radial_k1: float = 0.0):
+    """The 12-photo nadir flight (320x240, FC300S, 40 m over flat ground, 4 control points)
+    mapped with one thread and run with the defaults: (project, truth, SfM result, report).
+    ``gcp_aside``: move its gcp_list.txt there first (the run then has no control points)."""
+    from pipeline import run as run_stage
+    from pipeline.project import Project
+    from pipeline.simulate.drone import DroneOptions, write_drone_project
+    from pipeline.stages import sfm
+
+    proj = Project(tmp_path / "flat")
+    truth = write_drone_project(proj, DroneOptions(seed=0, width=320, height=240, lines=3,
+                                                   photos_per_line=4, buildings=0,
+                                                   control_points=4, radial_k1=radial_k1))
+    if gcp_aside is not None:
+        (proj.root / "gcp_list.txt").rename(gcp_aside)
+    names = sorted(p.name for p in proj.images_dir.iterdir())
+    res = sfm.run(proj.images_dir, names, tmp_path / "work",
+                  sfm.SfmOptions(threads=1, mapping_attempts=1))
+    rep = run_stage.run(proj, run_stage.RunOptions(render_view=False), sfm_result=res,
+                        use_log=False, use_cache=False)
+    return proj, truth, res, rep
+
+
 def test_flat_nadir_flight_holds_the_focal_at_the_exif_prior(tmp_path):
     """12 nadir photos (320x240) of flat ground 40 m below a DJI FC300S: focal length and
     flying height are confounded, and pycolmap's self-calibration drifts (measured on seeds
@@ -697,20 +720,10 @@ def test_flat_nadir_flight_holds_the_focal_at_the_exif_prior(tmp_path):
     from pipeline import run as run_stage
     from pipeline.photos import intrinsics
     from pipeline.project import Project
-    from pipeline.simulate.drone import DroneOptions, score_run, write_drone_project
-    from pipeline.stages import sfm
+    from pipeline.simulate.drone import score_run
 
-    proj = Project(tmp_path / "flat")
-    truth = write_drone_project(proj, DroneOptions(seed=0, width=320, height=240, lines=3,
-                                                   photos_per_line=4, buildings=0,
-                                                   control_points=4))
     gcp_file = tmp_path / "gcp_list.txt"  # for the second run only
-    (proj.root / "gcp_list.txt").rename(gcp_file)
-    names = sorted(p.name for p in proj.images_dir.iterdir())
-    res = sfm.run(proj.images_dir, names, tmp_path / "work",
-                  sfm.SfmOptions(threads=1, mapping_attempts=1))
-    rep = run_stage.run(proj, run_stage.RunOptions(render_view=False), sfm_result=res,
-                        use_log=False, use_cache=False)
+    proj, truth, res, rep = _flat_flight(tmp_path, gcp_aside=gcp_file)
     s = rep["sfm"]
     assert s["focal_held"] is True and s["scene_relief"] < intrinsics.NEAR_PLANAR_RELIEF
     assert s["focal_px"] == pytest.approx(truth["focal_px"], rel=1e-4)  # 3.61 / 6.17 * 320
@@ -778,19 +791,10 @@ def test_a_distorted_lens_keeps_its_refined_radial_term_over_flat_ground(tmp_pat
     pytest.importorskip("pycolmap")
     from pipeline import run as run_stage
     from pipeline.project import Project
-    from pipeline.simulate.drone import DroneOptions, score_run, write_drone_project
-    from pipeline.stages import sfm
+    from pipeline.simulate.drone import score_run
 
-    proj = Project(tmp_path / "flat")
     k1 = -0.05
-    write_drone_project(proj, DroneOptions(seed=0, width=320, height=240, lines=3,
-                                           photos_per_line=4, buildings=0, control_points=4,
-                                           radial_k1=k1))
-    names = sorted(p.name for p in proj.images_dir.iterdir())
-    res = sfm.run(proj.images_dir, names, tmp_path / "work",
-                  sfm.SfmOptions(threads=1, mapping_attempts=1))
-    rep = run_stage.run(proj, run_stage.RunOptions(render_view=False), sfm_result=res,
-                        use_log=False, use_cache=False)
+    proj, _, res, rep = _flat_flight(tmp_path, radial_k1=k1)
     s = rep["sfm"]
     print(f"lens k1 {k1}: refined {s['radial'][0]:+.4f}; {s['radial_rule']}")
     assert s["focal_held"] is True
