@@ -30,6 +30,10 @@ the focal length and the flying height are confounded (field facts: ODM's FC300S
 SIMPLE_RADIAL k; the simulator's default is a pinhole).
 
     python benchmarks/bench_drone.py [--seeds 3] [--flat 0] [--radial-k1 0] [--threads 1]
+        [--first-seed 0] [--routes gimbal,no_xmp,gcp,radial_0]
+
+``--first-seed`` and ``--routes`` draw more sets on fewer routes: how often a bar is missed,
+and whether the flying height's sigma covers its error (the summary's ``flying_height_z``).
 """
 
 from __future__ import annotations
@@ -63,8 +67,11 @@ def _strip_xmp(src: Path, dst: Path) -> None:
         (dst / p.name).write_bytes(insert_xmp(p.read_bytes(), None))
 
 
+ROUTES = ("gimbal", "no_xmp", "gcp", "radial_0")
+
+
 def bench_seed(seed: int, threads: int = 1, options: DroneOptions | None = None,
-               scene: str = "buildings") -> list[dict]:
+               scene: str = "buildings", routes: tuple[str, ...] = ROUTES) -> list[dict]:
     opts = options or DroneOptions(seed=seed)
     opts.control_points = CONTROL_POINTS  # (their own random draws: the photos are the same)
     rows = []
@@ -80,8 +87,8 @@ def bench_seed(seed: int, threads: int = 1, options: DroneOptions | None = None,
         bare = Project(Path(tmp) / "drone_no_xmp")
         _strip_xmp(proj.images_dir, bare.images_dir)
         shutil.copytree(proj.truth_dir(), bare.truth_dir())
-        for route, p in (("gimbal", proj), ("no_xmp", bare), ("gcp", proj),
-                         ("radial_0", proj)):
+        for route in routes:
+            p = bare if route == "no_xmp" else proj
             out = Project(p.root, Path(tmp) / f"out_{route}")
             t0 = time.perf_counter()
             ro = run_stage.RunOptions(render_view=False,
@@ -135,21 +142,29 @@ def main() -> None:
                     help="the lens's radial distortion (SIMPLE_RADIAL k; default 0, a pinhole)")
     ap.add_argument("--threads", type=int, default=1,
                     help="pycolmap threads (1: bit-exact, the table can be reproduced)")
+    ap.add_argument("--first-seed", type=int, default=0,
+                    help="the seeds run are FIRST_SEED .. FIRST_SEED + N - 1 (more draws)")
+    ap.add_argument("--routes", default=",".join(ROUTES),
+                    help=f"comma-separated, of {', '.join(ROUTES)}")
     a = ap.parse_args()
+    routes = tuple(r for r in a.routes.split(",") if r)
+    if not routes or set(routes) - set(ROUTES):
+        ap.error(f"--routes: choose among {', '.join(ROUTES)}")
     rows = []
-    for seed in range(a.seeds):
-        for row in bench_seed(seed, a.threads, DroneOptions(seed=seed, radial_k1=a.radial_k1)):
+    for seed in range(a.first_seed, a.first_seed + a.seeds):
+        for row in bench_seed(seed, a.threads, DroneOptions(seed=seed, radial_k1=a.radial_k1),
+                              routes=routes):
             rows.append(row)
             print(json.dumps(row), flush=True)
-    for seed in range(a.flat):
+    for seed in range(a.first_seed, a.first_seed + a.flat):
         for row in bench_seed(seed, a.threads, DroneOptions(seed=seed, buildings=0,
-                                                            radial_k1=a.radial_k1), "flat"):
+                                                            radial_k1=a.radial_k1), "flat",
+                              routes):
             rows.append(row)
             print(json.dumps(row), flush=True)
     summary: dict = {"summary": True, "seeds": a.seeds, "flat": a.flat,
-                     "radial_k1": a.radial_k1}
-    for scene, route in ((sc, r) for sc in ("buildings", "flat")
-                         for r in ("gimbal", "no_xmp", "gcp", "radial_0")):
+                     "first_seed": a.first_seed, "radial_k1": a.radial_k1}
+    for scene, route in ((sc, r) for sc in ("buildings", "flat") for r in routes):
         r = [x for x in rows if x["route"] == route and x["scene"] == scene]
         if not r:
             continue
@@ -161,6 +176,13 @@ def main() -> None:
                     "max_abs": round(float(np.max(np.abs(v))), 4)}
         for k in ("height_ok", "up_ok", "focal_ok"):
             s[k] = f"{sum(x[k] for x in r)}/{len(r)}"
+        # does the flying height's own sigma cover its error at the normal rates?
+        z = np.array([x["flying_height_error_m"] / x["flying_height_sigma_m"] for x in r
+                      if x["flying_height_sigma_m"]], dtype=float)
+        if len(z):
+            s["flying_height_z"] = {"rms": round(float(np.sqrt(np.mean(z ** 2))), 3),
+                                    "within_1_sigma": f"{int((abs(z) <= 1).sum())}/{len(z)}",
+                                    "within_2_sigma": f"{int((abs(z) <= 2).sum())}/{len(z)}"}
         summary[route if scene == "buildings" else f"{route}_flat"] = s
     print(json.dumps(summary), flush=True)
 

@@ -19,7 +19,7 @@ from pipeline.project import Project
 from pipeline.simulate import demo
 from pipeline.simulate import drone as simulate_drone
 from pipeline.simulate import walk as simulate
-from pipeline.stages import calibrate, fuse
+from pipeline.stages import calibrate, fuse, mesh
 from pipeline.stages.photo_set import timezone_problem
 
 
@@ -28,7 +28,7 @@ def dispatch(args: argparse.Namespace) -> int:
     message on stderr)."""
     logs.configure_logging(args)
     commands = {"demo": _demo, "simulate": _simulate, "fuse": _fuse, "calibrate": _calibrate,
-                "run": _run, "view": _view}
+                "run": _run, "view": _view, "mesh": _mesh}
     try:
         return commands[args.command](args)
     except BadInputError as e:
@@ -172,17 +172,32 @@ def _run(args: argparse.Namespace) -> int:
 
 
 def _view(args: argparse.Namespace) -> int:
-    if not (args.out / "cloud.ply").exists():
-        print(f"fusemap view: {args.out}/cloud.ply not found; run `fusemap run PROJECT` first",
+    shown = "mesh.ply" if args.mesh else "cloud.ply"
+    if not (args.out / shown).exists():
+        make = "fusemap mesh OUT" if args.mesh else "fusemap run PROJECT"
+        print(f"fusemap view: {args.out}/{shown} not found; run `{make}` first",
               file=sys.stderr)
         return EXIT_USAGE
     if args.png is not None:
         with view.quiet_stdout():  # the renderer's C++ start-up lines
-            view.render_png(args.out, args.png, view=args.view)
+            view.render_png(args.out, args.png, view=args.view, mesh=args.mesh)
         if not args.quiet:
             print(f"wrote {args.png}")
     else:
-        view.show(args.out)
+        view.show(args.out, mesh=args.mesh)
+    return EXIT_OK
+
+
+def _mesh(args: argparse.Namespace) -> int:
+    with logs.status(args, "fusemap mesh: starting"):
+        res = mesh.run(args.out, depth=args.depth)
+        outputs = [str((args.out / "mesh.ply").resolve())]
+        if not args.no_png:
+            png = args.out / "mesh.png"
+            with view.quiet_stdout():  # the renderer's C++ start-up lines
+                view.render_png(args.out, png, mesh=True)
+            outputs.append(str(png.resolve()))
+    summaries.print_mesh_summary(args, res, outputs)
     return EXIT_OK
 
 

@@ -19,7 +19,7 @@ fusemap: phone photos + phone sensor logs -> georeferenced, levelled 3D point cl
 fused by non-parametric belief propagation (Hollick et al. 2016).
 
 A project folder:
-  PROJECT/images/           photos (JPEG/PNG/TIFF)
+  PROJECT/images/           photos (JPEG/HEIC/PNG/TIFF)
   PROJECT/sensors/          phone logs (Sensor Logger, phyphox, GnssLogger, GPX, NMEA)
   PROJECT/calibration.toml  optional sensor calibration
   PROJECT/fusemap.toml      optional options ([run], [sfm], [fuse] sections)
@@ -31,6 +31,7 @@ Examples:
   fusemap demo --out out/demo-stationary
   fusemap simulate walk --out projects/walk --seed 1
   fusemap fuse projects/walk
+  fusemap mesh out/demo
   fusemap calibrate projects/calib/sensors --out projects/walk/calibration.toml
 """
 
@@ -190,6 +191,23 @@ def build_parser() -> argparse.ArgumentParser:
     vi.add_argument("--png", type=Path, default=None, help="render to this PNG instead")
     vi.add_argument("--view", choices=["panels", "perspective", "top", "side"], default="panels",
                     help="with --png: the three views in one image (as view.png), or one")
+    vi.add_argument("--mesh", action="store_true",
+                    help="show OUT/mesh.ply (`fusemap mesh OUT`) instead of the cloud")
+    me = sub.add_parser(
+        "mesh", help="a coloured triangle mesh of a run's cloud (Poisson, open3d)",
+        description="Mesh OUT/cloud.ply (the dense cloud of `fusemap run`): normals turned "
+                    "toward the cameras of OUT/cameras.geojson, screened Poisson surface "
+                    "reconstruction (open3d) at an octree depth fitted to the cloud's spacing, "
+                    "trimmed to where points are.  Writes OUT/mesh.ply (ENU metres about the "
+                    "cloud's enu_origin, as cloud.ply) and OUT/mesh.png (perspective, top and "
+                    "side views).\n\nExample:\n  fusemap run sample_projects/walk --out "
+                    "out/demo\n  fusemap mesh out/demo",
+        formatter_class=argparse.RawDescriptionHelpFormatter)
+    me.add_argument("out", type=Path, help="a run's output folder")
+    me.add_argument("--depth", type=int, default=None, choices=range(5, 13), metavar="N",
+                    help="Poisson octree depth, 5..12 (default: from the cloud's spacing; each "
+                         "level halves the finest cell and about quadruples the time)")
+    me.add_argument("--no-png", action="store_true", help="do not render mesh.png")
     ca = sub.add_parser(
         "calibrate", help="estimate accelerometer scale/offset and gyro offset (paper eq. 4)",
         description="Input: LOG, one static recording (a folder, zip or file in any format "

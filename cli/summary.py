@@ -141,3 +141,18 @@ def print_run_summary(args: argparse.Namespace, rep: dict, project: Any) -> None
         if len(rep["warnings"]) > 10:
             print(f"... {len(rep['warnings']) - 10} more warnings in report.json")
     print_table(args, "fusemap run", rows, [str(project.output(n)) for n in rep["outputs"]])
+
+
+def print_mesh_summary(args: argparse.Namespace, res: Any, outputs: list[str]) -> None:
+    """``fusemap mesh``'s closing table (a :class:`pipeline.stages.mesh.MeshResult`)."""
+    s = res.summary()
+    if args.log_json and not args.quiet:
+        print(json.dumps({"summary": "fusemap mesh", **s, "outputs": outputs}))
+        return
+    print_table(args, "fusemap mesh", [
+        ("mesh", f"{s['vertices']:,} vertices, {s['triangles']:,} triangles, "
+                 f"{s['area_m2']:,.1f} m^2"),
+        ("from", f"{s['cloud_points']:,} cloud points (Poisson octree depth "
+                 f"{s['octree_depth']}; {s['trimmed_vertices']:,} vertices away from every "
+                 "point trimmed)"),
+        ("time", f"{s['seconds']:.1f} s")], outputs)

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -79,16 +80,20 @@ def _ply_dtype(with_rgb: bool) -> np.dtype:
     return np.dtype(fields)
 
 
-def _ply_header(n: int, with_rgb: bool, origin: tuple[float, float, float]) -> bytes:
+def _ply_header(n: int, with_rgb: bool, origin: tuple[float, float, float],
+                faces: int | None = None) -> bytes:
     lat, lon, h = origin
+    what = "cloud" if faces is None else "mesh"
     lines = ["ply", "format binary_little_endian 1.0",
-             "comment fusemap cloud: x, y, z = east, north, up metres about enu_origin",
+             f"comment fusemap {what}: x, y, z = east, north, up metres about enu_origin",
              "comment origin line below: WGS84 lat, lon in degrees, ellipsoidal height h in m",
              f"comment {_PLY_ORIGIN_TAG} lat={lat!r} lon={lon!r} h={h!r}",
              f"element vertex {n}",
              "property double x", "property double y", "property double z"]
     if with_rgb:
         lines += ["property uchar red", "property uchar green", "property uchar blue"]
+    if faces is not None:
+        lines += [f"element face {faces}", "property list uchar int vertex_indices"]
     lines.append("end_header")
     return ("\n".join(lines) + "\n").encode("ascii")
 
@@ -120,6 +125,29 @@ def write_ply(path: Path | str, xyz_enu_m: ArrayLike, rgb: ArrayLike | None,
         f.write(_vertex_records(xyz, c).data)
 
 
+def write_mesh_ply(path: Path | str, xyz_enu_m: ArrayLike, rgb: ArrayLike | None,
+                   triangles: ArrayLike, origin: dict[str, float]) -> None:
+    """Write a triangle mesh as binary little-endian PLY: the vertices as :func:`write_ply`
+    writes a cloud's (float64, optional uchar colours, the ``enu_origin`` comment), then a
+    ``face`` element of ``vertex_indices`` lists, three each.  ``triangles``: (m, 3) indices
+    into the vertices."""
+    o = check_origin(origin)
+    xyz, c = check_cloud(xyz_enu_m, rgb)
+    tri = np.asarray(triangles)
+    if tri.size == 0:
+        tri = tri.reshape(0, 3)
+    if tri.ndim != 2 or tri.shape[1] != 3:
+        raise ValueError(f"triangles must have shape (m, 3); got {tri.shape}")
+    if len(tri) and (tri.min() < 0 or tri.max() >= len(xyz)):
+        raise ValueError("triangles index vertices that do not exist")
+    face = np.empty(len(tri), dtype=np.dtype([("n", "u1"), ("v", "<i4", (3,))]))
+    face["n"], face["v"] = 3, tri
+    with atomic_open(Path(path)) as f:
+        f.write(_ply_header(xyz.shape[0], c is not None, o, faces=len(tri)))
+        f.write(_vertex_records(xyz, c).data)
+        f.write(face.data)
+
+
 def _parse_origin_comment(text: str, path: Path) -> dict[str, float]:
     fields = dict(kv.split("=", 1) for kv in text.split() if "=" in kv)
     try:
@@ -137,7 +165,25 @@ def read_ply(path: Path | str) -> tuple[NDArray[np.float64], NDArray[np.uint8] |
     origin dict or None)``; ``origin`` comes from the ``enu_origin`` comment ``write_ply``
     writes. The vertex element must come first and hold no list properties (true of point
     clouds from fusemap, open3d, COLMAP and CloudCompare); other elements are ignored."""
-    path = Path(path)
+    xyz, rgb, origin, _ = _read_ply(Path(path), faces=False)
+    return xyz, rgb, origin
+
+
+def read_mesh_ply(path: Path | str) -> tuple[NDArray[np.float64], NDArray[np.uint8] | None,
+                                             NDArray[np.int32], dict[str, float] | None]:
+    """Read a binary PLY triangle mesh (as :func:`write_mesh_ply` writes it, or open3d):
+    ``(xyz, rgb or None, triangles (m, 3) int32, origin or None)``.  The ``face`` element must
+    follow the vertices and hold only its ``vertex_indices`` list, three a face."""
+    xyz, rgb, origin, tri = _read_ply(Path(path), faces=True)
+    assert tri is not None
+    if len(tri) and (tri.min() < 0 or tri.max() >= len(xyz)):
+        raise BadInputError("PLY faces index vertices that do not exist", path=str(path),
+                            fix="the file is damaged; write it again")
+    return xyz, rgb, tri, origin
+
+
+def _read_ply(path: Path, faces: bool) -> tuple[NDArray[np.float64], NDArray[np.uint8] | None,
+                                                dict[str, float] | None, NDArray[np.int32] | None]:
     with open(path, "rb") as f:
         if f.readline().strip() != b"ply":
             raise BadInputError("not a PLY file (first line is not 'ply')", path=str(path),
@@ -163,7 +209,7 @@ def read_ply(path: Path | str) -> tuple[NDArray[np.float64], NDArray[np.uint8] |
                 elements.append((words[1], int(words[2]), []))
             elif words[0] == "property" and elements:
                 if words[1] == "list":
-                    elements[-1][2].append((words[-1], "list"))
+                    elements[-1][2].append((words[-1], ":".join(["list", *words[2:4]])))
                 else:
                     elements[-1][2].append((words[2], words[1]))
         order = {"binary_little_endian": "<", "binary_big_endian": ">"}.get(fmt or "")
@@ -180,6 +226,7 @@ def read_ply(path: Path | str) -> tuple[NDArray[np.float64], NDArray[np.uint8] |
             raise BadInputError(f"PLY vertex property type {e.args[0]!r} is not supported",
                                 path=str(path), fix="use scalar vertex properties") from e
         data = np.fromfile(f, dtype=dtype, count=n)
+        tri = _read_faces(f, path, elements, order) if faces else None
     if data.shape[0] != n:
         raise BadInputError(f"PLY declares {n} vertices but holds {data.shape[0]}",
                             path=str(path), fix="the file is truncated; write it again")
@@ -191,5 +238,29 @@ def read_ply(path: Path | str) -> tuple[NDArray[np.float64], NDArray[np.uint8] |
     rgb = None
     if {"red", "green", "blue"} <= names:
         rgb = np.column_stack([data["red"], data["green"], data["blue"]]).astype(np.uint8)
-    return xyz, rgb, origin
+    return xyz, rgb, origin, tri
+
+
+def _read_faces(f: Any, path: Path, elements: list[tuple[str, int, list[tuple[str, str]]]],
+                order: str) -> NDArray[np.int32]:
+    """The triangles of the ``face`` element that follows the vertices (``f`` just past them)."""
+    if len(elements) < 2 or elements[1][0] != "face" or len(elements[1][2]) != 1 \
+            or not elements[1][2][0][1].startswith("list:"):
+        raise BadInputError("PLY has no 'face' element of vertex_indices after its vertices",
+                            path=str(path), fix="pass a triangle mesh (mesh.ply)")
+    _, m, ((_, kind),) = elements[1]
+    try:
+        count_t, index_t = (_PLY_TYPES[t] for t in kind.split(":")[1:])
+    except (KeyError, ValueError) as e:
+        raise BadInputError(f"PLY face list type {kind!r} is not supported", path=str(path),
+                            fix="write vertex_indices as 'list uchar int'") from e
+    rec = np.fromfile(f, dtype=np.dtype([("n", order + count_t), ("v", order + index_t, (3,))]),
+                      count=m)
+    if rec.shape[0] != m:
+        raise BadInputError(f"PLY declares {m} faces but holds {rec.shape[0]}", path=str(path),
+                            fix="the file is truncated; write it again")
+    if m and np.any(rec["n"] != 3):
+        raise BadInputError("PLY faces are not all triangles", path=str(path),
+                            fix="triangulate the mesh first")
+    return np.asarray(rec["v"], dtype=np.int32).reshape(-1, 3)
 

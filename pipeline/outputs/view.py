@@ -22,6 +22,7 @@ centre, so float32 GPU coordinates lose nothing.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import io
 import logging
 import math
@@ -39,11 +40,13 @@ from pipeline.outputs.atomic import atomic_write
 from pipeline.outputs.view_scene import (
     VIEW_MARGIN,
     Scene,
+    ViewSetup,
     axis_words,
     bearing_words,
     frustum_lines,
     load_scene,
     point_colours,
+    shaded_samples,
     view_axes,
     view_setup,
 )
@@ -82,11 +85,19 @@ VULKAN_FIX = ("install Debian's libvulkan1 and mesa-vulkan-drivers "
 # --- open3d --------------------------------------------------------------------------------------
 
 def _open3d_geometries(scene: Scene, shift: NDArray[np.float64]) -> list[tuple[str, Any]]:
+    """What open3d draws: the cloud (or, in the interactive window, the mesh), the frusta and
+    the track."""
     import open3d as o3d  # heavy: only when open3d draws
 
     out: list[tuple[str, Any]] = []
-    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(scene.xyz_enu_m - shift))
-    if len(scene.xyz_enu_m):
+    if scene.triangles is not None:
+        mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(scene.xyz_enu_m - shift),
+                                         o3d.utility.Vector3iVector(scene.triangles))
+        mesh.vertex_colors = o3d.utility.Vector3dVector(point_colours(scene))
+        mesh.compute_vertex_normals()
+        out.append(("mesh", mesh))
+    elif len(scene.xyz_enu_m):
+        pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(scene.xyz_enu_m - shift))
         pcd.colors = o3d.utility.Vector3dVector(point_colours(scene))
         out.append(("cloud", pcd))
     if len(scene.camera_enu_m):
@@ -108,23 +119,42 @@ def _open3d_geometries(scene: Scene, shift: NDArray[np.float64]) -> list[tuple[s
 
 def _render_open3d(scene: Scene, width: int, height: int, view: str,
                    point_size_px: float) -> NDArray[np.uint8]:
+    """One view drawn by open3d's OffscreenRenderer."""
+    return _render_open3d_views(scene, {view: (width, height)}, point_size_px)[view]
+
+
+def _widened(setup: ViewSetup, size: tuple[int, int], canvas: tuple[int, int]) -> ViewSetup:
+    """``setup`` for a ``size`` view, widened to fill ``canvas`` (both (width, height) px), so
+    that the ``size`` pixels at the canvas's centre are that view."""
+    k = canvas[1] / size[1]
+    if setup.fov_v_deg > 0:
+        fov = 2.0 * math.degrees(math.atan(math.tan(math.radians(setup.fov_v_deg) / 2) * k))
+        return dataclasses.replace(setup, fov_v_deg=fov)
+    return dataclasses.replace(setup, half_h=setup.half_h * k)
+
+
+def _render_open3d_views(scene: Scene, sizes: dict[str, tuple[int, int]],
+                         point_size_px: float) -> dict[str, NDArray[np.uint8]]:
+    """Each view of ``sizes`` ({view: (width, height) px}) drawn by one OffscreenRenderer as
+    large as the largest, each cut from the centre of a render widened to fill it
+    (`_widened`).  One renderer a call: open3d 0.20 (Filament on llvmpipe) can hang on the first
+    frame of a second renderer in a process that drew a triangle mesh."""
     import open3d as o3d  # heavy: only when open3d draws
     from open3d.visualization import rendering  # heavy: as open3d
 
     lo, hi = scene.bounds()
     shift = (lo + hi) / 2
-    setup = view_setup(scene.fit_points() - shift, view, width / height,
-                       scene.side_bearing_deg())
-
+    canvas = (max(w for w, _ in sizes.values()), max(h for _, h in sizes.values()))
     previous = o3d.utility.get_verbosity_level()
     o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
     try:
-        renderer = rendering.OffscreenRenderer(width, height)
+        renderer = rendering.OffscreenRenderer(*canvas)
     except RuntimeError as e:  # "Failed to load vulkan library!", no EGL, ...
         raise FusemapError(f"open3d's OffscreenRenderer is unavailable ({e}); {VULKAN_FIX}"
                            ) from e
     finally:
         o3d.utility.set_verbosity_level(previous)
+    images: dict[str, NDArray[np.uint8]] = {}
     try:
         renderer.scene.set_background([*BACKGROUND_RGB, 1.0])
         renderer.scene.view.set_post_processing(False)  # unlit colours exactly as given
@@ -133,23 +163,34 @@ def _render_open3d(scene: Scene, width: int, height: int, view: str,
         points.point_size = float(point_size_px)
         lines = rendering.MaterialRecord()
         lines.shader = "unlitLine"
-        lines.line_width = setup.line_width(LINE_WIDTH_PX)
+        names = []
         for name, geom in _open3d_geometries(scene, shift):
-            mat = points if name == "cloud" else lines
-            renderer.scene.add_geometry(name, geom, mat)
+            renderer.scene.add_geometry(name, geom, points if name == "cloud" else lines)
+            names.append(name)
         cam = renderer.scene.camera
-        if setup.fov_v_deg > 0:
-            cam.set_projection(setup.fov_v_deg, width / height, setup.near, setup.far,
-                               rendering.Camera.FovType.Vertical)
-        else:
-            w = setup.half_h * width / height
-            cam.set_projection(rendering.Camera.Projection.Ortho, -w, w, -setup.half_h,
-                               setup.half_h, setup.near, setup.far)
-        cam.look_at(setup.centre, setup.eye, setup.up)
-        image = np.asarray(renderer.render_to_image())
+        for view, (w, h) in sizes.items():
+            setup = _widened(view_setup(scene.fit_points() - shift, view, w / h,
+                                        scene.side_bearing_deg()), (w, h), canvas)
+            lines.line_width = setup.line_width(LINE_WIDTH_PX)
+            for name in names:
+                if name in ("cameras", "track"):
+                    renderer.scene.modify_geometry_material(name, lines)
+            aspect = canvas[0] / canvas[1]
+            if setup.fov_v_deg > 0:
+                cam.set_projection(setup.fov_v_deg, aspect, setup.near, setup.far,
+                                   rendering.Camera.FovType.Vertical)
+            else:
+                half_w = setup.half_h * aspect
+                cam.set_projection(rendering.Camera.Projection.Ortho, -half_w, half_w,
+                                   -setup.half_h, setup.half_h, setup.near, setup.far)
+            cam.look_at(setup.centre, setup.eye, setup.up)
+            full = np.asarray(renderer.render_to_image())
+            y0, x0 = (canvas[1] - h) // 2, (canvas[0] - w) // 2
+            images[view] = np.ascontiguousarray(full[y0:y0 + h, x0:x0 + w, :3], dtype=np.uint8)
+        del cam
     finally:
         del renderer
-    return np.ascontiguousarray(image[:, :, :3], dtype=np.uint8)
+    return images
 
 
 # --- matplotlib fallback -------------------------------------------------------------------------
@@ -317,14 +358,27 @@ def _render_view(scene: Scene, width: int, height: int, view: str, point_size_px
 
 def _render_panels(scene: Scene, width: int, height: int, point_size_px: float,
                    backend: str) -> tuple[NDArray[np.uint8], str]:
-    """The three views in one image (`panel_layout`), drawn by one backend."""
+    """The three views in one image (`panel_layout`), drawn by one backend (open3d: by one
+    renderer, `_render_open3d_views`)."""
     image = np.empty((height, width, 3), dtype=np.uint8)
     image[:] = np.round(np.asarray(PANEL_GAP_RGB) * 255).astype(np.uint8)
-    used = backend
-    for view, (x, y, w, h) in panel_layout(width, height).items():
-        panel, used = _render_view(scene, w, h, view, point_size_px, used)
+    layout = panel_layout(width, height)
+    panels: dict[str, NDArray[np.uint8]] = {}
+    used = "matplotlib"
+    if backend in ("auto", "open3d"):
+        try:
+            panels = _render_open3d_views(scene, {v: (w, h) for v, (_, _, w, h) in
+                                                  layout.items()}, point_size_px)
+            used = "open3d"
+        except FusemapError as e:
+            if backend == "open3d":
+                raise
+            logger.warning("%s; falling back to a matplotlib render", e)
+    for view, (x, y, w, h) in layout.items():
         if used == "open3d":  # the matplotlib figures have titles and axes of their own
-            panel = _annotate(panel, view, scene)
+            panel = _annotate(panels[view], view, scene)
+        else:
+            panel = _render_matplotlib(scene, w, h, view, point_size_px)
         image[y:y + h, x:x + w] = panel
     return image, used
 
@@ -333,11 +387,13 @@ def _render_panels(scene: Scene, width: int, height: int, point_size_px: float,
 
 def render_png(source: Path | str | Sequence[Path | str], png_path: Path | str, *,
                width: int | None = None, height: int | None = None, view: str = "panels",
-               point_size_px: float = 3.0, backend: str = "auto") -> str:
+               point_size_px: float = 3.0, backend: str = "auto", mesh: bool = False) -> str:
     """Render the cloud and cameras to a PNG (written atomically), headless.
 
     Args:
         source: an output folder (its ``cloud.ply`` and ``cameras.geojson``), or the files.
+        mesh: draw the folder's ``mesh.ply`` (``fusemap mesh``), shaded, instead of the cloud
+            (the matplotlib fallback draws its vertices as points).
         png_path: the image to write.
         width, height: image size in pixels, 16..8192 (64.. for the panels); default
             ``PANELS_SIZE_PX`` for the panels, ``SINGLE_VIEW_SIZE_PX`` for one view.
@@ -364,7 +420,10 @@ def render_png(source: Path | str | Sequence[Path | str], png_path: Path | str, 
             raise ValueError(f"{name} {v} out of range: 16 <= {name} <= 8192 pixels")
     if view == "panels":
         panel_layout(width, height)  # the size is checked before anything is read
-    scene = load_scene(source)
+    # a mesh is drawn as its shaded surface samples: open3d 0.20's offscreen renderer (Filament
+    # on llvmpipe) can spin for good on a triangle mesh (measured: `fusemap view --mesh --png`
+    # of a 40k-triangle street, both cores busy for minutes)
+    scene = shaded_samples(load_scene(source, mesh=mesh))
     if view == "panels":
         image, used = _render_panels(scene, width, height, point_size_px, backend)
     else:
@@ -380,11 +439,12 @@ def render_png(source: Path | str | Sequence[Path | str], png_path: Path | str, 
     return used
 
 
-def show(out_dir: Path | str | Sequence[Path | str]) -> None:
-    """Open an interactive open3d window on the cloud and cameras (needs a display)."""
+def show(out_dir: Path | str | Sequence[Path | str], mesh: bool = False) -> None:
+    """Open an interactive open3d window on the cloud (or ``mesh.ply``) and cameras (needs a
+    display)."""
     import open3d as o3d  # heavy: only when open3d draws
 
-    scene = load_scene(out_dir)
+    scene = load_scene(out_dir, mesh=mesh)
     lo, hi = scene.bounds()
     geoms = [g for _, g in _open3d_geometries(scene, (lo + hi) / 2)]
     o3d.visualization.draw_geometries(geoms, window_name="fusemap")

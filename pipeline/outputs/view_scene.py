@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -18,7 +18,7 @@ from scipy.spatial import cKDTree
 
 from pipeline.errors import BadInputError
 from pipeline.outputs.geojson import read_cameras_geojson
-from pipeline.outputs.ply import read_ply
+from pipeline.outputs.ply import read_mesh_ply, read_ply
 
 #: vertical field of view of the perspective view, degrees
 PERSPECTIVE_FOV_DEG = 50.0
@@ -61,6 +61,8 @@ class Scene:
     camera_enu_m: NDArray[np.float64]  # (m, 3) camera centres, in time order
     world_from_camera: NDArray[np.float64]  # (m, 3, 3), COLMAP camera axes
     origin: dict[str, float] | None
+    #: (k, 3) indices into ``xyz_enu_m`` when the scene is a mesh (its vertices), else None
+    triangles: NDArray[np.int32] | None = None
 
     def bounds(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """(min, max) corners of the camera centres and of the cloud without its outliers (the
@@ -156,13 +158,14 @@ class Scene:
         return pts if len(pts) else np.zeros((1, 3))
 
 
-def _sources(source: Path | str | Sequence[Path | str]) -> tuple[Path | None, Path | None]:
+def _sources(source: Path | str | Sequence[Path | str], cloud_name: str = "cloud.ply"
+             ) -> tuple[Path | None, Path | None]:
     """(cloud.ply, cameras.geojson) from an output folder or a list of files."""
     items = [source] if isinstance(source, str | Path) else list(source)
     cloud = cameras = None
     for item in map(Path, items):
         if item.is_dir():
-            c, g = item / "cloud.ply", item / "cameras.geojson"
+            c, g = item / cloud_name, item / "cameras.geojson"
             cloud = c if c.exists() else cloud
             cameras = g if g.exists() else cameras
         elif item.suffix.lower() == ".ply":
@@ -178,10 +181,21 @@ def _sources(source: Path | str | Sequence[Path | str]) -> tuple[Path | None, Pa
     return cloud, cameras
 
 
-def load_scene(source: Path | str | Sequence[Path | str]) -> Scene:
-    """Read the cloud and the cameras of an output folder (or of the files given)."""
-    cloud, cameras = _sources(source)
-    xyz, rgb, origin = (np.zeros((0, 3)), None, None) if cloud is None else read_ply(cloud)
+def load_scene(source: Path | str | Sequence[Path | str], mesh: bool = False) -> Scene:
+    """Read the cloud and the cameras of an output folder (or of the files given); with
+    ``mesh``, the folder's ``mesh.ply`` (or the .ply given) as a triangle mesh instead."""
+    cloud, cameras = _sources(source, "mesh.ply" if mesh else "cloud.ply")
+    if mesh and cloud is None:
+        raise BadInputError("no mesh.ply to show", path=str(Path(
+            source if isinstance(source, str | Path) else list(source)[0])),
+            fix="make it first with `fusemap mesh OUT`")
+    triangles = None
+    if cloud is None:
+        xyz, rgb, origin = np.zeros((0, 3)), None, None
+    elif mesh:
+        xyz, rgb, triangles, origin = read_mesh_ply(cloud)
+    else:
+        xyz, rgb, origin = read_ply(cloud)
     cam = np.zeros((0, 3))
     R = np.zeros((0, 3, 3))
     if cameras is not None:
@@ -201,10 +215,42 @@ def load_scene(source: Path | str | Sequence[Path | str]) -> Scene:
             order = np.argsort(g["t_unix_s"], kind="stable")
             cam = np.column_stack([e, n, u])[order]
             R = g["world_from_camera"][order]
-    return Scene(xyz, rgb, cam, R, origin)
+    return Scene(xyz, rgb, cam, R, origin, triangles)
 
 
 # --- geometry ------------------------------------------------------------------------------------
+
+#: a mesh drawn as points (`shaded_samples`) is lit by a sun from the south-west, above: the
+#: direction toward it (ENU); the share of light every face gets whichever way it faces
+MESH_SUN_TOWARD = (-0.45, -0.55, 0.70)
+MESH_AMBIENT = 0.35
+
+
+def shaded_samples(scene: Scene) -> Scene:
+    """A mesh scene as a cloud that draws like its shaded surface: the vertices and each
+    triangle's centroid, coloured by the vertex colours (grey without) times Lambert shading
+    (``MESH_AMBIENT`` plus the rest by the cosine to ``MESH_SUN_TOWARD``, two-sided)."""
+    if scene.triangles is None:
+        return scene
+    v, tri = scene.xyz_enu_m, scene.triangles
+    face_n = np.cross(v[tri[:, 1]] - v[tri[:, 0]], v[tri[:, 2]] - v[tri[:, 0]])
+    vert_n = np.zeros_like(v)
+    for k in range(3):  # area-weighted vertex normals
+        np.add.at(vert_n, tri[:, k], face_n)
+    sun = np.asarray(MESH_SUN_TOWARD) / np.linalg.norm(MESH_SUN_TOWARD)
+
+    def light(n: NDArray[np.float64]) -> NDArray[np.float64]:
+        cos = np.abs(n @ sun) / np.maximum(np.linalg.norm(n, axis=1), 1e-30)
+        return MESH_AMBIENT + (1.0 - MESH_AMBIENT) * cos
+
+    base = (scene.rgb.astype(float) if scene.rgb is not None
+            else np.full(v.shape, 200.0))
+    xyz = np.vstack([v, v[tri].mean(axis=1)])
+    rgb = np.vstack([base * light(vert_n)[:, None],
+                     base[tri].mean(axis=1) * light(face_n)[:, None]])
+    return replace(scene, xyz_enu_m=xyz, rgb=np.clip(np.round(rgb), 0, 255).astype(
+        np.uint8), triangles=None)
+
 
 def frustum_lines(centres: NDArray[np.float64], world_from_camera: NDArray[np.float64],
                    depth_m: float) -> tuple[NDArray[np.float64], NDArray[np.int32]]:

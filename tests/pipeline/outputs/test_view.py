@@ -108,7 +108,7 @@ def test_render_png_falls_back(out_dir, tmp_path, monkeypatch, caplog):
     def no_vulkan(*args, **kwargs):
         raise FusemapError("open3d's OffscreenRenderer is unavailable (simulated)")
 
-    monkeypatch.setattr(view, "_render_open3d", no_vulkan)
+    monkeypatch.setattr(view, "_render_open3d_views", no_vulkan)
     png = tmp_path / "fallback.png"
     with caplog.at_level(logging.WARNING, logger="pipeline.outputs.view"):
         assert view.render_png(out_dir, png, width=320, height=240, view="side") == "matplotlib"
@@ -314,7 +314,7 @@ def test_view_png_matplotlib_panels(out_dir, tmp_path, monkeypatch, caplog):
     def no_vulkan(*args, **kwargs):
         raise FusemapError("open3d's OffscreenRenderer is unavailable (simulated)")
 
-    monkeypatch.setattr(view, "_render_open3d", no_vulkan)
+    monkeypatch.setattr(view, "_render_open3d_views", no_vulkan)
     with caplog.at_level(logging.WARNING, logger="pipeline.outputs.view"):
         assert view.render_png(out_dir, png, width=900, height=600) == "matplotlib"
     assert caplog.text.count("falling back") == 1  # once, not once a panel
