@@ -23,12 +23,15 @@ Metrics (JSON lines):
 - ``dense_s`` against ``sfm_s`` (bar dense <= 1.5x SfM), ``cpu_s`` (process time, the measure that
   load from other processes does not inflate);
 - ``--e2e``: ``fusemap run sample_projects/walk`` end to end, wall-clock (bar < 180 s);
+- ``--mesh``: a row per cloud for ``fusemap mesh``'s Poisson mesh of it (``pipeline.stages.
+  mesh``): distances to the true surfaces of points spread uniformly over the mesh's area
+  (median, p90, share within 3x the cloud's median), its area and time;
 - ``--without-visibility``: a second row per seed, the same SfM model's cloud with nothing
   dropped by the visibility check (``visibility_check: false``), side by side.
 
     python benchmarks/bench_dense.py [--methods patchmatch,planesweep] [--qualities default]
                                      [--true-cameras] [--e2e] [--sgbm-epipoles]
-                                     [--without-visibility]
+                                     [--without-visibility] [--mesh]
 """
 
 from __future__ import annotations
@@ -48,7 +51,7 @@ from pipeline.project import Project
 from pipeline.simulate.render import SceneOptions, build_scene
 from pipeline.simulate.walk import SimulationOptions, simulate
 from pipeline.simulate.write import write_photos, write_project
-from pipeline.stages import dense, dense_workspace, sfm
+from pipeline.stages import dense, dense_workspace, mesh, sfm
 
 #: the checkout (its sample projects); the package itself is imported as installed
 ROOT = Path(__file__).resolve().parents[1]
@@ -273,6 +276,36 @@ def evaluate(scene, truth, rec, xyz: np.ndarray, surface=None, tol_m: float = 0.
     return out
 
 
+def evaluate_mesh(scene, truth, rec, xyz: np.ndarray, dense_median_m: float,
+                  samples: int = 200_000, depths: tuple[int | None, ...] = (None,)) -> list[dict]:
+    """``fusemap mesh``'s Poisson mesh of a dense cloud (SfM frame), mapped by the same
+    similarity as :func:`evaluate`, against the true scene: distances of points spread
+    uniformly over its area (seeded) to the true surfaces, against the cloud's own median."""
+    s, R, t = refine_icp(scene, np.array([p.xyz for p in rec.points3D.values()]),
+                         *camera_similarity(rec, truth))
+    X = s * np.asarray(xyz, dtype=float) @ R.T + t
+    C = s * np.array([im.projection_center() for im in rec.images.values()]) @ R.T + t
+    rows = []
+    for depth in depths:
+        res = mesh.mesh_cloud(X, None, C, {"lat_deg": 0.0, "lon_deg": 0.0, "h_m": 0.0}, depth)
+        v, tri = res.vertices, res.triangles
+        a, b, c = v[tri[:, 0]], v[tri[:, 1]], v[tri[:, 2]]
+        area = np.linalg.norm(np.cross(b - a, c - a), axis=1)
+        rng = np.random.default_rng(0)
+        k = rng.choice(len(tri), samples, p=area / area.sum())
+        r1, r2 = np.sqrt(rng.uniform(size=(samples, 1))), rng.uniform(size=(samples, 1))
+        P = (1 - r1) * a[k] + r1 * (1 - r2) * b[k] + r1 * r2 * c[k]
+        d = closest_on_surface(scene, P)[2]
+        rows.append({"depth_asked": depth, "mesh_s": round(res.seconds, 2),
+                     "mesh_vertices": int(len(v)), "mesh_triangles": int(len(tri)),
+                     "mesh_area_m2": round(res.area_m2, 1), "octree_depth": res.depth,
+                     "mesh_median_m": round(float(np.median(d)), 4),
+                     "mesh_p90_m": round(float(np.percentile(d, 90)), 4),
+                     "mesh_within_3x_dense_median": round(float(np.mean(
+                         d <= 3 * dense_median_m)), 4)})
+    return rows
+
+
 # ------------------------------------------------------------------------------ SGBM check
 def epipoles_inside(rec, sources: dict[str, list[str]]) -> dict:
     """Why not StereoSGBM: rectified pairs need the epipole outside the image; the share of
@@ -371,6 +404,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--e2e", action="store_true", help="also time fusemap run end to end")
     ap.add_argument("--without-visibility", action="store_true",
                     help="also the same model's cloud without the visibility check")
+    ap.add_argument("--mesh", action="store_true",
+                    help="also mesh each cloud (fusemap mesh) and score the mesh's area")
+    ap.add_argument("--mesh-depths", default="auto",
+                    help="with --mesh: comma-separated octree depths ('auto': fusemap's rule)")
     ap.add_argument("--true-cameras", action="store_true",
                     help="also run each method on the true cameras (no SfM error)")
     ap.add_argument("--sgbm-epipoles", action="store_true",
@@ -430,6 +467,14 @@ def bench_seed(seed: int, args: argparse.Namespace) -> None:
                        "stages_s": out.timings_s, "map_size": list(out.depth_map_size),
                        **evaluate(scene, truth, rec, out.points_xyz, surface)}
                 print(json.dumps(row), flush=True)
+                if args.mesh:
+                    depths = tuple(None if d == "auto" else int(d)
+                                   for d in args.mesh_depths.split(","))
+                    for m in evaluate_mesh(scene, truth, rec, out.points_xyz, row["median_m"],
+                                           depths=depths):
+                        print(json.dumps({"bench": "mesh", "seed": seed, "method": method,
+                                          "quality": q, "dense_median_m": row["median_m"],
+                                          "dense_p90_m": row["p90_m"], **m}), flush=True)
                 if args.without_visibility:  # the same model and maps, nothing dropped
                     saved = dense_workspace.OCCLUDED_PER_SEEN
                     dense_workspace.OCCLUDED_PER_SEEN = 1000  # more than any photo count

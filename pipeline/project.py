@@ -29,7 +29,7 @@ from pipeline.outputs.atomic import (
     remove_path,
     remove_stale_temporaries,
 )
-from pipeline.outputs.registry import OUTPUT_NAMES, listed
+from pipeline.outputs.registry import FROM_CLOUD, OUTPUT_NAMES, listed
 
 #: the one atomic writer lives in pipeline.outputs.atomic; these names stay importable here
 __all__ = ["Project", "atomic_copy", "atomic_open", "atomic_write", "remove_path",
@@ -113,8 +113,9 @@ class Project:
                    las_format: str = "las") -> dict[str, Any]:
         """cloud.ply and cloud.las (or cloud.laz) of the same points
         (:func:`pipeline.outputs.ply.write_ply`, :func:`pipeline.outputs.las.write_las`); an
-        earlier run's cloud in the other LAS format is removed, being stale.  Returns
-        write_las's description of the LAS file."""
+        earlier run's cloud in the other LAS format is removed, being stale, and so is a mesh
+        made from an earlier cloud (``fusemap mesh``).  Returns write_las's description of the
+        LAS file."""
         name = las.las_file_name(las_format)
         ply.write_ply(self.output("cloud.ply"), xyz_enu_m, rgb, origin)
         info = las.write_las(self.output(name), xyz_enu_m, rgb, origin, creation_date,
@@ -122,6 +123,8 @@ class Project:
         for other in las.LAS_FORMATS:
             if las.las_file_name(other) != name:
                 self.output(las.las_file_name(other)).unlink(missing_ok=True)
+        for made in FROM_CLOUD:
+            self.output(made).unlink(missing_ok=True)
         return info
 
     def load_cloud(self) -> tuple[Any, Any, dict[str, float] | None]:

@@ -40,7 +40,13 @@ OUTPUTS: tuple[Output, ...] = (
     Output("timings.json", "the run's wall-clock times", "save_report", ("fuse", "run")),
     Output("report.html", "report.json for a person, with plots",
            "pipeline.outputs.report_html.write_html_report", ("fuse", "run")),
+    Output("mesh.ply", "a Poisson mesh of cloud.ply, ENU as cloud.ply", "pipeline.stages.mesh",
+           ("mesh",)),
+    Output("mesh.png", "perspective, top and side views of the mesh", "cli.commands",
+           ("mesh",)),
 )
+#: made from cloud.ply by another command, so stale once a run writes the cloud again
+FROM_CLOUD = tuple(o.name for o in OUTPUTS if o.commands == ("mesh",))
 #: every output file's name
 OUTPUT_NAMES = tuple(o.name for o in OUTPUTS)
 #: what every run writes last, whatever else it wrote
@@ -48,7 +54,8 @@ REPORTS = ("report.json", "timings.json", "report.html")
 
 
 def outputs_of(command: str) -> list[str]:
-    """The outputs ``command`` (``"fuse"``, ``"run"``) may write, in the registry's order."""
+    """The outputs ``command`` (``"fuse"``, ``"run"``, ``"mesh"``) may write, in the registry's
+    order."""
     return [o.name for o in OUTPUTS if command in o.commands]
 
 

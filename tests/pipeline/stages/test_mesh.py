@@ -147,3 +147,13 @@ def test_fusemap_mesh_command(street_out, capsys):
     assert (np.abs(img[:, :, :3] - 1.0).sum(axis=2) > 0.05).mean() > 0.05  # not blank
     assert main(["mesh", str(street_out / "nothing")]) == EXIT_BAD_INPUT
     assert "no cloud.ply" in capsys.readouterr().err
+
+
+def test_a_new_cloud_removes_the_stale_mesh(street_out, rng):
+    from pipeline.project import Project
+
+    assert main(["mesh", str(street_out), "--no-png"]) == EXIT_OK
+    assert (street_out / "mesh.ply").exists()
+    project = Project(street_out / "project", street_out)
+    project.save_cloud(rng.normal(size=(200, 3)), None, ORIGIN)  # what `fusemap run` does
+    assert not (street_out / "mesh.ply").exists()  # made from the old cloud: gone
