@@ -172,7 +172,11 @@ def run(project: Project, options: RunOptions | None = None, *, sfm_result: Any 
         # levelled by their vertical lines
         lined = [n for n in res.names if priors.needs_lines(photos.by_name[n], sync)] \
             if streams is None else []
-        lines_up = photo_lines(res, photos.by_name, lined, "without their own up")
+        # the lines are read from the photos as SfM read them (a HEIC photo's cached JPEG copy
+        # decodes reduced, where the HEIC itself decodes at full size)
+        as_read = products.photos_as_read(project, res.names, Path(work) / "lines-photos",
+                                          cache) if res.reconstruction is not None else None
+        lines_up = photo_lines(res, as_read, photos.by_name, lined, "without their own up")
         lines_read = set(lined)
         log.info("georeferencing and levelling")
         geo, headings, fused = exchange.converge(
@@ -201,7 +205,7 @@ def run(project: Project, options: RunOptions | None = None, *, sfm_result: Any 
         # spread over those whose lines were not read for their prior
         W_enu = geo.similarity.R @ res.world_from_camera
         rest = [n for n in res.names if n not in lines_read]
-        checked = photo_lines(res, photos.by_name,
+        checked = photo_lines(res, as_read, photos.by_name,
                               rest[::max(1, -(-len(rest) // LINES_CHECK_PHOTOS))], "checked")
         lines_check, lines_warning = alignment.lines_agreement(res.names, checked, W_enu,
                                                                set(lines_up))
@@ -274,17 +278,18 @@ def run(project: Project, options: RunOptions | None = None, *, sfm_result: Any 
 LINES_CHECK_PHOTOS = 30
 
 
-def photo_lines(res: Any, by_name: dict[str, Any], names: list[str], what: str
-                ) -> dict[str, Any]:
+def photo_lines(res: Any, folder: Path | None, by_name: dict[str, Any], names: list[str],
+                what: str) -> dict[str, Any]:
     """The up of the vertical lines (pipeline.photos.vertical) of the registered photos
-    ``names``, by name, for those where they were found (``what``: for the log line)."""
-    if not names or res.reconstruction is None:
+    ``names``, read from ``folder`` (:func:`pipeline.stages.products.photos_as_read`), by name,
+    for those where they were found (``what``: for the log line)."""
+    if not names or res.reconstruction is None or folder is None:
         return {}
     camera_of = {im.name: res.reconstruction.cameras[im.camera_id]
                  for im in res.reconstruction.images.values()}
     out = {}
     for n in names:
-        up = photo_lines_up(by_name[n].path, camera_of[n], flag_up(by_name[n]))
+        up = photo_lines_up(str(folder / n), camera_of[n], flag_up(by_name[n]))
         if up is not None:
             out[n] = up
     log.info("levelling: vertical lines in %d of the %d photos %s", len(out), len(names), what)

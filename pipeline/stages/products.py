@@ -16,6 +16,7 @@ from numpy.typing import NDArray
 from pipeline.cache import StageCache, tree_digest
 from pipeline.errors import FusemapError
 from pipeline.outputs.las import las_file_name
+from pipeline.photos import is_heif
 from pipeline.project import Project, atomic_open, remove_stale_temporaries
 from pipeline.stages import dense
 from pipeline.stages.dense import DenseOptions
@@ -25,6 +26,17 @@ from pipeline.stages.sfm import readable_images
 
 log = logging.getLogger(__name__)
 log.addHandler(logging.NullHandler())
+
+
+def photos_as_read(project: Project, names: list[str], work: Path, cache: StageCache) -> Path:
+    """The folder that holds the photos ``names`` as pycolmap reads them: HEIC photos as their
+    JPEG copies (:func:`pipeline.stages.sfm.readable_images`, cached by the SfM stage), the
+    project's own folder when there is none."""
+    if not any(is_heif(project.images_dir / n) for n in names):
+        return project.images_dir
+    return readable_images(
+        project.images_dir, names,
+        tree_digest([project.images_dir / n for n in names], project.images_dir), work, cache)
 
 
 def dense_cloud(project: Project, res: Any, sim3: Similarity, options: DenseOptions,
@@ -40,11 +52,7 @@ def dense_cloud(project: Project, res: Any, sim3: Similarity, options: DenseOpti
     t0 = time.perf_counter()
     log.info("dense cloud: depth maps of the %d photos and their fusion", len(res.names))
     try:
-        # the photos as pycolmap reads them (HEIC photos as their JPEG copies, cached)
-        photos = readable_images(
-            project.images_dir, res.names,
-            tree_digest([project.images_dir / n for n in res.names], project.images_dir),
-            work / "dense-photos", cache)
+        photos = photos_as_read(project, res.names, work / "dense-photos", cache)
         d = dense.run(res.reconstruction, photos, work / "dense", options, cache=cache)
     except FusemapError as e:
         warnings.append(f"no dense cloud ({e}): cloud.ply and cloud.las hold the sparse points")

@@ -219,3 +219,18 @@ def test_heic_photos_through_sfm(tmp_path: Path) -> None:
     sfm.run(images, used, tmp_path / "work2",
             dataclasses.replace(options, init_min_num_inliers=25), cache=cache)
     assert {"heic", "matches"} <= set(cache.hits)
+    # the photos' lines are read from the same copies (a reduced JPEG decode, not the HEIC's
+    # full one): the same stored grid, the same pixels within the copy's JPEG coding
+    from pipeline.photos.vertical import _stored_grey
+    from pipeline.project import Project
+    from pipeline.stages import products
+
+    hits = len(cache.hits)
+    folder = products.photos_as_read(Project(tmp_path), used, tmp_path / "work3", cache)
+    assert folder != images and "heic" in cache.hits[hits:]  # no second conversion
+    for n in used[:2]:
+        copy, own = _stored_grey(str(folder / n)), _stored_grey(str(images / n))
+        assert copy is not None and own is not None and copy.shape == own.shape
+        assert np.abs(copy.astype(float) - own).mean() < 3.0
+    assert products.photos_as_read(Project(tmp_path), [used[0]], tmp_path / "w4", cache) == \
+        images  # no HEIC among them: the project's own folder
