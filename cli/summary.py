@@ -155,4 +155,5 @@ def print_mesh_summary(args: argparse.Namespace, res: Any, outputs: list[str]) -
         ("from", f"{s['cloud_points']:,} cloud points (Poisson octree depth "
                  f"{s['octree_depth']}; {s['trimmed_vertices']:,} vertices away from every "
                  "point trimmed)"),
-        ("time", f"{s['seconds']:.1f} s")], outputs)
+        ("time", f"{s['seconds']:.1f} s"),
+        *(("warning", w) for w in s["warnings"])], outputs)

@@ -21,10 +21,11 @@ measured in ``benchmarks/bench_dense.py --mesh`` (BENCHMARKS.md).
 
 from __future__ import annotations
 
+import json
 import logging
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -74,12 +75,27 @@ class MeshResult:
     trimmed_vertices: int
     area_m2: float
     seconds: float
+    warnings: list[str] = field(default_factory=list)
 
     def summary(self) -> dict[str, Any]:
         return {"vertices": int(len(self.vertices)), "triangles": int(len(self.triangles)),
                 "area_m2": round(self.area_m2, 2), "octree_depth": self.depth,
                 "cloud_points": self.points, "trimmed_vertices": self.trimmed_vertices,
-                "seconds": round(self.seconds, 2)}
+                "seconds": round(self.seconds, 2), "warnings": list(self.warnings)}
+
+
+def sparse_cloud_warning(report_path: Path) -> str | None:
+    """A warning when the run's report.json says cloud.ply holds SfM's sparse points (the dense
+    stage off, failed or empty): a mesh of those is coarse blobs, not the surface."""
+    try:
+        part = json.loads(report_path.read_text(encoding="utf-8")).get("dense") or {}
+    except (OSError, ValueError):
+        return None  # no report (a cloud from elsewhere): nothing to say
+    if part.get("enabled") and part.get("points"):
+        return None
+    why = "the dense stage was off" if not part.get("enabled") else "the dense stage made none"
+    return (f"cloud.ply holds SfM's sparse points ({why}): the mesh is coarse; run with "
+            "[dense] enabled = true for a dense cloud first")
 
 
 def local_spacing(xyz: NDArray[np.float64], tree: cKDTree | None = None) -> NDArray[np.float64]:
@@ -178,6 +194,10 @@ def run(out_dir: Path | str, depth: int | None = None, threads: int = POISSON_TH
     except BadInputError as e:
         e.path = e.path or str(cloud)
         raise
+    sparse = sparse_cloud_warning(out_dir / "report.json")
+    if sparse:
+        log.warning(sparse)
+        res.warnings.append(sparse)
     write_mesh_ply(Path(mesh_path) if mesh_path else out_dir / "mesh.ply", res.vertices,
                    res.colours, res.triangles, res.origin)
     return res

@@ -157,3 +157,16 @@ def test_a_new_cloud_removes_the_stale_mesh(street_out, rng):
     project = Project(street_out / "project", street_out)
     project.save_cloud(rng.normal(size=(200, 3)), None, ORIGIN)  # what `fusemap run` does
     assert not (street_out / "mesh.ply").exists()  # made from the old cloud: gone
+
+
+def test_a_mesh_of_sparse_points_says_so(street_out, capsys):
+    import json
+
+    (street_out / "report.json").write_text(json.dumps({"dense": {"enabled": False}}))
+    assert main(["mesh", str(street_out), "--no-png"]) == EXIT_OK
+    out = capsys.readouterr().out
+    assert "sparse points (the dense stage was off)" in out
+    (street_out / "report.json").write_text(json.dumps({"dense": {"enabled": True,
+                                                                  "points": 60000}}))
+    assert main(["mesh", str(street_out), "--no-png"]) == EXIT_OK
+    assert "warning" not in capsys.readouterr().out  # a dense cloud: nothing to say
