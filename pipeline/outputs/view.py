@@ -117,12 +117,6 @@ def _open3d_geometries(scene: Scene, shift: NDArray[np.float64]) -> list[tuple[s
     return out
 
 
-def _render_open3d(scene: Scene, width: int, height: int, view: str,
-                   point_size_px: float) -> NDArray[np.uint8]:
-    """One view drawn by open3d's OffscreenRenderer."""
-    return _render_open3d_views(scene, {view: (width, height)}, point_size_px)[view]
-
-
 def _widened(setup: ViewSetup, size: tuple[int, int], canvas: tuple[int, int]) -> ViewSetup:
     """``setup`` for a ``size`` view, widened to fill ``canvas`` (both (width, height) px), so
     that the ``size`` pixels at the canvas's centre are that view."""
@@ -163,19 +157,19 @@ def _render_open3d_views(scene: Scene, sizes: dict[str, tuple[int, int]],
         points.point_size = float(point_size_px)
         lines = rendering.MaterialRecord()
         lines.shader = "unlitLine"
-        names = []
+        drawn_as_lines = []
         for name, geom in _open3d_geometries(scene, shift):
             renderer.scene.add_geometry(name, geom, points if name == "cloud" else lines)
-            names.append(name)
+            if name != "cloud":
+                drawn_as_lines.append(name)
         cam = renderer.scene.camera
+        fit, bearing = scene.fit_points() - shift, scene.side_bearing_deg()
+        aspect = canvas[0] / canvas[1]
         for view, (w, h) in sizes.items():
-            setup = _widened(view_setup(scene.fit_points() - shift, view, w / h,
-                                        scene.side_bearing_deg()), (w, h), canvas)
-            lines.line_width = setup.line_width(LINE_WIDTH_PX)
-            for name in names:
-                if name in ("cameras", "track"):
-                    renderer.scene.modify_geometry_material(name, lines)
-            aspect = canvas[0] / canvas[1]
+            setup = _widened(view_setup(fit, view, w / h, bearing), (w, h), canvas)
+            lines.line_width = setup.line_width(LINE_WIDTH_PX)  # its width follows the view
+            for name in drawn_as_lines:
+                renderer.scene.modify_geometry_material(name, lines)
             if setup.fov_v_deg > 0:
                 cam.set_projection(setup.fov_v_deg, aspect, setup.near, setup.far,
                                    rendering.Camera.FovType.Vertical)
@@ -342,18 +336,20 @@ def _annotate(image: NDArray[np.uint8], view: str, scene: Scene) -> NDArray[np.u
     return np.asarray(pil, dtype=np.uint8)[:, :, :3]
 
 
-def _render_view(scene: Scene, width: int, height: int, view: str, point_size_px: float,
-                 backend: str) -> tuple[NDArray[np.uint8], str]:
-    """One view with ``backend`` ("open3d", "matplotlib" or "auto": open3d, else matplotlib
-    with a warning): the image and the backend that drew it."""
+def _render_views(scene: Scene, sizes: dict[str, tuple[int, int]], point_size_px: float,
+                  backend: str) -> tuple[dict[str, NDArray[np.uint8]], str]:
+    """Each view of ``sizes`` ({view: (width, height) px}) with ``backend`` ("open3d",
+    "matplotlib" or "auto": open3d, else matplotlib with one warning): the images and the
+    backend that drew them."""
     if backend in ("auto", "open3d"):
         try:
-            return _render_open3d(scene, width, height, view, point_size_px), "open3d"
+            return _render_open3d_views(scene, sizes, point_size_px), "open3d"
         except FusemapError as e:
             if backend == "open3d":
                 raise
             logger.warning("%s; falling back to a matplotlib render", e)
-    return _render_matplotlib(scene, width, height, view, point_size_px), "matplotlib"
+    return {v: _render_matplotlib(scene, w, h, v, point_size_px)
+            for v, (w, h) in sizes.items()}, "matplotlib"
 
 
 def _render_panels(scene: Scene, width: int, height: int, point_size_px: float,
@@ -363,22 +359,12 @@ def _render_panels(scene: Scene, width: int, height: int, point_size_px: float,
     image = np.empty((height, width, 3), dtype=np.uint8)
     image[:] = np.round(np.asarray(PANEL_GAP_RGB) * 255).astype(np.uint8)
     layout = panel_layout(width, height)
-    panels: dict[str, NDArray[np.uint8]] = {}
-    used = "matplotlib"
-    if backend in ("auto", "open3d"):
-        try:
-            panels = _render_open3d_views(scene, {v: (w, h) for v, (_, _, w, h) in
-                                                  layout.items()}, point_size_px)
-            used = "open3d"
-        except FusemapError as e:
-            if backend == "open3d":
-                raise
-            logger.warning("%s; falling back to a matplotlib render", e)
+    panels, used = _render_views(scene, {v: (w, h) for v, (_, _, w, h) in layout.items()},
+                                 point_size_px, backend)
     for view, (x, y, w, h) in layout.items():
+        panel = panels[view]
         if used == "open3d":  # the matplotlib figures have titles and axes of their own
-            panel = _annotate(panels[view], view, scene)
-        else:
-            panel = _render_matplotlib(scene, w, h, view, point_size_px)
+            panel = _annotate(panel, view, scene)
         image[y:y + h, x:x + w] = panel
     return image, used
 
@@ -427,7 +413,8 @@ def render_png(source: Path | str | Sequence[Path | str], png_path: Path | str, 
     if view == "panels":
         image, used = _render_panels(scene, width, height, point_size_px, backend)
     else:
-        image, used = _render_view(scene, width, height, view, point_size_px, backend)
+        images, used = _render_views(scene, {view: (width, height)}, point_size_px, backend)
+        image = images[view]
     if image.shape[:2] != (height, width):
         raise FusemapError(f"{used} drew {image.shape[1]}x{image.shape[0]} pixels, not "
                            f"{width}x{height}")

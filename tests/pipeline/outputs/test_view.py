@@ -68,8 +68,8 @@ def _check_image(path, width, height):
 
 def _open3d_or_skip():
     try:
-        view._render_open3d(view_scene.Scene(np.zeros((1, 3)), None, np.zeros((0, 3)),
-                                       np.zeros((0, 3, 3)), None), 32, 32, "top", 1.0)
+        view._render_open3d_views(view_scene.Scene(np.zeros((1, 3)), None, np.zeros((0, 3)),
+                                             np.zeros((0, 3, 3)), None), {"top": (32, 32)}, 1.0)
     except FusemapError as e:
         pytest.skip(f"no headless open3d renderer here: {e}")
 
