@@ -289,12 +289,7 @@ def evaluate_mesh(scene, truth, rec, xyz: np.ndarray, dense_median_m: float,
     for depth in depths:
         res = mesh.mesh_cloud(X, None, C, {"lat_deg": 0.0, "lon_deg": 0.0, "h_m": 0.0}, depth)
         v, tri = res.vertices, res.triangles
-        a, b, c = v[tri[:, 0]], v[tri[:, 1]], v[tri[:, 2]]
-        area = np.linalg.norm(np.cross(b - a, c - a), axis=1)
-        rng = np.random.default_rng(0)
-        k = rng.choice(len(tri), samples, p=area / area.sum())
-        r1, r2 = np.sqrt(rng.uniform(size=(samples, 1))), rng.uniform(size=(samples, 1))
-        P = (1 - r1) * a[k] + r1 * (1 - r2) * b[k] + r1 * r2 * c[k]
+        P = mesh.area_samples(v, tri, samples, np.random.default_rng(0))
         d = closest_on_surface(scene, P)[2]
         rows.append({"depth_asked": depth, "mesh_s": round(res.seconds, 2),
                      "mesh_vertices": int(len(v)), "mesh_triangles": int(len(tri)),

@@ -105,6 +105,17 @@ def local_spacing(xyz: NDArray[np.float64], tree: cKDTree | None = None) -> NDAr
     return np.asarray(tree.query(xyz, k=k + 1)[0][:, -1], dtype=float)
 
 
+def area_samples(vertices: NDArray[np.float64], triangles: NDArray[np.int32], n: int,
+                 rng: np.random.Generator) -> NDArray[np.float64]:
+    """``n`` points spread uniformly over a mesh's area (a triangle drawn by its area, then a
+    point uniform on it): what scores a mesh by area rather than by vertex."""
+    a, b, c = (vertices[triangles[:, k]] for k in range(3))
+    area = np.linalg.norm(np.cross(b - a, c - a), axis=1)
+    k = rng.choice(len(triangles), n, p=area / area.sum())
+    r1, r2 = np.sqrt(rng.uniform(size=(n, 1))), rng.uniform(size=(n, 1))
+    return (1 - r1) * a[k] + r1 * (1 - r2) * b[k] + r1 * r2 * c[k]
+
+
 def poisson_depth(xyz: NDArray[np.float64], spacing: NDArray[np.float64]) -> int:
     """The octree depth whose finest cell is about ``DEPTH_CELL_SPACINGS`` median spacings
     across the cloud's bounding cube (open3d's default scale 1.1), within

@@ -53,20 +53,11 @@ def street_out(tmp_path, rng):
     return tmp_path
 
 
-def _area_samples(v: np.ndarray, tri: np.ndarray, n: int, rng) -> np.ndarray:
-    """``n`` points spread uniformly over a mesh's area (seeded)."""
-    a, b, c = v[tri[:, 0]], v[tri[:, 1]], v[tri[:, 2]]
-    area = np.linalg.norm(np.cross(b - a, c - a), axis=1)
-    k = rng.choice(len(tri), n, p=area / area.sum())
-    r1, r2 = np.sqrt(rng.uniform(size=(n, 1))), rng.uniform(size=(n, 1))
-    return (1 - r1) * a[k] + r1 * (1 - r2) * b[k] + r1 * r2 * c[k]
-
-
 def test_mesh_follows_the_true_surface(rng):
     xyz, rgb, cams = _street(rng)
     res = mesh.mesh_cloud(xyz, rgb, cams, ORIGIN)
     v = res.vertices - [100.0, -40.0, 2.0]
-    d = _distance_to_truth(_area_samples(v, res.triangles, 50000, rng))
+    d = _distance_to_truth(mesh.area_samples(v, res.triangles, 50000, rng))
     # over its area the mesh lies on the truth to within the points' noise; Poisson curls
     # down at open borders (the square's edges), within the trim's reach of the last points
     assert np.median(d) < NOISE_M and np.percentile(d, 90) < 2 * NOISE_M
