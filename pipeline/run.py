@@ -172,9 +172,9 @@ def run(project: Project, options: RunOptions | None = None, *, sfm_result: Any 
         # levelled by their vertical lines
         lined = [n for n in res.names if priors.needs_lines(photos.by_name[n], sync)] \
             if streams is None else []
-        # the lines are read from the photos as SfM read them (a HEIC photo's cached JPEG copy
-        # decodes reduced, where the HEIC itself decodes at full size)
-        as_read = products.photos_as_read(project, res.names, Path(work) / "lines-photos",
+        # the lines and the dense stage read the photos as SfM read them (a HEIC photo's cached
+        # JPEG copy decodes reduced, where the HEIC itself decodes at full size)
+        as_read = products.photos_as_read(project, res.names, Path(work) / "photos-as-read",
                                           cache) if res.reconstruction is not None else None
         lines_up = photo_lines(res, as_read, photos.by_name, lined, "without their own up")
         lines_read = set(lined)
@@ -215,7 +215,8 @@ def run(project: Project, options: RunOptions | None = None, *, sfm_result: Any 
         # the dense cloud (pipeline.stages.dense), georeferenced by the same similarity; the
         # sparse points when it is off or fails
         cloud_xyz, cloud_rgb, dense_part = products.dense_cloud(
-            project, res, geo.similarity, options.dense, cache, Path(work), warnings, timings)
+            res, geo.similarity, options.dense, as_read or project.images_dir, cache,
+            Path(work), warnings, timings)
         if cloud_xyz is None:
             cloud_xyz, cloud_rgb = geo.similarity.apply(res.points_xyz), res.points_rgb
         las_info, outputs = products.write_products(

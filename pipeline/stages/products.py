@@ -39,20 +39,20 @@ def photos_as_read(project: Project, names: list[str], work: Path, cache: StageC
         tree_digest([project.images_dir / n for n in names], project.images_dir), work, cache)
 
 
-def dense_cloud(project: Project, res: Any, sim3: Similarity, options: DenseOptions,
+def dense_cloud(res: Any, sim3: Similarity, options: DenseOptions, photos: Path,
                 cache: StageCache, work: Path, warnings: list[str], timings: dict[str, Any]
                 ) -> tuple[Any, Any, dict[str, Any]]:
-    """The dense cloud of the SfM model (:mod:`pipeline.stages.dense`) in ENU by the similarity,
-    its colours, and report.json's ``dense`` part: the point count, the density in points per
-    m^2 of ground (:func:`pipeline.stages.dense.density`: over the occupied 0.5 m cells, and over
-    the horizontal convex hull), the method and its settings.  (None, None, part) when it is off
-    or cannot be made (a warning says why; cloud.ply then holds the sparse points)."""
+    """The dense cloud of the SfM model (:mod:`pipeline.stages.dense`), its photos read from
+    ``photos`` (:func:`photos_as_read`), in ENU by the similarity, its colours, and
+    report.json's ``dense`` part: the point count, the density in points per m^2 of ground
+    (:func:`pipeline.stages.dense.density`: over the occupied 0.5 m cells, and over the
+    horizontal convex hull), the method and its settings.  (None, None, part) when it is off or
+    cannot be made (a warning says why; cloud.ply then holds the sparse points)."""
     if not options.enabled or res.reconstruction is None:
         return None, None, {"enabled": False}
     t0 = time.perf_counter()
     log.info("dense cloud: depth maps of the %d photos and their fusion", len(res.names))
     try:
-        photos = photos_as_read(project, res.names, work / "dense-photos", cache)
         d = dense.run(res.reconstruction, photos, work / "dense", options, cache=cache)
     except FusemapError as e:
         warnings.append(f"no dense cloud ({e}): cloud.ply and cloud.las hold the sparse points")
