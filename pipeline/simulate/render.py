@@ -321,8 +321,14 @@ def _render_band(scene: Scene, views: list[_PlaneView], R: NDArray[np.float64],
     norm = ray_norm.ravel()[hit]
     dist = depth.ravel()[hit] * norm
     cos = np.abs(n_dot_d.ravel()[hit]) / norm
-    # size of a pixel on the surface: the geometric mean of its sides, dist/f and dist/(f cos)
-    footprint = dist / (np.float32(f) * np.sqrt(np.maximum(cos, np.float32(0.02))))
+    # size of a pixel on the surface: the square root of its area.  The pixel subtends the
+    # solid angle 1 / (f^2 |d|^3) (|d| = norm: off the axis a pixel is seen foreshortened by
+    # |d|^-1 along the radius and |d|^-1 more by its distance), which lands on the surface as
+    # dist^2 / (f^2 |d|^3 cos).  (Without the |d|^3, nadir photos of flat ground came out
+    # blurred up to 1.8x at the corners, which biased SfM's radial term over flat ground by
+    # +0.002 to +0.004: 0.2 m of flying height.)
+    footprint = dist / (np.float32(f) * norm
+                        * np.sqrt(norm * np.maximum(cos, np.float32(0.02))))
     seeds = np.array([p.seed for p in scene.planes], dtype=np.uint32)[pid]
     grey = texture_grey(coord_a.ravel()[hit], coord_b.ravel()[hit], seeds, footprint)
     tint = np.array([p.tint_rgb for p in scene.planes], dtype=np.float32)

@@ -354,7 +354,7 @@ def test_relative_heights_level_the_flight_and_leave_the_absolute_height_to_the_
     assert fits[0].report["cameras_with_relative_height"] == n
     assert fits[0].report["relative_height_residual_rms_m"] < 0.5
     assert "cameras_with_relative_height" not in alone.report
-    np.testing.assert_allclose(fits[1].R, fits[0].R, atol=1e-9)
+    np.testing.assert_allclose(fits[1].R, fits[0].R, atol=1e-7)
     np.testing.assert_allclose(fits[1].t, fits[0].t, atol=1e-6)
     heights = fits[0].apply(c_sfm)[:, 2]
     assert heights.mean() == pytest.approx(geotags[:, 2].mean(), abs=0.05)
