@@ -47,13 +47,15 @@ The radial term (SIMPLE_RADIAL's k) has the same kind of valley over flat ground
 nadir strips a wrong k is taken up by a dome or a bowl in the model (James & Robson 2014), which
 moves the cameras' height above the ground.  Measured on rendered FC300S flights (a pinhole:
 the truth is k = 0), 20 photos at 640x480, focal held, flat seeds 0-2: the refined k came out
-+0.0035 / +0.0043 / +0.003 and the flying height -0.68 / -1.16 / +0.44 m off; held at 0,
--0.45 / -0.89 / +0.60 m (the 12-photo 320x240 test flight: +0.0107, -0.67 m -> +0.42 m).
-Holding it costs a pinhole 0.01 % of RMS reprojection error, but a barrel lens of
-k = -0.02 only 0.3 % and one of -0.05 5.6 % (refined to -0.0478 and -0.0486): the dome takes
-most of a real lens's distortion up too, so the reprojection error cannot tell a lens the
-camera undistorted from one it did not.  So the radial term stays refined; in a near-planar
-scene the cost of holding it at 0 is measured and named in ``sfm.radial_rule``, and
+-0.0003 / +0.0003 / -0.0005 and the flying height -0.43 / -0.91 / +0.63 m off; held at 0,
+-0.46 / -0.89 / +0.60 m.  Renders whose corners were blurred up to 1.8x more than their
+centre (a renderer error, since fixed) drove the refined k to +0.0024 to +0.0043 and took
+0.16-0.27 m off the heights: corners softer than the centre, which real lenses have too, read
+as a dome.  Holding it costs a pinhole nothing measurable (0.00 %) of RMS reprojection error
+and a barrel lens of k = -0.05 26 % over flat ground, 57 % with buildings (refined to -0.0499
+and -0.0502; on the blurred renders the same lens had cost only 5.6 %).  So the radial term
+stays refined; in a near-planar scene the cost of holding it at 0 is measured and named in
+``sfm.radial_rule`` (above ``RADIAL_HELD_WARN_COST`` the photos count as distorted), and
 ``[sfm] refine_radial = false`` holds it at 0 (in the mapper and in the held model) for photos
 the camera undistorted itself (report.json ``sfm.radial``: the value used).
 """
@@ -83,8 +85,9 @@ NEAR_PLANAR_RELIEF = 0.1
 #: before the images count as determining it
 FOCAL_HOLD_MAX_RMS_INCREASE = 0.02
 #: with [sfm] refine_radial = false, refining the radial term may lower the RMS reprojection
-#: error this much (relative) before the photos count as distorted (a warning): rendered
-#: nadir flights, a pinhole 0.01 %, lenses of k = -0.02 0.3 % and k = -0.05 5.6 %
+#: error this much (relative) before the photos count as distorted (a warning; refined over
+#: flat ground, the rule says so): rendered nadir flights, a pinhole 0.00 %, a lens of
+#: k = -0.05 26 % (57 % with buildings)
 RADIAL_HELD_WARN_COST = 0.001
 #: the photos of one camera agree on the prior within this (relative)
 PRIOR_AGREE = 0.01
@@ -296,12 +299,16 @@ def check_focal(rec, metas_by_name: dict[str, Any], refine_focal: bool = True,
         if not refine_radial:
             r["radial_rule"] = (f"held at 0 ([sfm] refine_radial = false; refining it would "
                                 f"lower the RMS reprojection error {radial_cost:.2%})")
+        elif cid in planar and radial_cost is not None and radial_cost > RADIAL_HELD_WARN_COST:
+            r["radial_rule"] = ("refined: the photos are distorted (holding it at 0 in this "
+                                "near-planar scene raises the RMS reprojection error "
+                                f"{radial_cost:.2%})")
         elif cid in planar and radial_cost is not None:
             r["radial_rule"] = (
-                "refined; a near-planar scene cannot separate it well from a curvature of the "
-                f"surface (holding it at 0 raises the RMS reprojection error {radial_cost:.2%}):"
-                " set [sfm] refine_radial = false if the camera removes its lens distortion, "
-                "or add ground control points")
+                "refined; a near-planar scene cannot separate a small radial term from a "
+                "curvature of the surface (holding it at 0 raises the RMS reprojection error "
+                f"{max(radial_cost, 0.0):.2%}): set [sfm] refine_radial = false if the camera "
+                "removes its lens distortion, or add ground control points")
         else:
             r["radial_rule"] = "refined"
         r["focal_held"] = cid in hold
