@@ -10,7 +10,7 @@ from typing import Any
 from rich.console import Console
 from rich.table import Table
 
-from pipeline.outputs.report import control_row, fix_counts_row
+from pipeline.outputs.report import control_row, fix_counts_row, geotags_row
 
 
 def print_fuse_summary(args: argparse.Namespace, report: dict, project: Any) -> None:
@@ -112,6 +112,9 @@ def print_run_summary(args: argparse.Namespace, rep: dict, project: Any) -> None
          ", ".join(f"{k} {v}" for k, v in lg["sensors"].items())),
         ("rows rejected", "n/a" if lg is None else rejected_rows(lg)),
     ]
+    gt = geotags_row(lg) if lg is not None else None
+    if gt is not None:
+        rows.append(gt)
     if lg is not None:
         rows += [fix_counts_row(lg),
                  ("fusion status", str(lg.get("status", "ok" if lg.get("converged", True)

@@ -76,7 +76,8 @@ class RunOptions:
     geotags_in_fusion: bool = option(
         True, "the photos' geotags join the log's GNSS fixes as constant nodes at the photo "
               "times (turn off for phones whose camera app and logger read the same receiver: "
-              "their errors are correlated)")
+              "their errors are correlated; geotags that repeat the log's own fixes within a "
+              "fifth of their accuracy are left out by themselves)")
     sfm_headings: bool = option(
         True, "fuse again with the georeferenced SfM cameras' headings as constant nodes, when "
               "they are known better than the log's own heading")
@@ -159,6 +160,18 @@ def run(project: Project, options: RunOptions | None = None, *, sfm_result: Any 
             geotags = priors.geotag_fixes(
                 res.names, photos.by_name, sync.log_times(photo_t),
                 options.default_geotag_accuracy_m) if options.geotags_in_fusion else None
+            same = priors.geotags_repeat_fixes(geotags, streams.gnss) if geotags else None
+            if same is not None:  # one receiver's error, fused once
+                log.info("the photos' geotags repeat the log's GNSS fixes: left out of the "
+                         "fusion")
+                log_part["photo_geotags"] = {
+                    "fused": False, **same,
+                    "why": (f"the photos' geotags repeat the log's GNSS fixes (median "
+                            f"{same['median_distance_m']:.2f} m apart at {same['photos']} "
+                            f"photos, stated accuracy {same['median_accuracy_m']:.1f} m): the "
+                            "camera app read the logger's receiver, so they add no new "
+                            "information and are left out of the fusion")}
+                geotags = None
         fuse = exchange.Fusions(project, streams, options.fuse, cache, geotags)
         fused = fuse(None, None, "fusion")
         origin = priors.enu_origin(fused, [photos.by_name[n] for n in res.names], gcps)

@@ -96,6 +96,17 @@ def fix_counts_row(fusion: Mapping[str, Any]) -> tuple[str, str]:
     return "position fixes rejected", f"{rejected} of {checked} ({made_of})"
 
 
+def geotags_row(fusion: Mapping[str, Any]) -> tuple[str, str] | None:
+    """The summary row for photo geotags the run left out of the fusion because they repeat
+    the log's own fixes (report.json ``log.photo_geotags``), else None."""
+    g = fusion.get("photo_geotags")
+    if not isinstance(g, Mapping) or g.get("fused", True):
+        return None
+    return "photo geotags", (f"left out of the fusion: they repeat the log's GNSS fixes "
+                             f"(median {g.get('median_distance_m')} m apart at "
+                             f"{g.get('photos')} photos)")
+
+
 def control_row(report: Mapping[str, Any]) -> tuple[str, str] | None:
     """The summary row of report.json's ``control_points`` (None without any): ("control
     points", "5 of 5 used (gcp_list.txt), residual 0.031 m RMS"), with the points not used."""

@@ -29,7 +29,13 @@ from typing import Any
 import numpy as np
 
 from pipeline.outputs.atomic import atomic_write
-from pipeline.outputs.report import control_row, fix_counts, fix_counts_row, fix_sources
+from pipeline.outputs.report import (
+    control_row,
+    fix_counts,
+    fix_counts_row,
+    fix_sources,
+    geotags_row,
+)
 from pipeline.outputs.report_figures import (
     height_figure,
     plan_figure,
@@ -227,6 +233,9 @@ def _summary(report: Mapping[str, Any], track, gnss) -> list[tuple[str, str]]:
     if n is not None and fusion is not None:
         items.append(("GNSS fixes", str(n)))
         items.append(fix_counts_row(fusion))
+        gt = geotags_row(fusion)
+        if gt is not None:
+            items.append(gt)
     if fusion is not None and fusion.get("status"):
         items.append(("fusion status", str(fusion["status"])))
     for label, path in (("rigid bodies", ("rigid_bodies",)), ("fuse mode", ("mode",))):

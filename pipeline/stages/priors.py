@@ -171,6 +171,45 @@ def geotag_fixes(names: list[str], by_name: dict[str, Any], t_log: NDArray[np.fl
     return out
 
 
+#: the photos' geotags repeat the log's own fixes (the camera app and the logger read one
+#: receiver) when their median distance from the fix at the same time is under this share of
+#: their stated accuracy (68 % radius): two independent readings of that accuracy lie 1.1
+#: times it apart at the median
+SAME_RECEIVER_SHARE = 0.2
+#: a log fix within this of a photo's time counts as the same time, s
+SAME_TIME_S = 1.0
+#: photos needed to tell
+SAME_RECEIVER_MIN_PHOTOS = 3
+
+
+def geotags_repeat_fixes(geotags: GeotagFixes, gnss: Any) -> dict[str, Any] | None:
+    """Whether the photos' geotags are the log's GNSS fixes again, read by the camera app from
+    the same receiver: then their errors are the fixes' own, and fusing both would count one
+    error twice (a sigma too small by up to sqrt 2 where the photos are).  Compares each
+    geotag with the log's fix nearest in time (within ``SAME_TIME_S``) horizontally.  Returns
+    ``{"photos", "median_distance_m", "median_accuracy_m"}`` when they repeat, else None
+    (too few photos near a fix, or independent readings)."""
+    if gnss is None or not len(gnss) or not geotags.t_s:
+        return None
+    t = np.asarray(geotags.t_s, dtype=float)
+    j = np.clip(np.searchsorted(gnss.t_s, t), 1, len(gnss) - 1) if len(gnss) > 1 \
+        else np.zeros(t.size, dtype=int)
+    if len(gnss) > 1:
+        j = np.where(np.abs(gnss.t_s[j - 1] - t) < np.abs(gnss.t_s[j] - t), j - 1, j)
+    near = (np.abs(gnss.t_s[j] - t) <= SAME_TIME_S) & np.isfinite(gnss.lat_deg[j])
+    if int(near.sum()) < SAME_RECEIVER_MIN_PHOTOS:
+        return None
+    lat, lon = np.asarray(geotags.lat_deg)[near], np.asarray(geotags.lon_deg)[near]
+    e, n, _ = pymap3d.geodetic2enu(lat, lon, 0.0, gnss.lat_deg[j[near]], gnss.lon_deg[j[near]],
+                                   0.0)
+    dist = float(np.median(np.hypot(e, n)))
+    acc = float(np.median(np.asarray(geotags.accuracy_m)[near]))
+    if dist >= SAME_RECEIVER_SHARE * acc:
+        return None
+    return {"photos": int(near.sum()), "median_distance_m": round(dist, 3),
+            "median_accuracy_m": round(acc, 2)}
+
+
 def enu_origin(fused: Any, metas: list[Any], control: Any = None) -> dict[str, float]:
     """The ENU origin: the fusion's, else the first geotagged photo's, else the first ground
     control point's (``control``: :class:`pipeline.io.control_points.ControlPoints`)."""

@@ -395,6 +395,22 @@ def test_rejected_fix_counts_come_from_the_fusion_check_and_name_what_was_fused(
     assert fix_counts(old) == (3, 59)
 
 
+def test_geotags_left_out_row_comes_from_the_log_part():
+    """Geotags that repeat the log's fixes: one row, from report.json's log.photo_geotags, on
+    the page and in the terminal summary alike; none when they were fused."""
+    from pipeline.outputs.report import geotags_row
+
+    left = {"photo_geotags": {"fused": False, "photos": 12, "median_distance_m": 0.04,
+                              "median_accuracy_m": 4.5, "why": "..."}}
+    row = geotags_row(left)
+    assert row == ("photo geotags", "left out of the fusion: they repeat the log's GNSS fixes "
+                                    "(median 0.04 m apart at 12 photos)")
+    assert geotags_row({}) is None and geotags_row({"photo_geotags": {"fused": True}}) is None
+    report = {"log": {**left, "sensors": {"gnss_fixes": 120}, "gnss_fixes_rejected_3d": 0},
+              "sensors": {"gnss_fixes": 120}}
+    assert row in report_html._summary(report, None, None)
+
+
 def test_control_point_row_comes_from_report_json():
     """The summary's and the page's control-point row: one function of report.json's
     control_points; none without them."""

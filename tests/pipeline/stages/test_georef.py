@@ -666,6 +666,36 @@ def test_sample_walk_scale_is_observable_and_unchanged():
         assert abs(sim.scale / s_true - 1) < 4 * g["scale_sigma_rel"] + 0.01
 
 
+def test_sample_walk_geotags_are_its_own_and_copies_of_its_fixes_are_found():
+    """The sample walk's geotags are the camera's own readings (4.1 m from the log's fixes
+    at the median): fused.  The same photos tagged with the log's fix at their time, as a
+    camera app reading the logger's receiver writes them: found, to be left out."""
+    import json
+
+    from pipeline.project import Project
+    from pipeline.stages.fuse import load_log
+    from pipeline.stages.photo_set import read_photos
+    from pipeline.stages.priors import GeotagFixes, geotag_fixes, geotags_repeat_fixes
+
+    if not WALK.exists():
+        pytest.skip("sample_projects/walk missing")
+    project = Project(WALK, Path("/nonexistent-out"))
+    info = json.loads((WALK.parent / "walk_truth" / "cameras.json").read_text())
+    by_name = {Path(m.path).name: m for m in read_photos(project).metas}
+    names = sorted(by_name)
+    streams, _ = load_log(project)
+    # the photos' times on the log's clock (the truth's camera clock offset)
+    t_log = np.array([by_name[n].time_unix_s for n in names]) - float(info["time_offset_s"])
+    own = geotag_fixes(names, by_name, t_log, 5.0)
+    assert len(own.t_s) == len(names) and geotags_repeat_fixes(own, streams.gnss) is None
+    g = streams.gnss
+    k = np.abs(g.t_s[None, :] - t_log[:, None]).argmin(axis=1)
+    copies = GeotagFixes(t_s=list(t_log), lat_deg=list(g.lat_deg[k]), lon_deg=list(g.lon_deg[k]),
+                         h_m=list(g.h_m[k]), accuracy_m=own.accuracy_m)
+    same = geotags_repeat_fixes(copies, g)
+    assert same is not None and same["photos"] == len(names) and same["median_distance_m"] < 0.01
+
+
 # ------------------------------------------------------------------------------ intrinsics
 def test_focal_prior_from_the_camera_table_then_the_35mm_tag():
     from types import SimpleNamespace

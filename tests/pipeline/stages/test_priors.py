@@ -24,6 +24,7 @@ from pipeline.stages.priors import (
     camera_priors,
     enu_origin,
     geotag_fixes,
+    geotags_repeat_fixes,
     relative_heights,
 )
 from pipeline.stages.timesync import (
@@ -232,3 +233,53 @@ def test_a_real_photos_accelerometer_up_agrees_with_its_buildings_verticals(phot
     assert off < max_accel_vs_lines_deg, (photo, off)
     if photo.startswith("mapillary_berlin"):
         assert np.degrees(np.arcsin(lines.up[2])) > 10.0  # looking up at the building
+
+
+# ------------------------------------------------------------- geotags from the log's receiver
+def _track_and_geotags(noise_m: float, offset_s: float = 0.0, n_photos: int = 12,
+                       seed: int = 5):
+    """A 1 Hz GNSS log walking east at 1.4 m/s with 3 m per-axis errors (accuracy 4.5 m), and
+    photos every 5 s whose geotags are the log's fix at that second plus noise_m of their own
+    (0: the camera app read the logger's receiver; 3: independent readings)."""
+    import pymap3d
+
+    from pipeline.io.model import GnssFixes
+
+    rng = np.random.default_rng(seed)
+    t = 1.7e9 + np.arange(120.0)
+    e = 1.4 * (t - t[0]) + rng.normal(0, 3.0, t.size)
+    n = rng.normal(0, 3.0, t.size)
+    lat, lon, h = pymap3d.enu2geodetic(e, n, 0.0, ORIGIN["lat_deg"], ORIGIN["lon_deg"], 0.0)
+    nan = np.full(t.size, np.nan)
+    gnss = GnssFixes(t, lat, lon, h, np.full(t.size, 4.5), nan, nan, nan, "test")
+    k = np.arange(n_photos) * 5 + 3
+    ge, gn = e[k] + rng.normal(0, 1, k.size) * noise_m, n[k] + rng.normal(0, 1, k.size) * noise_m
+    glat, glon, _ = pymap3d.enu2geodetic(ge, gn, 0.0, ORIGIN["lat_deg"], ORIGIN["lon_deg"], 0.0)
+    tags = GeotagFixes(t_s=list(t[k] + offset_s), lat_deg=list(glat), lon_deg=list(glon),
+                       h_m=[0.0] * k.size, accuracy_m=[4.5] * k.size)
+    return gnss, tags
+
+
+def test_geotags_that_repeat_the_logs_fixes_are_found():
+    """The camera app's geotag is the logger's fix again (to rounding, 5 cm): found, with the
+    photos compared and the median distance; the photo's time within a second of the fix."""
+    gnss, tags = _track_and_geotags(0.05)
+    same = geotags_repeat_fixes(tags, gnss)
+    assert same is not None and same["photos"] == 12
+    assert same["median_distance_m"] < 0.2 and same["median_accuracy_m"] == 4.5
+    gnss, tags = _track_and_geotags(0.05, offset_s=0.4)  # the photo 0.4 s after its fix
+    assert geotags_repeat_fixes(tags, gnss) is not None
+
+
+def test_independent_geotags_are_kept():
+    """Geotags with errors of their own (3 m per axis, the simulator's), photos away from any
+    fix's time, or too few photos: nothing is left out."""
+    for seed in range(5):
+        gnss, tags = _track_and_geotags(3.0, seed=seed)
+        assert geotags_repeat_fixes(tags, gnss) is None
+    gnss, tags = _track_and_geotags(0.0, offset_s=300.0)  # after the log ended
+    assert geotags_repeat_fixes(tags, gnss) is None
+    gnss, tags = _track_and_geotags(0.0, n_photos=2)
+    assert geotags_repeat_fixes(tags, gnss) is None
+    assert geotags_repeat_fixes(GeotagFixes(), gnss) is None
+    assert geotags_repeat_fixes(tags, None) is None
