@@ -524,7 +524,10 @@ def test_rendered_handheld_set_with_control_points_is_scaled_by_them(handheld_se
     assert abs(cp["camera_height_offset_m"]) < 5.0
     assert cp["file"] == "gcp_list.txt" and cp["listed"] == 5 and cp["used"] == 5
     assert not cp["skipped"] and cp["bad_rows"] == 0
-    assert cp["residual_rms_m"] < 0.1
+    # the RMS residual against the points' own sigmas (a point seen over a 6-degree ray angle
+    # is known to 0.2 m, one over 34 degrees to 3 cm): within twice their RMS
+    sigma_rms = float(np.sqrt(np.mean([np.sum(np.square(p["sigma_m"])) for p in cp["points"]])))
+    assert cp["residual_rms_m"] < 2.0 * sigma_rms
     assert all(p["normalised"] < 4 and len(p["photos"]) >= 3 for p in cp["points"])
 
 
