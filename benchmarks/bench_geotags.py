@@ -27,6 +27,7 @@ from pathlib import Path
 import numpy as np
 import pymap3d
 
+from fusion_core.nodes.base import nearest_node
 from pipeline.cache import StageCache
 from pipeline.project import Project
 from pipeline.run import RunOptions
@@ -51,7 +52,7 @@ def main() -> None:
          + OFFSET_ERROR_S)
     opts = RunOptions()
     own = geotag_fixes(names, by, t, opts.default_geotag_accuracy_m)
-    k = np.abs(g.t_s[None, :] - t[:, None]).argmin(axis=1)
+    k = nearest_node(g.t_s, t)
     copies = GeotagFixes(t_s=list(t), lat_deg=list(g.lat_deg[k]), lon_deg=list(g.lon_deg[k]),
                          h_m=list(g.h_m[k]), accuracy_m=own.accuracy_m)
     truth = {c["image"]: c["centre_enu_m"] for c in cams["cameras"]}

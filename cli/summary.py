@@ -112,10 +112,8 @@ def print_run_summary(args: argparse.Namespace, rep: dict, project: Any) -> None
          ", ".join(f"{k} {v}" for k, v in lg["sensors"].items())),
         ("rows rejected", "n/a" if lg is None else rejected_rows(lg)),
     ]
-    gt = geotags_row(lg) if lg is not None else None
-    if gt is not None:
-        rows.append(gt)
     if lg is not None:
+        rows += [r for r in [geotags_row(lg)] if r is not None]
         rows += [fix_counts_row(lg),
                  ("fusion status", str(lg.get("status", "ok" if lg.get("converged", True)
                                                  else "not converged")))]

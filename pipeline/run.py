@@ -162,15 +162,13 @@ def run(project: Project, options: RunOptions | None = None, *, sfm_result: Any 
                 options.default_geotag_accuracy_m) if options.geotags_in_fusion else None
             same = priors.geotags_repeat_fixes(geotags, streams.gnss) if geotags else None
             if same is not None:  # one receiver's error, fused once
-                log.info("the photos' geotags repeat the log's GNSS fixes: left out of the "
-                         "fusion")
-                log_part["photo_geotags"] = {
-                    "fused": False, **same,
-                    "why": (f"the photos' geotags repeat the log's GNSS fixes (median "
-                            f"{same['median_distance_m']:.2f} m apart at {same['photos']} "
-                            f"photos, stated accuracy {same['median_accuracy_m']:.1f} m): the "
-                            "camera app read the logger's receiver, so they add no new "
-                            "information and are left out of the fusion")}
+                why = (f"the photos' geotags repeat the log's GNSS fixes (median "
+                       f"{same['median_distance_m']:.2f} m apart at {same['photos']} photos, "
+                       f"stated accuracy {same['median_accuracy_m']:.1f} m): the camera app "
+                       "read the logger's receiver, so they add no new information and are "
+                       "left out of the fusion")
+                log.info(why)
+                log_part["photo_geotags"] = {"fused": False, **same, "why": why}
                 geotags = None
         fuse = exchange.Fusions(project, streams, options.fuse, cache, geotags)
         fused = fuse(None, None, "fusion")

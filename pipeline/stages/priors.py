@@ -23,6 +23,7 @@ import numpy as np
 import pymap3d
 from numpy.typing import NDArray
 
+from fusion_core.nodes.base import nearest_node
 from fusion_core.rotation import interpolate_rotations
 from pipeline.errors import BadInputError, FusemapError
 from pipeline.simulate.drone import dji_heading_axis_camera, dji_up_camera
@@ -192,10 +193,7 @@ def geotags_repeat_fixes(geotags: GeotagFixes, gnss: Any) -> dict[str, Any] | No
     if gnss is None or not len(gnss) or not geotags.t_s:
         return None
     t = np.asarray(geotags.t_s, dtype=float)
-    j = np.clip(np.searchsorted(gnss.t_s, t), 1, len(gnss) - 1) if len(gnss) > 1 \
-        else np.zeros(t.size, dtype=int)
-    if len(gnss) > 1:
-        j = np.where(np.abs(gnss.t_s[j - 1] - t) < np.abs(gnss.t_s[j] - t), j - 1, j)
+    j = nearest_node(gnss.t_s, t)
     near = (np.abs(gnss.t_s[j] - t) <= SAME_TIME_S) & np.isfinite(gnss.lat_deg[j])
     if int(near.sum()) < SAME_RECEIVER_MIN_PHOTOS:
         return None

@@ -675,6 +675,7 @@ def test_sample_walk_geotags_are_its_own_and_copies_of_its_fixes_are_found():
     camera app reading the logger's receiver writes them: found, to be left out."""
     import json
 
+    from fusion_core.nodes.base import nearest_node
     from pipeline.project import Project
     from pipeline.stages.fuse import load_log
     from pipeline.stages.photo_set import read_photos
@@ -692,7 +693,7 @@ def test_sample_walk_geotags_are_its_own_and_copies_of_its_fixes_are_found():
     own = geotag_fixes(names, by_name, t_log, 5.0)
     assert len(own.t_s) == len(names) and geotags_repeat_fixes(own, streams.gnss) is None
     g = streams.gnss
-    k = np.abs(g.t_s[None, :] - t_log[:, None]).argmin(axis=1)
+    k = nearest_node(g.t_s, t_log)
     copies = GeotagFixes(t_s=list(t_log), lat_deg=list(g.lat_deg[k]), lon_deg=list(g.lon_deg[k]),
                          h_m=list(g.h_m[k]), accuracy_m=own.accuracy_m)
     same = geotags_repeat_fixes(copies, g)
