@@ -37,9 +37,18 @@ So the rule, per camera of the model (``check_focal``):
   (``scene_relief``, the median over photos of the 5-95 % spread of their points' depths over
   the median depth, below ``NEAR_PLANAR_RELIEF`` = 0.1: nadir photos of flat ground give
   ~0.03, a street > 1), where focal and distance cannot be told apart; and when the refined
-  focal departs from the prior by more than ``FOCAL_WARN_CHANGE`` (5 %) but holding it costs
-  less than ``FOCAL_HOLD_MAX_RMS_INCREASE`` (2 %) of RMS reprojection error: the images do not
-  determine it either, so the prior wins;
+  focal departs from the prior by more than ``FOCAL_TRIAL_MIN_CHANGE`` (0.5 %) but holding it
+  costs little RMS reprojection error: at most ``FOCAL_HOLD_CURVATURE`` (4) x the change
+  squared, and at most ``FOCAL_HOLD_MAX_RMS_INCREASE`` (2 %) from a change of 7 % on
+  (``hold_limit``).  The images then do not determine it better than the EXIF does, so the
+  prior wins.  The limit grows with the change squared because the error's valley is
+  quadratic about its floor: the valley's curvature is what tells a weak geometry from a
+  strong one.  Measured: the rendered walks (30 photos looking along a street, seeds 0-3,
+  pycolmap 4.2.1, 2 threads) refined to 1.0-2.2 % short of the truth (489-497 px against
+  500; the radial term to -0.002..-0.015 for a pinhole), and holding the truth cost only
+  0.01-0.05 % (a curvature of 1-3).  The refined focal scales every depth against the
+  baselines, so whole facades 12 m away stood 0.1-0.25 m off the truth, the sparse points as
+  much as the dense.  The hand-held street above costs 8-15 x the change squared: refined;
 * otherwise the refined focal stays; a departure beyond 5 % from the prior is warned about
   either way (report.json ``sfm.focal_px``, ``focal_exif_px``, ``focal_change_rel``).
 
@@ -70,15 +79,23 @@ import numpy as np
 
 from pipeline.photos.cameras import sensor_width_mm
 
-__all__ = ["FOCAL_HOLD_MAX_RMS_INCREASE", "FOCAL_WARN_CHANGE", "NEAR_PLANAR_RELIEF",
+__all__ = ["FOCAL_HOLD_CURVATURE", "FOCAL_HOLD_MAX_RMS_INCREASE", "FOCAL_TRIAL_MIN_CHANGE",
+           "FOCAL_WARN_CHANGE", "NEAR_PLANAR_RELIEF",
            "PRIOR_AGREE", "RADIAL_HELD_WARN_COST", "FocalPrior", "check_focal", "focal_prior",
-           "scene_relief"]
+           "hold_limit", "scene_relief"]
 
 log = logging.getLogger(__name__)
 log.addHandler(logging.NullHandler())
 
 #: a refined focal further than this from the prior is warned about
 FOCAL_WARN_CHANGE = 0.05
+#: a refined focal within this of a trusted prior is kept without a trial (the prior's own
+#: accuracy: FocalLengthIn35mmFilm is an integer, 27 mm rounds by up to 1.9 %)
+FOCAL_TRIAL_MIN_CHANGE = 0.005
+#: below FOCAL_WARN_CHANGE the RMS increase a hold may cost scales with the change squared
+#: (a valley of reprojection error is quadratic about its floor): at most this times the
+#: change^2, and FOCAL_HOLD_MAX_RMS_INCREASE beyond
+FOCAL_HOLD_CURVATURE = 4.0
 #: below this scene relief (depth spread over depth) focal and distance are confounded
 NEAR_PLANAR_RELIEF = 0.1
 #: holding the focal at the prior may raise the RMS reprojection error this much (relative)
@@ -91,6 +108,13 @@ FOCAL_HOLD_MAX_RMS_INCREASE = 0.02
 RADIAL_HELD_WARN_COST = 0.001
 #: the photos of one camera agree on the prior within this (relative)
 PRIOR_AGREE = 0.01
+
+
+def hold_limit(change: float) -> float:
+    """The largest relative rise of RMS reprojection error at which a focal length that SfM
+    moved by ``change`` (relative) from a trusted EXIF prior is held at the prior: the images
+    do not determine it better than that (module docstring)."""
+    return min(FOCAL_HOLD_MAX_RMS_INCREASE, FOCAL_HOLD_CURVATURE * change * change)
 
 
 @dataclass
@@ -241,11 +265,11 @@ def check_focal(rec, metas_by_name: dict[str, Any], refine_focal: bool = True,
             hold[cid], why[cid] = f_prior, (
                 f"a near-planar scene, relief {relief:.3f} < {NEAR_PLANAR_RELIEF:g}, cannot "
                 "separate focal length from distance")
-        elif change is not None and abs(change) > FOCAL_WARN_CHANGE:
+        elif change is not None and abs(change) > FOCAL_TRIAL_MIN_CHANGE:
             hold[cid] = f_prior  # a trial: decided on the held copy's reprojection error
             trial.add(cid)
         else:
-            why[cid] = f"refined: within {FOCAL_WARN_CHANGE:.0%} of the EXIF prior"
+            why[cid] = f"refined: within {FOCAL_TRIAL_MIN_CHANGE:.1%} of the EXIF prior"
     if not rows:
         return None, {}, []
     # a focal already at its prior (refine_focal = false with COLMAP's own EXIF value) needs
@@ -259,16 +283,23 @@ def check_focal(rec, metas_by_name: dict[str, Any], refine_focal: bool = True,
         errors["refined"] = round(_rms_error(rec), 4)
         held = _held(rec, move, threads, no_radial)
         increase = _rms_error(held) / _rms_error(rec) - 1.0
+        dropped = False
         for c in sorted(trial):
-            if increase > FOCAL_HOLD_MAX_RMS_INCREASE:  # the images do determine it
+            moved = abs(_focal_of(rec.cameras[c]) / hold[c] - 1.0)
+            limit = hold_limit(moved)
+            if increase > limit:  # the images do determine it
                 why[c] = (f"refined: holding the EXIF prior raises the RMS reprojection error "
-                          f"{increase:.1%}")
+                          f"{increase:.2%}, more than {limit:.2%} for a "
+                          f"{moved:.1%} change")
                 hold.pop(c)
-                move.pop(c)
+                move.pop(c, None)
+                dropped = True
             else:
-                why[c] = (f"holding it raises the RMS reprojection error only {increase:.1%}: "
-                          "the images do not determine the focal length")
-        if trial and increase > FOCAL_HOLD_MAX_RMS_INCREASE:
+                why[c] = (f"holding it raises the RMS reprojection error only {increase:.2%}, "
+                          f"within {limit:.2%} for a "
+                          f"{moved:.1%} change: the "
+                          "images do not determine the focal length better than the EXIF")
+        if dropped:
             held = _held(rec, move, threads, no_radial) if move else None
         if held is not None:
             errors["held"] = round(_rms_error(held), 4)

@@ -51,6 +51,9 @@ def test_demo_command_runs(tmp_path):
     assert report["photos"]["registered"] >= 0.9 * report["photos"]["found"]
     truth = json.loads((project.parent / f"{project.name}_truth" / "cameras.json").read_text())
     assert abs(report["time_offset_s"] - truth["time_offset_s"]) < 0.02
+    # a walk looking along its street does not pin the focal length (pycolmap refines it
+    # 1-2 % short for nearly no reprojection error): it is held at the EXIF's, within 1 %
+    assert abs(report["sfm"]["focal_px"] / truth["focal_px"] - 1) < 0.01
     cams = json.loads((out / "cameras.geojson").read_text())["features"]
     true_by_name = {c["image"]: c for c in truth["cameras"]}
     import numpy as np

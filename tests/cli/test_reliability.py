@@ -46,6 +46,9 @@ def reused(out: Path) -> list[str]:
     return json.loads((out / "report.json").read_text())["cache"]["reused"]
 
 
+FAST_DENSE = '[dense]\nquality = "fast"\n'
+
+
 @pytest.fixture(scope="module")
 def photo_project(tmp_path_factory) -> Path:
     """A short simulated walk with 12 rendered photos and its phone log."""
@@ -53,6 +56,9 @@ def photo_project(tmp_path_factory) -> Path:
     fusemap("simulate", "walk", "--photos", "--duration", "28", "--seed", "5", "--out",
             str(root))
     assert len(list((root / "images").iterdir())) >= 10
+    # the fast dense preset: these tests are about caching and whole files, and run fusemap
+    # a dozen times (its depth maps take half the time of a default one)
+    (root / "fusemap.toml").write_text(FAST_DENSE)
     return root
 
 
@@ -124,12 +130,12 @@ def test_run_threads_1_is_byte_identical_and_cached(photo_project, tmp_path):
     assert {n: v for n, v in cached.items() if n not in SAYS_CACHE} == \
         {n: v for n, v in first.items() if n not in SAYS_CACHE}
     # a mapper option changed: features and matches come from the cache, mapping is redone
-    (photo_project / "fusemap.toml").write_text("[sfm]\ninit_min_num_inliers = 25\n")
+    (photo_project / "fusemap.toml").write_text(FAST_DENSE + "[sfm]\ninit_min_num_inliers = 25\n")
     try:
         fusemap("run", str(photo_project), "--out", str(a), "--threads", "1", "--no-view")
         assert reused(a)[:2] == ["matches", "fusion"]
     finally:
-        (photo_project / "fusemap.toml").unlink()
+        (photo_project / "fusemap.toml").write_text(FAST_DENSE)
     fusemap("run", str(photo_project), "--out", str(a), "--threads", "1", "--force")
     assert reused(a) == [] and snapshot(a, RUN_OUTPUTS) == first
 

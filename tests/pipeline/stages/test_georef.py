@@ -878,6 +878,42 @@ def test_a_street_keeps_its_refined_focal_and_warns_when_exif_disagrees(handheld
             assert part["focal_rule"].startswith("refined: holding the EXIF prior raises")
 
 
+def test_a_small_focal_change_is_held_only_where_the_images_cannot_tell(handheld_set):
+    """Below a 5 % change the hold is tried too, against a limit that grows with the change
+    squared (intrinsics.hold_limit): the street's images pin the focal length (holding costs
+    8-9 x the change squared against the limit's 4), so an EXIF 2 % off is tried and not
+    imposed, with no warning; a change within 0.5 % is not tried at all."""
+    from types import SimpleNamespace
+
+    from pipeline.photos import check_focal, intrinsics
+
+    assert intrinsics.hold_limit(0.02) == pytest.approx(intrinsics.FOCAL_HOLD_CURVATURE * 4e-4)
+    assert intrinsics.hold_limit(0.2) == intrinsics.FOCAL_HOLD_MAX_RMS_INCREASE
+    assert intrinsics.hold_limit(-0.02) == intrinsics.hold_limit(0.02)
+    res = handheld_set[2]
+    f_true = 250.0
+    for factor in (1.02, 0.98):
+        metas = {n: SimpleNamespace(width=320, height=240, focal_length_mm=None, make=None,
+                                    model=None, focal_px=f_true * factor,
+                                    focal_length_35mm=27.0) for n in res.names}
+        held, part, warnings = check_focal(res.reconstruction, metas)
+        print(f"EXIF x{factor}: {part['focal_rule']}")
+        assert held is None and part["focal_held"] is False and not warnings
+        assert part["focal_rule"].startswith("refined: holding the EXIF prior raises")
+        cost = float(part["focal_rule"].split("error ")[1].split("%")[0]) / 100
+        assert cost > 1.5 * intrinsics.hold_limit(part["focal_change_rel"])  # ~2.1x
+    metas = {n: SimpleNamespace(width=320, height=240, focal_length_mm=None, make=None,
+                                model=None, focal_px=_focal(res) * 1.004,
+                                focal_length_35mm=27.0) for n in res.names}
+    held, part, _ = check_focal(res.reconstruction, metas)
+    assert held is None and part["focal_rule"] == "refined: within 0.5% of the EXIF prior"
+
+
+def _focal(res) -> float:
+    rec = res.reconstruction
+    return float(rec.cameras[next(iter(rec.cameras))].params[0])
+
+
 def test_refine_radial_false_holds_every_radial_term_at_0(handheld_set):
     """On a street model mapped with its radial term refined, [sfm] refine_radial = false
     gives a held copy with the term at 0 and the focal still the refined one; the input
