@@ -10,8 +10,11 @@ Frames.  The SfM model is mapped into the truth's ENU frame by a similarity: fir
 cameras (rotations, then scale and translation on the centres, as bench_georef does), then
 refined by trimmed point-to-plane ICP of the *sparse* points onto the true surfaces.  The same
 similarity is applied to the sparse and the dense points, so both are judged in one frame; the
-refinement takes out the SfM model's own scale error (its focal length is ~2 % short of the
-renderer's, which scales depths against baselines), which is common to both clouds.
+refinement takes out the SfM model's own scale error, which is common to both clouds.  What
+no similarity takes out is a focal length off the renderer's: it scales every depth against
+the baselines, so facades at different distances move by different amounts.  SfM runs as
+``fusemap run`` does, focal-length rule included (pipeline.photos.intrinsics): the mapper
+refines these walks' focal 1-2 % short, and the rule holds it at the EXIF's.
 
 Metrics (JSON lines):
 - ``points``, ``sparse_points``, ``ratio``: dense count / sparse count (bar >= 50);
@@ -46,7 +49,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.photos import list_photos
+from pipeline.photos import list_photos, read_photo_meta
 from pipeline.project import Project
 from pipeline.simulate.render import SceneOptions, build_scene
 from pipeline.simulate.walk import SimulationOptions, simulate
@@ -326,11 +329,15 @@ def epipoles_inside(rec, sources: dict[str, list[str]]) -> dict:
 
 # ------------------------------------------------------------------------------ runs
 def run_sfm(work: Path, images: Path = WALK / "images"):
+    """SfM as ``fusemap run`` makes it: the mapper, then the focal-length rule (the held
+    model where the images do not determine the focal length)."""
     paths, _ = list_photos(images)
     names = [p.name for p in paths]
     t0, c0 = time.perf_counter(), time.process_time()
-    res = sfm.run(images, names, work / "sfm", sfm.SfmOptions())
-    return res, time.perf_counter() - t0, time.process_time() - c0
+    opts = sfm.SfmOptions()
+    res = sfm.run(images, names, work / "sfm", opts)
+    res, part, _ = sfm.with_focal_rule(res, {p.name: read_photo_meta(p) for p in paths}, opts)
+    return res, time.perf_counter() - t0, time.process_time() - c0, part
 
 
 #: the depth-map methods compared: PatchMatch with its geometric pass (pipeline.stages.dense), the
@@ -437,8 +444,10 @@ def bench_seed(seed: int, args: argparse.Namespace) -> None:
         work = Path(tmp)
         images, truth_dir, scene = walk_project(seed, work)
         truth = truth_cameras(truth_dir)
-        res, sfm_s, sfm_cpu = run_sfm(work, images)
+        res, sfm_s, sfm_cpu, focal = run_sfm(work, images)
         print(json.dumps({"bench": "sfm", "seed": seed, "set": args.set, "photos": len(res.names),
+                          **{k: focal.get(k) for k in ("focal_px", "focal_refined_px",
+                                                       "focal_held", "focal_rule")},
                           "sfm_s": round(sfm_s, 1),
                           "cpu_s": round(sfm_cpu, 1), "stages_s": res.timings_s,
                           "sparse_points": len(res.points_xyz), "load": _load()}), flush=True)

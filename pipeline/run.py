@@ -34,7 +34,6 @@ from pipeline.outputs.las import LAS_FORMATS, LAS_HEIGHTS, check_las_options
 from pipeline.outputs.registry import REPORTS
 from pipeline.outputs.report_html import write_html_report
 from pipeline.outputs.report_inputs import fusion_inputs, geotags_from_photos
-from pipeline.photos import check_focal
 from pipeline.photos.vertical import photo_lines_up
 from pipeline.project import Project, remove_stale_temporaries
 from pipeline.stages import alignment, control, exchange, priors, products, sfm
@@ -134,13 +133,7 @@ def run(project: Project, options: RunOptions | None = None, *, sfm_result: Any 
                      else None for m in photos.metas])
         # the focal length against the photos' EXIF, held where the images cannot separate
         # it from the distance (pipeline.photos.intrinsics)
-        held, sfm_part, focal_warnings = check_focal(res.reconstruction, photos.by_name,
-                                                     options.sfm.refine_focal, options.sfm.threads,
-                                                     options.sfm.refine_radial)
-        if held is not None:  # a focal length held: the result of the held copy of the model
-            res = sfm.result_from_reconstruction(
-                held, list(res.names) + list(res.unregistered), res.other_models,
-                res.timings_s, res.matching, res.mapping)
+        res, sfm_part, focal_warnings = sfm.with_focal_rule(res, photos.by_name, options.sfm)
         warnings += focal_warnings
         timings.update(sfm=round(time.perf_counter() - t0, 3), sfm_stages=res.timings_s)
         t0 = time.perf_counter()

@@ -107,6 +107,27 @@ def geotags_row(fusion: Mapping[str, Any]) -> tuple[str, str] | None:
                              f"{g.get('photos')} photos)")
 
 
+def focal_row(report: Mapping[str, Any]) -> tuple[str, str] | None:
+    """The summary row of the SfM camera's focal length (report.json ``sfm``; the most used
+    camera): the value used and where it came from, else None."""
+    s = report.get("sfm")
+    if not isinstance(s, Mapping) or not isinstance(s.get("focal_px"), int | float):
+        return None
+    f, exif, change = s["focal_px"], s.get("focal_exif_px"), s.get("focal_change_rel")
+    if s.get("focal_held") and isinstance(exif, int | float) and abs(f / exif - 1) < 1e-6:
+        text = f"{f:.1f} px, the EXIF's"
+        if isinstance(s.get("focal_refined_px"), int | float) and isinstance(change, float) \
+                and abs(change) >= 5e-4:  # (held in the mapper: nothing refined)
+            text += f" (SfM refined it to {s['focal_refined_px']:.1f} px, {change:+.1%}; held)"
+        return "focal length", text
+    if s.get("focal_held"):
+        return "focal length", f"{f:.1f} px, held"
+    if isinstance(exif, int | float) and isinstance(change, float):
+        return "focal length", f"{f:.1f} px, self-calibrated ({change:+.1%} from the EXIF's " \
+                               f"{exif:.1f} px)"
+    return "focal length", f"{f:.1f} px, self-calibrated (no EXIF focal length)"
+
+
 def control_row(report: Mapping[str, Any]) -> tuple[str, str] | None:
     """The summary row of report.json's ``control_points`` (None without any): ("control
     points", "5 of 5 used (gcp_list.txt), residual 0.031 m RMS"), with the points not used."""

@@ -34,6 +34,7 @@ from pipeline.outputs.report import (
     fix_counts,
     fix_counts_row,
     fix_sources,
+    focal_row,
     geotags_row,
 )
 from pipeline.outputs.report_figures import (
@@ -215,6 +216,9 @@ def _summary(report: Mapping[str, Any], track, gnss) -> list[tuple[str, str]]:
     photos = _get(report, "photos")
     if isinstance(photos, Mapping) and "registered" in photos:
         items.append(("photos registered", f"{photos['registered']} of {photos.get('found')}"))
+    focal = focal_row(report)
+    if focal is not None:
+        items.append(focal)
     for label, path, fmt in (
             ("cloud points", ("points",), "{}"),
             ("camera position residual", ("georeference", "position_residual_rms_m"),

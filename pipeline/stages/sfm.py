@@ -31,7 +31,7 @@ from numpy.typing import NDArray
 from pipeline.cache import StageCache, tree_digest
 from pipeline.cache import key as cache_key
 from pipeline.errors import BadInputError, FusemapError
-from pipeline.photos import HEIF_COPY_VERSION, HEIF_JPEG_QUALITY, heif_to_jpeg, is_heif
+from pipeline.photos import HEIF_COPY_VERSION, HEIF_JPEG_QUALITY, check_focal, heif_to_jpeg, is_heif
 from pipeline.progress import progress as report_progress
 from pipeline.stages import sfm_frontend
 
@@ -410,6 +410,20 @@ def _map(db: Path, images_dir: Path, out: Path, options: SfmOptions, seed: int,
         # a given initial pair the mapper cannot start from is one start fewer
         log.info("SfM: no model from initial pair %s: %s", init_pair, e)
         return {}
+
+
+def with_focal_rule(res: SfmResult, metas_by_name: dict[str, Any], options: SfmOptions
+                    ) -> tuple[SfmResult, dict[str, Any], list[str]]:
+    """The focal length against the photos' EXIF (:func:`pipeline.photos.check_focal`), held
+    where the images cannot separate it from the distance: the result of the held copy of the
+    model when a focal is held (else ``res``), report.json's ``sfm`` part and the warnings."""
+    held, part, warnings = check_focal(res.reconstruction, metas_by_name, options.refine_focal,
+                                       options.threads, options.refine_radial)
+    if held is not None:
+        res = result_from_reconstruction(held, list(res.names) + list(res.unregistered),
+                                         res.other_models, res.timings_s, res.matching,
+                                         res.mapping)
+    return res, part, warnings
 
 
 def result_from_reconstruction(rec, names: list[str], others: list[int],

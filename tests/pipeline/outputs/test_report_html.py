@@ -423,3 +423,26 @@ def test_control_point_row_comes_from_report_json():
                                                   "0.031 m RMS; 1 not used (see the warnings)")
     items = dict(report_html._summary(rep, None, None))
     assert items["control points"] == control_row(rep)[1]
+
+
+def test_focal_row_says_which_focal_length_was_used():
+    """The SfM camera's focal length: held at the EXIF's (with what SfM refined it to),
+    self-calibrated (against the EXIF's), or without any EXIF value; on the page and in the
+    terminal summary alike."""
+    from pipeline.outputs.report import focal_row
+
+    held = {"sfm": {"focal_px": 499.23, "focal_refined_px": 490.158, "focal_exif_px": 499.23,
+                    "focal_change_rel": -0.01817, "focal_held": True}}
+    assert focal_row(held) == ("focal length", "499.2 px, the EXIF's (SfM refined it to "
+                                               "490.2 px, -1.8%; held)")
+    mapper = {"sfm": {**held["sfm"], "focal_refined_px": 499.23, "focal_change_rel": 0.0}}
+    assert focal_row(mapper) == ("focal length", "499.2 px, the EXIF's")
+    refined = {"sfm": {"focal_px": 252.9, "focal_refined_px": 252.9, "focal_exif_px": 250.0,
+                       "focal_change_rel": 0.0116, "focal_held": False}}
+    assert focal_row(refined) == ("focal length",
+                                  "252.9 px, self-calibrated (+1.2% from the EXIF's 250.0 px)")
+    bare = {"sfm": {"focal_px": 768.0, "focal_exif_px": None, "focal_change_rel": None,
+                    "focal_held": False}}
+    assert focal_row(bare)[1] == "768.0 px, self-calibrated (no EXIF focal length)"
+    assert focal_row({}) is None and focal_row({"sfm": {}}) is None
+    assert focal_row(held) in report_html._summary(held, None, None)
