@@ -295,7 +295,7 @@ def check_focal(rec, metas_by_name: dict[str, Any], refine_focal: bool = True,
                 move.pop(c, None)
                 dropped = True
             else:
-                why[c] = (f"holding it raises the RMS reprojection error only {increase:.2%}, "
+                why[c] = (f"holding it changes the RMS reprojection error by {increase:+.2%}, "
                           f"within {limit:.2%} for a "
                           f"{moved:.1%} change: the "
                           "images do not determine the focal length better than the EXIF")
