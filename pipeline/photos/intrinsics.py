@@ -44,11 +44,12 @@ So the rule, per camera of the model (``check_focal``):
   prior wins.  The limit grows with the change squared because the error's valley is
   quadratic about its floor: the valley's curvature is what tells a weak geometry from a
   strong one.  Measured: the rendered walks (30 photos looking along a street, seeds 0-3,
-  pycolmap 4.2.1, 2 threads) refined to 1.0-2.2 % short of the truth (489-497 px against
-  500; the radial term to -0.002..-0.015 for a pinhole), and holding the truth cost only
-  0.01-0.05 % (a curvature of 1-3).  The refined focal scales every depth against the
+  pycolmap 4.2.1, 2 threads, 8 models) refined up to 2.2 % short of the truth (489-499.7 px
+  against 500; the radial term to -0.002..-0.015 for a pinhole), and holding the truth cost
+  only 0.01-0.05 % (a curvature of 1-3).  The refined focal scales every depth against the
   baselines, so whole facades 12 m away stood 0.1-0.25 m off the truth, the sparse points as
-  much as the dense.  The hand-held street above costs 8-15 x the change squared: refined;
+  much as the dense.  The hand-held street above costs 8-15 x the change squared (8-9 for
+  an EXIF 2 % off): refined;
 * otherwise the refined focal stays; a departure beyond 5 % from the prior is warned about
   either way (report.json ``sfm.focal_px``, ``focal_exif_px``, ``focal_change_rel``).
 
