@@ -162,6 +162,8 @@ def bench_seed(seed: int, duration_s: float = 66.0) -> list[dict]:
                    "scale_sigma_rel": round(rep["georeference"]["scale_sigma_rel"], 5),
                    "scale_observable": rep["georeference"]["scale_observable"],
                    "focal_held": rep["sfm"].get("focal_held"),
+                   "focal_refined_px": rep["sfm"].get("focal_refined_px"),
+                   "focal_px": rep["sfm"].get("focal_px"),
                    "warnings": len(rep["warnings"])}
             if use_log:
                 row["time_offset_error_ms"] = round(
