@@ -93,9 +93,9 @@ FOCAL_WARN_CHANGE = 0.05
 #: a refined focal within this of a trusted prior is kept without a trial (the prior's own
 #: accuracy: FocalLengthIn35mmFilm is an integer, 27 mm rounds by up to 1.9 %)
 FOCAL_TRIAL_MIN_CHANGE = 0.005
-#: below FOCAL_WARN_CHANGE the RMS increase a hold may cost scales with the change squared
-#: (a valley of reprojection error is quadratic about its floor): at most this times the
-#: change^2, and FOCAL_HOLD_MAX_RMS_INCREASE beyond
+#: the RMS increase a hold may cost grows with the change squared (a valley of reprojection
+#: error is quadratic about its floor): at most this times the change^2, capped at
+#: FOCAL_HOLD_MAX_RMS_INCREASE (from a 7 % change on)
 FOCAL_HOLD_CURVATURE = 4.0
 #: below this scene relief (depth spread over depth) focal and distance are confounded
 NEAR_PLANAR_RELIEF = 0.1
