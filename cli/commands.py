@@ -76,10 +76,14 @@ def _simulate(args: argparse.Namespace) -> int:
         if opts.start_still_s is not None and not opts.start_still_s >= 0:
             print("fusemap simulate: --start-still must be >= 0", file=sys.stderr)
             return EXIT_USAGE
+        if args.geotags_from_log and (not args.photos or args.no_log):
+            print("fusemap simulate: --geotags-from-log needs --photos and the log (no --no-log)",
+                  file=sys.stderr)
+            return EXIT_USAGE
         sim = simulate.simulate(opts)
         summary = simulate.write_project(sim, project, sensors=not args.no_log)
         if args.photos:
-            simulate.write_photos(sim, project)
+            simulate.write_photos(sim, project, geotags_from_log=args.geotags_from_log)
     if not args.quiet:
         print(f"wrote {project.sensors_dir} (Sensor Logger export) and the truth in "
               f"{project.truth_dir()}")

@@ -102,6 +102,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="also render rear-camera photos (640x480, one every 2 s) into images/")
     sm.add_argument("--no-log", action="store_true",
                     help="with --photos: leave sensors/ out (a photos-only project)")
+    sm.add_argument("--geotags-from-log", action="store_true",
+                    help="with --photos: each photo's geotag is the log's GNSS fix nearest its "
+                         "time (a camera app reading the logger's receiver)")
     sm.add_argument("--turn", type=float, default=None,
                     help="walk: turn angle, degrees (default 90; 20 with --photos)")
     sm.add_argument("--start-still", type=float, default=None, metavar="S",

@@ -88,11 +88,17 @@ def fix_sources(fusion: Mapping[str, Any]) -> str:
 def fix_counts_row(fusion: Mapping[str, Any]) -> tuple[str, str]:
     """The summary row of :func:`fix_counts`: ("GNSS fixes rejected", "3 of 60"), or, when the
     run fused the photos' geotags and SfM camera centres as more position fixes, ("position
-    fixes rejected", "3 of 125 (GNSS 66, photo geotags 30, SfM cameras 30)")."""
+    fixes rejected", "3 of 125 (GNSS 66, photo geotags 30, SfM cameras 30; 1 outside the fused
+    track's time span, not checked)")."""
     rejected, checked = fix_counts(fusion)
     made_of = fix_sources(fusion)
-    if not made_of:
-        return "GNSS fixes rejected", f"{rejected} of {checked}"
+    outside = int((fusion.get("gnss_fix_residuals") or {}).get("fixes_outside_track") or 0)
+    if outside:  # so that the counts add up
+        made_of += ("; " if made_of else "") + (
+            f"{outside} outside the fused track's time span, not checked")
+    if not fix_sources(fusion):
+        return "GNSS fixes rejected", f"{rejected} of {checked}" + (
+            f" ({made_of})" if made_of else "")
     return "position fixes rejected", f"{rejected} of {checked} ({made_of})"
 
 

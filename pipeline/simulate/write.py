@@ -162,11 +162,16 @@ PHOTO_TIMEZONE_H = 8.0  # Perth
 
 
 def write_photos(sim: SimulatedLog, project: Project, every_s: float = PHOTO_EVERY_S,
-                 clock_offset_s: float = PHOTO_CLOCK_OFFSET_S) -> dict:
+                 clock_offset_s: float = PHOTO_CLOCK_OFFSET_S,
+                 geotags_from_log: bool = False) -> dict:
     """Render the rear camera's photos along the true trajectory into ``PROJECT/images/`` as a
     phone writes them: JPEG with EXIF (noisy geotag with its accuracy, local time + SubSec +
     OffsetTime on the camera's clock, Orientation 1, focal length), and their truth (camera
-    centres, world_from_camera, log-clock times) into the truth folder."""
+    centres, world_from_camera, log-clock times) into the truth folder.
+
+    ``geotags_from_log``: each geotag is the log's GNSS fix nearest the photo's time, with that
+    fix's accuracy, as when the camera app reads the receiver the logger records (instead of
+    a reading of its own, independent of the fixes)."""
     import cv2  # heavy (OpenCV): loaded only to encode the photos
 
     o = sim.options
@@ -188,12 +193,17 @@ def write_photos(sim: SimulatedLog, project: Project, every_s: float = PHOTO_EVE
         if not ok:  # pragma: no cover - cv2 encodes any uint8 image
             raise RuntimeError("JPEG encoding failed")
         noisy = ph["centre_enu_m"] + rng.normal(0, 1, 3) * np.asarray(PHOTO_GEOTAG_SIGMA_M)
+        accuracy_m = PHOTO_GEOTAG_SIGMA_M[0] * HORIZONTAL_ACCURACY_PER_SIGMA
+        if geotags_from_log:
+            j = int(np.argmin(np.abs(sim.gnss.t_s - float(ph["t_s"]))))
+            noisy = sim.gnss.enu_m[j]
+            accuracy_m = float(sim.gnss.sigma_m[j, 0]) * HORIZONTAL_ACCURACY_PER_SIGMA
         lat, lon, h = pymap3d.enu2geodetic(*noisy, lat0, lon0, h0)
         t_log = o.start_unix_s + float(ph["t_s"])
         t_cam = t_log + clock_offset_s
         write_photo_exif(
             buf.tobytes(), project.images_dir / name, lat_deg=float(lat), lon_deg=float(lon),
-            alt_m=float(h), gps_accuracy_m=PHOTO_GEOTAG_SIGMA_M[0] * HORIZONTAL_ACCURACY_PER_SIGMA,
+            alt_m=float(h), gps_accuracy_m=accuracy_m,
             capture_time=dt.datetime.fromtimestamp(t_cam, tz), orientation=1,
             focal_length_mm=4.0, focal_length_35mm=float(round(f35)),
             make="fusemap", model="simulated phone", width=sopt.width, height=sopt.height)
@@ -203,6 +213,7 @@ def write_photos(sim: SimulatedLog, project: Project, every_s: float = PHOTO_EVE
     summary = {"photos": len(truth), "every_s": every_s, "time_offset_s": clock_offset_s,
                "camera_from_device": np.asarray(CAMERA_FROM_DEVICE).tolist(),
                "focal_px": sopt.focal_px, "geotag_sigma_m": list(PHOTO_GEOTAG_SIGMA_M),
+               "geotags_from_log": geotags_from_log,
                "cameras": truth}
     atomic_write(project.truth_dir() / "cameras.json",
                  (json.dumps(summary, indent=1) + "\n").encode())

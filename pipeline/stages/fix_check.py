@@ -82,6 +82,8 @@ def fix_agreement(fixes: PositionFixes, t_s: NDArray[np.float64], enu_m: NDArray
         "beyond_3_sigma": n_far,
         "max_distance_m": round(float(np.max(dist[acc])), 3) if acc.any() else None,
         "fixes_checked": n_used,
+        # (before the fused track starts or after it ends: not checked)
+        "fixes_outside_track": int(fixes.t_s.size - n_used),
         "rejected": n_rejected,
         "rejected_share": round(share, 4),
         "lag1_autocorrelation": lag1.round(4).tolist(),

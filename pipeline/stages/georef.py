@@ -521,10 +521,13 @@ def estimate_similarity(centres: NDArray[np.float64], world_from_camera: NDArray
             + (f"the scale is set from {why}" if scale_rule is not ScaleRule.NONE else
                "no rule could set it (no ground plane under the cameras, no RANSAC Sim3), "
                "so the fit's scale is kept")
-            + f" (scale {s:.4g}, {sigma_rel:.0%} one sigma). A phone "
-            "sensor log recorded with the photos, photos taken further apart, or ground "
-            "control points (gcp_list.txt in the project folder, or run --gcp FILE) would "
-            "fix it")
+            + f" (scale {s:.4g}, {sigma_rel:.0%} one sigma). "
+            # positions read off a fused track come from a log already: it cannot be the advice
+            + ("Photos taken further apart along the log's track" if priors.pos_info_share
+               is not None else "A phone sensor log recorded with the photos, photos taken "
+               "further apart")
+            + ", or ground control points (gcp_list.txt in the project folder, or run --gcp "
+            "FILE) would fix it")
     # the rotation's sigma from the Jacobian (Gauss-Newton)
     if cov is not None:
         rot_sigma_deg = np.degrees(np.sqrt(np.clip(np.diag(cov)[1:4], 0, None))).tolist()

@@ -114,3 +114,37 @@ def test_calibrate_recovers_table2(tmp_path, seed):
     assert np.abs(cal.accel_scale - TABLE2.accel_scale).max() < calibration_scale_tol
     assert np.abs(cal.accel_offset_m_s2 - TABLE2.accel_offset_m_s2).max() < 0.01
     assert np.abs(cal.gyro_offset_rad_s - TABLE2.gyro_offset_rad_s).max() < 1e-4
+
+
+def test_geotags_that_repeat_the_logs_fixes_are_left_out_of_the_run(tmp_path, capsys):
+    """A phone whose camera app reads the logger's receiver (`simulate --geotags-from-log`):
+    the run leaves the geotags out of the fusion (one receiver's error, fused once), and
+    report.json, the summary and report.html say so from one place; the fix counts add up."""
+    import re
+
+    proj = tmp_path / "walk"
+    assert main(["--quiet", "simulate", "walk", "--geotags-from-log", "--out", str(proj)]) \
+        == EXIT_USAGE  # needs --photos
+    assert main(["--quiet", "simulate", "walk", "--photos", "--geotags-from-log", "--duration",
+                 "16", "--seed", "5", "--out", str(proj)]) == EXIT_OK
+    assert json.loads((tmp_path / "walk_truth" / "cameras.json").read_text())[
+        "geotags_from_log"] is True
+    (proj / "fusemap.toml").write_text("[dense]\nenabled = false\n")
+    capsys.readouterr()
+    assert main(["run", str(proj), "--no-view", "--threads", "1"]) == EXIT_OK
+    out = capsys.readouterr().out
+    rep = json.loads((proj / "out" / "report.json").read_text())
+    tags = rep["log"]["photo_geotags"]
+    assert tags["fused"] is False and tags["photos"] == rep["photos"]["registered"] >= 3
+    assert tags["median_distance_m"] < 0.2 * tags["median_accuracy_m"]
+    assert "photo_geotags" not in rep["log"]["sensors"]
+    row = re.search(r"photo geotags\s+left out of the fusion: they repeat the log's GNSS", out)
+    assert row, out
+    assert "left out of the fusion: they repeat the log" in (proj / "out" /
+                                                              "report.html").read_text()
+    m = re.search(r"position fixes rejected\s+(\d+) of (\d+) \(GNSS (\d+), SfM cameras (\d+)"
+                  r"(?:; (\d+) outside)?", out)
+    assert m, out
+    _, checked, gnss, cams, outside = (int(g or 0) for g in m.groups())
+    assert gnss + cams == checked + outside
+    assert "A phone sensor log recorded" not in "\n".join(rep["warnings"])  # it has one

@@ -377,18 +377,27 @@ def test_chromium_renders_the_page(chromium, case, tmp_path):
 
 def test_rejected_fix_counts_come_from_the_fusion_check_and_name_what_was_fused():
     """One pair of counts: the fix check's (fixes inside the IMU's span), labelled by what the
-    run fused as position fixes; the page shows that same row."""
+    run fused as position fixes, and the fixes outside the track so that the counts add up;
+    the page shows that same row."""
     from pipeline.outputs.report import fix_counts, fix_counts_row
 
     fusion = {"sensors": {"gnss_fixes": 66, "photo_geotags": 30, "sfm_camera_positions": 30},
               "constant_nodes": {"gnss_fixes": 126}, "gnss_fixes_rejected_3d": 2,
-              "gnss_fix_residuals": {"fixes_checked": 125, "rejected": 2}}
+              "gnss_fix_residuals": {"fixes_checked": 125, "rejected": 2,
+                                     "fixes_outside_track": 1}}
     assert fix_counts(fusion) == (2, 125)
     assert fix_counts_row(fusion) == (
-        "position fixes rejected", "2 of 125 (GNSS 66, photo geotags 30, SfM cameras 30)")
+        "position fixes rejected", "2 of 125 (GNSS 66, photo geotags 30, SfM cameras 30; 1 "
+                                   "outside the fused track's time span, not checked)")
     plain = {"sensors": {"gnss_fixes": 120}, "gnss_fixes_rejected_3d": 18,
-             "gnss_fix_residuals": {"fixes_checked": 119, "rejected": 18}}
-    assert fix_counts_row(plain) == ("GNSS fixes rejected", "18 of 119")
+             "gnss_fix_residuals": {"fixes_checked": 119, "rejected": 18,
+                                    "fixes_outside_track": 1}}
+    assert fix_counts_row(plain) == ("GNSS fixes rejected", "18 of 119 (1 outside the fused "
+                                                            "track's time span, not checked)")
+    inside = {"sensors": {"gnss_fixes": 120}, "gnss_fixes_rejected_3d": 0,
+              "gnss_fix_residuals": {"fixes_checked": 120, "rejected": 0,
+                                     "fixes_outside_track": 0}}
+    assert fix_counts_row(inside) == ("GNSS fixes rejected", "0 of 120")
     # a cached report from before the check counted: the fusion's own numbers
     old = {"sensors": {"gnss_fixes": 60}, "constant_nodes": {"gnss_fixes": 59},
            "gnss_fixes_rejected_3d": 3}
