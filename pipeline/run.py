@@ -202,6 +202,8 @@ def run(project: Project, options: RunOptions | None = None, *, sfm_result: Any 
             track = fuse(headings, exchange.sfm_positions(
                 res.centres, geo.similarity, photo_t, sync, origin,
                 options.sfm_position_sigma_m), "trajectory")
+            if track is not None:  # the centres add shape, not absolute accuracy
+                track = exchange.with_log_sigma(track, fused)
         distorted = alignment.distortion_warning(geo)
         if distorted:
             warnings.append(distorted)
@@ -308,7 +310,8 @@ def _log_part(log_part: dict[str, Any], track: FuseResult, warnings: list[str]
     out = {**log_part, **{k: track.report[k] for k in (
         "rigid_bodies", "sensors", "heading", "converged")}}
     for k in ("status", "gnss_fixes_rejected_3d", "gnss_sigma_scale", "imu_biases",
-              "gnss_fix_residuals", "track_agrees_with_fixes", "warnings"):
+              "gnss_fix_residuals", "track_agrees_with_fixes", "sigma_median_m", "sigma_from",
+              "warnings"):
         if k in track.report:
             out[k] = track.report[k]
     for w in track.report.get("warnings", []):

@@ -10,7 +10,7 @@ centres as position constant nodes (:func:`sfm_positions`).
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -124,6 +124,23 @@ def sfm_positions(centres: NDArray[np.float64], sim3: Similarity, photo_t: NDArr
     return SfmPositions(sync.log_times(photo_t[ok]).round(6).tolist(),
                         sim3.apply(c).round(6).tolist(),
                         np.sqrt(np.clip(var, 0.0, None)).round(6).tolist(), origin)
+
+
+def with_log_sigma(track: FuseResult, fused: FuseResult) -> FuseResult:
+    """The trajectory fused with the georeferenced SfM centres, each position's one sigma no
+    smaller than the log's own fusion gives it there (``fused``).  The centres were placed by
+    that same fused track (the similarity's fit), so they sharpen its shape between the fixes
+    but add nothing to where it is: fused again as independent fixes they would count the
+    track's own information once per photo.  Measured on short rendered walks (11 photos):
+    the vertical sigma 0.97 -> 0.29 m for the same 1.1 m error, 2-sigma coverage 1.00 ->
+    0.01."""
+    sx = np.column_stack([np.interp(track.t_unix_s, fused.t_unix_s, fused.sigma_enu_m[:, k])
+                          for k in range(3)])
+    sigma = np.maximum(track.sigma_enu_m, sx)
+    report = {**track.report, "sigma_median_m": np.median(sigma, axis=0).round(4).tolist(),
+              "sigma_from": "the log's fusion without the SfM camera centres (placed by that "
+                            "same track: they sharpen its shape, not where it is)"}
+    return replace(track, sigma_enu_m=sigma, report=report)
 
 
 class Fusions:
