@@ -84,6 +84,31 @@ def test_demo_command_runs(tmp_path):
     rmse = np.sqrt(np.mean(np.sum((est - ref) ** 2, axis=1)))
     assert rmse < max_demo_camera_rmse_m
     assert np.median(ups) < max_demo_up_error_deg
+    # the trajectory's sigmas cover the truth (2 sigma, per axis, 90 % of the time at least)
+    import csv
+
+    def table(path):
+        with open(path, newline="") as fh:
+            return list(csv.DictReader(fh))
+
+    got = table(out / "trajectory.csv")
+    true = table(project.parent / f"{project.name}_truth" / "trajectory.csv")
+    tt = np.array([float(r["time_unix_s"]) for r in true])
+    te = np.array([float(r["time_unix_s"]) for r in got])
+    inside = (te >= tt[0]) & (te <= tt[-1])
+
+    def enu(rows, keys=("lat_deg", "lon_deg", "h_m")):
+        g = np.array([[float(r[k]) for k in keys] for r in rows])
+        return np.column_stack(pymap3d.geodetic2enu(g[:, 0], g[:, 1], g[:, 2], o["lat_deg"],
+                                                    o["lon_deg"], o["h_m"]))
+
+    T = enu(true)
+    err = enu(got)[inside] - np.column_stack([np.interp(te[inside], tt, T[:, k])
+                                              for k in range(3)])
+    sig = np.array([[float(r[k]) for k in ("sigma_e_m", "sigma_n_m", "sigma_u_m")]
+                    for r in got])[inside]
+    coverage = np.mean(np.abs(err) <= 2 * sig, axis=0)
+    assert np.all(coverage >= 0.9), coverage
 
 
 def test_help_names_the_layout_and_an_example():

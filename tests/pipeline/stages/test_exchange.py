@@ -71,3 +71,27 @@ def test_sfm_positions_carry_the_fit_and_the_centre_noise() -> None:
 def test_no_log_no_fusion(tmp_path) -> None:
     fuse = Fusions(Project(tmp_path), None, FuseOptions(), SimpleNamespace(folder=None), None)
     assert fuse(None, None, "fusion") is None
+
+
+def test_the_trajectory_keeps_the_logs_sigma_where_the_sfm_centres_would_shrink_it() -> None:
+    """The SfM centres were placed by the log's own track: the trajectory fused with them
+    keeps, at every time, a sigma no smaller than the log's fusion (interpolated to its
+    times), and takes a smaller one of its own nowhere; its positions stay its own."""
+    from pipeline.stages.exchange import with_log_sigma
+    from pipeline.stages.fuse import FuseResult
+
+    def result(t, sigma, shift=0.0):
+        n = len(t)
+        return FuseResult(t_unix_s=np.asarray(t, float), enu_m=np.full((n, 3), shift),
+                          sigma_enu_m=np.asarray(sigma, float), velocity_m_s=np.zeros((n, 3)),
+                          world_from_device=np.broadcast_to(np.eye(3), (n, 3, 3)).copy(),
+                          heading_sigma_rad=np.zeros(n), origin={}, report={"x": 1})
+
+    fused = result([0.0, 2.0], [[1.0, 1.0, 2.0], [1.0, 3.0, 2.0]])
+    track = result([0.0, 1.0, 2.0], [[0.3, 0.3, 0.4], [0.3, 2.5, 0.4], [1.5, 0.3, 0.4]], 0.7)
+    out = with_log_sigma(track, fused)
+    assert np.allclose(out.sigma_enu_m, [[1.0, 1.0, 2.0], [1.0, 2.5, 2.0], [1.5, 3.0, 2.0]])
+    assert np.array_equal(out.enu_m, track.enu_m) and out.report["x"] == 1
+    assert out.report["sigma_median_m"] == [1.0, 2.5, 2.0]
+    assert "without the SfM camera centres" in out.report["sigma_from"]
+    assert np.allclose(track.sigma_enu_m[0], [0.3, 0.3, 0.4])  # the input is untouched
