@@ -91,15 +91,13 @@ def fix_counts_row(fusion: Mapping[str, Any]) -> tuple[str, str]:
     fixes rejected", "3 of 125 (GNSS 66, photo geotags 30, SfM cameras 30; 1 outside the fused
     track's time span, not checked)")."""
     rejected, checked = fix_counts(fusion)
-    made_of = fix_sources(fusion)
+    sources = fix_sources(fusion)
+    label = "position fixes rejected" if sources else "GNSS fixes rejected"
     outside = int((fusion.get("gnss_fix_residuals") or {}).get("fixes_outside_track") or 0)
+    notes = [sources] if sources else []
     if outside:  # so that the counts add up
-        made_of += ("; " if made_of else "") + (
-            f"{outside} outside the fused track's time span, not checked")
-    if not fix_sources(fusion):
-        return "GNSS fixes rejected", f"{rejected} of {checked}" + (
-            f" ({made_of})" if made_of else "")
-    return "position fixes rejected", f"{rejected} of {checked} ({made_of})"
+        notes.append(f"{outside} outside the fused track's time span, not checked")
+    return label, f"{rejected} of {checked}" + (f" ({'; '.join(notes)})" if notes else "")
 
 
 def geotags_row(fusion: Mapping[str, Any]) -> tuple[str, str] | None:

@@ -4,7 +4,8 @@ The georeferenced SfM cameras give the device's heading at every photo (:func:`s
 constant nodes of the next fusion when they are known better than the log's own heading; the
 fit and the fusion exchange messages until the headings agree (:func:`headings_agree`) or
 ``MAX_EXCHANGE_ROUNDS`` is reached.  The trajectory's fusion then gets the georeferenced camera
-centres as position constant nodes (:func:`sfm_positions`).
+centres as position constant nodes (:func:`sfm_positions`); its sigmas stay at least the log's
+own fusion's (:func:`with_log_sigma`: the centres were placed by that same track).
 """
 
 from __future__ import annotations
