@@ -223,6 +223,7 @@ def check_focal(rec, metas_by_name: dict[str, Any], refine_focal: bool = True,
     why: dict[int, str] = {}  # camera id -> the rule that decided
     trial: set[int] = set()
     relief_of: dict[int, float] = {}
+    change_of: dict[int, float] = {}  # camera id -> refined / prior - 1
     for cid, cam in sorted(rec.cameras.items()):
         imgs = [im for im in rec.images.values() if im.camera_id == cid and im.has_pose]
         if not imgs:
@@ -269,6 +270,7 @@ def check_focal(rec, metas_by_name: dict[str, Any], refine_focal: bool = True,
         elif change is not None and abs(change) > FOCAL_TRIAL_MIN_CHANGE:
             hold[cid] = f_prior  # a trial: decided on the held copy's reprojection error
             trial.add(cid)
+            change_of[cid] = change
         else:
             why[cid] = f"refined: within {FOCAL_TRIAL_MIN_CHANGE:.1%} of the EXIF prior"
     if not rows:
@@ -286,7 +288,7 @@ def check_focal(rec, metas_by_name: dict[str, Any], refine_focal: bool = True,
         increase = _rms_error(held) / _rms_error(rec) - 1.0
         dropped = False
         for c in sorted(trial):
-            moved = abs(_focal_of(rec.cameras[c]) / hold[c] - 1.0)
+            moved = abs(change_of[c])
             limit = hold_limit(moved)
             if increase > limit:  # the images do determine it
                 why[c] = (f"refined: holding the EXIF prior raises the RMS reprojection error "

@@ -13,6 +13,7 @@ import numpy as np
 import pymap3d
 from numpy.typing import NDArray
 
+from fusion_core.nodes.base import nearest_node
 from fusion_core.rotation import G
 from pipeline.io import GnssFixes, SensorLog, Vector3Stream, write_sensor_logger
 from pipeline.outputs.trajectory import trajectory_csv_rows
@@ -195,7 +196,7 @@ def write_photos(sim: SimulatedLog, project: Project, every_s: float = PHOTO_EVE
         noisy = ph["centre_enu_m"] + rng.normal(0, 1, 3) * np.asarray(PHOTO_GEOTAG_SIGMA_M)
         accuracy_m = PHOTO_GEOTAG_SIGMA_M[0] * HORIZONTAL_ACCURACY_PER_SIGMA
         if geotags_from_log:
-            j = int(np.argmin(np.abs(sim.gnss.t_s - float(ph["t_s"]))))
+            j = int(nearest_node(sim.gnss.t_s, np.array([float(ph["t_s"])]))[0])
             noisy = sim.gnss.enu_m[j]
             accuracy_m = float(sim.gnss.sigma_m[j, 0]) * HORIZONTAL_ACCURACY_PER_SIGMA
         lat, lon, h = pymap3d.enu2geodetic(*noisy, lat0, lon0, h0)

@@ -85,29 +85,18 @@ def test_demo_command_runs(tmp_path):
     assert rmse < max_demo_camera_rmse_m
     assert np.median(ups) < max_demo_up_error_deg
     # the trajectory's sigmas cover the truth (2 sigma, per axis, 90 % of the time at least)
-    import csv
+    from pipeline.outputs.trajectory import read_trajectory_csv
 
-    def table(path):
-        with open(path, newline="") as fh:
-            return list(csv.DictReader(fh))
-
-    got = table(out / "trajectory.csv")
-    true = table(project.parent / f"{project.name}_truth" / "trajectory.csv")
-    tt = np.array([float(r["time_unix_s"]) for r in true])
-    te = np.array([float(r["time_unix_s"]) for r in got])
+    got = read_trajectory_csv(out / "trajectory.csv")
+    true = read_trajectory_csv(project.parent / f"{project.name}_truth" / "trajectory.csv")
+    lat, lon, h = pymap3d.enu2geodetic(*true["enu"].T, to["lat_deg"], to["lon_deg"], to["h_m"])
+    T = np.column_stack(pymap3d.geodetic2enu(lat, lon, h, o["lat_deg"], o["lon_deg"],
+                                             o["h_m"]))
+    tt, te = true["t"], got["t"]
     inside = (te >= tt[0]) & (te <= tt[-1])
-
-    def enu(rows, keys=("lat_deg", "lon_deg", "h_m")):
-        g = np.array([[float(r[k]) for k in keys] for r in rows])
-        return np.column_stack(pymap3d.geodetic2enu(g[:, 0], g[:, 1], g[:, 2], o["lat_deg"],
-                                                    o["lon_deg"], o["h_m"]))
-
-    T = enu(true)
-    err = enu(got)[inside] - np.column_stack([np.interp(te[inside], tt, T[:, k])
-                                              for k in range(3)])
-    sig = np.array([[float(r[k]) for k in ("sigma_e_m", "sigma_n_m", "sigma_u_m")]
-                    for r in got])[inside]
-    coverage = np.mean(np.abs(err) <= 2 * sig, axis=0)
+    err = got["enu"][inside] - np.column_stack([np.interp(te[inside], tt, T[:, k])
+                                                for k in range(3)])
+    coverage = np.mean(np.abs(err) <= 2 * got["sigma"][inside], axis=0)
     assert np.all(coverage >= 0.9), coverage
 
 
