@@ -54,6 +54,31 @@ def _double_integral(t: NDArray[np.float64], m: NDArray[np.float64],
     return dv, dp
 
 
+#: why no heading came from the motion, when the windows had their data
+TOO_LITTLE_MOTION = "too little motion to resolve the heading"
+
+
+def _why_no_window(t_a: NDArray[np.float64], fix_t: NDArray[np.float64],
+                   o: MotionHeadingOptions) -> str:
+    """Why no window of the heading-from-motion fit had enough data, in a user's words."""
+    w = o.window_s
+    if fix_t.size < o.min_fixes:
+        return (f"only {fix_t.size} GNSS fixes, fewer than the {o.min_fixes} a heading from "
+                "motion needs")
+    starts = np.arange(float(fix_t.min()), max(float(fix_t.max()) - w / 2,
+                                                float(fix_t.min())) + 1e-9, w / 2)
+    n_fix = max(int(np.sum((fix_t >= a) & (fix_t < a + w))) for a in starts)
+    n_acc = max(int(np.sum((t_a >= a) & (t_a <= a + w))) for a in starts) if t_a.size else 0
+    if n_acc < 10:
+        span = float(np.ptp(t_a)) if t_a.size else 0.0
+        return (f"the accelerometer has {t_a.size} samples over {span:.1f} s, too few in any "
+                f"{w:g} s window of the GNSS track to tie the device's heading to its motion")
+    if n_fix < o.min_fixes:
+        return (f"the GNSS fixes are too sparse: at most {n_fix} in any {w:g} s window, "
+                f"{o.min_fixes} needed (a longer [fuse] motion_window_s may do)")
+    return TOO_LITTLE_MOTION
+
+
 def _tiling_fit(t_a: NDArray[np.float64], mh: NDArray[np.float64], fix_t: NDArray[np.float64],
                 fix_en: NDArray[np.float64], sig: NDArray[np.float64], starts: NDArray[np.float64],
                 window_s: float, min_fixes: int) -> tuple[NDArray[np.float64],
@@ -141,6 +166,7 @@ def motion_headings(accel_t_s: NDArray[np.float64], f_m_s2: NDArray[np.float64],
                      "offset_deg": None}
     empty = Headings(np.zeros(0), np.zeros(0), np.zeros(0), o.outlier_prob)
     if k < o.min_fixes or accel_t_s.size < 10:
+        summary["why"] = _why_no_window(accel_t_s, fix_t_s, o)
         return empty, summary
     t_lo = max(float(accel_t_s[0]), float(fix_t_s.min()))
     t_hi = min(float(accel_t_s[-1]), float(fix_t_s.max()))
@@ -155,6 +181,7 @@ def motion_headings(accel_t_s: NDArray[np.float64], f_m_s2: NDArray[np.float64],
             if first_starts is None:
                 first_starts = starts
     if not fits or first_starts is None:
+        summary["why"] = _why_no_window(accel_t_s, fix_t_s, o)
         return empty, summary
     # |(c, s)| = 1: the chi-square of each tiling as a function of psi alone is
     #   J(psi) = q' M q - 2 h' q,  q = (cos psi, sin psi),  M = cov^-1,  h = M (c, s)
@@ -194,6 +221,7 @@ def motion_headings(accel_t_s: NDArray[np.float64], f_m_s2: NDArray[np.float64],
                     "scale": rho})
     if not rho > 0 or abs(rho - 1.0) > o.max_norm_error or not sig_psi < o.max_sigma_rad:
         summary["rejected"] = True
+        summary["why"] = TOO_LITTLE_MOTION
         return empty, summary
     centres = first_starts[:nw] + o.window_s / 2
     j = np.clip(np.searchsorted(accel_t_s, centres), 0, accel_t_s.size - 1)

@@ -25,7 +25,7 @@ from fusion_core import (
     SpecificForce,
     VelocityFixes,
 )
-from fusion_core.motion import MotionHeadingOptions, motion_headings
+from fusion_core.motion import TOO_LITTLE_MOTION, MotionHeadingOptions, motion_headings
 from fusion_core.rotation import wrap_angle
 from fusion_core.summarise import (
     covered,
@@ -182,7 +182,8 @@ def fuse_blocks(fixes: PositionFixes, accel: SpecificForce | None, gyro: Angular
                                        fixes_h.enu_m[:, :2], fixes_h.sigma_m[:, :2], mo)
             heading_part = {"source": "motion (accelerometer + GNSS)", **summ}
             if hd.t_s.size == 0:
-                heading_part["source"] = "none: too little motion to resolve the heading"
+                heading_part["source"] = "none: " + str(heading_part.pop(
+                    "why", TOO_LITTLE_MOTION))
                 break
             if refine:
                 log.info("fusion: profiling the heading from motion")

@@ -91,6 +91,16 @@ def _decimal_year(t_unix_s: float) -> float:
     return dt.year + (t_unix_s - start) / (end - start)
 
 
+#: times before this (2000-01-01 UTC) are not dates: a log with only relative time
+DATED_FROM_UNIX_S = 946684800.0
+
+
+def undated_declination_time_s() -> float:
+    """The time at which an undated log's declination is taken: the newest WMM release's
+    epoch (its first day), so that the answer does not depend on the day it is computed."""
+    return datetime(_WMM_EPOCHS[-1], 1, 1, tzinfo=UTC).timestamp()
+
+
 def declination_deg(lat_deg: float, lon_deg: float, h_m: float, t_unix_s: float) -> float:
     """Magnetic declination (degrees, east of true north positive) from the World Magnetic Model.
 

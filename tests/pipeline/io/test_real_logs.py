@@ -47,6 +47,11 @@ def test_phyphox_walk(tmp_path):
     # 168 steps of 0.7 m: the fused path is the walk's 116 m (to the default step length's 15 %)
     path = float(np.sum(np.linalg.norm(np.diff(enu[:, :2], axis=0), axis=1)))
     assert 0.85 * 116.0 < path < 1.15 * 116.0
+    # no meta/time.csv: the times are not dated, so the declination is WMM-2025's (Toulouse,
+    # about +1.7 deg east), not WMM-2010's extrapolated to 1970 (-5.35 deg)
+    src = rep["heading"]["source"]
+    assert "WMM 2025: the log's times are not dated" in src
+    assert 0.5 < float(src.split("declination ")[1].split(" deg")[0]) < 3.0
 
 
 def test_gnsslogger(tmp_path):
@@ -56,3 +61,5 @@ def test_gnsslogger(tmp_path):
     assert rep["converged"]
     assert rep["rigid_bodies"] < 200  # sparse IMU rows do not fill a 20 Hz grid
     assert sum(rep["rows_rejected"].values()) > 0  # the FLP/NLP fixes, counted
+    # ten IMU rows over the drive: the heading's absence is put down to them, not to the motion
+    assert rep["heading"]["source"].startswith("none: the accelerometer has 10 samples")
