@@ -86,14 +86,41 @@ def write_sparse(reconstruction: Any, folder: Path) -> None:
                 f.unlink()
 
 
+def camera_sigma(sim3: Similarity, centres_sfm: NDArray[np.float64],
+                 pos_sigma_m: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Each georeferenced camera centre's one sigma (east, north, up): the similarity fit's
+    predictive covariance at the SfM centre (the scale's, rotation's and translation's
+    uncertainty), times the positions' variance factor where the fit is observable and has
+    no control points (which weigh it in already), plus the error the position priors share
+    (``position_shared_error_m``: geotags that agree far better than their stated accuracy).
+    The position priors' sigma is not the camera's: photos-only, the geotags' 3 m said so of
+    cameras placed to 0.65-0.76 m RMS on the rendered walk (the predictive sigma there:
+    0.90-1.47 m, every camera within 2 sigma).  Where the fit has no covariance, the priors'
+    sigma."""
+    n = len(centres_sfm)
+    prior = np.broadcast_to(np.where(np.isfinite(pos_sigma_m), pos_sigma_m, np.nan),
+                            (n, 3)).astype(float)
+    if sim3.cov is None or n == 0:
+        return prior
+    rep = sim3.report
+    C = sim3.predicted_cov(np.asarray(centres_sfm, dtype=float))
+    var = np.clip(np.diagonal(C, axis1=1, axis2=2), 0.0, None)
+    if rep.get("scale_observable", True) and "control" not in rep:
+        var = var * float(rep.get("position_variance_factor", 1.0))
+    var = var + np.square(np.asarray(rep.get("position_shared_error_m", [0.0] * 3)))[None, :]
+    sig = np.sqrt(var)
+    return np.where(np.isfinite(sig), sig, prior)
+
+
 def write_products(project: Project, res: Any, sim3: Similarity, cloud: tuple[Any, Any],
                    origin: dict[str, float], *, photo_t: NDArray[np.float64],
                    t_log: NDArray[np.float64], pos_sigma_m: NDArray[np.float64],
                    las_format: str, las_heights: str, track: Any
                    ) -> tuple[dict[str, Any], list[str]]:
     """cloud.ply, cloud.las (or .laz), sparse.ply, cameras.geojson (the cameras at their
-    log-clock times ``t_log`` with their position priors' sigma), sparse/ and, with a fused
-    ``track``, trajectory.csv and .geojson; the LAS header's summary and the files' names."""
+    log-clock times ``t_log`` with their own sigma, :func:`camera_sigma`), sparse/ and, with a
+    fused ``track``, trajectory.csv and .geojson; the LAS header's summary and the files'
+    names."""
     las_name = las_file_name(las_format)
     project.out_dir.mkdir(parents=True, exist_ok=True)
     log.info("writing cloud.ply, %s, sparse.ply, cameras.geojson, sparse/", las_name)
@@ -101,8 +128,7 @@ def write_products(project: Project, res: Any, sim3: Similarity, cloud: tuple[An
                                   heights=las_heights, las_format=las_format)
     project.save_sparse_ply(sim3.apply(res.points_xyz), res.points_rgb, origin)
     centres = sim3.apply(res.centres)
-    sig = np.broadcast_to(np.where(np.isfinite(pos_sigma_m), pos_sigma_m, np.nan),
-                          centres.shape)
+    sig = camera_sigma(sim3, res.centres, pos_sigma_m)
     project.save_cameras(res.names, np.nan_to_num(t_log, nan=0.0), centres,
                          sim3.R @ res.world_from_camera, sig, origin)
     write_sparse(res.reconstruction, project.out_dir / "sparse")

@@ -81,6 +81,10 @@ def test_demo_command_runs(tmp_path):
         a, b = R.T[:, 2], Rt.T[:, 2]
         ups.append(np.degrees(np.arccos(np.clip(a @ b, -1, 1))))
     est, ref = np.array(est), np.array(ref)
+    # cameras.geojson's sigma is the georeferenced camera's own, and covers it
+    sig = np.array([[f["properties"][k] for k in ("sigma_e_m", "sigma_n_m", "sigma_u_m")]
+                    for f in cams])
+    assert np.all(np.mean(np.abs(est - ref) <= 2 * sig, axis=0) >= 0.9), (est - ref, sig)
     rmse = np.sqrt(np.mean(np.sum((est - ref) ** 2, axis=1)))
     assert rmse < max_demo_camera_rmse_m
     assert np.median(ups) < max_demo_up_error_deg

@@ -355,6 +355,8 @@ ORIGIN = (-31.95, 115.86, 20.0)
 #: the rendered hand-held set: photos, size, side-step, geotag noise (E, N, U, one sigma)
 HANDHELD_PHOTOS, HANDHELD_SIZE, HANDHELD_SPREAD_M = 12, (320, 240), 2.2
 HANDHELD_GEOTAG_SIGMA_M = (5.0, 5.0, 8.0)
+#: no camera of cameras.geojson lies further from the truth than this many of its own sigmas
+max_camera_error_sigma = 3.0
 
 
 @pytest.fixture(scope="module")
@@ -457,6 +459,24 @@ def _run_handheld(handheld_set, name, geotag_error, accuracy_m=None, gcps=None):
     return rep, ratio
 
 
+def _camera_errors(root, centres):
+    """cameras.geojson against the true centres: per camera the error (ENU m) and the sigma
+    the file states."""
+    import json
+
+    import pymap3d
+
+    cams = json.loads((root / "out" / "cameras.geojson").read_text())["features"]
+    est = np.array([pymap3d.geodetic2enu(f["geometry"]["coordinates"][1],
+                                         f["geometry"]["coordinates"][0],
+                                         f["geometry"]["coordinates"][2], *ORIGIN)
+                    for f in cams])
+    tru = np.array([centres[int(f["properties"]["image"][4:8]) - 1] for f in cams])
+    sig = np.array([[f["properties"][k] for k in ("sigma_e_m", "sigma_n_m", "sigma_u_m")]
+                    for f in cams])
+    return est - tru, sig
+
+
 @pytest.mark.parametrize("case", ["independent-a", "independent-b", "stuck"])
 def test_rendered_handheld_set_scale_is_ruled_not_collapsed(handheld_set, case):
     """Geotags of 5 m (as phones state them) on 12 photos 2.2 m apart: the scale within 1.5x
@@ -475,6 +495,19 @@ def test_rendered_handheld_set_scale_is_ruled_not_collapsed(handheld_set, case):
     plain = g["scale_fit"] / g["scale"] * ratio  # what the plain fit would have made of it
     print(f"{case}: scale / truth {ratio:.3f} (plain fit {plain:.3f}), "
           f"fit sigma {g['scale_fit_sigma_rel']:.2f}")
+    # cameras.geojson's sigma is the camera's own and covers its error; the stale fix's
+    # geotags scatter +-0.5 m for a stated 5 m: their error is shared, and the cameras'
+    # sigma is one geotag's, not 5 m / sqrt(12) (the stuck draw puts them 10-13 m off)
+    err, sig = _camera_errors(handheld_set[3] / case, centres)
+    print(f"{case}: camera error / sigma max {np.max(np.abs(err) / sig, axis=0).round(2)}, "
+          f"sigma median {np.median(sig, axis=0).round(2)}, rms error "
+          f"{np.sqrt(np.mean(err**2, axis=0)).round(2)}")
+    assert np.all(np.abs(err) < max_camera_error_sigma * sig)
+    shared = g["position_shared_error_m"]
+    if case == "stuck":
+        assert min(shared[:2]) > 0.9 * 5.0 and np.all(sig[:, :2] > 0.9 * 5.0)
+    else:
+        assert shared == [0.0, 0.0, 0.0]
     assert 1 / max_scale_factor < ratio < max_scale_factor
     assert g["scale_observable"] is False
     assert abs(ratio / (1.5 / 1.4) - 1) < max_rule_scale_error
@@ -517,6 +550,11 @@ def test_rendered_handheld_set_with_control_points_is_scaled_by_them(handheld_se
     g, cp = rep["georeference"], rep["control_points"]
     print(f"control points: scale / truth {ratio:.4f}, sigma {g['scale_sigma_rel']:.4f}, "
           f"residual {cp['residual_rms_m']:.3f} m")
+    err, sig = _camera_errors(handheld_set[3] / "gcp", handheld_set[1])
+    print(f"gcp: camera error / sigma max {np.max(np.abs(err) / sig, axis=0).round(2)}, "
+          f"sigma median {np.median(sig, axis=0).round(3)}, rms error "
+          f"{np.sqrt(np.mean(err**2, axis=0)).round(3)}")
+    assert np.all(np.abs(err) < max_camera_error_sigma * sig) and np.all(sig < 0.5)
     assert g["scale_observable"] is True and g["scale_method"] == "fit to the camera positions"
     assert abs(ratio - 1) < 0.02
     assert abs(ratio - 1) < 3 * g["scale_sigma_rel"] < 0.05
@@ -604,6 +642,13 @@ def test_rendered_handheld_set_with_good_geotags_keeps_its_fit(handheld_set):
     assert g["scale"] == g["scale_fit"]
     assert not [w for w in rep["warnings"] if "scale" in w]
     assert abs(ratio - 1) < 3 * g["scale_sigma_rel"]
+    # the cameras' sigma is the fit's (12 geotags of 0.2 m: about 0.1 m), not a geotag's
+    err, sig = _camera_errors(handheld_set[3] / "good", handheld_set[1])
+    print(f"good: camera error / sigma max {np.max(np.abs(err) / sig, axis=0).round(2)}, "
+          f"sigma median {np.median(sig, axis=0).round(3)}, rms error "
+          f"{np.sqrt(np.mean(err**2, axis=0)).round(3)}")
+    assert np.all(np.abs(err) < max_camera_error_sigma * sig)
+    assert np.all(np.median(sig[:, :2], axis=0) < 0.6 * 0.2)
 
 
 # ------------------------------------------------------------------------- the sample walk
