@@ -108,6 +108,16 @@ What would make it observable: a phone sensor log recorded with the photos (its 
 photos' relative positions), photos taken further apart (an RMS spread about their centre of
 ~3.3 sigma_p / sqrt(n) or more), or ground control points.
 
+The cameras' own uncertainty
+----------------------------
+A georeferenced camera's sigma (cameras.geojson, :func:`pipeline.stages.products.camera_sigma`)
+is the fit's predictive covariance at it (:meth:`Similarity.predicted_cov`), times the
+variance factor, plus the error the geotags share.  Independent geotags average down as
+sigma / sqrt(n), but geotags that repeat one stale fix, or read a receiver's slowly varying
+error every few seconds, do not.  They show it by agreeing with one another far better than
+their stated accuracy (:func:`_shared_position_error`, report.json
+``position_shared_error_m``), and the part they share is then added to every camera.
+
 Ground control points
 ---------------------
 Surveyed points marked in the photos add whitened rows (3 per point) after the others; see
