@@ -115,8 +115,9 @@ is the fit's predictive covariance at it (:meth:`Similarity.predicted_cov`), tim
 variance factor, plus the error the geotags share.  Independent geotags average down as
 sigma / sqrt(n), but geotags that repeat one stale fix, or read a receiver's slowly varying
 error every few seconds, do not.  They show it by agreeing with one another far better than
-their stated accuracy (:func:`_shared_position_error`, report.json
-``position_shared_error_m``), and the part they share is then added to every camera.
+their stated accuracy (:func:`pipeline.stages.position_noise.shared_position_error`,
+report.json ``position_shared_error_m``), and the part they share is then added to every
+camera.
 
 Ground control points
 ---------------------
@@ -134,11 +135,11 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 from scipy.optimize import least_squares
-from scipy.stats import chi2
 
 from fusion_core.rotation import exp_so3
 from pipeline.stages.control_fit import ControlTargets, camera_height_offset, control_report
 from pipeline.stages.ground import GROUND_MAX_SLOPE_DEG, GROUND_MAX_TILT_DEG, ground_plane
+from pipeline.stages.position_noise import shared_position_error
 
 #: the scale's relative one sigma beyond which the position priors are taken not to fix it
 SCALE_UNOBSERVABLE_SIGMA_REL = 0.3
@@ -158,10 +159,6 @@ MIN_ASSUMED_VARIANCE_FACTOR = 0.01
 MIN_CAMERAS_TO_NARROW = 8
 #: E[chi^2_1] median: a robust variance factor is median(r^2) / this
 _CHI2_1_MEDIAN = 0.4549364231195724
-#: geotags whose scatter about the fit is below this quantile of chi-square (for their stated
-#: accuracy and independent errors) share their error: one stale fix, or a receiver's slowly
-#: varying error read every few seconds
-SHARED_ERROR_QUANTILE = 0.01
 
 
 class ScaleRule(enum.StrEnum):
@@ -581,36 +578,9 @@ def estimate_similarity(centres: NDArray[np.float64], world_from_camera: NDArray
         report["control"].update(camera_height_offset(pos_res, sig_p, vf, warnings))
     if ctl is None and priors.pos_info_share is None and not priors.pos_sigma_assumed:
         # (a fused track's correlation is counted by pos_info_share instead)
-        report["position_shared_error_m"] = np.sqrt(_shared_position_error(
+        report["position_shared_error_m"] = np.sqrt(shared_position_error(
             r_pos.reshape(-1, 3), sig_p)).round(4).tolist()
     return Similarity(float(s), R, t, report, cov, warnings, scale_rule)
-
-
-def _shared_position_error(z: NDArray[np.float64], sigma: NDArray[np.float64]
-                           ) -> NDArray[np.float64]:
-    """Per axis, the variance of an error the position priors share (ENU m^2), from their
-    normalised residuals about the fit ``z`` (n, 3) and stated sigmas (n, 3).
-
-    Independent priors scatter about the fit as chi-square of their degrees of freedom; when
-    they scatter far less (below :data:`SHARED_ERROR_QUANTILE`), their stated accuracy is
-    taken as right for each one and the scatter as the part that is not shared: the rest,
-    (1 - S / dof) of their variance, is common to all of them and no count of them averages
-    it away.  Only the horizontal axes are judged (together): a geotag states its horizontal
-    accuracy, and its vertical sigma is a multiple of that (1.5x, often pessimistic: rendered
-    geotags true to 0.3 m vertically scatter "too little" for 0.45 m).  A fit with fewer
-    than 5 priors is left alone (0)."""
-    n = len(z)
-    out = np.zeros(3)
-    if n < 5:
-        return out
-    # the fit's 7 parameters, shared out over the axes' rows (2 of 3 horizontal)
-    for axes, dof in (((0, 1), 2.0 * n - 14.0 / 3.0),):
-        S = float(np.sum(np.square(z[:, list(axes)])))
-        if dof > 0 and S < chi2.ppf(SHARED_ERROR_QUANTILE, dof):
-            rho = float(np.clip(1.0 - S / dof, 0.0, 1.0))
-            for k in axes:
-                out[k] = rho * float(np.median(np.square(sigma[:, k])))
-    return out
 
 
 def _covariance(m: NDArray[np.float64], information: bool = False) -> NDArray[np.float64] | None:
