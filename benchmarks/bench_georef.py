@@ -154,6 +154,12 @@ def bench_seed(seed: int, duration_s: float = 66.0) -> list[dict]:
                 est.append(pymap3d.geodetic2enu(lat, lon, h, *o))
             est = np.array(est)
             s, R, t = umeyama(res.centres, est)  # exact: est is a similarity of the centres
+            # the cameras' own sigma (cameras.geojson) against their error, per axis
+            sig = np.array([[by_name[n]["properties"][k] for k in ("sigma_e_m", "sigma_n_m",
+                                                                   "sigma_u_m")]
+                            for n in res.names])
+            by_true = {c["image"]: c for c in truth["cameras"]}
+            err = est - np.array([by_true[n]["centre_enu_m"] for n in res.names])
             row = {"seed": seed, "route": route, "registered": len(res.names),
                    **_metrics(s, R, t, res, truth, s_true, R_true),
                    "seconds_after_sfm": round(t_rest, 3), "sfm_seconds": round(t_sfm, 3),
@@ -164,7 +170,13 @@ def bench_seed(seed: int, duration_s: float = 66.0) -> list[dict]:
                    "focal_held": rep["sfm"].get("focal_held"),
                    "focal_refined_px": rep["sfm"].get("focal_refined_px"),
                    "focal_px": rep["sfm"].get("focal_px"),
-                   "warnings": len(rep["warnings"])}
+                   "warnings": len(rep["warnings"]),
+                   "camera_sigma_median_m": np.median(sig, axis=0).round(3).tolist(),
+                   "camera_cov2": np.mean(np.abs(err) <= 2 * sig, axis=0).round(3).tolist(),
+                   "camera_mean_error_m": err.mean(axis=0).round(3).tolist(),
+                   "camera_error_spread_m": err.std(axis=0).round(3).tolist(),
+                   "camera_shared_error_m": rep["georeference"].get(
+                       "position_shared_error_m")}
             if use_log:
                 row["time_offset_error_ms"] = round(
                     1000 * abs(rep["time_offset_s"] - truth["time_offset_s"]), 3)

@@ -228,7 +228,8 @@ def run(project: Project, options: RunOptions | None = None, *, sfm_result: Any 
         las_info, outputs = products.write_products(
             project, res, geo.similarity, (cloud_xyz, cloud_rgb), origin, photo_t=photo_t,
             t_log=sync.log_times(photo_t), pos_sigma_m=geo.priors.pos_sigma_m,
-            las_format=options.las_format, las_heights=options.las_heights, track=track)
+            las_format=options.las_format, las_heights=options.las_heights, track=track,
+            from_track=geo.priors.pos_info_share is not None)
     geo_report = geo.report()
     # the control points' counts (file, listed, skipped) and their residuals (the fit's)
     control_part = cset.report(geo_report.pop("control", None)) if cset is not None else None

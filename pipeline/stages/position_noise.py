@@ -11,6 +11,10 @@ from scipy.stats import chi2
 #: accuracy and independent errors) share their error: one stale fix, or a receiver's slowly
 #: varying error read every few seconds
 SHARED_ERROR_QUANTILE = 0.01
+#: ... and below this share of their stated variance (an effect size as well as a test: the
+#: robust fit pulls the residuals in, so that independent geotags of the rendered walk scatter
+#: 0.55 of theirs, below the quantile, on one set of three)
+SHARED_ERROR_MAX_SCATTER = 0.25
 
 
 def shared_position_error(z: NDArray[np.float64], sigma: NDArray[np.float64]
@@ -18,14 +22,17 @@ def shared_position_error(z: NDArray[np.float64], sigma: NDArray[np.float64]
     """Per axis, the variance of an error the position priors share (ENU m^2), from their
     normalised residuals about the fit ``z`` (n, 3) and stated sigmas (n, 3).
 
-    Independent priors scatter about the fit as chi-square of their degrees of freedom; when
-    they scatter far less (below :data:`SHARED_ERROR_QUANTILE`), their stated accuracy is
-    taken as right for each one and the scatter as the part that is not shared: the rest,
-    (1 - S / dof) of their variance, is common to all of them and no count of them averages
-    it away.  Only the horizontal axes are judged (together): a geotag states its horizontal
-    accuracy, and its vertical sigma is a multiple of that (1.5x, often pessimistic: rendered
-    geotags true to 0.3 m vertically scatter "too little" for 0.45 m).  A fit with fewer
-    than 5 priors is left alone (0)."""
+    Independent priors scatter about the fit as chi-square of their degrees of freedom dof.
+    When they scatter far less (their sum of squares S below that chi-square's
+    :data:`SHARED_ERROR_QUANTILE` quantile and below :data:`SHARED_ERROR_MAX_SCATTER` dof),
+    their stated accuracy is taken as right for each one and the scatter as the part that
+    is not shared: the rest, (1 - S / dof) of their variance, is common to all of them and
+    no count of them averages it away.
+
+    Only the horizontal axes are judged (together): a geotag states its horizontal accuracy,
+    and its vertical sigma is a multiple of that (1.5x, often pessimistic: rendered geotags
+    true to 0.3 m vertically scatter "too little" for 0.45 m).  A fit with fewer than 5
+    priors is left alone (0)."""
     n = len(z)
     out = np.zeros(3)
     if n < 5:
@@ -33,7 +40,8 @@ def shared_position_error(z: NDArray[np.float64], sigma: NDArray[np.float64]
     # the fit's 7 parameters, shared out over the axes' rows (2 of 3 horizontal)
     for axes, dof in (((0, 1), 2.0 * n - 14.0 / 3.0),):
         S = float(np.sum(np.square(z[:, list(axes)])))
-        if dof > 0 and S < chi2.ppf(SHARED_ERROR_QUANTILE, dof):
+        if dof > 0 and S < min(chi2.ppf(SHARED_ERROR_QUANTILE, dof),
+                               SHARED_ERROR_MAX_SCATTER * dof):
             rho = float(np.clip(1.0 - S / dof, 0.0, 1.0))
             for k in axes:
                 out[k] = rho * float(np.median(np.square(sigma[:, k])))

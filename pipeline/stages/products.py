@@ -87,7 +87,8 @@ def write_sparse(reconstruction: Any, folder: Path) -> None:
 
 
 def camera_sigma(sim3: Similarity, centres_sfm: NDArray[np.float64],
-                 pos_sigma_m: NDArray[np.float64]) -> NDArray[np.float64]:
+                 pos_sigma_m: NDArray[np.float64], from_track: bool = False
+                 ) -> NDArray[np.float64]:
     """Each georeferenced camera centre's one sigma (east, north, up): the similarity fit's
     predictive covariance at the SfM centre (the scale's, rotation's and translation's
     uncertainty), times the positions' variance factor where the fit is observable and has
@@ -96,7 +97,12 @@ def camera_sigma(sim3: Similarity, centres_sfm: NDArray[np.float64],
     The position priors' sigma is not the camera's: photos-only, the geotags' 3 m said so of
     cameras placed to 0.65-0.76 m RMS on the rendered walk (the predictive sigma there:
     0.90-1.47 m, every camera within 2 sigma).  Where the fit has no covariance, the priors'
-    sigma."""
+    sigma.  Positions read off one fused track (``from_track``) share its error, above all
+    the mean of its GNSS fixes' errors, which no count of cameras averages away: the fit's
+    translation variance (its predictive variance at the cameras' centroid) is replaced by
+    the track's own there, and the scale's and rotation's part (the rest) is kept
+    (bench_georef seed 2: the predictive 0.39 m north alone covered 47 % of the cameras
+    within 2 sigma)."""
     n = len(centres_sfm)
     prior = np.broadcast_to(np.where(np.isfinite(pos_sigma_m), pos_sigma_m, np.nan),
                             (n, 3)).astype(float)
@@ -105,9 +111,14 @@ def camera_sigma(sim3: Similarity, centres_sfm: NDArray[np.float64],
     rep = sim3.report
     C = sim3.predicted_cov(np.asarray(centres_sfm, dtype=float))
     var = np.clip(np.diagonal(C, axis1=1, axis2=2), 0.0, None)
-    if rep.get("scale_observable", True) and "control" not in rep:
-        var = var * float(rep.get("position_variance_factor", 1.0))
+    vf = float(rep.get("position_variance_factor", 1.0)) \
+        if rep.get("scale_observable", True) and "control" not in rep else 1.0
+    var = var * vf
     var = var + np.square(np.asarray(rep.get("position_shared_error_m", [0.0] * 3)))[None, :]
+    if from_track:
+        centroid = np.asarray(centres_sfm, dtype=float).mean(axis=0, keepdims=True)
+        v0 = np.clip(np.diagonal(sim3.predicted_cov(centroid), axis1=1, axis2=2), 0.0, None)
+        var = np.clip(var - vf * v0, 0.0, None) + np.square(prior)
     sig = np.sqrt(var)
     return np.where(np.isfinite(sig), sig, prior)
 
@@ -115,7 +126,7 @@ def camera_sigma(sim3: Similarity, centres_sfm: NDArray[np.float64],
 def write_products(project: Project, res: Any, sim3: Similarity, cloud: tuple[Any, Any],
                    origin: dict[str, float], *, photo_t: NDArray[np.float64],
                    t_log: NDArray[np.float64], pos_sigma_m: NDArray[np.float64],
-                   las_format: str, las_heights: str, track: Any
+                   las_format: str, las_heights: str, track: Any, from_track: bool = False
                    ) -> tuple[dict[str, Any], list[str]]:
     """cloud.ply, cloud.las (or .laz), sparse.ply, cameras.geojson (the cameras at their
     log-clock times ``t_log`` with their own sigma, :func:`camera_sigma`), sparse/ and, with a
@@ -128,7 +139,7 @@ def write_products(project: Project, res: Any, sim3: Similarity, cloud: tuple[An
                                   heights=las_heights, las_format=las_format)
     project.save_sparse_ply(sim3.apply(res.points_xyz), res.points_rgb, origin)
     centres = sim3.apply(res.centres)
-    sig = camera_sigma(sim3, res.centres, pos_sigma_m)
+    sig = camera_sigma(sim3, res.centres, pos_sigma_m, from_track)
     project.save_cameras(res.names, np.nan_to_num(t_log, nan=0.0), centres,
                          sim3.R @ res.world_from_camera, sig, origin)
     write_sparse(res.reconstruction, project.out_dir / "sparse")
