@@ -434,9 +434,7 @@ def _run_handheld(handheld_set, name, geotag_error, accuracy_m=None, gcps=None):
     """fusemap run (photos only) on the set with these geotag errors (and these ground control
     points, as gcp_list.txt); returns the report and the fitted camera spread over the true one
     (the scale against the truth)."""
-    import json
 
-    import pymap3d
 
     from pipeline import run as run_stage
     from pipeline.io.control_points import write_odm
@@ -449,19 +447,14 @@ def _run_handheld(handheld_set, name, geotag_error, accuracy_m=None, gcps=None):
         write_odm(root / "gcp_list.txt", gcps, GCP_CRS)
     rep = run_stage.run(Project(root), run_stage.RunOptions(render_view=False), sfm_result=res,
                         use_log=False, use_cache=False)
-    cams = json.loads((root / "out" / "cameras.geojson").read_text())["features"]
-    est = np.array([pymap3d.geodetic2enu(f["geometry"]["coordinates"][1],
-                                         f["geometry"]["coordinates"][0],
-                                         f["geometry"]["coordinates"][2], *ORIGIN)
-                    for f in cams])
-    tru = np.array([centres[int(f["properties"]["image"][4:8]) - 1] for f in cams])
+    est, tru, _ = _cameras(root, centres)
     ratio = float(np.sqrt(((est - est.mean(0)) ** 2).sum() / ((tru - tru.mean(0)) ** 2).sum()))
     return rep, ratio
 
 
-def _camera_errors(root, centres):
-    """cameras.geojson against the true centres: per camera the error (ENU m) and the sigma
-    the file states."""
+def _cameras(root, centres):
+    """cameras.geojson of a run against the true centres: per camera its position (ENU m
+    about ORIGIN), its true centre and the sigma the file states."""
     import json
 
     import pymap3d
@@ -474,7 +467,17 @@ def _camera_errors(root, centres):
     tru = np.array([centres[int(f["properties"]["image"][4:8]) - 1] for f in cams])
     sig = np.array([[f["properties"][k] for k in ("sigma_e_m", "sigma_n_m", "sigma_u_m")]
                     for f in cams])
-    return est - tru, sig
+    return est, tru, sig
+
+
+def _camera_errors(label, root, centres):
+    """Each camera's error (ENU m) and stated sigma, printed as the benchmark reads them."""
+    est, tru, sig = _cameras(root, centres)
+    err = est - tru
+    print(f"{label}: camera error / sigma max {np.max(np.abs(err) / sig, axis=0).round(2)}, "
+          f"sigma median {np.median(sig, axis=0).round(3)}, rms error "
+          f"{np.sqrt(np.mean(err**2, axis=0)).round(3)}")
+    return err, sig
 
 
 @pytest.mark.parametrize("case", ["independent-a", "independent-b", "stuck"])
@@ -498,10 +501,7 @@ def test_rendered_handheld_set_scale_is_ruled_not_collapsed(handheld_set, case):
     # cameras.geojson's sigma is the camera's own and covers its error; the stale fix's
     # geotags scatter +-0.5 m for a stated 5 m: their error is shared, and the cameras'
     # sigma is one geotag's, not 5 m / sqrt(12) (the stuck draw puts them 10-13 m off)
-    err, sig = _camera_errors(handheld_set[3] / case, centres)
-    print(f"{case}: camera error / sigma max {np.max(np.abs(err) / sig, axis=0).round(2)}, "
-          f"sigma median {np.median(sig, axis=0).round(2)}, rms error "
-          f"{np.sqrt(np.mean(err**2, axis=0)).round(2)}")
+    err, sig = _camera_errors(case, handheld_set[3] / case, centres)
     assert np.all(np.abs(err) < max_camera_error_sigma * sig)
     shared = g["position_shared_error_m"]
     if case == "stuck":
@@ -550,10 +550,7 @@ def test_rendered_handheld_set_with_control_points_is_scaled_by_them(handheld_se
     g, cp = rep["georeference"], rep["control_points"]
     print(f"control points: scale / truth {ratio:.4f}, sigma {g['scale_sigma_rel']:.4f}, "
           f"residual {cp['residual_rms_m']:.3f} m")
-    err, sig = _camera_errors(handheld_set[3] / "gcp", handheld_set[1])
-    print(f"gcp: camera error / sigma max {np.max(np.abs(err) / sig, axis=0).round(2)}, "
-          f"sigma median {np.median(sig, axis=0).round(3)}, rms error "
-          f"{np.sqrt(np.mean(err**2, axis=0)).round(3)}")
+    err, sig = _camera_errors("gcp", handheld_set[3] / "gcp", handheld_set[1])
     assert np.all(np.abs(err) < max_camera_error_sigma * sig) and np.all(sig < 0.5)
     assert g["scale_observable"] is True and g["scale_method"] == "fit to the camera positions"
     assert abs(ratio - 1) < 0.02
@@ -573,7 +570,6 @@ def test_rendered_handheld_set_without_geotags_is_georeferenced_by_control_point
         handheld_set):
     """The same photos without any geotag (a camera without GPS) and five control points:
     georeferenced by them alone, the cameras within 0.1 m of the truth, the scale within 2 %."""
-    import json
 
     gcps = _handheld_gcps(handheld_set, 5, seed=9)
     rep, ratio = _run_handheld(handheld_set, "gcp_only", None, gcps=gcps)
@@ -583,18 +579,11 @@ def test_rendered_handheld_set_without_geotags_is_georeferenced_by_control_point
     assert g["scale_observable"] is True and abs(ratio - 1) < 0.02
     assert rep["control_points"]["used"] == 5
     assert not [w for w in rep["warnings"] if "scale" in w or "control point" in w]
-    import pymap3d
-
-    root = handheld_set[3] / "gcp_only"
-    cams = json.loads((root / "out" / "cameras.geojson").read_text())["features"]
-    centres = handheld_set[1]
-    err = [np.linalg.norm(np.array(pymap3d.geodetic2enu(
-        f["geometry"]["coordinates"][1], f["geometry"]["coordinates"][0],
-        f["geometry"]["coordinates"][2], *ORIGIN)) - centres[int(f["properties"]["image"][4:8])
-                                                           - 1]) for f in cams]
+    est, tru, _ = _cameras(handheld_set[3] / "gcp_only", handheld_set[1])
+    err = np.linalg.norm(est - tru, axis=1)
     print(f"control points only: camera error median {np.median(err):.3f} m, max "
-          f"{max(err):.3f} m, scale / truth {ratio:.4f}")
-    assert max(err) < 0.1
+          f"{err.max():.3f} m, scale / truth {ratio:.4f}")
+    assert err.max() < 0.1
 
 
 def test_rendered_handheld_set_flags_control_heights_on_another_datum(handheld_set):
@@ -643,10 +632,7 @@ def test_rendered_handheld_set_with_good_geotags_keeps_its_fit(handheld_set):
     assert not [w for w in rep["warnings"] if "scale" in w]
     assert abs(ratio - 1) < 3 * g["scale_sigma_rel"]
     # the cameras' sigma is the fit's (12 geotags of 0.2 m: about 0.1 m), not a geotag's
-    err, sig = _camera_errors(handheld_set[3] / "good", handheld_set[1])
-    print(f"good: camera error / sigma max {np.max(np.abs(err) / sig, axis=0).round(2)}, "
-          f"sigma median {np.median(sig, axis=0).round(3)}, rms error "
-          f"{np.sqrt(np.mean(err**2, axis=0)).round(3)}")
+    err, sig = _camera_errors("good", handheld_set[3] / "good", handheld_set[1])
     assert np.all(np.abs(err) < max_camera_error_sigma * sig)
     assert np.all(np.median(sig[:, :2], axis=0) < 0.6 * 0.2)
 
