@@ -225,13 +225,15 @@ def compass_headings(streams: FusionInputs, origin: dict[str, float], t0: float
     src = "phone orientation stream (rotation vector)" if ori is not None else "magnetometer"
     first = ori if ori is not None else mag
     t_first = float(first[0][0]) if first is not None else 0.0
-    dated = t_first >= DATED_FROM_UNIX_S
-    if not dated:
+    when = ""
+    if t_first < DATED_FROM_UNIX_S:
         # a log with only relative time (phyphox without meta/time.csv): the declination of
         # the newest WMM release's epoch, not of 1970 (WMM-2010 extrapolated 40 years back)
         t_first = undated_declination_time_s()
+        day = datetime.fromtimestamp(t_first, tz=UTC)
         log.info("the log's times are not dated: the declination is WMM's at %s",
-                 datetime.fromtimestamp(t_first, tz=UTC).date().isoformat())
+                 day.date().isoformat())
+        when = f" {day.year}: the log's times are not dated"
     dec = float(np.radians(declination_deg(origin["lat_deg"], origin["lon_deg"], origin["h_m"],
                                            t_first)))
     if ori is not None:
@@ -241,9 +243,7 @@ def compass_headings(streams: FusionInputs, origin: dict[str, float], t0: float
     if h.t_s.size == 0:
         return None, ""
     return (Headings(h.t_s - t0, h.heading_rad, h.sigma_rad, h.outlier_prob),
-            f"{src}, declination {np.degrees(dec):+.2f} deg (WMM"
-            + ("" if dated else f" {datetime.fromtimestamp(t_first, tz=UTC).year}: the log's "
-               "times are not dated") + ")")
+            f"{src}, declination {np.degrees(dec):+.2f} deg (WMM{when})")
 
 
 def gnss_velocities(gnss: GnssFixes | None, t0: float) -> VelocityFixes | None:

@@ -37,12 +37,9 @@ def shared_position_error(z: NDArray[np.float64], sigma: NDArray[np.float64]
     out = np.zeros(3)
     if n < 5:
         return out
-    # the fit's 7 parameters, shared out over the axes' rows (2 of 3 horizontal)
-    for axes, dof in (((0, 1), 2.0 * n - 14.0 / 3.0),):
-        S = float(np.sum(np.square(z[:, list(axes)])))
-        if dof > 0 and S < min(chi2.ppf(SHARED_ERROR_QUANTILE, dof),
-                               SHARED_ERROR_MAX_SCATTER * dof):
-            rho = float(np.clip(1.0 - S / dof, 0.0, 1.0))
-            for k in axes:
-                out[k] = rho * float(np.median(np.square(sigma[:, k])))
+    dof = 2.0 * n - 14.0 / 3.0  # the fit's 7 parameters, 2 of 3 on the horizontal rows
+    S = float(np.sum(np.square(z[:, :2])))
+    if S < min(chi2.ppf(SHARED_ERROR_QUANTILE, dof), SHARED_ERROR_MAX_SCATTER * dof):
+        rho = float(np.clip(1.0 - S / dof, 0.0, 1.0))
+        out[:2] = rho * np.median(np.square(sigma[:, :2]), axis=0)
     return out

@@ -109,15 +109,15 @@ def camera_sigma(sim3: Similarity, centres_sfm: NDArray[np.float64],
     if sim3.cov is None or n == 0:
         return prior
     rep = sim3.report
-    C = sim3.predicted_cov(np.asarray(centres_sfm, dtype=float))
-    var = np.clip(np.diagonal(C, axis1=1, axis2=2), 0.0, None)
+    c = np.asarray(centres_sfm, dtype=float)
+    var = np.clip(np.diagonal(sim3.predicted_cov(c), axis1=1, axis2=2), 0.0, None)
     vf = float(rep.get("position_variance_factor", 1.0)) \
         if rep.get("scale_observable", True) and "control" not in rep else 1.0
     var = var * vf
     var = var + np.square(np.asarray(rep.get("position_shared_error_m", [0.0] * 3)))[None, :]
     if from_track:
-        centroid = np.asarray(centres_sfm, dtype=float).mean(axis=0, keepdims=True)
-        v0 = np.clip(np.diagonal(sim3.predicted_cov(centroid), axis1=1, axis2=2), 0.0, None)
+        v0 = np.clip(np.diagonal(sim3.predicted_cov(c.mean(axis=0, keepdims=True)),
+                                 axis1=1, axis2=2), 0.0, None)
         var = np.clip(var - vf * v0, 0.0, None) + np.square(prior)
     sig = np.sqrt(var)
     return np.where(np.isfinite(sig), sig, prior)
