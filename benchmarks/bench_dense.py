@@ -328,13 +328,14 @@ def epipoles_inside(rec, sources: dict[str, list[str]]) -> dict:
 
 
 # ------------------------------------------------------------------------------ runs
-def run_sfm(work: Path, images: Path = WALK / "images"):
+def run_sfm(work: Path, images: Path = WALK / "images", overrides: dict | None = None):
     """SfM as ``fusemap run`` makes it: the mapper, then the focal-length rule (the held
-    model where the images do not determine the focal length)."""
+    model where the images do not determine the focal length); ``overrides``: SfmOptions
+    fields."""
     paths, _ = list_photos(images)
     names = [p.name for p in paths]
     t0, c0 = time.perf_counter(), time.process_time()
-    opts = sfm.SfmOptions()
+    opts = sfm.SfmOptions(**(overrides or {}))
     res = sfm.run(images, names, work / "sfm", opts)
     res, part, _ = sfm.with_focal_rule(res, {p.name: read_photo_meta(p) for p in paths}, opts)
     return res, time.perf_counter() - t0, time.process_time() - c0, part
@@ -419,6 +420,8 @@ def main(argv: list[str] | None = None) -> int:
                          "rendered as bench_georef's sets, e.g. 0,1,2)")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="a [dense] option for every run, e.g. --set min_triangulation_deg=6")
+    ap.add_argument("--sfm-set", action="append", default=[], metavar="KEY=VALUE",
+                    help="an [sfm] option, e.g. --sfm-set refine_radial=false")
     args = ap.parse_args(argv)
     for seed in (int(s) for s in args.seeds.split(",")):
         bench_seed(seed, args)
@@ -427,10 +430,11 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-def _overrides(pairs: list[str]) -> dict:
-    """``KEY=VALUE`` pairs as DenseOptions fields (values typed as the defaults are)."""
+def _overrides(pairs: list[str], defaults: object | None = None) -> dict:
+    """``KEY=VALUE`` pairs as fields of ``defaults`` (DenseOptions unless given), typed as the
+    defaults are."""
     out = {}
-    defaults = dense.DenseOptions()
+    defaults = dense.DenseOptions() if defaults is None else defaults
     for pair in pairs:
         k, _, v = pair.partition("=")
         cur = getattr(defaults, k)
@@ -444,10 +448,13 @@ def bench_seed(seed: int, args: argparse.Namespace) -> None:
         work = Path(tmp)
         images, truth_dir, scene = walk_project(seed, work)
         truth = truth_cameras(truth_dir)
-        res, sfm_s, sfm_cpu, focal = run_sfm(work, images)
-        print(json.dumps({"bench": "sfm", "seed": seed, "set": args.set, "photos": len(res.names),
+        res, sfm_s, sfm_cpu, focal = run_sfm(work, images,
+                                             _overrides(args.sfm_set, sfm.SfmOptions()))
+        print(json.dumps({"bench": "sfm", "seed": seed, "set": args.set,
+                          "sfm_set": args.sfm_set, "photos": len(res.names),
                           **{k: focal.get(k) for k in ("focal_px", "focal_refined_px",
-                                                       "focal_held", "focal_rule")},
+                                                       "focal_held", "focal_rule", "radial",
+                                                       "radial_rule")},
                           "sfm_s": round(sfm_s, 1),
                           "cpu_s": round(sfm_cpu, 1), "stages_s": res.timings_s,
                           "sparse_points": len(res.points_xyz), "load": _load()}), flush=True)

@@ -22,6 +22,7 @@ def print_fuse_summary(args: argparse.Namespace, report: dict, project: Any) -> 
                          f"{report['converged']}"),
         ("sensors used", ", ".join(f"{k} {v}" for k, v in report["sensors"].items())),
         ("rows rejected", rejected_rows(report)),
+        *unused_rows(report),
         fix_counts_row(report),
         ("status", str(report.get("status", "ok" if report["converged"] else "not converged"))),
         ("accuracy (median 1 sigma)", "n/a" if sig is None else
@@ -80,12 +81,20 @@ def print_table(args: argparse.Namespace, title: str, rows: list[tuple[str, str]
         print(f"  {o}")
 
 
-def rejected_rows(part: dict) -> str:
-    rej = part.get("rows_rejected", {}) or {}
+def rejected_rows(part: dict, key: str = "rows_rejected") -> str:
+    """The count of the log rows skipped (``rows_rejected``: bad rows; ``rows_unused``: good
+    rows left out by design), with each reason's count."""
+    rej = part.get(key, {}) or {}
     n = sum(int(v) for v in rej.values())
     if not n:
         return "0"
     return f"{n} (" + ", ".join(f"{k} {v}" for k, v in sorted(rej.items()) if v) + ")"
+
+
+def unused_rows(part: dict) -> list[tuple[str, str]]:
+    """The summary's row for good log rows left out by design (none when there are none)."""
+    return [("rows not used", rejected_rows(part, "rows_unused"))] \
+        if part.get("rows_unused") else []
 
 
 def points_row(rep: dict) -> str:
@@ -112,6 +121,7 @@ def print_run_summary(args: argparse.Namespace, rep: dict, project: Any) -> None
         ("sensors used", "photos only (geotags + orientation)" if lg is None else
          ", ".join(f"{k} {v}" for k, v in lg["sensors"].items())),
         ("rows rejected", "n/a" if lg is None else rejected_rows(lg)),
+        *(unused_rows(lg) if lg is not None else []),
     ]
     if lg is not None:
         rows += [r for r in [geotags_row(lg)] if r is not None]

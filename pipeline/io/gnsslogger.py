@@ -2,7 +2,8 @@
 type; Fix rows give positions, (Uncal)Accel/Gyro/Mag rows the sensors.
 
 Format "gnsslogger".  Uncalibrated rows have their bias or drift columns subtracted; of the
-fix providers GPS is preferred, then FLP, the others' rows are counted as not used.
+fix providers GPS is preferred, then FLP, the others' rows are counted as
+not used (``SensorLog.unused``), not as rejected.
 """
 
 from __future__ import annotations
@@ -127,7 +128,7 @@ def _fixes(tb: Table, rej: Rejects, meta: dict[str, str]) -> GnssFixes:
     chosen = next((p for p in _FIX_ORDER if p in counts), max(counts, key=counts.__getitem__))
     for p, n in counts.items():
         if p != chosen:
-            rej.add(tb.label, f"provider {p} not used ({chosen} preferred)", n)
+            rej.not_used(tb.label, f"provider {p} ({chosen} preferred)", n)
     sel = np.array([p == chosen for p in provider], dtype=bool)
     t = tb.floats(tb.require("UnixTimeMillis", "utcTimeMillis", "(UTC)TimeInMs")) / 1000.0
     cols = [tb.floats(tb.require("LatitudeDegrees", "Latitude")),

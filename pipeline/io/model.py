@@ -84,6 +84,8 @@ class SensorLog:
     orientation_wxyz: NDArray[np.float64] | None = None  # (n, 4) unit quaternions w, x, y, z
     metadata: dict[str, str] = field(default_factory=dict)  # device, platform, timezone, ...
     rejected: dict[str, int] = field(default_factory=dict)  # "<file>: <reason>" -> rows skipped
+    #: good rows left out by design ("<file>: <reason>" -> rows): another provider's fixes
+    unused: dict[str, int] = field(default_factory=dict)
     time_is_utc: bool = True  # False when the format gave only relative time
     source: str = ""
 

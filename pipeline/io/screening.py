@@ -58,16 +58,24 @@ GYRO_DEG_S_SUSPECT_RAD_S = 10.0
 
 
 class Rejects:
-    """Counts of skipped rows, keyed "<file>: <reason>"."""
+    """Counts of skipped rows, keyed "<file>: <reason>": ``counts`` the bad rows, ``unused``
+    the good rows left out by design (another GNSS provider's fixes where one is preferred)."""
 
     def __init__(self) -> None:
         self.counts: dict[str, int] = {}
+        self.unused: dict[str, int] = {}
 
     def add(self, label: str, reason: str, n: int) -> None:
         """Count `n` rows of file `label` skipped for `reason` (nothing if `n` is 0)."""
         if n > 0:
             key = f"{label}: {reason}"
             self.counts[key] = self.counts.get(key, 0) + int(n)
+
+    def not_used(self, label: str, reason: str, n: int) -> None:
+        """Count `n` good rows of file `label` left out for `reason` (nothing if `n` is 0)."""
+        if n > 0:
+            key = f"{label}: {reason}"
+            self.unused[key] = self.unused.get(key, 0) + int(n)
 
     def about(self, label: str) -> str:
         """The counts of one file as "reason xN, ..." ("no rows" if there are none)."""
@@ -227,12 +235,14 @@ def count_bad_field_rows(tables: Iterable[Table], rej: Rejects) -> None:
 
 
 def finish(log: SensorLog, rej: Rejects) -> SensorLog:
-    """`log` with `rej`'s counts as its `rejected`, each logged (a warning unless it is only a
-    preference, e.g. a GNSS provider not used), and a summary line logged."""
+    """`log` with `rej`'s counts as its `rejected` (each logged as a warning) and `unused` (as
+    information), and a summary line logged."""
     log.rejected = dict(rej.counts)
+    log.unused = dict(rej.unused)
     for key, n in log.rejected.items():
-        level = logging.INFO if key.endswith("preferred)") else logging.WARNING
-        logger.log(level, "skipped %d row(s) of %s", n, key)
+        logger.warning("skipped %d row(s) of %s", n, key)
+    for key, n in log.unused.items():
+        logger.info("not used: %d row(s) of %s", n, key)
     logger.info("read %s log %s: %s", log.format, log.source, ", ".join(
         [f"{s.name} {len(s)}" for s in log.streams()]
         + ([f"gnss {len(log.gnss)}"] if log.gnss is not None else [])) or "no streams")

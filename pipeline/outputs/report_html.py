@@ -232,6 +232,9 @@ def _summary(report: Mapping[str, Any], track, gnss) -> list[tuple[str, str]]:
     ctl = control_row(report)
     if ctl is not None:
         items.append(ctl)
+    unused = _either(report, "rows_unused") or {}
+    if unused:  # good rows left out by design (another GNSS provider's): not a warning
+        items.append(("log rows not used", "; ".join(f"{k}: {v}" for k, v in unused.items())))
     n = _either(report, "sensors", "gnss_fixes")
     fusion = _fusion_part(report)
     if n is not None and fusion is not None:

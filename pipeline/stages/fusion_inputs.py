@@ -109,9 +109,12 @@ def load_log(project: Project) -> tuple[FusionInputs, dict[str, Any]]:
     gyr = pick_stream(logs, "gyroscope")
     gnss = pick_stream(logs, "gnss")
     rejected: dict[str, int] = {}
+    unused: dict[str, int] = {}
     for lg in logs:
         for k, v in lg.rejected.items():
             rejected[k] = rejected.get(k, 0) + int(v)
+        for k, v in lg.unused.items():
+            unused[k] = unused.get(k, 0) + int(v)
     mag = pick_stream(logs, "magnetometer")
     with_ori = [lg for lg in logs
                 if lg.orientation_t_s is not None and lg.orientation_wxyz is not None]
@@ -130,6 +133,7 @@ def load_log(project: Project) -> tuple[FusionInputs, dict[str, Any]]:
         "logs": [{"format": lg.format, "source": str(lg.source),
                   "time_is_utc": bool(lg.time_is_utc)} for lg in logs],
         "rows_rejected": rejected,
+        "rows_unused": unused,
         "files_skipped": [str(e) for e in errors],
         "calibration": "calibration.toml" if project.calibration_path.exists() else "none",
     }

@@ -6,7 +6,7 @@ import argparse
 import json
 from pathlib import Path
 
-from cli.summary import points_row, print_run_summary, rejected_rows, widened
+from cli.summary import points_row, print_run_summary, rejected_rows, unused_rows, widened
 from pipeline.project import Project
 
 REPORT = {
@@ -49,6 +49,9 @@ def test_rows_and_points() -> None:
     assert rejected_rows({}) == "0"
     assert rejected_rows({"rows_rejected": {"gnss": 2, "accel": 0, "gyro": 1}}) == \
         "3 (gnss 2, gyro 1)"
+    assert unused_rows({"rows_unused": {}}) == []
+    assert unused_rows({"rows_unused": {"f [Fix]: provider NLP (GPS preferred)": 54}}) == \
+        [("rows not used", "54 (f [Fix]: provider NLP (GPS preferred) 54)")]
     assert points_row({"points": 7, "sparse_points": 7, "dense": {"enabled": False}}) == \
         "7 sparse"
 

@@ -428,8 +428,10 @@ def test_real_gnsslogger_pixel7():
     assert np.all(g.horizontal_accuracy_m > 0) and np.all(np.diff(g.t_s) > 0)
     assert 1.69e9 < g.t_s[0] < 1.71e9  # 2023-11-07 UTC
     fix_label = f"{path} [Fix]"
-    assert log.rejected[f"{fix_label}: provider FLP not used (GPS preferred)"] == 95
-    assert log.rejected[f"{fix_label}: provider NLP not used (GPS preferred)"] == 54
+    # the other providers' fixes are good rows left out, not rejected ones
+    assert log.unused == {f"{fix_label}: provider FLP (GPS preferred)": 95,
+                          f"{fix_label}: provider NLP (GPS preferred)": 54}
+    assert not any(k.startswith(fix_label) for k in log.rejected)
     for s in (log.accelerometer, log.gyroscope, log.magnetometer):
         assert s is not None and len(s) == 10
     assert abs(float(np.mean(np.linalg.norm(log.accelerometer.xyz, axis=1))) - g0) < 1.5

@@ -60,6 +60,9 @@ def test_gnsslogger(tmp_path):
     rep = json.loads((proj / "out" / "report.json").read_text())
     assert rep["converged"]
     assert rep["rigid_bodies"] < 200  # sparse IMU rows do not fill a 20 Hz grid
-    assert sum(rep["rows_rejected"].values()) > 0  # the FLP/NLP fixes, counted
+    # the FLP/NLP fixes are counted as not used, not as rejected rows (nor warned about)
+    assert sum(rep["rows_unused"].values()) == 95 + 54 and not rep["rows_rejected"]
+    html = (proj / "out" / "report.html").read_text()
+    assert "log rows not used" in html and "row(s) skipped when reading" not in html
     # ten IMU rows over the drive: the heading's absence is put down to them, not to the motion
     assert rep["heading"]["source"].startswith("none: the accelerometer has 10 samples")
