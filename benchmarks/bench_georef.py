@@ -23,7 +23,7 @@ takes it from Umeyama on the centres instead), camera-centre RMSE (m), scale err
 the log route the clock offset error (ms) and camera_from_device error (degrees).  One JSON
 line per seed and route, then a summary line.  Timings: SfM vs everything else.
 
-    python benchmarks/bench_georef.py [--seeds 3]
+    python benchmarks/bench_georef.py [--seeds 3] [--first-seed 0]
 """
 
 from __future__ import annotations
@@ -169,6 +169,7 @@ def bench_seed(seed: int, duration_s: float = 66.0) -> list[dict]:
                    "scale_observable": rep["georeference"]["scale_observable"],
                    "focal_held": rep["sfm"].get("focal_held"),
                    "focal_refined_px": rep["sfm"].get("focal_refined_px"),
+                   "radial": rep["sfm"].get("radial"),
                    "focal_px": rep["sfm"].get("focal_px"),
                    "warnings": len(rep["warnings"]),
                    "camera_sigma_median_m": np.median(sig, axis=0).round(3).tolist(),
@@ -190,10 +191,12 @@ def bench_seed(seed: int, duration_s: float = 66.0) -> list[dict]:
 
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--seeds", type=int, default=3)
+    ap.add_argument("--seeds", type=int, default=3, help="how many seeds")
+    ap.add_argument("--first-seed", type=int, default=0,
+                    help="the first seed (the issue's sets are 0, 1 and 2)")
     a = ap.parse_args()
     rows = []
-    for seed in range(a.seeds):
+    for seed in range(a.first_seed, a.first_seed + a.seeds):
         for row in bench_seed(seed):
             rows.append(row)
             print(json.dumps(row), flush=True)

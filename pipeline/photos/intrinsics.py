@@ -63,16 +63,30 @@ centre (a renderer error, since fixed) drove the refined k to +0.0024 to +0.0043
 0.16-0.27 m off the heights: corners softer than the centre, which real lenses have too, read
 as a dome.  Holding it costs a pinhole nothing measurable (0.00 %) of RMS reprojection error
 and a barrel lens of k = -0.05 26 % over flat ground, 57 % with buildings (refined to -0.0499
-and -0.0502; on the blurred renders the same lens had cost only 5.6 %).  So the radial term
-stays refined; in a near-planar scene the cost of holding it at 0 is measured and named in
-``sfm.radial_rule`` (above ``RADIAL_HELD_WARN_COST`` the photos count as distorted), and
-``[sfm] refine_radial = false`` holds it at 0 (in the mapper and in the held model) for photos
-the camera undistorted itself (report.json ``sfm.radial``: the value used).
+and -0.0502; on the blurred renders the same lens had cost only 5.6 %).
+
+So the radial term must earn its place (``radial_evidence``): after the focal rule, a copy
+with every radial term at 0 is bundle-adjusted, and the term stays refined only when refining
+lowers the reprojection chi^2 (2 n observed coordinates, in units of the refined model's mean
+square error) by more than BIC's ln(2 n) per parameter; else the model with the term at 0 is
+kept (a pinhole, or a phone that undistorts its photos: the images show no distortion).  For
+the 30-photo walks (about 25,000 coordinates, a penalty of 10) that is an RMS drop of about
+0.02 %; a barrel lens of k = -0.05 costs 26-57 %.  Measured on the rendered walks (pinholes,
+2-thread models): seeds 0, 1 and 3 gained nothing from the term (chi^2 -2 to -0.5: the
+held copy's adjustment converged a little further) and are held; seed 2's held focal left
+a term of -0.009 that earns 0.12 % (chi^2 about 60) and stays.  Seed 1's dense cloud, 3
+models each: 89.4-89.5 % of its points within 3x the median error with the term held in
+the mapper, 88.1-89.4 % refined.  Where the term stays refined in a
+near-planar scene the cost is named in ``sfm.radial_rule`` (above ``RADIAL_HELD_WARN_COST``
+the photos count as distorted), and ``[sfm] refine_radial = false`` holds it at 0 (in the
+mapper and in the held model) for photos the camera undistorted itself (report.json
+``sfm.radial``: the value used).
 """
 
 from __future__ import annotations
 
 import logging
+import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -83,7 +97,7 @@ from pipeline.photos.cameras import sensor_width_mm
 __all__ = ["FOCAL_HOLD_CURVATURE", "FOCAL_HOLD_MAX_RMS_INCREASE", "FOCAL_TRIAL_MIN_CHANGE",
            "FOCAL_WARN_CHANGE", "NEAR_PLANAR_RELIEF",
            "PRIOR_AGREE", "RADIAL_HELD_WARN_COST", "FocalPrior", "check_focal", "focal_prior",
-           "hold_limit", "scene_relief"]
+           "hold_limit", "radial_evidence", "scene_relief"]
 
 log = logging.getLogger(__name__)
 log.addHandler(logging.NullHandler())
@@ -171,6 +185,18 @@ def scene_relief(rec, camera_id: int | None = None) -> float:
 def _rms_error(rec) -> float:
     e = np.array([p.error for p in rec.points3D.values()], dtype=float)
     return float(np.sqrt(np.mean(e**2))) if e.size else float("nan")
+
+
+def radial_evidence(rec, cost: float, cameras: frozenset[int]) -> tuple[float, float]:
+    """(gain, penalty) of refining the radial terms of ``cameras`` in the model ``rec``: the
+    drop of the reprojection chi^2 (its 2 n observed coordinates in units of ``rec``'s mean
+    square error) against holding them at 0, which raised the RMS error by ``cost``
+    (relative), and BIC's ln(2 n) per parameter.  Refining earns its parameters when the gain
+    exceeds the penalty."""
+    n_obs = 2 * sum(p.track.length() for p in rec.points3D.values())
+    n_par = sum(len(list(rec.cameras[c].extra_params_idxs())) for c in cameras)
+    gain = n_obs * ((1.0 + cost) ** 2 - 1.0)
+    return float(gain), float(n_par * math.log(max(n_obs, 2)))
 
 
 def _held(rec, focal: dict[int, float], threads: int, no_radial: frozenset[int] = frozenset()):
@@ -310,15 +336,23 @@ def check_focal(rec, metas_by_name: dict[str, Any], refine_focal: bool = True,
             any(_radial_of(rec.cameras[c])) for c in no_radial):  # mapped with them refined
         held = _held(rec, dict(hold), threads, no_radial)
         errors["held"] = round(_rms_error(held), 4)
-    # the radial term, in a near-planar scene: the cost of holding it at 0 is measured and
-    # reported (the dome of the module docstring), not imposed: a distorted lens costs
-    # little more there; held at 0 by the options: what refining it would gain, and a
-    # warning when that says the lens is distorted
+    # the radial term: held at 0 where refining it does not earn its parameters (BIC); in a
+    # near-planar scene where it does, the cost is named (the dome of the module docstring);
+    # held at 0 by the options: what refining it would gain, and a warning when that says the
+    # lens is distorted
     planar = frozenset(c for c in hold if relief_of[c] < NEAR_PLANAR_RELIEF)
     radial_cost = None
+    radial_bic: tuple[float, float] | None = None  # (chi^2 gain of refining, BIC penalty)
     base = held if held is not None else rec
-    if refine_radial and planar:
-        radial_cost = _rms_error(_held(rec, dict(hold), threads, planar)) / _rms_error(base) - 1
+    curved = frozenset(c for c in relief_of if any(_radial_of(rec.cameras[c])))
+    if refine_radial and curved:
+        zero = _held(rec, dict(hold), threads, curved)
+        radial_cost = _rms_error(zero) / _rms_error(base) - 1
+        radial_bic = radial_evidence(base, radial_cost, curved)
+        if radial_bic[0] <= radial_bic[1]:  # the images do not need the term: the pinhole
+            base = held = zero
+            errors.setdefault("refined", round(_rms_error(rec), 4))
+            errors["held"] = round(_rms_error(zero), 4)
     elif not refine_radial:
         radial_cost = _rms_error(base) / _rms_error(_held(base, dict(hold), threads)) - 1
         if radial_cost > RADIAL_HELD_WARN_COST:
@@ -333,6 +367,12 @@ def check_focal(rec, metas_by_name: dict[str, Any], refine_focal: bool = True,
         if not refine_radial:
             r["radial_rule"] = (f"held at 0 ([sfm] refine_radial = false; refining it would "
                                 f"lower the RMS reprojection error {radial_cost:.2%})")
+        elif cid in curved and radial_bic is not None and radial_bic[0] <= radial_bic[1]:
+            r["radial_rule"] = (
+                f"held at 0: refining it lowers the RMS reprojection error only "
+                f"{max(radial_cost or 0.0, 0.0):.3%} (chi^2 {radial_bic[0]:.1f}, less than "
+                f"the {radial_bic[1]:.1f} its parameters must earn): the images show no lens "
+                "distortion")
         elif cid in planar and radial_cost is not None and radial_cost > RADIAL_HELD_WARN_COST:
             r["radial_rule"] = ("refined: the photos are distorted (holding it at 0 in this "
                                 "near-planar scene raises the RMS reprojection error "
@@ -343,6 +383,10 @@ def check_focal(rec, metas_by_name: dict[str, Any], refine_focal: bool = True,
                 "curvature of the surface (holding it at 0 raises the RMS reprojection error "
                 f"{max(radial_cost, 0.0):.2%}): set [sfm] refine_radial = false if the camera "
                 "removes its lens distortion, or add ground control points")
+        elif radial_cost is not None and radial_bic is not None:
+            r["radial_rule"] = (f"refined: holding it at 0 raises the RMS reprojection error "
+                                f"{radial_cost:.3%} (chi^2 {radial_bic[0]:.1f}, more than the "
+                                f"{radial_bic[1]:.1f} its parameters must earn)")
         else:
             r["radial_rule"] = "refined"
         r["focal_held"] = cid in hold

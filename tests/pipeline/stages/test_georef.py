@@ -821,10 +821,13 @@ def test_flat_nadir_flight_holds_the_focal_at_the_exif_prior(tmp_path):
     assert abs(score2["flying_height_error_m"]) <= 0.5
     assert rep2["georeference"]["scale_sigma_rel"] < 0.5 * rep["georeference"]["scale_sigma_rel"]
     assert not [w for w in rep2["warnings"] if "control point" in w]
-    # the radial term: refined by default, with the cost of holding it reported (a pinhole:
-    # nearly nothing); [sfm] refine_radial = false holds it at 0 in the held model
-    assert s["refine_radial"] is True and "near-planar" in s["radial_rule"]
-    assert "refine_radial = false" in s["radial_rule"]
+    # the radial term: a pinhole's images do not earn it its parameter (BIC), so it is held
+    # at 0 by default; [sfm] refine_radial = false holds it at 0 in the mapper too
+    assert s["refine_radial"] is True and s["radial"] == [0.0]
+    assert s["radial_rule"].startswith("held at 0: refining it lowers the RMS reprojection")
+    gain, penalty = (float(v) for v in s["radial_rule"].split("chi^2 ")[1].split(
+        " its parameters")[0].split(", less than the "))
+    assert gain <= penalty
     ro = run_stage.RunOptions(render_view=False)
     ro.sfm.refine_radial = False
     out3 = Project(proj.root, tmp_path / "out_radial_0")
@@ -900,7 +903,7 @@ def test_a_street_keeps_its_refined_focal_and_warns_when_exif_disagrees(handheld
                                     model=None, focal_px=f_true * factor,
                                     focal_length_35mm=27.0) for n in res.names}
         held, part, warnings = check_focal(res.reconstruction, metas)
-        assert held is None and part["focal_held"] is False
+        assert part["focal_held"] is False and _focal_kept(held, res)
         assert abs(part["focal_px"] / f_true - 1) < 0.01
         assert part["scene_relief"] > 0.5
         assert len(warnings) == warned
@@ -929,7 +932,7 @@ def test_a_small_focal_change_is_held_only_where_the_images_cannot_tell(handheld
                                     focal_length_35mm=27.0) for n in res.names}
         held, part, warnings = check_focal(res.reconstruction, metas)
         print(f"EXIF x{factor}: {part['focal_rule']}")
-        assert held is None and part["focal_held"] is False and not warnings
+        assert part["focal_held"] is False and _focal_kept(held, res) and not warnings
         assert part["focal_rule"].startswith("refined: holding the EXIF prior raises")
         cost = float(part["focal_rule"].split("error ")[1].split("%")[0]) / 100
         assert cost > 1.5 * intrinsics.hold_limit(part["focal_change_rel"])  # ~2.1x
@@ -937,12 +940,21 @@ def test_a_small_focal_change_is_held_only_where_the_images_cannot_tell(handheld
                                 model=None, focal_px=_focal(res) * 1.004,
                                 focal_length_35mm=27.0) for n in res.names}
     held, part, _ = check_focal(res.reconstruction, metas)
-    assert held is None and part["focal_rule"] == "refined: within 0.5% of the EXIF prior"
+    assert _focal_kept(held, res)
+    assert part["focal_rule"] == "refined: within 0.5% of the EXIF prior"
 
 
 def _focal(res) -> float:
     rec = res.reconstruction
     return float(rec.cameras[next(iter(rec.cameras))].params[0])
+
+
+def _focal_kept(held, res) -> bool:
+    """Whether check_focal's model keeps the mapper's focal length (no model: nothing held;
+    a model: the radial term alone held at 0)."""
+    if held is None:
+        return True
+    return float(held.cameras[next(iter(held.cameras))].params[0]) == pytest.approx(_focal(res))
 
 
 def test_refine_radial_false_holds_every_radial_term_at_0(handheld_set):
@@ -967,8 +979,31 @@ def test_refine_radial_false_holds_every_radial_term_at_0(handheld_set):
     assert held.cameras[cid].params[0] == pytest.approx(before[0])
     assert list(rec.cameras[cid].params) == before
     assert part["rms_reprojection_error_px"]["held"] > 0
-    _, default, _ = check_focal(rec, metas)
-    assert default["radial"] == [round(before[3], 6)] and default["radial_rule"] == "refined"
+    # by default the street's pinhole images do not earn the term its parameter (BIC)
+    held0, default, _ = check_focal(rec, metas)
+    print(f"refined {before[3]:+.5f}; {default['radial_rule']}")
+    assert default["radial"] == [0.0] and held0 is not None
+    assert default["radial_rule"].startswith("held at 0: refining it lowers the RMS")
+    assert held0.cameras[cid].params[3] == 0.0 and list(rec.cameras[cid].params) == before
+
+
+def test_radial_evidence_is_the_chi2_gain_against_bic():
+    """radial_evidence: 1000 points seen 3 times (6000 coordinates), one radial parameter.
+    Holding it raising the RMS error 0.05 % is a chi^2 gain of 6.0, under ln 6000 = 8.7
+    (held); 0.1 % is 12.0 (refined)."""
+    from types import SimpleNamespace
+
+    from pipeline.photos import intrinsics
+
+    rec = SimpleNamespace(
+        points3D={i: SimpleNamespace(track=SimpleNamespace(length=lambda: 3))
+                  for i in range(1000)},
+        cameras={1: SimpleNamespace(extra_params_idxs=lambda: [3])})
+    gain, penalty = intrinsics.radial_evidence(rec, 0.0005, frozenset({1}))
+    assert gain == pytest.approx(6000 * (1.0005**2 - 1)) and penalty == pytest.approx(
+        np.log(6000))
+    assert gain < penalty
+    assert intrinsics.radial_evidence(rec, 0.001, frozenset({1}))[0] > penalty
 
 
 def test_refine_focal_false_holds_the_focal_in_the_mapper(tmp_path, monkeypatch):
