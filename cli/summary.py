@@ -10,7 +10,13 @@ from typing import Any
 from rich.console import Console
 from rich.table import Table
 
-from pipeline.outputs.report import control_row, fix_counts_row, focal_row, geotags_row
+from pipeline.outputs.report import (
+    control_row,
+    fix_counts_row,
+    focal_row,
+    geotags_row,
+    radial_row,
+)
 
 
 def print_fuse_summary(args: argparse.Namespace, report: dict, project: Any) -> None:
@@ -116,7 +122,7 @@ def print_run_summary(args: argparse.Namespace, rep: dict, project: Any) -> None
                               + f" ({ph['matching']} matching)"
                               + (f"; other models: {ph['other_models']}"
                                  if ph["other_models"] else "")),
-        *[r for r in [focal_row(rep)] if r is not None],
+        *[r for r in [focal_row(rep), radial_row(rep)] if r is not None],
         ("points", points_row(rep)),
         ("sensors used", "photos only (geotags + orientation)" if lg is None else
          ", ".join(f"{k} {v}" for k, v in lg["sensors"].items())),

@@ -132,6 +132,24 @@ def focal_row(report: Mapping[str, Any]) -> tuple[str, str] | None:
     return "focal length", f"{f:.1f} px, self-calibrated (no EXIF focal length)"
 
 
+def radial_row(report: Mapping[str, Any]) -> tuple[str, str] | None:
+    """The summary row of the lens's radial distortion (report.json ``sfm.radial`` and
+    ``radial_rule``), else None."""
+    s = report.get("sfm")
+    if not isinstance(s, Mapping):
+        return None
+    k = s.get("radial")
+    if not isinstance(k, list) or not k or not all(isinstance(v, int | float) for v in k):
+        return None
+    rule = str(s.get("radial_rule") or "")
+    values = ", ".join(f"{v:+.4f}" if v else "0" for v in k)
+    if rule.startswith("held at 0 ([sfm]"):
+        return "lens distortion", f"k {values}, held ([sfm] refine_radial = false)"
+    if rule.startswith("held at 0"):
+        return "lens distortion", f"k {values}, held: the photos show none"
+    return "lens distortion", f"k {values}, self-calibrated"
+
+
 def control_row(report: Mapping[str, Any]) -> tuple[str, str] | None:
     """The summary row of report.json's ``control_points`` (None without any): ("control
     points", "5 of 5 used (gcp_list.txt), residual 0.031 m RMS"), with the points not used."""

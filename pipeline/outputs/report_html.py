@@ -36,6 +36,7 @@ from pipeline.outputs.report import (
     fix_sources,
     focal_row,
     geotags_row,
+    radial_row,
 )
 from pipeline.outputs.report_figures import (
     height_figure,
@@ -216,9 +217,7 @@ def _summary(report: Mapping[str, Any], track, gnss) -> list[tuple[str, str]]:
     photos = _get(report, "photos")
     if isinstance(photos, Mapping) and "registered" in photos:
         items.append(("photos registered", f"{photos['registered']} of {photos.get('found')}"))
-    focal = focal_row(report)
-    if focal is not None:
-        items.append(focal)
+    items += [r for r in (focal_row(report), radial_row(report)) if r is not None]
     for label, path, fmt in (
             ("cloud points", ("points",), "{}"),
             ("camera position residual", ("georeference", "position_residual_rms_m"),

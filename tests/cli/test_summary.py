@@ -14,7 +14,9 @@ REPORT = {
                "other_models": 0},
     "points": 1234, "sparse_points": 99,
     "sfm": {"focal_px": 480.0, "focal_exif_px": 500.0, "focal_change_rel": -0.04,
-            "focal_held": False},
+            "focal_held": False, "radial": [-0.0123], "radial_rule": "refined: holding it at 0 "
+            "raises the RMS reprojection error 1.000% (chi^2 200.0, more than the 9.0 its "
+            "parameters must earn)"},
     "dense": {"points": 1234, "density": {"per_m2_occupied": 52.4}},
     "georeference": {"priors": {"positions": "EXIF geotags",
                                 "up": "EXIF orientation flag (45 degrees)"},
@@ -35,6 +37,7 @@ def test_run_summary_rows_are_the_reports(tmp_path: Path, capsys) -> None:
     assert line["images registered"] == "4 of 5 (1 HEIC) (exhaustive matching)"
     assert line["points"] == "1234 dense, 52 per m^2 (sparse: 99)"
     assert line["focal length"] == "480.0 px, self-calibrated (-4.0% from the EXIF's 500.0 px)"
+    assert line["lens distortion"] == "k -0.0123, self-calibrated"
     assert line["sensors used"] == "photos only (geotags + orientation)"
     assert line["georeferenced with"] == "EXIF geotags"
     assert line["heading from"] == "the camera positions' layout"  # no log: not "and the log"

@@ -455,3 +455,23 @@ def test_focal_row_says_which_focal_length_was_used():
     assert focal_row(bare)[1] == "768.0 px, self-calibrated (no EXIF focal length)"
     assert focal_row({}) is None and focal_row({"sfm": {}}) is None
     assert focal_row(held) in report_html._summary(held, None, None)
+
+
+def test_radial_row_says_whether_the_lens_term_was_held():
+    """The lens's radial distortion: self-calibrated, held by the rule (the photos show none)
+    or by the option; on the page and in the terminal summary alike."""
+    from pipeline.outputs.report import radial_row
+
+    lund = {"sfm": {"radial": [0.143022], "radial_rule": "refined: holding it at 0 raises "
+                    "the RMS reprojection error 1.148% (chi^2 284.8, more than the 9.4 its "
+                    "parameters must earn)"}}
+    assert radial_row(lund) == ("lens distortion", "k +0.1430, self-calibrated")
+    rule = {"sfm": {"radial": [0.0], "radial_rule": "held at 0: refining it lowers the RMS "
+                    "reprojection error only 0.000% (chi^2 -2.0, less than the 10.1 its "
+                    "parameters must earn): the images show no lens distortion"}}
+    assert radial_row(rule) == ("lens distortion", "k 0, held: the photos show none")
+    option = {"sfm": {"radial": [0.0], "radial_rule": "held at 0 ([sfm] refine_radial = "
+                      "false; refining it would lower the RMS reprojection error 0.00%)"}}
+    assert radial_row(option)[1] == "k 0, held ([sfm] refine_radial = false)"
+    assert radial_row({}) is None and radial_row({"sfm": {"radial": []}}) is None
+    assert radial_row(rule) in report_html._summary(rule, None, None)
