@@ -402,6 +402,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--methods", default="patchmatch",
                     help=f"comma-separated: {', '.join(METHODS)}")
     ap.add_argument("--qualities", default="default", help="comma-separated presets")
+    ap.add_argument("--variant", action="append", default=[], metavar="KEY=VALUE[;KEY=VALUE]",
+                    help="also the default preset with these keys changed, on the same SfM "
+                         "model (e.g. --variant geom_iterations=1)")
     ap.add_argument("--max-range", type=float, default=30.0,
                     help="true surface farther than this from every camera is not counted, m")
     ap.add_argument("--e2e", action="store_true", help="also time fusemap run end to end")
@@ -423,6 +426,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--sfm-set", action="append", default=[], metavar="KEY=VALUE",
                     help="an [sfm] option, e.g. --sfm-set refine_radial=false")
     args = ap.parse_args(argv)
+    for spec in args.variant:  # presets of the comparison, named by their changes
+        base = dense.PRESETS["default"]
+        changes = dict(kv.split("=", 1) for kv in spec.split(";"))
+        dense.PRESETS[f"default[{spec}]"] = {
+            **base, **{k: type(base[k])(v) for k, v in changes.items()}}
+        args.qualities += f",default[{spec}]"
     for seed in (int(s) for s in args.seeds.split(",")):
         bench_seed(seed, args)
     if args.e2e:
