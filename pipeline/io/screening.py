@@ -57,6 +57,12 @@ GRAVITY_NORM_RANGE = (0.7, 1.3)
 GYRO_DEG_S_SUSPECT_RAD_S = 10.0
 
 
+def _count(into: dict[str, int], label: str, reason: str, n: int) -> None:
+    if n > 0:
+        key = f"{label}: {reason}"
+        into[key] = into.get(key, 0) + int(n)
+
+
 class Rejects:
     """Counts of skipped rows, keyed "<file>: <reason>": ``counts`` the bad rows, ``unused``
     the good rows left out by design (another GNSS provider's fixes where one is preferred)."""
@@ -67,15 +73,11 @@ class Rejects:
 
     def add(self, label: str, reason: str, n: int) -> None:
         """Count `n` rows of file `label` skipped for `reason` (nothing if `n` is 0)."""
-        if n > 0:
-            key = f"{label}: {reason}"
-            self.counts[key] = self.counts.get(key, 0) + int(n)
+        _count(self.counts, label, reason, n)
 
     def not_used(self, label: str, reason: str, n: int) -> None:
         """Count `n` good rows of file `label` left out for `reason` (nothing if `n` is 0)."""
-        if n > 0:
-            key = f"{label}: {reason}"
-            self.unused[key] = self.unused.get(key, 0) + int(n)
+        _count(self.unused, label, reason, n)
 
     def about(self, label: str) -> str:
         """The counts of one file as "reason xN, ..." ("no rows" if there are none)."""

@@ -141,11 +141,10 @@ def radial_row(report: Mapping[str, Any]) -> tuple[str, str] | None:
     k = s.get("radial")
     if not isinstance(k, list) or not k or not all(isinstance(v, int | float) for v in k):
         return None
-    rule = str(s.get("radial_rule") or "")
     values = ", ".join(f"{v:+.4f}" if v else "0" for v in k)
-    if rule.startswith("held at 0 ([sfm]"):
+    if s.get("refine_radial") is False:
         return "lens distortion", f"k {values}, held ([sfm] refine_radial = false)"
-    if rule.startswith("held at 0"):
+    if not any(k):  # refined terms are never exactly 0: the rule held them
         return "lens distortion", f"k {values}, held: the photos show none"
     return "lens distortion", f"k {values}, self-calibrated"
 

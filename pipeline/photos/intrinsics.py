@@ -343,13 +343,15 @@ def check_focal(rec, metas_by_name: dict[str, Any], refine_focal: bool = True,
     planar = frozenset(c for c in hold if relief_of[c] < NEAR_PLANAR_RELIEF)
     radial_cost = None
     radial_bic: tuple[float, float] | None = None  # (chi^2 gain of refining, BIC penalty)
+    zeroed = False  # the rule held the radial terms at 0
     base = held if held is not None else rec
     curved = frozenset(c for c in relief_of if any(_radial_of(rec.cameras[c])))
     if refine_radial and curved:
         zero = _held(rec, dict(hold), threads, curved)
         radial_cost = _rms_error(zero) / _rms_error(base) - 1
         radial_bic = radial_evidence(base, radial_cost, curved)
-        if radial_bic[0] <= radial_bic[1]:  # the images do not need the term: the pinhole
+        zeroed = radial_bic[0] <= radial_bic[1]
+        if zeroed:  # the images do not need the term: the pinhole
             base = held = zero
             errors.setdefault("refined", round(_rms_error(rec), 4))
             errors["held"] = round(_rms_error(zero), 4)
@@ -367,7 +369,7 @@ def check_focal(rec, metas_by_name: dict[str, Any], refine_focal: bool = True,
         if not refine_radial:
             r["radial_rule"] = (f"held at 0 ([sfm] refine_radial = false; refining it would "
                                 f"lower the RMS reprojection error {radial_cost:.2%})")
-        elif cid in curved and radial_bic is not None and radial_bic[0] <= radial_bic[1]:
+        elif cid in curved and zeroed and radial_bic is not None:
             r["radial_rule"] = (
                 f"held at 0: refining it lowers the RMS reprojection error only "
                 f"{max(radial_cost or 0.0, 0.0):.3%} (chi^2 {radial_bic[0]:.1f}, less than "

@@ -108,13 +108,6 @@ def load_log(project: Project) -> tuple[FusionInputs, dict[str, Any]]:
     acc = pick_stream(logs, "accelerometer")
     gyr = pick_stream(logs, "gyroscope")
     gnss = pick_stream(logs, "gnss")
-    rejected: dict[str, int] = {}
-    unused: dict[str, int] = {}
-    for lg in logs:
-        for k, v in lg.rejected.items():
-            rejected[k] = rejected.get(k, 0) + int(v)
-        for k, v in lg.unused.items():
-            unused[k] = unused.get(k, 0) + int(v)
     mag = pick_stream(logs, "magnetometer")
     with_ori = [lg for lg in logs
                 if lg.orientation_t_s is not None and lg.orientation_wxyz is not None]
@@ -132,12 +125,21 @@ def load_log(project: Project) -> tuple[FusionInputs, dict[str, Any]]:
     part = {
         "logs": [{"format": lg.format, "source": str(lg.source),
                   "time_is_utc": bool(lg.time_is_utc)} for lg in logs],
-        "rows_rejected": rejected,
-        "rows_unused": unused,
+        "rows_rejected": _summed(lg.rejected for lg in logs),
+        "rows_unused": _summed(lg.unused for lg in logs),
         "files_skipped": [str(e) for e in errors],
         "calibration": "calibration.toml" if project.calibration_path.exists() else "none",
     }
     return streams, part
+
+
+def _summed(counts: Any) -> dict[str, int]:
+    """Row counts keyed "<file>: <reason>", summed over the logs."""
+    out: dict[str, int] = {}
+    for c in counts:
+        for k, v in c.items():
+            out[k] = out.get(k, 0) + int(v)
+    return out
 
 
 def _orientation_count(lg: Any) -> int:

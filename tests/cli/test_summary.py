@@ -14,9 +14,9 @@ REPORT = {
                "other_models": 0},
     "points": 1234, "sparse_points": 99,
     "sfm": {"focal_px": 480.0, "focal_exif_px": 500.0, "focal_change_rel": -0.04,
-            "focal_held": False, "radial": [-0.0123], "radial_rule": "refined: holding it at 0 "
-            "raises the RMS reprojection error 1.000% (chi^2 200.0, more than the 9.0 its "
-            "parameters must earn)"},
+            "focal_held": False, "radial": [-0.0123], "refine_radial": True,
+            "radial_rule": "refined: holding it at 0 raises the RMS reprojection error 1.000% "
+            "(chi^2 200.0, more than the 9.0 its parameters must earn)"},
     "dense": {"points": 1234, "density": {"per_m2_occupied": 52.4}},
     "georeference": {"priors": {"positions": "EXIF geotags",
                                 "up": "EXIF orientation flag (45 degrees)"},

@@ -462,15 +462,18 @@ def test_radial_row_says_whether_the_lens_term_was_held():
     or by the option; on the page and in the terminal summary alike."""
     from pipeline.outputs.report import radial_row
 
-    lund = {"sfm": {"radial": [0.143022], "radial_rule": "refined: holding it at 0 raises "
+    lund = {"sfm": {"radial": [0.143022], "refine_radial": True,
+                    "radial_rule": "refined: holding it at 0 raises "
                     "the RMS reprojection error 1.148% (chi^2 284.8, more than the 9.4 its "
                     "parameters must earn)"}}
     assert radial_row(lund) == ("lens distortion", "k +0.1430, self-calibrated")
-    rule = {"sfm": {"radial": [0.0], "radial_rule": "held at 0: refining it lowers the RMS "
+    rule = {"sfm": {"radial": [0.0], "refine_radial": True,
+                    "radial_rule": "held at 0: refining it lowers the RMS "
                     "reprojection error only 0.000% (chi^2 -2.0, less than the 10.1 its "
                     "parameters must earn): the images show no lens distortion"}}
     assert radial_row(rule) == ("lens distortion", "k 0, held: the photos show none")
-    option = {"sfm": {"radial": [0.0], "radial_rule": "held at 0 ([sfm] refine_radial = "
+    option = {"sfm": {"radial": [0.0], "refine_radial": False,
+                      "radial_rule": "held at 0 ([sfm] refine_radial = "
                       "false; refining it would lower the RMS reprojection error 0.00%)"}}
     assert radial_row(option)[1] == "k 0, held ([sfm] refine_radial = false)"
     assert radial_row({}) is None and radial_row({"sfm": {"radial": []}}) is None
